@@ -1,0 +1,34 @@
+"""Install mmdslam_ros as an ament_python package (colcon) or with plain pip."""
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = 'mmdslam_ros'
+
+setup(
+    name=PACKAGE,
+    version='0.1.0',
+    packages=find_packages(exclude=['test']),
+    data_files=[
+        ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
+        ('share/' + PACKAGE, ['package.xml']),
+        ('share/' + PACKAGE + '/config', glob('config/*.yaml') + glob('config/*.xml')),
+        ('share/' + PACKAGE + '/config/cameras', glob('config/cameras/*.yaml')),
+    ],
+    package_data={PACKAGE: ['resources/*']},
+    install_requires=['setuptools', 'numpy', 'pyyaml'],
+    zip_safe=True,
+    maintainer='mmdslam_ros maintainers',
+    maintainer_email='maintainers@mmdslam.invalid',
+    description='RGB-D point-line SLAM with a Multi-Meta Gaussian Splatting map (MMD-SLAM).',
+    license='Apache-2.0',
+    tests_require=['pytest'],
+    entry_points={
+        'console_scripts': [
+            'tracker = mmdslam_ros.nodes.tracker_node:main',
+            'mapper = mmdslam_ros.nodes.mapper_node:main',
+            'replay = mmdslam_ros.nodes.replay_node:main',
+            'mmdslam = mmdslam_ros.cli:main',
+        ],
+    },
+)
