@@ -31,18 +31,24 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
 
 def so3_log(R: np.ndarray) -> np.ndarray:
     """Map a rotation matrix to its rotation vector [3]."""
-    cos = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    theta = np.arccos(cos)
+    R = np.asarray(R, dtype=np.float64)
     w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    cos = (np.trace(R) - 1.0) / 2.0
+    # atan2 of (sin, cos) stays accurate near 0 and pi, where arccos(cos) loses half the
+    # digits (and the axis scale w / sin(theta) with them).
+    theta = np.arctan2(0.5 * np.linalg.norm(w), cos)
     if theta < 1e-8:
         return 0.5 * w
-    if np.pi - theta < 1e-6:
-        # Near pi the antisymmetric part vanishes: read the axis off the symmetric part.
-        A = (R + np.eye(3)) / 2.0
-        axis = A[np.argmax(np.diag(A))]
+    if np.pi - theta < 1e-3:
+        # Near pi the antisymmetric part vanishes: read the axis off the symmetric part,
+        # (R + R^T) / 2 - cos I = (1 - cos) n n^T, and take its sign from w.
+        B = 0.5 * (R + R.T) - cos * np.eye(3)
+        axis = B[np.argmax(np.diag(B))]
         axis = axis / np.linalg.norm(axis)
+        if axis @ w < 0:
+            axis = -axis
         return axis * theta
-    return theta / (2.0 * np.sin(theta)) * w
+    return theta / np.linalg.norm(w) * w
 
 
 def _left_jacobian(phi: np.ndarray) -> np.ndarray:

@@ -1,0 +1,55 @@
+# Parameters of the mapper node: ros2 run mmdslam_ros mapper --ros-args --params-file config/mapper.yaml
+# Mirrors the config dataclasses field by field (test/test_config_yaml.py checks).
+mapper:
+  ros__parameters:
+    # --- node (MapperNodeConfig) ---
+    render_rate_hz: 1.0                   # ~/render publication rate (0 = off)
+    bundle_timeout_s: 5.0                 # a bundle still missing a part after this is dropped
+    output_dir: 'results/mapper'          # where ~/save_map and shutdown write map.ply
+    save_on_shutdown: true                # write map.ply when the node shuts down
+    train_when_idle: true                 # keep training between keyframes (False: fixed budget)
+    train_chunk: 10                       # iterations per training step of the worker
+    bundle_qos_depth: 100                 # history of the reliable keyframe topics
+    stats_period_s: 1.0                   # ~/stats publication period (s)
+    warn_period_s: 5.0                    # one warning per kind at most this often (s)
+    frame_id: 'map'                       # frame of the rendered view's camera pose
+    # --- mapper core (MapperConfig) ---
+    use_multimeta: true                   # MMGE: typed Gaussians, TSS conversion, typed split/merge
+    use_structural_losses: true           # SSO: shape (eqs. 16-17) and direction (eq. 18) losses
+    lambda_depth: 0.1                     # weight of the L1 depth loss
+    lambda_shape: 0.2                     # weight of the shape loss
+    lambda_dir: 0.2                       # weight of the direction loss
+    conversion_interval: 200              # iterations between TSS reclassifications
+    tss_n: 3                              # promote Weak -> Stable when TSS reaches this
+    line_ratio: 3.0                       # line when s_max / s_mid exceeds this
+    surface_ratio: 3.0                    # surface when s_mid / s_min exceeds this (and not line)
+    split_phi: 1.0                        # eq. 13 scaling factor phi of typed splits
+    merge_distance: 0.02                  # metres: neighbourhood (voxel) size for merging
+    merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
+    max_merges: 2000                      # bound on merges per densification step (CPU cost)
+    dir_radius: 0.05                      # metres: nearest 3D segment search radius (eq. 18)
+    atlanta_snap_deg: 20.0                # guide to an Atlanta direction only within this angle
+    densify_interval: 100                 # iterations between clone/split/prune/merge
+    densify_start: 50                     # first iteration with density control
+    densify_grad_threshold: 0.0002        # mean view-space gradient (NDC units) to densify
+    percent_dense: 0.01                   # size threshold clone vs split, times scene extent
+    prune_opacity: 0.005                  # prune Gaussians with opacity below this
+    prune_scale: 0.5                      # prune Gaussians larger than this times scene extent
+    max_gaussians: 200000                 # hard cap on the number of Gaussians
+    lr_means: 0.00016                     # times scene extent, as 3DGS
+    lr_quats: 0.001                       # rotation quaternions
+    lr_scales: 0.005                      # log-scales
+    lr_opacity: 0.05                      # opacity logits
+    lr_sh_dc: 0.0025                      # SH DC colour
+    lr_sh_rest: 0.000125                  # higher SH bands
+    train_scale: 0.5                      # downscale of keyframe images for training on CPU
+    window_size: 5                        # recent keyframes sampled for training
+    n_random_old: 2                       # random older keyframes added to the window
+    iterations_per_keyframe: 50           # iterations the node runs after each new keyframe
+    sh_degree: 0                          # spherical harmonics degree (0 on CPU)
+    init_stride: 4                        # pixel stride of depth-densified initialisation
+    init_alpha: 0.5                       # densify where the current map's alpha is below this
+    background: 0.0                       # background grey level in [0, 1]
+    device: 'auto'                        # 'auto' | 'cpu' | 'cuda'
+    backend: 'auto'                       # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'
+    seed: 0                               # random seed of sampling and initialisation

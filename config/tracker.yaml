@@ -1,0 +1,59 @@
+# Parameters of the tracker node: ros2 run mmdslam_ros tracker --ros-args --params-file config/tracker.yaml
+# Mirrors the config dataclasses field by field (test/test_config_yaml.py checks).
+tracker:
+  ros__parameters:
+    # --- node (TrackerNodeConfig) ---
+    color_topic: '/camera/color/image_raw'  # colour image (rgb8 / bgr8 / mono8)
+    depth_topic: '/camera/aligned_depth_to_color/image_raw'  # 16UC1 mm or 32FC1 m
+    camera_info_topic: '/camera/color/camera_info'  # intrinsics of the colour image
+    approx_sync: true                     # pair colour/depth within a slop (False: exact)
+    approx_sync_max_interval: 0.02        # largest colour/depth stamp gap paired (s)
+    queue_size: 10                        # per-topic queue of the synchroniser and QoS depth
+    sensor_qos: true                      # best-effort sensor QoS (False: reliable)
+    frame_id: 'map'                       # frame of poses, paths, lines and map points
+    camera_frame_id: 'camera'             # child frame of ~/odom
+    max_pending_frames: 2                 # frames queued for the tracker; oldest dropped
+    publish_map_every_n: 5                # frames between ~/lines, ~/map_points, ~/path
+    warn_period_s: 5.0                    # one warning per kind at most this often (s)
+    bundle_qos_depth: 100                 # history of the reliable keyframe topics
+    output_dir: 'results/tracker'         # where ~/save_map writes trajectory and lines
+    # --- tracker core (TrackerConfig) ---
+    use_lines: true                       # PLFC switch (Table III): line detection + residuals
+    n_features: 1000                      # ORB features kept per frame
+    scale_factor: 1.2                     # ORB pyramid scale between levels
+    n_levels: 8                           # ORB pyramid levels
+    fast_threshold: 12                    # FAST corner threshold (lower = more candidates)
+    grid_cell: 40                         # cell size (px at 640 wide) for spreading features
+    bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
+    depth_min: 0.1                        # nearest usable depth (m)
+    depth_max: 8.0                        # farthest usable depth (m)
+    min_line_length: 25.0                 # shortest kept line segment (px at 640 wide)
+    max_lines: 100                        # longest line segments kept per frame (caps LBD cost)
+    line_samples: 24                      # depth samples along a segment for its 3D fit
+    line_min_valid: 0.5                   # fraction of samples that must support the 3D fit
+    line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)
+    line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
+    line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
+    match_radius_coarse: 15.0             # projection search radius after a motion prediction
+    match_radius_fine: 4.0                # projection search radius after the first pose fit
+    match_max_hamming: 60                 # largest ORB Hamming distance accepted
+    match_ratio: 0.9                      # best / second-best ratio for ORB matches
+    line_max_hamming: 80                  # largest LBD Hamming distance accepted
+    line_ratio: 0.9                       # best / second-best ratio for LBD matches
+    line_max_angle_deg: 10.0              # largest angle between a predicted and detected line
+    line_max_dist: 15.0                   # largest distance of a detected line to the prediction
+    min_inliers: 20                       # fewer pose inliers than this means tracking is lost
+    min_features: 30                      # fewer ORB features than this skips the frame
+    min_valid_depth: 0.01                 # fraction of valid depth pixels below which frame skips
+    kf_ratio: 0.85                        # new keyframe when tracked < ratio x reference's
+    kf_max_frames: 20                     # new keyframe at least every this many frames
+    kf_min_frames: 2                      # no new keyframe within this many frames of the last
+    kf_line_ratio: 0.6                    # new keyframe when tracked lines < ratio x reference's
+    local_window: 10                      # keyframes optimised in local BA
+    ba_iterations: 10                     # LM iterations of local BA
+    pose_iterations: 10                   # LM iterations per pose-only round
+    pose_rounds: 4                        # chi2 outlier-rejection rounds of pose-only optimisation
+    cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
+    local_mapping_thread: true            # run local mapping on its own thread (False: inline)
+    reloc_keyframes: 8                    # candidate keyframes tried when relocalising
+    reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation

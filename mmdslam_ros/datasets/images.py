@@ -1,0 +1,207 @@
+"""Image files, raw image buffers and camera files, converted once to RGBDFrame units (DESIGN §1).
+
+Colour becomes H x W x 3 uint8 RGB, depth H x W float32 metres with 0 = invalid. The buffer
+codecs (`decode_image`, `encode_image`) serve both the bag reader (rosbags messages) and the
+ROS nodes (rclpy messages): they take the fields of a sensor_msgs/Image, not the message.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.datasets.errors import DatasetError
+
+# encoding -> (dtype, channels)
+ENCODINGS = {
+    'rgb8': (np.uint8, 3),
+    'bgr8': (np.uint8, 3),
+    'mono8': (np.uint8, 1),
+    '16UC1': (np.uint16, 1),
+    'mono16': (np.uint16, 1),
+    '32FC1': (np.float32, 1),
+}
+MM_PER_M = 1000.0
+
+
+def _read_file(path: str | Path, kind: str) -> np.ndarray:
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(path, f'missing {kind} file')
+    # imdecode of the bytes (not imread) so that a non-ASCII path or a truncated file gives
+    # None rather than a C++ warning on stderr.
+    try:
+        raw = np.fromfile(str(path), dtype=np.uint8)
+    except OSError as exc:
+        raise DatasetError(path, f'cannot read {kind} file: {exc}') from None
+    return raw
+
+
+def read_color(path: str | Path) -> np.ndarray:
+    """Read a PNG or JPEG colour image as RGB.
+
+    Returns:
+        [H, W, 3] uint8 RGB.
+
+    Raises:
+        DatasetError: the file is missing or not a readable image.
+    """
+    raw = _read_file(path, 'colour image')
+    image = cv2.imdecode(raw, cv2.IMREAD_COLOR) if raw.size else None
+    if image is None:
+        raise DatasetError(path, 'not a readable PNG/JPEG colour image (corrupt or empty)')
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_depth_png(path: str | Path, scale: float) -> np.ndarray:
+    """Read a 16-bit single-channel depth PNG and convert it to metres.
+
+    Args:
+        path: the PNG file.
+        scale: stored value per metre (TUM 5000, Replica 6553.5, ScanNet 1000).
+
+    Returns:
+        [H, W] float32 metres, 0 where the sensor gave no depth.
+
+    Raises:
+        DatasetError: missing, corrupt, or not 16-bit single channel.
+    """
+    raw = _read_file(path, 'depth image')
+    depth = cv2.imdecode(raw, cv2.IMREAD_UNCHANGED) if raw.size else None
+    if depth is None:
+        raise DatasetError(path, 'not a readable depth PNG (corrupt or empty)')
+    if depth.dtype != np.uint16 or depth.ndim != 2:
+        channels = 1 if depth.ndim == 2 else depth.shape[2]
+        raise DatasetError(path, f'depth PNG must be 16-bit single channel, got {depth.dtype} '
+                           f'with {channels} channel(s) (an 8-bit export loses the depth)')
+    return depth.astype(np.float32) / np.float32(scale)
+
+
+def read_camera_yaml(path: str | Path) -> tuple[Camera, float | None]:
+    """Read a camera file of `config/cameras` (fx fy cx cy width height [depth_scale]).
+
+    Returns:
+        (camera, depth_scale), depth_scale None when the file has none.
+    """
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DatasetError(path, f'cannot read camera file: {exc}') from None
+    keys = ('fx', 'fy', 'cx', 'cy', 'width', 'height')
+    if not isinstance(data, dict) or any(k not in data for k in keys):
+        raise DatasetError(path, f'camera file needs the keys {", ".join(keys)}')
+    try:
+        camera = Camera(float(data['fx']), float(data['fy']), float(data['cx']),
+                        float(data['cy']), int(data['width']), int(data['height']))
+        scale = float(data['depth_scale']) if 'depth_scale' in data else None
+    except (TypeError, ValueError) as exc:
+        raise DatasetError(path, f'camera file has a non-numeric value: {exc}') from None
+    return camera, scale
+
+
+def shipped_camera(name: str) -> tuple[Camera, float | None]:
+    """Return the camera of `config/cameras/<name>.yaml` shipped with the package."""
+    from mmdslam_ros.ros_env import find_config_file
+    try:
+        path = find_config_file(f'cameras/{name}.yaml')
+    except FileNotFoundError as exc:
+        raise DatasetError(f'config/cameras/{name}.yaml', str(exc)) from None
+    return read_camera_yaml(path)
+
+
+def check_frame_sizes(camera: Camera, color: np.ndarray, depth: np.ndarray,
+                      color_file: Path, depth_file: Path) -> None:
+    """Raise DatasetError naming the file whose image size differs from the camera's."""
+    size = (camera.height, camera.width)
+    if color.shape[:2] != size:
+        raise DatasetError(color_file, f'colour is {color.shape[1]}x{color.shape[0]}, the '
+                           f'camera is {camera.width}x{camera.height}')
+    if depth.shape != size:
+        raise DatasetError(depth_file, f'depth is {depth.shape[1]}x{depth.shape[0]}, the '
+                           f'camera is {camera.width}x{camera.height}')
+
+
+def decode_image(height: int, width: int, encoding: str, step: int, is_bigendian: bool,
+                 data) -> np.ndarray:
+    """Decode the fields of a sensor_msgs/Image into RGBDFrame units.
+
+    Colour encodings (rgb8, bgr8) give [H, W, 3] uint8 RGB, mono8 gives [H, W] uint8,
+    16UC1 / mono16 millimetres give [H, W] float32 metres, 32FC1 gives float32 metres with
+    NaN, inf and negative values set to 0 (the frame convention for "no depth").
+
+    Raises:
+        ValueError: unknown encoding, or `data` / `step` do not fit height x width.
+    """
+    if encoding not in ENCODINGS:
+        raise ValueError(f'unsupported image encoding {encoding!r}; '
+                         f'supported: {", ".join(ENCODINGS)}')
+    dtype, channels = ENCODINGS[encoding]
+    row_bytes = width * channels * np.dtype(dtype).itemsize
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data
+    buf = buf.reshape(-1).view(np.uint8)
+    if step < row_bytes or buf.size < step * height or height <= 0 or width <= 0:
+        raise ValueError(f'{encoding} image of {width}x{height} needs step >= {row_bytes} and '
+                         f'{row_bytes * height} bytes, got step {step} and {buf.size} bytes')
+    rows = buf[:step * height].reshape(height, step)[:, :row_bytes]
+    big = is_bigendian and np.dtype(dtype).itemsize > 1
+    typed = np.dtype(dtype).newbyteorder('>' if big else '<')
+    pixels = np.ascontiguousarray(rows).view(typed).reshape(height, width, channels)
+    pixels = pixels.astype(dtype, copy=False)
+    if encoding == 'rgb8':
+        return pixels.copy()
+    if encoding == 'bgr8':
+        return np.ascontiguousarray(pixels[..., ::-1])
+    if encoding == 'mono8':
+        return pixels[..., 0].copy()
+    if dtype == np.uint16:
+        return pixels[..., 0].astype(np.float32) / np.float32(MM_PER_M)
+    depth = pixels[..., 0].astype(np.float32, copy=True)
+    depth[~np.isfinite(depth) | (depth < 0)] = 0.0
+    return depth
+
+
+def encode_image(image: np.ndarray, encoding: str) -> tuple[int, bytes]:
+    """Encode an RGBDFrame-unit image as sensor_msgs/Image bytes (little endian).
+
+    Args:
+        image: [H, W, 3] uint8 RGB for rgb8/bgr8, [H, W] uint8 for mono8, [H, W] float
+            metres for 16UC1 (written as rounded millimetres, clipped to 65.535 m, invalid
+            -> 0) and 32FC1.
+        encoding: one of rgb8, bgr8, mono8, 16UC1, 32FC1.
+
+    Returns:
+        (step, data).
+
+    Raises:
+        ValueError: unknown encoding or an image of the wrong shape for it.
+    """
+    if encoding not in ENCODINGS or encoding == 'mono16':
+        raise ValueError(f'unsupported image encoding {encoding!r} for writing; '
+                         'supported: rgb8, bgr8, mono8, 16UC1, 32FC1')
+    image = np.asarray(image)
+    _, channels = ENCODINGS[encoding]
+    want = 3 if channels == 3 else 2
+    if image.ndim != want or (channels == 3 and image.shape[2] != 3):
+        shape = '[H, W, 3]' if channels == 3 else '[H, W]'
+        raise ValueError(f'{encoding} needs an array of {shape}, got shape {image.shape}')
+    if encoding == 'bgr8':
+        out = image[..., ::-1].astype(np.uint8)
+    elif encoding in ('rgb8', 'mono8'):
+        out = image.astype(np.uint8, copy=False)
+    elif encoding == '16UC1':
+        if image.dtype == np.uint16:
+            out = image
+        else:
+            mm = np.nan_to_num(image.astype(np.float64) * MM_PER_M, nan=0.0, posinf=0.0)
+            out = np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+    else:
+        out = image.astype(np.float32, copy=False)
+    if sys.byteorder == 'big' and out.dtype.itemsize > 1:
+        out = out.byteswap()
+    out = np.ascontiguousarray(out)
+    return out.shape[1] * out.itemsize * (3 if out.ndim == 3 else 1), out.tobytes()

@@ -1,0 +1,61 @@
+"""Mapper configuration (paper §III-B, Table III ablation switches MMGE and SSO).
+
+One frozen dataclass of scalar fields, the single source of truth for the mapper node's
+ROS parameters and `config/mapper.yaml`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class MapperConfig:
+    """Hyper-parameters of the Multi-Meta Gaussian mapper."""
+
+    # --- ablation switches (Table III) ---
+    use_multimeta: bool = True           # MMGE: typed Gaussians, TSS conversion, typed split/merge
+    use_structural_losses: bool = True   # SSO: shape (eqs. 16-17) and direction (eq. 18) losses
+    # --- loss weights (eq. 19) ---
+    lambda_depth: float = 0.1            # weight of the L1 depth loss
+    lambda_shape: float = 0.2            # weight of the shape loss
+    lambda_dir: float = 0.2              # weight of the direction loss
+    # --- Multi-Meta evolution (§III-B2) ---
+    # The paper reclassifies every 1000 its over runs of ~30k its; our CPU runs are a few
+    # hundred to a few thousand its, so 200 keeps several reclassifications per run.
+    conversion_interval: int = 200       # iterations between TSS reclassifications
+    tss_n: int = 3                       # promote Weak -> Stable when TSS reaches this
+    line_ratio: float = 3.0              # line when s_max / s_mid exceeds this
+    surface_ratio: float = 3.0           # surface when s_mid / s_min exceeds this (and not line)
+    split_phi: float = 1.0               # eq. 13 scaling factor phi of typed splits
+    merge_distance: float = 0.02         # metres: neighbourhood (voxel) size for merging
+    merge_scale: float = 0.01            # metres: only Stable ones with dominant scale below merge
+    max_merges: int = 2000               # bound on merges per densification step (CPU cost)
+    dir_radius: float = 0.05             # metres: nearest 3D segment search radius (eq. 18)
+    atlanta_snap_deg: float = 20.0       # guide to an Atlanta direction only within this angle
+    # --- density control (3DGS) ---
+    densify_interval: int = 100          # iterations between clone/split/prune/merge
+    densify_start: int = 50              # first iteration with density control
+    densify_grad_threshold: float = 0.0002  # mean view-space gradient (NDC units) to densify
+    percent_dense: float = 0.01          # size threshold clone vs split, times scene extent
+    prune_opacity: float = 0.005         # prune Gaussians with opacity below this
+    prune_scale: float = 0.5             # prune Gaussians larger than this times scene extent
+    max_gaussians: int = 200000          # hard cap on the number of Gaussians
+    # --- optimiser learning rates (Adam) ---
+    lr_means: float = 0.00016            # times scene extent, as 3DGS
+    lr_quats: float = 0.001              # rotation quaternions
+    lr_scales: float = 0.005             # log-scales
+    lr_opacity: float = 0.05             # opacity logits
+    lr_sh_dc: float = 0.0025             # SH DC colour
+    lr_sh_rest: float = 0.000125         # higher SH bands
+    # --- training schedule ---
+    train_scale: float = 0.5             # downscale of keyframe images for training on CPU
+    window_size: int = 5                 # recent keyframes sampled for training
+    n_random_old: int = 2                # random older keyframes added to the window
+    iterations_per_keyframe: int = 50    # iterations the node runs after each new keyframe
+    sh_degree: int = 0                   # spherical harmonics degree (0 on CPU)
+    init_stride: int = 4                 # pixel stride of depth-densified initialisation
+    init_alpha: float = 0.5              # densify where the current map's alpha is below this
+    background: float = 0.0              # background grey level in [0, 1]
+    device: str = 'auto'                 # 'auto' | 'cpu' | 'cuda'
+    backend: str = 'auto'                # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'
+    seed: int = 0                        # random seed of sampling and initialisation

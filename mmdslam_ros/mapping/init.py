@@ -1,0 +1,87 @@
+"""Gaussian initialisation from keyframes (§III-B2: Weak Gaussians at the tracked 3D points).
+
+New Weak Gaussians come from two sources: the tracker's 3D map points seen by the keyframe
+and, where the current map does not yet cover the view (its rendered alpha is below a
+threshold, the silhouette test of SplaTAM), the keyframe's depth on a pixel-stride grid.
+Each starts isotropic with a scale equal to its pixel footprint at that depth (the spacing
+of the grid, z * stride / f), coloured from the image.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+
+
+def depth_seeds(color: np.ndarray, depth: np.ndarray, camera: Camera, T_wc: np.ndarray,
+                stride: int, alpha: np.ndarray | None = None, alpha_threshold: float = 0.5,
+                rng: np.random.Generator | None = None) -> dict:
+    """Back-project uncovered valid-depth pixels on a stride grid.
+
+    Args:
+        color: [H, W, 3] float RGB in [0, 1].
+        depth: [H, W] metres, 0 = invalid.
+        camera: intrinsics of these images.
+        T_wc: [4, 4] camera-to-world.
+        stride: grid spacing in pixels (a random offset per call avoids always the same grid).
+        alpha: [H, W] rendered alpha of the current map, or None (empty map).
+        alpha_threshold: seed where alpha is below this.
+        rng: offset generator.
+
+    Returns:
+        dict of means [N, 3], scales [N], colors [N, 3] (float64 / float32 numpy).
+    """
+    h, w = depth.shape
+    off = (0, 0) if rng is None else tuple(rng.integers(0, stride, 2))
+    vs, us = np.mgrid[off[0]:h:stride, off[1]:w:stride]
+    d = depth[vs, us]
+    keep = np.isfinite(d) & (d > 0)
+    if alpha is not None:
+        keep &= alpha[vs, us] < alpha_threshold
+    us, vs, d = us[keep], vs[keep], d[keep]
+    uv = np.stack([us, vs], 1).astype(np.float64)
+    pc = camera.backproject(uv, d.astype(np.float64))
+    pw = pc @ T_wc[:3, :3].T + T_wc[:3, 3]
+    f = 0.5 * (camera.fx + camera.fy)
+    return {'means': pw, 'scales': d * stride / f, 'colors': color[vs, us].astype(np.float32)}
+
+
+def point_seeds(points_w: np.ndarray, point_colors: np.ndarray, camera: Camera,
+                T_wc: np.ndarray, stride: int, alpha: np.ndarray | None = None,
+                alpha_threshold: float = 0.5) -> dict:
+    """Seed Gaussians at tracked map points [N, 3] (colours [N, 3] uint8) seen by the keyframe.
+
+    Points behind the camera or outside the image are kept with the median scale; points
+    where the current map is already opaque are skipped.
+    """
+    points_w = np.asarray(points_w, np.float64).reshape(-1, 3)
+    cols = np.asarray(point_colors).reshape(-1, 3)
+    if cols.shape[0] != points_w.shape[0]:
+        raise ValueError(f'keyframe has {points_w.shape[0]} points but {cols.shape[0]} '
+                         'point colours')
+    ok = np.all(np.isfinite(points_w), axis=1)
+    points_w, cols = points_w[ok], cols[ok]
+    T_cw = np.linalg.inv(T_wc)
+    pc = points_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = pc[:, 2]
+    f = 0.5 * (camera.fx + camera.fy)
+    scales = np.where(z > 0, z, np.nan) * stride / f
+    inside = z > 0
+    if inside.any():
+        uv = camera.project(np.where(inside[:, None], pc, 1.0))
+        u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        inside &= (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+        if alpha is not None:
+            covered = np.zeros_like(inside)
+            covered[inside] = alpha[v[inside], u[inside]] >= alpha_threshold
+            keep = ~covered
+            points_w, cols, scales = points_w[keep], cols[keep], scales[keep]
+    fill = np.nanmedian(scales) if np.isfinite(scales).any() else 0.01
+    scales = np.where(np.isfinite(scales), scales, fill)
+    return {'means': points_w, 'scales': scales,
+            'colors': cols.astype(np.float32) / (255.0 if cols.dtype == np.uint8 else 1.0)}
+
+
+def merge_seeds(*seeds: dict) -> dict:
+    """Concatenate seed dicts."""
+    return {k: np.concatenate([s[k] for s in seeds], 0) for k in ('means', 'scales', 'colors')}

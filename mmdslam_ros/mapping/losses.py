@@ -1,0 +1,118 @@
+"""Mapping losses: L1 colour and depth, shape (eqs. 16-17), direction (eq. 18), total (eq. 19).
+
+Shape loss. With sorted scales s_max >= s_mid >= s_min, e = s_max / s_min and
+f = s_mid / s_min, lines use the printed F_L = 1/e + (f - 1)^2 (minimal for a needle:
+long, round cross-section). The printed F_S = 1/f + (e - 1)^2 is minimal at e = 1, i.e. a
+sphere, which contradicts a surface; we implement its evident intent, flat
+(s_min << s_mid) and isotropic in plane (s_max / s_mid -> 1):
+F_S = s_min / s_mid + (s_max / s_mid - 1)^2.
+
+Direction loss. Each line Gaussian's dominant direction u is compared with the direction
+of the nearest 3D line segment within `radius` (point-to-segment distance); a line with no
+segment that near is guided to the nearest Atlanta dominant direction instead, if one is
+within `snap_deg`. Surface normals are guided the same way to the Atlanta directions
+(vertical for floors and ceilings, horizontal for walls) and their term is averaged into
+L_dir with the lines'.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from mmdslam_ros.mapping.gaussians import LINE, SURFACE
+
+
+def l1_color(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean absolute colour error of images [H, W, 3]."""
+    return (pred - gt).abs().mean()
+
+
+def l1_depth(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """Mean absolute depth error [H, W] over pixels with valid ground truth (gt > 0)."""
+    valid = gt > 0
+    if not bool(valid.any()):
+        return pred.sum() * 0
+    return (pred[valid] - gt[valid]).abs().mean()
+
+
+def shape_terms(scales: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return F_L [N] and F_S [N] (module docstring) of scales [N, 3]."""
+    s = scales.sort(dim=1, descending=True).values
+    s_max, s_mid, s_min = s[:, 0], s[:, 1], s[:, 2].clamp_min(1e-12)
+    e = s_max / s_min
+    f = s_mid / s_min
+    f_line = 1.0 / e + (f - 1.0) ** 2
+    f_surf = s_min / s_mid + (s_max / s_mid - 1.0) ** 2
+    return f_line, f_surf
+
+
+def shape_loss(scales: torch.Tensor, types: torch.Tensor) -> torch.Tensor:
+    """L_shape (eq. 17): F_L over lines and F_S over surfaces, averaged over both."""
+    is_line = types == LINE
+    is_surf = types == SURFACE
+    k = int(is_line.sum() + is_surf.sum())
+    if k == 0:
+        return scales.sum() * 0
+    f_line, f_surf = shape_terms(scales)
+    return (f_line[is_line].sum() + f_surf[is_surf].sum()) / k
+
+
+def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distances [N, M] from points p [N, 3] to segments a-b [M, 3]."""
+    ab = b - a
+    t = ((p[:, None] - a[None]) * ab[None]).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)
+    closest = a[None] + t.clamp(0, 1)[..., None] * ab[None]
+    return (p[:, None] - closest).norm(dim=-1)
+
+
+@torch.no_grad()
+def reference_directions(points: torch.Tensor, axes: torch.Tensor, segments: torch.Tensor | None,
+                         atlanta: torch.Tensor | None, radius: float,
+                         snap_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pick the reference direction t_hat for each line Gaussian (eq. 18).
+
+    Args:
+        points: [N, 3] centres of the line Gaussians.
+        axes: [N, 3] their current unit dominant directions.
+        segments: [M, 2, 3] 3D line segments, or None.
+        atlanta: [D, 3] unit dominant directions, or None.
+        radius: segment search radius (metres).
+        snap_deg: fall back to an Atlanta direction only within this angle.
+
+    Returns:
+        (t_hat [N, 3], valid [N] bool).
+    """
+    n = points.shape[0]
+    t_hat = torch.zeros(n, 3, dtype=points.dtype, device=points.device)
+    valid = torch.zeros(n, dtype=torch.bool, device=points.device)
+    if segments is not None and segments.shape[0] > 0 and n > 0:
+        a, b = segments[:, 0].to(points), segments[:, 1].to(points)
+        d = point_segment_distance(points, a, b)
+        dmin, j = d.min(dim=1)
+        near = dmin < radius
+        dirs = b - a
+        dirs = dirs / dirs.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        t_hat[near] = dirs[j[near]]
+        valid |= near
+    if atlanta is not None and atlanta.shape[0] > 0 and n > 0:
+        cos = (axes @ atlanta.to(axes).T).abs()
+        best, j = cos.max(dim=1)
+        snap = ~valid & (best > math.cos(math.radians(snap_deg)))
+        t_hat[snap] = atlanta.to(axes)[j[snap]]
+        valid |= snap
+    return t_hat, valid
+
+
+def direction_loss(axes: torch.Tensor, t_hat: torch.Tensor) -> torch.Tensor:
+    """L_dir (eq. 18): mean of 1 - |u . t_hat| over axes [H, 3] and references [H, 3]."""
+    if axes.shape[0] == 0:
+        return axes.sum() * 0
+    return (1.0 - (axes * t_hat).sum(dim=1).abs()).mean()
+
+
+def total_loss(l_rgb: torch.Tensor, l_depth: torch.Tensor, l_shape: torch.Tensor,
+               l_dir: torch.Tensor, lambda_depth: float, lambda_shape: float,
+               lambda_dir: float) -> torch.Tensor:
+    """L_M (eq. 19)."""
+    return l_rgb + lambda_depth * l_depth + lambda_shape * l_shape + lambda_dir * l_dir

@@ -1,0 +1,367 @@
+"""The mapper core: keyframes in, Multi-Meta Gaussian map trained and rendered (§III-B).
+
+Each training iteration samples one keyframe from a window of the most recent ones plus a
+few random older ones, renders it at `train_scale`, applies the loss of eq. 19 and lets the
+evolution strategy (Multi-Meta or plain 3DGS) edit the Gaussians.
+
+Thread-safety: `add_keyframe` and `update_poses` only queue their input under a small
+lock and return at once (the node calls them from ROS callbacks); the queue is applied
+between iterations by the thread running `train`, which holds the model lock for each
+step; `render`, `stats` and `save_ply` take the model lock too.
+"""
+from __future__ import annotations
+
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping import atlanta, init, ply
+from mmdslam_ros.mapping.config import MapperConfig
+from mmdslam_ros.mapping.evolution import strategy_from_config
+from mmdslam_ros.mapping.gaussians import LINE, SURFACE, GaussianModel
+from mmdslam_ros.mapping.losses import (
+    direction_loss, l1_color, l1_depth, reference_directions, shape_loss, total_loss,
+)
+from mmdslam_ros.mapping.rasterizer import render as rasterize
+
+
+@dataclass
+class TrainView:
+    """A keyframe as the mapper trains on it (images at train_scale, on the device)."""
+
+    id: int
+    camera: Camera
+    T_wc: np.ndarray          # [4, 4] float64
+    color: torch.Tensor       # [H, W, 3] float in [0, 1]
+    depth: torch.Tensor       # [H, W] metres, 0 invalid
+
+
+def resolve_device(name: str | None) -> torch.device:
+    """Return the torch device for 'auto' | 'cpu' | 'cuda' (or a torch device string)."""
+    if name in (None, 'auto'):
+        return torch.device('cuda' if torch.cuda.is_available() else 'cpu')
+    if str(name).startswith('cuda') and not torch.cuda.is_available():
+        raise ValueError(f'device {name!r} requested but CUDA is not available')
+    return torch.device(name)
+
+
+def check_keyframe(kf: Keyframe) -> np.ndarray:
+    """Validate a keyframe; return its depth with NaN / inf / negative set to 0 (warned).
+
+    Raises:
+        ValueError: naming the problem (mismatched sizes, wrong dtype, bad pose).
+    """
+    cam = kf.camera
+    color = np.asarray(kf.color)
+    depth = np.asarray(kf.depth)
+    if color.ndim != 3 or color.shape[2] != 3:
+        raise ValueError(f'keyframe {kf.id}: colour must be [H, W, 3], got {color.shape}')
+    if color.dtype != np.uint8:
+        raise ValueError(f'keyframe {kf.id}: colour must be uint8, got {color.dtype}')
+    if depth.shape != color.shape[:2]:
+        raise ValueError(f'keyframe {kf.id}: depth {depth.shape} and colour '
+                         f'{color.shape[:2]} sizes differ')
+    if (cam.width, cam.height) != (color.shape[1], color.shape[0]):
+        raise ValueError(f'keyframe {kf.id}: camera is {cam.width}x{cam.height} but the '
+                         f'image is {color.shape[1]}x{color.shape[0]}')
+    T = np.asarray(kf.T_wc, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f'keyframe {kf.id}: T_wc must be a finite 4x4 matrix')
+    depth = depth.astype(np.float32)
+    bad = ~np.isfinite(depth) | (depth < 0)
+    if bad.any():
+        warnings.warn(f'keyframe {kf.id}: {int(bad.sum())} depth pixels are NaN/inf/negative;'
+                      ' treated as invalid (0)', stacklevel=3)
+        depth = np.where(bad, 0.0, depth).astype(np.float32)
+    return depth
+
+
+class Mapper:
+    """Multi-Meta Gaussian Splatting mapper (CPU or CUDA)."""
+
+    def __init__(self, config: MapperConfig = MapperConfig(), device: str | None = None):
+        self.config = config
+        self.device = resolve_device(device or config.device)
+        torch.manual_seed(config.seed)
+        self._rng = np.random.default_rng(config.seed)
+        self.model = GaussianModel(config.sh_degree, self.device)
+        self.strategy = strategy_from_config(config)
+        self.strategy_state = self.strategy.initialize_state(1.0)
+        self._make_optimizer(1.0)
+        self.views: dict[int, TrainView] = {}
+        self._segments: dict[int, np.ndarray] = {}   # line id -> [2, 3]
+        self._anon_segments: list[np.ndarray] = []  # lines without ids
+        self.atlanta_frame: atlanta.AtlantaFrame | None = None
+        self._dir_cache: tuple | None = None
+        self._pending: list[tuple[str, object]] = []
+        self._pending_lock = threading.Lock()
+        self._lock = threading.RLock()
+        self.iteration = 0
+        self._train_time = 0.0
+        self._last: dict = {}
+        self.scene_extent = 1.0
+
+    # ----- input --------------------------------------------------------------------
+    def add_keyframe(self, kf: Keyframe) -> None:
+        """Queue a keyframe; it is validated now and added before the next iteration."""
+        depth = check_keyframe(kf)
+        with self._pending_lock:
+            self._pending.append(('keyframe', (kf, depth)))
+
+    def update_poses(self, poses: dict[int, np.ndarray]) -> None:
+        """Queue corrected T_wc [4, 4] of keyframes by id (after bundle adjustment)."""
+        clean = {}
+        for kid, T in poses.items():
+            T = np.asarray(T, dtype=np.float64)
+            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+                raise ValueError(f'pose of keyframe {kid} must be a finite 4x4 matrix')
+            clean[int(kid)] = T
+        with self._pending_lock:
+            self._pending.append(('poses', clean))
+
+    def apply_pending(self) -> int:
+        """Apply queued keyframes and pose updates now; return how many items were applied."""
+        with self._pending_lock:
+            items, self._pending = self._pending, []
+        with self._lock:
+            for kind, item in items:
+                if kind == 'keyframe':
+                    self._insert_keyframe(*item)
+                else:
+                    for kid, T in item.items():
+                        if kid in self.views:
+                            self.views[kid].T_wc = T
+        return len(items)
+
+    def _insert_keyframe(self, kf: Keyframe, depth: np.ndarray) -> None:
+        cfg = self.config
+        w = max(1, int(round(kf.camera.width * cfg.train_scale)))
+        h = max(1, int(round(kf.camera.height * cfg.train_scale)))
+        cam = kf.camera.resized(w, h)
+        color = cv2.resize(kf.color, (w, h), interpolation=cv2.INTER_AREA)
+        # Nearest keeps depth edges sharp (no mixed foreground/background depths).
+        depth_s = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        color_f = color.astype(np.float32) / 255.0
+        T = np.asarray(kf.T_wc, dtype=np.float64)
+        alpha = None
+        if len(self.model) > 0:
+            alpha = self._render(cam, T).alpha.detach().cpu().numpy()
+        seeds = [init.depth_seeds(color_f, depth_s, cam, T, cfg.init_stride, alpha,
+                                  cfg.init_alpha, self._rng)]
+        if len(kf.points_w):
+            seeds.append(init.point_seeds(kf.points_w, kf.point_colors, cam, T,
+                                          cfg.init_stride, alpha, cfg.init_alpha))
+        seed = init.merge_seeds(*seeds)
+        room = cfg.max_gaussians - len(self.model)
+        n = seed['means'].shape[0]
+        if n > room:
+            pick = self._rng.choice(n, max(room, 0), replace=False)
+            seed = {k: v[pick] for k, v in seed.items()}
+        if seed['means'].shape[0]:
+            dev = self.device
+            self.model.append(GaussianModel.new_rows(
+                torch.as_tensor(seed['means'], dtype=torch.float32, device=dev),
+                torch.as_tensor(seed['scales'], dtype=torch.float32, device=dev),
+                torch.as_tensor(seed['colors'], dtype=torch.float32, device=dev),
+                opacity=0.5, sh_degree=cfg.sh_degree))
+        self.views[kf.id] = TrainView(
+            kf.id, cam, T, torch.from_numpy(color_f).to(self.device),
+            torch.from_numpy(depth_s).to(self.device))
+        self._add_lines(kf)
+        self._update_extent()
+
+    def _add_lines(self, kf: Keyframe) -> None:
+        lines = np.asarray(kf.lines_w, dtype=np.float64).reshape(-1, 2, 3)
+        ids = np.asarray(kf.line_ids).reshape(-1)
+        ok = np.all(np.isfinite(lines.reshape(-1, 6)), axis=1)
+        if len(ids) == len(lines):
+            for i, seg in zip(ids[ok], lines[ok]):
+                self._segments[int(i)] = seg
+        else:
+            self._anon_segments.extend(lines[ok])
+        segs = self.segments()
+        frame = atlanta.estimate_from_lines(segs) if len(segs) else None
+        if frame is None:
+            frame = atlanta.estimate_from_normals(
+                atlanta.depth_normals(kf.depth, kf.camera, kf.T_wc, stride=8))
+        if frame is not None:
+            self.atlanta_frame = frame
+        self._dir_cache = None
+
+    def segments(self) -> np.ndarray:
+        """Return all known 3D line segments [M, 2, 3]."""
+        segs = list(self._segments.values()) + self._anon_segments
+        return np.array(segs).reshape(-1, 2, 3)
+
+    def _update_extent(self) -> None:
+        centres = np.array([v.T_wc[:3, 3] for v in self.views.values()])
+        radius = 1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()
+        depths = [float(v.depth[v.depth > 0].median()) for v in self.views.values()
+                  if bool((v.depth > 0).any())]
+        # Small hand-held baselines give a tiny camera radius; the scene depth is a
+        # better size for the densification thresholds then.
+        self.scene_extent = float(max(radius, np.median(depths) if depths else 1.0, 1e-3))
+        self.strategy_state['scene_extent'] = self.scene_extent
+        lr = self.config.lr_means * self.scene_extent
+        for g in self.model.optimizer.param_groups:
+            if g['name'] == 'means':
+                g['lr'] = lr
+
+    def _make_optimizer(self, extent: float) -> None:
+        c = self.config
+        self.model.create_optimizer({
+            'means': c.lr_means * extent, 'quats': c.lr_quats, 'log_scales': c.lr_scales,
+            'opacity_logits': c.lr_opacity, 'sh_dc': c.lr_sh_dc, 'sh_rest': c.lr_sh_rest})
+
+    # ----- training -----------------------------------------------------------------
+    def _render(self, camera: Camera, T_wc: np.ndarray):
+        m = self.model
+        bg = torch.full((3,), float(self.config.background), device=self.device)
+        return rasterize(m.means, m.params['quats'], m.effective_scales(), m.opacities(),
+                         m.render_colors(), camera, T_wc,
+                         sh_degree=None if m.sh_degree == 0 else m.sh_degree,
+                         background=bg, backend=self.config.backend)
+
+    def _window(self) -> list[int]:
+        ids = list(self.views)
+        recent = ids[-self.config.window_size:]
+        old = ids[:-self.config.window_size]
+        if old and self.config.n_random_old > 0:
+            k = min(len(old), self.config.n_random_old)
+            recent = recent + [old[i] for i in self._rng.choice(len(old), k, replace=False)]
+        return recent
+
+    def train(self, iterations: int) -> dict:
+        """Run `iterations` training steps (applying queued input between them).
+
+        Returns:
+            The last step's losses and the stats (see `stats`).
+        """
+        for _ in range(int(iterations)):
+            self.apply_pending()
+            if not self.views or len(self.model) == 0:
+                break
+            with self._lock:
+                t0 = time.perf_counter()
+                window = self._window()
+                self._step(self.views[window[int(self._rng.integers(len(window)))]])
+                self._train_time += time.perf_counter() - t0
+        return {**self._last, **self.stats()}
+
+    def _step(self, view: TrainView) -> None:
+        cfg = self.config
+        m = self.model
+        self.iteration += 1
+        out = self._render(view.camera, view.T_wc)
+        self.strategy.step_pre_backward(m, out, self.strategy_state, self.iteration)
+        l_rgb = l1_color(out.color, view.color)
+        l_depth = l1_depth(out.depth, view.depth)
+        zero = out.color.sum() * 0
+        l_shape, l_dir = zero, zero
+        if cfg.use_structural_losses and cfg.use_multimeta:
+            l_shape = shape_loss(m.effective_scales(), m.types)
+            l_dir = self._direction_loss()
+        loss = total_loss(l_rgb, l_depth, l_shape, l_dir, cfg.lambda_depth, cfg.lambda_shape,
+                          cfg.lambda_dir)
+        loss.backward()
+        m.optimizer.step()
+        m.optimizer.zero_grad(set_to_none=True)
+        self.strategy.step_post_backward(m, out, self.strategy_state, self.iteration)
+        self._last = {'loss': float(loss), 'l_rgb': float(l_rgb), 'l_depth': float(l_depth),
+                      'l_shape': float(l_shape), 'l_dir': float(l_dir)}
+
+    def _direction_loss(self) -> torch.Tensor:
+        """L_dir of eq. 18 over line axes, plus surface normals guided to Atlanta directions."""
+        m = self.model
+        axes = m.dominant_axes()
+        key = (m.version, self.iteration // 25)
+        if self._dir_cache is None or self._dir_cache[0] != key:
+            segs = self.segments()
+            seg_t = torch.as_tensor(segs, dtype=torch.float32, device=self.device) \
+                if len(segs) else None
+            atl = (torch.as_tensor(self.atlanta_frame.directions(), dtype=torch.float32,
+                                   device=self.device) if self.atlanta_frame else None)
+            cfg = self.config
+            lines = torch.nonzero(m.types == LINE)[:, 0]
+            surfs = torch.nonzero(m.types == SURFACE)[:, 0]
+            t_l, ok_l = _chunked_reference(m.means.detach()[lines], axes.detach()[lines], seg_t,
+                                           atl, cfg.dir_radius, cfg.atlanta_snap_deg)
+            t_s, ok_s = reference_directions(m.means.detach()[surfs], axes.detach()[surfs],
+                                             None, atl, cfg.dir_radius, cfg.atlanta_snap_deg)
+            idx = torch.cat([lines[ok_l], surfs[ok_s]])
+            self._dir_cache = (key, idx, torch.cat([t_l[ok_l], t_s[ok_s]]))
+        _, idx, targets = self._dir_cache
+        return direction_loss(axes[idx], targets)
+
+    # ----- output -------------------------------------------------------------------
+    @torch.no_grad()
+    def render(self, camera: Camera, T_wc: np.ndarray, min_alpha: float = 0.2
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Render the map at any camera and pose.
+
+        Returns:
+            color [H, W, 3] uint8, depth [H, W] float32 (alpha-normalised, 0 where alpha
+            < min_alpha), alpha [H, W] float32.
+        """
+        with self._lock:
+            if len(self.model) == 0:
+                z = np.zeros((camera.height, camera.width), np.float32)
+                return np.zeros((camera.height, camera.width, 3), np.uint8), z, z.copy()
+            out = self._render(camera, np.asarray(T_wc, dtype=np.float64))
+        alpha = out.alpha.cpu().numpy().astype(np.float32)
+        color = (out.color.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        depth = np.where(alpha >= min_alpha, out.depth.cpu().numpy() / np.maximum(alpha, 1e-6),
+                         0.0).astype(np.float32)
+        return color, depth, alpha
+
+    def stats(self) -> dict:
+        """Return map statistics: sizes, counts by state x type, speed, last loss, memory."""
+        with self._lock:
+            m = self.model
+            mem = sum(p.numel() * p.element_size() for p in m.params.values())
+            return {'n_gaussians': len(m), 'counts': m.counts(), 'iterations': self.iteration,
+                    'its_per_s': self.iteration / self._train_time if self._train_time else 0.0,
+                    'keyframes': len(self.views), 'last_loss': self._last.get('loss'),
+                    'param_bytes': int(mem), 'scene_extent': self.scene_extent,
+                    'free_parameters': m.free_parameter_count(),
+                    'density': {k: v for k, v in self.strategy_state.items()
+                                if k.startswith('n_')}}
+
+    def save_ply(self, path: str | Path) -> Path:
+        """Write the map as a 3DGS PLY (with mm_type / mm_state); return the path."""
+        with self._lock:
+            return ply.save_ply(self.model, path)
+
+    def load_ply(self, path: str | Path) -> None:
+        """Replace the map by the Gaussians of a PLY file (keyframes are kept)."""
+        model = ply.load_ply(path, self.device)
+        with self._lock:
+            self.model = model
+            self._make_optimizer(self.scene_extent)
+            self.strategy_state = self.strategy.initialize_state(self.scene_extent)
+            self._dir_cache = None
+
+    @classmethod
+    def from_ply(cls, path: str | Path, config: MapperConfig = MapperConfig(),
+                 device: str | None = None) -> Mapper:
+        """Build a mapper whose map is read from a PLY file."""
+        mapper = cls(config, device)
+        mapper.load_ply(path)
+        return mapper
+
+
+def _chunked_reference(points, axes, segments, atl, radius, snap_deg, chunk: int = 4096):
+    """reference_directions in chunks, so N x M distances never fill the memory."""
+    if points.shape[0] <= chunk:
+        return reference_directions(points, axes, segments, atl, radius, snap_deg)
+    parts = [reference_directions(points[i:i + chunk], axes[i:i + chunk], segments, atl,
+                                  radius, snap_deg) for i in range(0, points.shape[0], chunk)]
+    return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])

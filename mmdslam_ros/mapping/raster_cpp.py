@@ -1,0 +1,191 @@
+"""C++/OpenMP CPU backend for the blending step of the rasteriser (paper eqs. 14-15).
+
+Projection, tiling and SH stay in torch (`raster_torch`), where autograd handles them; only
+the per-tile front-to-back blending and its hand-written backward (3DGS's back-to-front
+walk, extended to depth and alpha) run in `csrc/blend_tiles.cpp`. The kernel is a plain C
+ABI loaded with ctypes, compiled once with g++ (-O3, OpenMP) into a cache directory keyed by
+the source, flags and CPU, so it needs no ninja and no torch headers and builds in seconds.
+
+Set MMDSLAM_RASTER_CPP=0 to switch the backend off; if g++ is missing or the build fails,
+`is_available()` is False, `why()` says why, and 'auto' falls back to torch with one warning.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from mmdslam_ros.camera import Camera
+
+SOURCE = Path(__file__).with_name('csrc') / 'blend_tiles.cpp'
+FLAGS = ('-O3', '-march=native', '-fopenmp', '-shared', '-fPIC', '-std=c++17')
+_status = {'why': ''}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            if line.startswith('model name'):
+                return line
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _cache_dir() -> Path:
+    root = os.environ.get('MMDSLAM_CACHE_DIR') or os.environ.get('XDG_CACHE_HOME')
+    base = Path(root) if root else Path.home() / '.cache'
+    return base / 'mmdslam_ros' / 'raster_cpp'
+
+
+def _build() -> Path:
+    """Compile the kernel if it is not cached yet; return the shared library path."""
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + ' '.join(FLAGS).encode() + _cpu_model().encode()).hexdigest()
+    lib = _cache_dir() / key[:16] / 'blend_tiles.so'
+    if lib.exists():
+        return lib
+    cxx = os.environ.get('CXX') or shutil.which('g++') or shutil.which('c++')
+    if cxx is None:
+        raise RuntimeError('no C++ compiler (g++) on PATH')
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    # Build to a temporary name and rename, so concurrent first uses cannot see half a file.
+    fd, tmp = tempfile.mkstemp(suffix='.so', dir=lib.parent)
+    os.close(fd)
+    try:
+        res = subprocess.run([cxx, *FLAGS, str(SOURCE), '-o', tmp], capture_output=True,
+                             text=True, timeout=300)
+        if res.returncode != 0:
+            raise RuntimeError(f'{cxx} failed: {res.stderr.strip()[-2000:]}')
+        os.replace(tmp, lib)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return lib
+
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+
+
+@functools.lru_cache(maxsize=1)
+def _library():
+    if os.environ.get('MMDSLAM_RASTER_CPP', '1') == '0':
+        _status['why'] = 'switched off by MMDSLAM_RASTER_CPP=0'
+        return None
+    try:
+        lib = ctypes.CDLL(str(_build()))
+    except Exception as exc:  # compiler missing, build error, unloadable library
+        _status['why'] = f'building {SOURCE.name} failed: {exc}'
+        warnings.warn(f'cpp rasteriser unavailable, using torch: {_status["why"]}',
+                      RuntimeWarning, stacklevel=3)
+        return None
+    for suffix in ('f32', 'f64'):
+        fwd = getattr(lib, f'blend_forward_{suffix}')
+        fwd.restype = None
+        fwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I,
+                        _P, _P, _P, _P, _P, ctypes.c_int]
+        bwd = getattr(lib, f'blend_backward_{suffix}')
+        bwd.restype = None
+        bwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P,
+                        _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
+    return lib
+
+
+def is_available() -> bool:
+    """Return True when the C++ kernel is built (compiling it on first call)."""
+    return _library() is not None
+
+
+def why() -> str:
+    """Return why the C++ kernel is unavailable ('' when it is available)."""
+    _library()
+    return _status['why']
+
+
+def _ptr(t: Tensor) -> int:
+    return t.data_ptr()
+
+
+def _suffix(dtype: torch.dtype) -> str:
+    if dtype == torch.float32:
+        return 'f32'
+    if dtype == torch.float64:
+        return 'f64'
+    raise TypeError(f'the cpp rasteriser takes float32 or float64 tensors, got {dtype}')
+
+
+def _grad_or_zeros(grad: Tensor | None, shape: tuple, dtype: torch.dtype) -> Tensor:
+    if grad is None:
+        return torch.zeros(shape, dtype=dtype)
+    return grad.to(dtype).contiguous()
+
+
+class _BlendTiles(torch.autograd.Function):
+    """Blend per-tile lists in C++; backward returns grads of the screen-space inputs."""
+
+    @staticmethod
+    def forward(ctx, means2d, conics, colors, opacities, depths, background, ranges,
+                gauss_ids, width, height, tiles_x, tile_size):
+        lib = _library()
+        sfx = _suffix(means2d.dtype)
+        ins = [t.detach().contiguous() for t in (means2d, conics, colors, opacities, depths,
+                                                 background)]
+        ranges = ranges.contiguous()
+        gauss_ids = gauss_ids.contiguous()
+        opts = {'dtype': means2d.dtype, 'device': 'cpu'}
+        color = torch.empty(height, width, 3, **opts)
+        depth = torch.empty(height, width, **opts)
+        alpha = torch.empty(height, width, **opts)
+        final_T = torch.empty(height, width, **opts)
+        count = torch.empty(height, width, dtype=torch.int32)
+        getattr(lib, f'blend_forward_{sfx}')(
+            ranges.shape[0], _ptr(ranges), _ptr(gauss_ids), *(_ptr(t) for t in ins),
+            width, height, tiles_x, tile_size, _ptr(color), _ptr(depth), _ptr(alpha),
+            _ptr(final_T), _ptr(count), torch.get_num_threads())
+        ctx.save_for_backward(*ins, ranges, gauss_ids, final_T, count)
+        ctx.dims = (width, height, tiles_x, tile_size)
+        return color, depth, alpha
+
+    @staticmethod
+    def backward(ctx, dl_color, dl_depth, dl_alpha):
+        lib = _library()
+        (means2d, conics, colors, opacities, depths, background, ranges, gauss_ids,
+         final_T, count) = ctx.saved_tensors
+        width, height, tiles_x, tile_size = ctx.dims
+        sfx = _suffix(means2d.dtype)
+        grads_out = [torch.zeros_like(t) for t in (means2d, conics, colors, opacities,
+                                                   depths)]
+        dtype = means2d.dtype
+        dl = [_grad_or_zeros(dl_color, (height, width, 3), dtype),
+              _grad_or_zeros(dl_depth, (height, width), dtype),
+              _grad_or_zeros(dl_alpha, (height, width), dtype)]
+        getattr(lib, f'blend_backward_{sfx}')(
+            ranges.shape[0], _ptr(ranges), _ptr(gauss_ids),
+            *(_ptr(t) for t in (means2d, conics, colors, opacities, depths, background)),
+            width, height, tiles_x, tile_size, _ptr(final_T), _ptr(count),
+            *(_ptr(t) for t in dl), *(_ptr(t) for t in grads_out), torch.get_num_threads())
+        g_bg = None
+        if ctx.needs_input_grad[5]:
+            g_bg = (dl[0] * final_T.unsqueeze(-1)).sum(dim=(0, 1))
+        return (*grads_out, g_bg, None, None, None, None, None, None)
+
+
+def blend_tiles_cpp(proj, tiles, camera: Camera,
+                    background: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Alpha-blend like `raster_torch.blend_tiles`, in C++; colour [H,W,3], depth, alpha."""
+    dtype = proj.means2d.dtype
+    return _BlendTiles.apply(proj.means2d, proj.conics.to(dtype), proj.colors.to(dtype),
+                             proj.opacities.to(dtype), proj.depths.to(dtype),
+                             background.to(dtype), tiles.ranges, tiles.gauss_ids,
+                             camera.width, camera.height, tiles.grid[0], tiles.tile_size)

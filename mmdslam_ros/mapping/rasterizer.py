@@ -1,0 +1,135 @@
+"""One stateless `render` over the Gaussian rasteriser backends (paper eqs. 14-15, DESIGN §7).
+
+The mapper calls `render` and never knows which backend ran it:
+
+- 'torch': pure PyTorch (`raster_torch`), CPU or CUDA, the reference.
+- 'cpp': the same projection in torch, the per-tile blending in a C++/OpenMP kernel
+  compiled at first use (`raster_cpp`), CPU tensors only.
+- 'gsplat': `gsplat.rasterization` on CUDA when gsplat is installed (`raster_gsplat`).
+- 'auto': gsplat for CUDA tensors if importable, else cpp for CPU tensors if it builds,
+  else torch.
+
+Pixel convention: the centre of pixel (u, v) is at integer (u, v), as in OpenCV and in
+`Camera` (cx = (W - 1) / 2 for a centred principal point).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.mapping import raster_cpp, raster_gsplat
+from mmdslam_ros.mapping.raster_torch import (
+    TILE_SIZE,
+    blend_tiles,
+    intersect_tiles,
+    project_gaussians,
+)
+
+BACKENDS = ('torch', 'cpp', 'gsplat')
+
+
+@dataclass
+class RenderOutput:
+    """What one view of the Gaussians renders to."""
+
+    color: Tensor    # [H, W, 3] alpha-blended colour (+ background * (1 - alpha))
+    depth: Tensor    # [H, W] sum_i w_i z_i (eq. 15), not normalised by alpha
+    alpha: Tensor    # [H, W] accumulated opacity sum_i w_i
+    radii: Tensor    # [N] int32 pixel radius of the footprint (0 = not visible)
+    means2d: Tensor  # [N, 2] projected centres; .grad holds the view-space gradient
+    visible: Tensor  # [N] bool
+
+
+def available_backends() -> list[str]:
+    """Return the backends that can run here, fastest first for their device."""
+    names = []
+    if raster_gsplat.is_available():
+        names.append('gsplat')
+    if raster_cpp.is_available():
+        names.append('cpp')
+    names.append('torch')
+    return names
+
+
+def _resolve_backend(backend: str, device: torch.device) -> str:
+    if backend == 'auto':
+        if device.type == 'cuda' and raster_gsplat.is_available():
+            return 'gsplat'
+        if device.type == 'cpu' and raster_cpp.is_available():
+            return 'cpp'
+        return 'torch'
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown rasteriser backend {backend!r}; choose one of "
+                         f"{', '.join(BACKENDS)} or 'auto'")
+    if backend == 'cpp' and device.type != 'cpu':
+        raise ValueError('the cpp rasteriser backend runs on CPU tensors only, '
+                         f'got tensors on {device}')
+    if backend == 'cpp' and not raster_cpp.is_available():
+        raise RuntimeError(f'the cpp rasteriser backend is not available: {raster_cpp.why()}')
+    if backend == 'gsplat' and not raster_gsplat.is_available():
+        raise RuntimeError('the gsplat backend needs CUDA and the gsplat package')
+    return backend
+
+
+def _check_inputs(means, quats, scales, opacities, colors, sh_degree) -> None:
+    n = means.shape[0]
+    if means.ndim != 2 or means.shape[1] != 3:
+        raise ValueError(f'means must be [N, 3], got {tuple(means.shape)}')
+    for name, t, shape in (('quats', quats, (n, 4)), ('scales', scales, (n, 3)),
+                           ('opacities', opacities, (n,))):
+        if tuple(t.shape) != shape:
+            raise ValueError(f'{name} must be {list(shape)} for {n} Gaussians, '
+                             f'got {tuple(t.shape)}')
+    if colors.shape[0] != n:
+        raise ValueError(f'colors has {colors.shape[0]} rows for {n} Gaussians')
+    if sh_degree is not None and colors.ndim != 3:
+        raise ValueError(f'sh_degree={sh_degree} needs SH colors [N, K, 3], '
+                         f'got {tuple(colors.shape)}')
+
+
+def render(means: Tensor,      # [N, 3] world
+           quats: Tensor,      # [N, 4] (w, x, y, z), normalised inside
+           scales: Tensor,     # [N, 3] linear scales (> 0)
+           opacities: Tensor,  # [N] in (0, 1)
+           colors: Tensor,     # [N, 3] RGB in [0, 1], or SH [N, K, 3] with sh_degree
+           camera: Camera,
+           T_wc,               # [4, 4] camera-to-world, np.ndarray or Tensor
+           sh_degree: int | None = None,
+           background: Tensor | None = None,  # [3], default black
+           backend: str = 'auto',
+           near: float = 0.01,
+           far: float = 100.0,
+           ) -> RenderOutput:
+    """Render colour, depth and alpha of 3D Gaussians seen by `camera` at pose `T_wc`."""
+    _check_inputs(means, quats, scales, opacities, colors, sh_degree)
+    dtype, device = means.dtype, means.device
+    if isinstance(T_wc, np.ndarray):
+        T_wc = torch.from_numpy(np.ascontiguousarray(T_wc))
+    T_wc = torch.as_tensor(T_wc).to(dtype=dtype, device=device)
+    if tuple(T_wc.shape) != (4, 4):
+        raise ValueError(f'T_wc must be 4x4, got {tuple(T_wc.shape)}')
+    if not torch.isfinite(T_wc).all():
+        raise ValueError('T_wc contains NaN or inf')
+    if background is None:
+        background = torch.zeros(3, dtype=dtype, device=device)
+    background = torch.as_tensor(background, dtype=dtype, device=device)
+
+    name = _resolve_backend(backend, device)
+    if name == 'gsplat':
+        return RenderOutput(**raster_gsplat.render_gsplat(
+            means, quats, scales, opacities, colors, camera, T_wc, sh_degree, background,
+            near, far))
+    proj = project_gaussians(means, quats, scales, opacities, colors, camera, T_wc,
+                             sh_degree=sh_degree, near=near, far=far, tile_size=TILE_SIZE)
+    if proj.means2d.requires_grad:
+        proj.means2d.retain_grad()
+    tiles = intersect_tiles(proj, camera, TILE_SIZE)
+    if name == 'cpp':
+        color, depth, alpha = raster_cpp.blend_tiles_cpp(proj, tiles, camera, background)
+    else:
+        color, depth, alpha = blend_tiles(proj, tiles, camera, background)
+    return RenderOutput(color, depth, alpha, proj.radii, proj.means2d, proj.radii > 0)

@@ -1,0 +1,288 @@
+"""The mapper node: keyframe bundles in, a trained Gaussian map and renders out (DESIGN §4).
+
+Bundle parts are collected by stamp (`keyframe_topics.BundleAssembler`); only whole
+keyframes reach the `Mapper` core (paper §III-B), a bundle with a part missing after
+`bundle_timeout_s` is warned about, counted and dropped. `keyframe/path` moves the
+keyframes after the tracker's bundle adjustment. A worker thread adds keyframes, applies
+pose corrections and trains: `iterations_per_keyframe` iterations per new keyframe, and
+on when idle if `train_when_idle`. It renders the latest keyframe's view to `~/render`
+at `render_rate_hz`. `~/save_map` writes the PLY; so does shutdown (Ctrl-C loses nothing).
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Path as PathMsg
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping.config import MapperConfig
+from mmdslam_ros.mapping.mapper import Mapper
+from mmdslam_ros.nodes import keyframe_topics, messages, params
+from mmdslam_ros.nodes.tracker_node import WarningCounters, reliable_qos, ros_argv, spin_node
+
+
+@dataclass(frozen=True)
+class MapperNodeConfig:
+    """Parameters of the mapper node itself (the core's are in MapperConfig)."""
+
+    render_rate_hz: float = 1.0        # ~/render publication rate (0 = off)
+    bundle_timeout_s: float = 5.0      # a bundle still missing a part after this is dropped
+    output_dir: str = 'results/mapper'  # where ~/save_map and shutdown write map.ply
+    save_on_shutdown: bool = True      # write map.ply when the node shuts down
+    train_when_idle: bool = True       # keep training between keyframes (False: fixed budget)
+    train_chunk: int = 10              # iterations per training step of the worker
+    bundle_qos_depth: int = 100        # history of the reliable keyframe topics
+    stats_period_s: float = 1.0        # ~/stats publication period (s)
+    warn_period_s: float = 5.0         # one warning per kind at most this often (s)
+    frame_id: str = 'map'              # frame of the rendered view's camera pose
+
+
+RANGES = {'render_rate_hz': (0.0, 100.0), 'bundle_timeout_s': (0.1, 3600.0),
+          'train_chunk': (1, 100000), 'bundle_qos_depth': (50, 100000),
+          'stats_period_s': (0.05, 3600.0)}
+
+
+class MapperNode(Node):
+    """ROS 2 node around the Multi-Meta Gaussian Mapper core."""
+
+    def __init__(self, node_name: str = 'mapper', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.node_cfg = params.declare_config(self, MapperNodeConfig)
+        self.mapper_cfg = params.declare_config(self, MapperConfig)
+        params.add_validation(self, [MapperNodeConfig, MapperConfig], RANGES)
+        cfg = self.node_cfg
+        self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
+        self.assembler = keyframe_topics.BundleAssembler(
+            cfg.bundle_timeout_s, warn=lambda m: self.warnings.warn('bundle_dropped', m))
+        self.mapper = Mapper(self.mapper_cfg)
+        self.counts = collections.Counter()
+        self.keyframes: dict[int, Keyframe] = {}       # id -> latest record (for renders)
+        self._stamp_to_id: dict[int, int] = {}
+        self._lock = threading.Condition()
+        self._train_lock = threading.Lock()
+        self._new_kfs: collections.deque = collections.deque()
+        self._path: PathMsg | None = None
+        self._budget = 0
+        self._busy = False
+        self._stop = False
+        self._saved = False
+        self._its_time = 0.0
+        self._last_render = 0.0
+        self._last_stats = 0.0
+        self._latest_id: int | None = None
+
+        qos = reliable_qos(cfg.bundle_qos_depth)
+        types = {'color': Image, 'depth': Image, 'camera_info': CameraInfo,
+                 'pose': PoseStamped, 'points': PointCloud2, 'lines': PointCloud2}
+        for part, msg_type in types.items():
+            self.create_subscription(msg_type, f'keyframe/{part}',
+                                     lambda msg, p=part: self._on_part(p, msg), qos)
+        self.create_subscription(PathMsg, 'keyframe/path', self._on_path, qos)
+        self.pub_render = self.create_publisher(Image, '~/render', reliable_qos(2))
+        self.pub_stats = self.create_publisher(String, '~/stats', reliable_qos(10))
+        self.create_service(Trigger, '~/save_map', self._on_save_map)
+        self.create_timer(0.5, self._on_timer)
+        self._worker = threading.Thread(target=self._work, name='mapper-worker', daemon=True)
+        self._worker.start()
+        self.get_logger().info('mapper waiting for keyframe bundles on keyframe/*')
+
+    # --- callbacks (never block on training) ---------------------------------------------------
+    def _on_part(self, part: str, msg) -> None:
+        with self._lock:
+            kf = self.assembler.add(part, msg, time.monotonic())
+            if kf is not None:
+                self._new_kfs.append(kf)
+                self.counts['bundles_received'] += 1
+                self._lock.notify()
+
+    def _on_path(self, msg: PathMsg) -> None:
+        with self._lock:
+            self._path = msg
+            self.counts['paths_received'] += 1
+            self._lock.notify()
+
+    def _on_timer(self) -> None:
+        with self._lock:
+            self.assembler.expire(time.monotonic())
+        if time.monotonic() - self._last_stats >= self.node_cfg.stats_period_s:
+            self.publish_stats()
+
+    # --- worker --------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                idle = not self.keyframes or (self._budget <= 0
+                                              and not self.node_cfg.train_when_idle)
+                if not self._new_kfs and self._path is None and idle and not self._stop:
+                    self._lock.wait(0.2)
+                if self._stop:
+                    return
+                new = list(self._new_kfs)
+                self._new_kfs.clear()
+                path, self._path = self._path, None
+                self._busy = True
+            try:
+                self._step(new, path)
+            except Exception as exc:  # noqa: BLE001 - keep mapping after a bad step
+                self.warnings.warn('mapper_error', f'mapping step failed: {exc!r}')
+                time.sleep(0.1)
+            finally:
+                with self._lock:
+                    self._busy = False
+                    self._lock.notify_all()
+
+    def _step(self, new: list[Keyframe], path: PathMsg | None) -> None:
+        with self._train_lock:
+            for kf in new:
+                self.mapper.add_keyframe(kf)
+                self.keyframes[kf.id] = kf
+                self._stamp_to_id[int(round(kf.stamp * 1e9))] = kf.id
+                self._latest_id = kf.id
+                self._budget += self.mapper_cfg.iterations_per_keyframe
+                self.counts['keyframes_added'] += 1
+            if path is not None:
+                self._apply_path(path)
+            if not self.keyframes:
+                return
+            if self._budget > 0 or self.node_cfg.train_when_idle:
+                n = self.node_cfg.train_chunk
+                if self._budget > 0:
+                    n = min(n, self._budget)
+                t0 = time.perf_counter()
+                self.mapper.train(n)
+                self._its_time += time.perf_counter() - t0
+                self._budget = max(0, self._budget - n)
+                self.counts['iterations'] += n
+        if self.node_cfg.render_rate_hz > 0 and \
+                time.monotonic() - self._last_render >= 1.0 / self.node_cfg.render_rate_hz:
+            self._last_render = time.monotonic()
+            self.publish_render()
+
+    def _apply_path(self, msg: PathMsg) -> None:
+        stamps, poses = messages.path_to_arrays(msg)
+        updates = {self._stamp_to_id[int(s)]: T for s, T in zip(stamps, poses)
+                   if int(s) in self._stamp_to_id}
+        if updates:
+            self.mapper.update_poses(updates)
+            for kf_id, T in updates.items():
+                self.keyframes[kf_id].T_wc = T
+            self.counts['pose_updates'] += 1
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until received keyframes are added and their training budget is spent."""
+        end = time.monotonic() + timeout_s
+        with self._lock:
+            while self._new_kfs or self._busy or self._budget > 0 or self._path is not None:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._lock.wait(min(left, 0.1))
+        return True
+
+    # --- output --------------------------------------------------------------------------------
+    def publish_render(self) -> None:
+        """Render the latest keyframe's view and publish it on ~/render (rgb8)."""
+        if self._latest_id is None:
+            return
+        kf = self.keyframes[self._latest_id]
+        with self._train_lock:
+            color, _, _ = self.mapper.render(kf.camera, kf.T_wc)
+        msg = keyframe_topics.color_image_msg(np.asarray(color), kf.stamp,
+                                              keyframe_topics.keyframe_frame_id(kf.id))
+        self.pub_render.publish(msg)
+        self.counts['renders'] += 1
+
+    def stats(self) -> dict:
+        """Return what ~/stats publishes: the core's statistics plus the node's counters."""
+        with self._lock:
+            a = self.assembler.counters
+            out = {'counts': dict(self.counts), 'warnings': self.warnings.snapshot(),
+                   'bundles': {'completed': a.completed, 'timed_out': a.timed_out,
+                               'malformed': a.malformed, 'duplicate_part': a.duplicate_part,
+                               'late_part': a.late_part, 'pending': self.assembler.pending()},
+                   'its_per_s': (self.counts['iterations'] / self._its_time
+                                 if self._its_time > 0 else 0.0)}
+        try:
+            core = self.mapper.stats()
+            out['mapper'] = {k: v for k, v in core.items()
+                             if isinstance(v, (int, float, str, bool))}
+        except Exception as exc:  # noqa: BLE001 - stats must not take the node down
+            out['mapper'] = {'error': repr(exc)}
+        return out
+
+    def publish_stats(self) -> None:
+        """Publish ~/stats (std_msgs/String JSON)."""
+        self._last_stats = time.monotonic()
+        self.pub_stats.publish(String(data=json.dumps(self.stats())))
+
+    def save_map(self, out_dir: str | Path | None = None) -> Path:
+        """Write map.ply to `out_dir` (default: the output_dir parameter); return its path."""
+        out = Path(out_dir or self.node_cfg.output_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        path = out / 'map.ply'
+        with self._train_lock:
+            self.mapper.save_ply(path)
+        self._saved = True
+        return path
+
+    def _on_save_map(self, request, response):
+        try:
+            path = self.save_map()
+        except (OSError, ValueError, RuntimeError) as exc:
+            response.success, response.message = False, f'save_map failed: {exc}'
+            return response
+        response.success, response.message = True, str(path)
+        return response
+
+    def destroy_node(self):
+        """Add keyframes still queued, stop the worker and save the map if configured."""
+        with self._lock:
+            self._stop = True
+            self._lock.notify_all()
+        self._worker.join(timeout=60.0)
+        pending = list(self._new_kfs)
+        self._new_kfs.clear()
+        try:
+            for kf in pending:
+                self.mapper.add_keyframe(kf)
+                self.keyframes[kf.id] = kf
+                self.counts['keyframes_added'] += 1
+            if self.node_cfg.save_on_shutdown and self.keyframes:
+                path = self.save_map()
+                self.get_logger().info(f'map saved to {path}')
+        except Exception as exc:  # noqa: BLE001 - report, then finish shutting down
+            self.get_logger().error(f'saving the map on shutdown failed: {exc!r}')
+        return super().destroy_node()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add `mmdslam mapper` options: a parameter file and pass-through ROS arguments."""
+    parser.add_argument('--params-file', help='ROS 2 parameter YAML (mapper: ros__parameters:)')
+    parser.add_argument('ros_args', nargs=argparse.REMAINDER,
+                        help='further ROS arguments, e.g. --ros-args -r __ns:=/robot')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the mapper node (`mmdslam mapper`)."""
+    return spin_node(MapperNode, ros_argv(args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point `mapper` (accepts --ros-args ...)."""
+    return spin_node(MapperNode, argv)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

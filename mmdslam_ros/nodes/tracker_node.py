@@ -1,0 +1,494 @@
+"""The tracker node: RGB-D topics in, poses, maps and keyframe bundles out (DESIGN §4).
+
+Callbacks only pair colour and depth by stamp (`sync.StampSynchronizer`) and queue the
+pair; a worker thread converts the messages, runs the `Tracker` core (paper §III-A) and
+publishes. The frame queue is bounded (latest wins when the tracker falls behind); every
+problem with the input (wrong encoding, size mismatch, missing camera_info, NaN or
+negative depth, stamps going backwards, dropped frames) is counted, warned about at most
+once per `warn_period_s`, and visible on `~/state`.
+
+Keyframes are never dropped: the bundle topics are reliable with a deep history, and a
+keyframe is published as soon as the tracker makes it (see `keyframe_topics`).
+Parameters: every `TrackerConfig` field plus `TrackerNodeConfig`; changes to them are
+validated when set and take effect at the next `~/reset`.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import threading
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.node import Node
+from rclpy.qos import (
+    QoSDurabilityPolicy,
+    QoSHistoryPolicy,
+    QoSProfile,
+    QoSReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from mmdslam_ros.frame import RGBDFrame
+from mmdslam_ros.nodes import keyframe_topics, messages, params
+from mmdslam_ros.nodes.sync import StampSynchronizer
+from mmdslam_ros.ros_conversions import msg_to_image
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.tracker import Tracker
+
+COLOR_ENCODINGS = ('rgb8', 'bgr8', 'mono8')
+DEPTH_ENCODINGS = ('16UC1', 'mono16', '32FC1')
+
+
+@dataclass(frozen=True)
+class TrackerNodeConfig:
+    """Parameters of the tracker node itself (the core's are in TrackerConfig)."""
+
+    color_topic: str = '/camera/color/image_raw'  # colour image (rgb8 / bgr8 / mono8)
+    depth_topic: str = '/camera/aligned_depth_to_color/image_raw'  # 16UC1 mm or 32FC1 m
+    camera_info_topic: str = '/camera/color/camera_info'  # intrinsics of the colour image
+    approx_sync: bool = True               # pair colour/depth within a slop (False: exact)
+    approx_sync_max_interval: float = 0.02  # largest colour/depth stamp gap paired (s)
+    queue_size: int = 10                   # per-topic queue of the synchroniser and QoS depth
+    sensor_qos: bool = True                # best-effort sensor QoS (False: reliable)
+    frame_id: str = 'map'                  # frame of poses, paths, lines and map points
+    camera_frame_id: str = 'camera'        # child frame of ~/odom
+    max_pending_frames: int = 2            # frames queued for the tracker; oldest dropped
+    publish_map_every_n: int = 5           # frames between ~/lines, ~/map_points, ~/path
+    warn_period_s: float = 5.0             # one warning per kind at most this often (s)
+    bundle_qos_depth: int = 100            # history of the reliable keyframe topics
+    output_dir: str = 'results/tracker'    # where ~/save_map writes trajectory and lines
+
+
+RANGES = {'approx_sync_max_interval': (0.0, 1.0), 'queue_size': (1, 10000),
+          'max_pending_frames': (1, 10000), 'publish_map_every_n': (1, 100000),
+          'bundle_qos_depth': (50, 100000)}
+
+
+def reliable_qos(depth: int) -> QoSProfile:
+    """Return a reliable, volatile, keep-last QoS of `depth`."""
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=QoSReliabilityPolicy.RELIABLE,
+                      durability=QoSDurabilityPolicy.VOLATILE)
+
+
+def sensor_qos(depth: int) -> QoSProfile:
+    """Return qos_profile_sensor_data (best effort) with a history of `depth`."""
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=qos_profile_sensor_data.reliability,
+                      durability=qos_profile_sensor_data.durability)
+
+
+class WarningCounters:
+    """Count problems by kind and log each kind at most once per period."""
+
+    def __init__(self, logger, period_s: float):
+        self.counts: dict[str, int] = collections.Counter()
+        self._logger = logger
+        self._period = period_s
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def warn(self, kind: str, text: str) -> None:
+        """Count one `kind` problem; log `text` with the count unless logged recently."""
+        with self._lock:
+            self.counts[kind] += 1
+            n = self.counts[kind]
+            now = time.monotonic()
+            if now - self._last.get(kind, -1e9) < self._period:
+                return
+            self._last[kind] = now
+        self._logger.warning(f'{text} [{kind}: {n} so far]')
+
+    def snapshot(self) -> dict:
+        """Return a copy of the counters."""
+        with self._lock:
+            return dict(self.counts)
+
+
+class TrackerNode(Node):
+    """ROS 2 node around the point-line Tracker core."""
+
+    def __init__(self, node_name: str = 'tracker', **kwargs):
+        super().__init__(node_name, **kwargs)
+        self.node_cfg = params.declare_config(self, TrackerNodeConfig)
+        self.tracker_cfg = params.declare_config(self, TrackerConfig)
+        params.add_validation(self, [TrackerNodeConfig, TrackerConfig], RANGES)
+        cfg = self.node_cfg
+        self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
+        self.sync = StampSynchronizer(cfg.approx_sync, cfg.approx_sync_max_interval,
+                                      cfg.queue_size)
+        self.tracker: Tracker | None = None
+        self.camera_info: CameraInfo | None = None
+        self.counts = collections.Counter()   # frames_in, frames_tracked, keyframes_sent, ...
+        self.last_state = 'waiting'
+        self.track_time_s = 0.0                # summed Tracker.track time (tracker FPS)
+        self._last_message = ''
+        self._lock = threading.Condition()
+        self._queue: collections.deque = collections.deque()
+        self._busy = False
+        self._stop = False
+        self._last_stamp_ns: int | None = None
+        self._kf_stamps: dict[int, float] = {}
+        self._prev_pose: tuple | None = None
+        self._frames_since_map = 0
+
+        in_qos = sensor_qos(cfg.queue_size) if cfg.sensor_qos else reliable_qos(cfg.queue_size)
+        self.create_subscription(Image, cfg.color_topic, self._on_color, in_qos)
+        self.create_subscription(Image, cfg.depth_topic, self._on_depth, in_qos)
+        self.create_subscription(CameraInfo, cfg.camera_info_topic, self._on_info, in_qos)
+
+        out = reliable_qos(10)
+        self.pub_pose = self.create_publisher(PoseStamped, '~/pose', out)
+        self.pub_path = self.create_publisher(PathMsg, '~/path', out)
+        self.pub_odom = self.create_publisher(Odometry, '~/odom', out)
+        self.pub_lines = self.create_publisher(MarkerArray, '~/lines', out)
+        self.pub_points = self.create_publisher(PointCloud2, '~/map_points', out)
+        self.pub_state = self.create_publisher(String, '~/state', out)
+        kf_qos = reliable_qos(cfg.bundle_qos_depth)
+        self.pub_bundle = {
+            'color': self.create_publisher(Image, 'keyframe/color', kf_qos),
+            'depth': self.create_publisher(Image, 'keyframe/depth', kf_qos),
+            'camera_info': self.create_publisher(CameraInfo, 'keyframe/camera_info', kf_qos),
+            'pose': self.create_publisher(PoseStamped, 'keyframe/pose', kf_qos),
+            'points': self.create_publisher(PointCloud2, 'keyframe/points', kf_qos),
+            'lines': self.create_publisher(PointCloud2, 'keyframe/lines', kf_qos),
+        }
+        self.pub_kf_path = self.create_publisher(PathMsg, 'keyframe/path', kf_qos)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_service(Trigger, '~/save_map', self._on_save_map)
+        self.create_timer(1.0, self._check_inputs)
+        self._worker = threading.Thread(target=self._work, name='tracker-worker', daemon=True)
+        self._worker.start()
+        self.get_logger().info(
+            f'tracker waiting for {cfg.color_topic}, {cfg.depth_topic}, '
+            f'{cfg.camera_info_topic} ({"approximate" if cfg.approx_sync else "exact"} sync)')
+
+    # --- input callbacks (never block) -------------------------------------------------------
+    def _on_info(self, msg: CameraInfo) -> None:
+        self.camera_info = msg
+
+    def _on_color(self, msg: Image) -> None:
+        self.counts['color_in'] += 1
+        self._enqueue(self.sync.add_color(messages.stamp_ns(msg.header.stamp), msg))
+
+    def _on_depth(self, msg: Image) -> None:
+        self.counts['depth_in'] += 1
+        self._enqueue(self.sync.add_depth(messages.stamp_ns(msg.header.stamp), msg))
+
+    def _enqueue(self, pairs) -> None:
+        for ns, color, depth in pairs:
+            info = self.camera_info
+            if info is None:
+                self.warnings.warn('missing_camera_info',
+                                   f'no camera_info on {self.node_cfg.camera_info_topic} yet; '
+                                   'dropping frames until it arrives')
+                continue
+            with self._lock:
+                if self._last_stamp_ns is not None and ns <= self._last_stamp_ns:
+                    self.warnings.warn('stamp_backwards',
+                                       f'frame stamp {ns * 1e-9:.6f} is not after the last '
+                                       f'one {self._last_stamp_ns * 1e-9:.6f}; dropped')
+                    continue
+                self._last_stamp_ns = ns
+                self.counts['frames_in'] += 1
+                while len(self._queue) >= self.node_cfg.max_pending_frames:
+                    self._queue.popleft()
+                    self.warnings.warn('frames_dropped_behind',
+                                       'tracker falls behind the camera; dropping the '
+                                       'oldest queued frame (latest wins)')
+                self._queue.append((ns, color, depth, info))
+                self._lock.notify()
+
+    def _check_inputs(self) -> None:
+        if self.camera_info is None and self.counts['frames_in'] == 0 and (
+                self.counts['color_in'] or self.counts['depth_in']):
+            self.warnings.warn('missing_camera_info',
+                               f'images arrive but no camera_info on '
+                               f'{self.node_cfg.camera_info_topic}; still waiting')
+        self._publish_state()
+
+    # --- worker --------------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            with self._lock:
+                if not self._queue and not self._stop:
+                    self._lock.wait(0.5)
+                if self._stop:
+                    return
+                item = self._queue.popleft() if self._queue else None
+                self._busy = True
+            try:
+                if item is None:
+                    self._poll_corrections()
+                else:
+                    self._process(*item)
+            except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the node
+                self.warnings.warn('tracker_error', f'tracking failed on a frame: {exc!r}')
+            finally:
+                with self._lock:
+                    self._busy = False
+                    self._lock.notify_all()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until every queued frame is tracked and published; False on timeout."""
+        end = time.monotonic() + timeout_s
+        with self._lock:
+            while self._queue or self._busy:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._lock.wait(min(left, 0.1))
+        return True
+
+    def _process(self, ns: int, color_msg: Image, depth_msg: Image, info: CameraInfo) -> None:
+        frame = self._to_frame(ns, color_msg, depth_msg, info)
+        if frame is None:
+            return
+        if self.tracker is None:
+            self.tracker = Tracker(frame.camera, self.tracker_cfg)
+        elif frame.camera != self.tracker.camera:
+            self.warnings.warn('camera_changed',
+                               f'camera_info changed to {frame.camera} mid-run; frames '
+                               'dropped (call ~/reset to start over with it)')
+            return
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')     # skips come back in result.message
+            result = self.tracker.track(frame)
+        self.counts['frames_tracked'] += 1
+        self.track_time_s += result.time_ms / 1e3
+        self.last_state = result.state
+        self._last_message = result.message
+        if result.state == 'skipped':
+            self.warnings.warn('frames_skipped', f'tracker skipped a frame: {result.message}')
+        elif result.state == 'lost':
+            self.warnings.warn('tracking_lost', f'tracking lost: {result.message}')
+        self._publish_keyframes()
+        self._publish_frame(frame.stamp, result)
+
+    def _poll_corrections(self) -> None:
+        # Local BA runs on the tracker's own thread and may finish after the last frame.
+        if self.tracker is not None:
+            self._publish_keyframes()
+
+    def _to_frame(self, ns, color_msg, depth_msg, info) -> RGBDFrame | None:
+        if color_msg.encoding not in COLOR_ENCODINGS:
+            self.warnings.warn('bad_encoding', f'colour encoding {color_msg.encoding!r} is '
+                               f'not one of {COLOR_ENCODINGS}; frame dropped')
+            return None
+        if depth_msg.encoding not in DEPTH_ENCODINGS:
+            self.warnings.warn('bad_encoding', f'depth encoding {depth_msg.encoding!r} is '
+                               f'not one of {DEPTH_ENCODINGS}; frame dropped')
+            return None
+        try:
+            camera = keyframe_topics.camera_from_info(info)
+            color = msg_to_image(color_msg)
+            depth = msg_to_image(depth_msg)
+        except ValueError as exc:
+            self.warnings.warn('bad_image', f'cannot decode a frame: {exc}; dropped')
+            return None
+        if color.ndim == 2:
+            color = np.repeat(color[..., None], 3, axis=2)
+        if color.shape[:2] != depth.shape or color.shape[:2] != (camera.height, camera.width):
+            self.warnings.warn('size_mismatch',
+                               f'colour {color.shape[1]}x{color.shape[0]}, depth '
+                               f'{depth.shape[1]}x{depth.shape[0]} and camera_info '
+                               f'{camera.width}x{camera.height} disagree; frame dropped')
+            return None
+        bad = _count_invalid_depth(depth_msg)
+        if bad:
+            self.warnings.warn('invalid_depth', f'{bad} depth pixels are NaN, inf or '
+                               'negative; treated as invalid')
+        return RGBDFrame(stamp=ns * 1e-9, color=color, depth=depth, camera=camera,
+                         index=self.counts['frames_tracked'])
+
+    # --- output --------------------------------------------------------------------------------
+    def _publish_keyframes(self) -> None:
+        for kf in self.tracker.pop_keyframes():
+            self._kf_stamps[kf.id] = kf.stamp
+            for part, msg in keyframe_topics.keyframe_to_messages(
+                    kf, self.node_cfg.frame_id).items():
+                self.pub_bundle[part].publish(msg)
+            self.counts['keyframes_sent'] += 1
+        corrections = self.tracker.pop_pose_corrections()
+        if corrections or self.counts['keyframes_sent'] > self.counts['kf_path_sent_for']:
+            self.counts['kf_path_sent_for'] = self.counts['keyframes_sent']
+            self.publish_keyframe_path()
+
+    def publish_keyframe_path(self) -> None:
+        """Publish every keyframe pose (after BA) stamped with its keyframe's stamp."""
+        poses = self.tracker.keyframe_poses()
+        ids = sorted(i for i in poses if i in self._kf_stamps)
+        if not ids:
+            return
+        self.pub_kf_path.publish(messages.path_msg([poses[i][0] for i in ids],
+                                                   [poses[i][1] for i in ids],
+                                                   self.node_cfg.frame_id))
+        self.counts['kf_paths_sent'] += 1
+
+    def _publish_frame(self, stamp: float, result) -> None:
+        cfg = self.node_cfg
+        if result.state != 'skipped':
+            self.pub_pose.publish(messages.pose_stamped(result.T_wc, stamp, cfg.frame_id))
+            self.pub_odom.publish(messages.odometry_msg(result.T_wc, stamp, cfg.frame_id,
+                                                        cfg.camera_frame_id, self._prev_pose))
+            self._prev_pose = (stamp, result.T_wc)
+        self._frames_since_map += 1
+        if self._frames_since_map >= cfg.publish_map_every_n:
+            self.publish_map(stamp)
+        self._publish_state()
+
+    def publish_map(self, stamp: float | None = None) -> None:
+        """Publish ~/path, ~/lines and ~/map_points of the current map."""
+        if self.tracker is None:
+            return
+        self._frames_since_map = 0
+        stamps, poses = self.tracker.trajectory()
+        if stamp is None:
+            stamp = float(stamps[-1]) if len(stamps) else 0.0
+        fid = self.node_cfg.frame_id
+        if len(stamps):
+            self.pub_path.publish(messages.path_msg(stamps, poses, fid))
+        self.pub_lines.publish(messages.line_markers(self.tracker.line_map(), stamp, fid))
+        self.pub_points.publish(messages.xyz_cloud(self.tracker.map_points(), stamp, fid))
+
+    def state(self) -> dict:
+        """Return what ~/state publishes: tracking state, counters and warning counts."""
+        stats = dict(self.tracker.stats) if self.tracker is not None else {}
+        sync = self.sync.counters
+        return {'state': self.last_state, 'message': self._last_message,
+                'counts': dict(self.counts), 'warnings': self.warnings.snapshot(),
+                'sync': {'matched': sync.matched, 'dropped_color': sync.dropped_color,
+                         'dropped_depth': sync.dropped_depth, 'duplicate': sync.duplicate},
+                'tracker': {k: v for k, v in stats.items()
+                            if isinstance(v, (int, float, str, bool))}}
+
+    def _publish_state(self) -> None:
+        self.pub_state.publish(String(data=json.dumps(self.state())))
+
+    # --- services ------------------------------------------------------------------------------
+    def _on_reset(self, request, response):
+        with self._lock:
+            self._queue.clear()
+            while self._busy:
+                self._lock.wait(0.1)
+            self.node_cfg = params.read_config(self, TrackerNodeConfig)
+            self.tracker_cfg = params.read_config(self, TrackerConfig)
+            if self.tracker is not None:
+                self.tracker.close()
+            self.tracker = None
+            self.sync.clear()
+            self._last_stamp_ns = None
+            self._prev_pose = None
+            self.last_state = 'waiting'
+            self.counts['resets'] += 1
+        response.success = True
+        response.message = 'tracker reset; the next frame starts a new map'
+        return response
+
+    def _on_save_map(self, request, response):
+        try:
+            paths = self.save_map(self.node_cfg.output_dir)
+        except (OSError, ValueError) as exc:
+            response.success, response.message = False, f'save_map failed: {exc}'
+            return response
+        response.success = True
+        response.message = ' '.join(str(p) for p in paths)
+        return response
+
+    def save_map(self, out_dir: str | Path) -> list[Path]:
+        """Write trajectory.txt (TUM, every tracked frame) and lines.txt; return the paths."""
+        from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
+        if self.tracker is None:
+            raise ValueError('nothing tracked yet')
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        stamps, poses = self.tracker.trajectory()
+        traj = out / 'trajectory.txt'
+        write_tum_trajectory(traj, stamps, poses)
+        lines = out / 'lines.txt'
+        np.savetxt(lines, self.tracker.line_map().reshape(-1, 6), fmt='%.6f',
+                   header='x1 y1 z1 x2 y2 z2 (world, metres), one 3D line segment per row')
+        return [traj, lines]
+
+    def destroy_node(self):
+        """Stop the worker (after the frame in hand) and the tracker's threads."""
+        with self._lock:
+            self._stop = True
+            self._lock.notify_all()
+        self._worker.join(timeout=30.0)
+        if self.tracker is not None:
+            self.tracker.close()
+        return super().destroy_node()
+
+
+def _count_invalid_depth(msg: Image) -> int:
+    if msg.encoding != '32FC1' or msg.step != 4 * msg.width:
+        return 0
+    dtype = '>f4' if msg.is_bigendian else '<f4'
+    d = np.frombuffer(bytes(msg.data), dtype=dtype, count=msg.width * msg.height)
+    return int(np.count_nonzero(~np.isfinite(d) | (d < 0)))
+
+
+# --- entry points ---------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add `mmdslam tracker` options: a parameter file and pass-through ROS arguments."""
+    parser.add_argument('--params-file', help='ROS 2 parameter YAML (tracker: ros__parameters:)')
+    parser.add_argument('ros_args', nargs=argparse.REMAINDER,
+                        help='further ROS arguments, e.g. --ros-args -r __ns:=/robot')
+
+
+def ros_argv(args: argparse.Namespace) -> list[str]:
+    """Return the rclpy argv of `--params-file` plus pass-through ROS arguments."""
+    extra = [a for a in (args.ros_args or []) if a != '--']
+    if args.params_file:
+        if not Path(args.params_file).is_file():
+            raise SystemExit(f'--params-file {args.params_file}: no such file')
+        if '--ros-args' not in extra:
+            extra = ['--ros-args', *extra]
+        extra += ['--params-file', args.params_file]
+    return ['mmdslam', *extra]
+
+
+def spin_node(node_cls, argv: list[str] | None) -> int:
+    """Run one node the Jazzy way until Ctrl-C or an external shutdown."""
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = node_cls()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the tracker node (`mmdslam tracker`)."""
+    return spin_node(TrackerNode, ros_argv(args))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point `tracker` (accepts --ros-args ...)."""
+    return spin_node(TrackerNode, argv)
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,459 @@
+"""`mmdslam run`: SLAM on a dataset folder or bag, through the nodes or in plain Python.
+
+Two paths over the same cores (DESIGN §1): `run_slam` feeds a sequence straight to the
+Tracker and Mapper (no DDS; the mapper trains `iterations_per_keyframe` iterations after
+each keyframe, interleaved), and `run_ros` converts a folder to a bag, then runs the
+tracker and mapper nodes and a bag replayer in one process on a MultiThreadedExecutor
+over loopback DDS. Both end in `write_outputs`, which evaluates as DESIGN §6 says:
+
+- ATE RMSE over every tracked frame, SE(3)-aligned without scale;
+- PSNR (pixels with valid ground-truth depth only) and plain SSIM of renders at the
+  ground-truth poses of every 5th non-keyframe frame, at the sequence's full resolution.
+  The map lives in the tracker's frame, so each ground-truth pose is first moved into
+  it with the inverse of the ATE alignment;
+- tracker FPS (frames / tracking time), mapper its/s (iterations / training time) and
+  system FPS (frames / wall time of the whole run).
+
+Outputs in DIR: trajectory.txt (TUM, every tracked frame), map.ply, results.json,
+trajectory.png and renders.png (render | ground truth pairs).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+EVAL_EVERY = 5      # evaluation renders every 5th non-keyframe frame (DESIGN §6)
+
+
+def _load_configs(tracker_params: str | None, mapper_params: str | None):
+    from mmdslam_ros.mapping.config import MapperConfig
+    from mmdslam_ros.tracking.config import TrackerConfig
+    return (_load_core(TrackerConfig, tracker_params, 'tracker'),
+            _load_core(MapperConfig, mapper_params, 'mapper'))
+
+
+def _load_core(cls, path, section):
+    # A node's YAML holds its node parameters too; keep only the core's fields.
+    import dataclasses
+
+    from mmdslam_ros.config import config_from_dict, load_yaml_section
+    if not path:
+        return cls()
+    values = load_yaml_section(path, section)
+    names = {f.name for f in dataclasses.fields(cls)}
+    return config_from_dict(cls, {k: v for k, v in values.items() if k in names})
+
+
+# --- plain Python -----------------------------------------------------------------
+def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
+             use_mapper: bool = True, progress: bool = True, device=None) -> dict:
+    """Run tracker and mapper on `sequence` without ROS; write and return the results.
+
+    Args:
+        sequence: len, [i] -> RGBDFrame, .camera (any dataset reader).
+        tracker_cfg: TrackerConfig.
+        mapper_cfg: MapperConfig.
+        out_dir: results folder.
+        max_frames: use the first N frames only.
+        use_mapper: False to track only (no map.ply, no render metrics).
+        progress: show a tqdm bar.
+        device: torch device of the mapper (None: its config decides).
+    """
+    from mmdslam_ros.tracking.tracker import Tracker
+
+    n = len(sequence) if max_frames is None else min(len(sequence), int(max_frames))
+    tracker = Tracker(sequence.camera, tracker_cfg)
+    mapper = _make_mapper(mapper_cfg, device) if use_mapper else None
+    timing = {'track_s': 0.0, 'train_s': 0.0, 'iterations': 0}
+    kf_stamps: list[float] = []
+    states: dict[str, int] = {}
+    frames = range(n)
+    if progress:
+        from tqdm import tqdm
+        frames = tqdm(frames, desc='tracking + mapping', unit='frame')
+    t_start = time.perf_counter()
+    for i in frames:
+        frame = sequence[i]
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            result = tracker.track(frame)
+        timing['track_s'] += time.perf_counter() - t0
+        states[result.state] = states.get(result.state, 0) + 1
+        for kf in tracker.pop_keyframes():
+            kf_stamps.append(kf.stamp)
+            if mapper is not None:
+                mapper.add_keyframe(kf)
+                _train(mapper, mapper_cfg.iterations_per_keyframe, timing)
+        corrections = tracker.pop_pose_corrections()
+        if corrections and mapper is not None:
+            mapper.update_poses(corrections)
+    tracker.close()
+    if mapper is not None:
+        final = tracker.keyframe_poses()
+        if final:
+            mapper.update_poses({i: T for i, (_, T) in final.items()})
+    wall = time.perf_counter() - t_start
+    stamps, poses = tracker.trajectory()
+    return write_outputs(out_dir, sequence, n, stamps, poses, kf_stamps, mapper,
+                         {'mode': 'plain-python', 'frames': n, 'wall_s': wall,
+                          'states': states, 'tracker_stats': dict(tracker.stats), **timing})
+
+
+def _make_mapper(mapper_cfg, device):
+    from mmdslam_ros.mapping.mapper import Mapper
+    return Mapper(mapper_cfg, device=device)
+
+
+def _train(mapper, iterations: int, timing: dict) -> None:
+    if iterations <= 0:
+        return
+    t0 = time.perf_counter()
+    mapper.train(iterations)
+    timing['train_s'] += time.perf_counter() - t0
+    timing['iterations'] += iterations
+
+
+# --- through the ROS nodes -----------------------------------------------------------------
+def ensure_bag(src: str | Path, work_dir: Path, max_frames: int | None = None,
+               progress: bool = True) -> Path:
+    """Return a bag of `src`: itself if it is one, else a new MCAP bag under `work_dir`."""
+    from mmdslam_ros.datasets.bag import write_bag
+    from mmdslam_ros.datasets.sources import detect_kind, open_source
+    if detect_kind(src) == 'bag':
+        return Path(src)
+    bag = Path(work_dir) / 'input_bag'
+    write_bag(open_source(src), bag, storage='mcap', max_frames=max_frames, progress=progress,
+              overwrite=True)
+    return bag
+
+
+def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=None,
+            rate: float = 1.0, timeout_s: float = 1800.0, progress: bool = True,
+            device=None) -> dict:
+    """Replay a bag through the tracker and mapper nodes in this process; write results.
+
+    DDS is confined to loopback first (apply_loopback_env), so this never talks to
+    other machines. Every frame is queued for the tracker (no latest-wins drops) and the
+    inputs are reliable, so the evaluation sees the whole sequence.
+
+    Args:
+        bag_path: rosbag2 folder or file with the RealSense topic names.
+        tracker_cfg, mapper_cfg: core configs, passed to the nodes as parameters.
+        out_dir: results folder.
+        sequence: the same frames as a reader (for ground truth); opened from the bag if
+            None.
+        rate: replay speed factor.
+        timeout_s: give up (and say so) after this long.
+        progress: show tqdm bars for replay and mapping.
+        device: unused by the nodes (the mapper config's `device` decides); kept for
+            symmetry with run_slam.
+    """
+    from mmdslam_ros.ros_env import apply_loopback_env
+    apply_loopback_env()
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    from mmdslam_ros.datasets.sources import open_source
+    from mmdslam_ros.nodes.mapper_node import MapperNode
+    from mmdslam_ros.nodes.replay_node import BagReplayer
+    from mmdslam_ros.nodes.tracker_node import TrackerNode
+
+    if sequence is None:
+        sequence = open_source(bag_path)
+    n_frames = len(sequence)
+    out_dir = Path(out_dir)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    nodes = []
+    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    spin_thread = None
+    try:
+        tracker_node = TrackerNode(context=context, parameter_overrides=node_parameters(
+            tracker_cfg, sensor_qos=False, max_pending_frames=100000,
+            output_dir=str(out_dir)))
+        mapper_node = MapperNode(context=context, parameter_overrides=node_parameters(
+            mapper_cfg, output_dir=str(out_dir), train_when_idle=False,
+            save_on_shutdown=False))
+        replay_node = rclpy.create_node('replay', context=context)
+        nodes = [tracker_node, mapper_node, replay_node]
+        for node in nodes:
+            executor.add_node(node)
+        t_start = time.perf_counter()
+        replayer = BagReplayer(replay_node, str(bag_path), rate=rate)
+        spin_thread = threading.Thread(target=executor.spin, daemon=True)
+        spin_thread.start()
+        wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames, timeout_s, progress)
+        wall = time.perf_counter() - t_start
+        tracker = tracker_node.tracker
+        if tracker is None:
+            raise RuntimeError('the tracker node received no frame (check the bag topics)')
+        tracker.close()
+        tracker_node.publish_keyframe_path()     # the last local BA, after the last frame
+        wait_until(lambda: mapper_node.counts['bundles_received']
+                   >= tracker_node.counts['keyframes_sent'], 30.0)
+        mapper_node.wait_idle(60.0)
+        stamps, poses = tracker.trajectory()
+        kf_stamps = [t for t, _ in tracker.keyframe_poses().values()]
+        state = tracker_node.state()
+        mstats = mapper_node.stats()
+        info = {'mode': 'ros-nodes', 'frames': n_frames, 'wall_s': wall,
+                'frames_tracked': tracker_node.counts['frames_tracked'],
+                'keyframes_sent': tracker_node.counts['keyframes_sent'],
+                'bundles_received': mapper_node.counts['bundles_received'],
+                'tracker_warnings': state['warnings'], 'mapper_warnings': mstats['warnings'],
+                'bundle_counters': mstats['bundles'],
+                'track_s': tracker_node.track_time_s,
+                'train_s': mapper_node._its_time, 'iterations': mapper_node.counts['iterations'],
+                'tracker_stats': dict(tracker.stats)}
+        return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps,
+                             mapper_node.mapper, info)
+    finally:
+        executor.shutdown(timeout_sec=5.0)
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown(context=context)
+        if spin_thread is not None:
+            spin_thread.join(timeout=5.0)
+
+
+def node_parameters(core_cfg, **node_values) -> list:
+    """Return rclpy Parameters of a core config's fields plus node parameter values."""
+    import dataclasses
+
+    from rclpy.parameter import Parameter
+    values = dataclasses.asdict(core_cfg)
+    values.update(node_values)
+    return [Parameter(k, value=v) for k, v in values.items()]
+
+
+def wait_until(predicate, timeout_s: float, period_s: float = 0.05) -> bool:
+    """Poll `predicate` until it is true; False after `timeout_s`."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(period_s)
+    return bool(predicate())
+
+
+def wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames: int, timeout_s: float,
+                      progress: bool = True) -> None:
+    """Wait until the bag is replayed, tracked, and every keyframe mapped.
+
+    Raises:
+        TimeoutError: naming the stage that did not finish within `timeout_s`.
+    """
+    end = time.monotonic() + timeout_s
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_frames, desc='replay -> tracker -> mapper', unit='frame')
+    try:
+        def tracked():
+            return tracker_node.counts['frames_tracked']
+        while time.monotonic() < end:
+            if bar is not None:
+                bar.n = tracked()
+                bar.set_postfix(kf=tracker_node.counts['keyframes_sent'],
+                                mapped=mapper_node.counts['keyframes_added'],
+                                its=mapper_node.counts['iterations'], refresh=False)
+                bar.refresh()
+            if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
+                break
+            time.sleep(0.2)
+        else:
+            raise TimeoutError(f'replay/tracking did not finish in {timeout_s:.0f} s '
+                               f'({tracked()} of {n_frames} frames tracked)')
+        left = max(1.0, end - time.monotonic())
+        if not wait_until(lambda: mapper_node.counts['bundles_received']
+                          >= tracker_node.counts['keyframes_sent'], min(left, 30.0)):
+            warnings.warn(f'mapper received {mapper_node.counts["bundles_received"]} of '
+                          f'{tracker_node.counts["keyframes_sent"]} keyframe bundles',
+                          stacklevel=2)
+        if not mapper_node.wait_idle(max(1.0, end - time.monotonic())):
+            raise TimeoutError(f'the mapper did not finish training in {timeout_s:.0f} s')
+    finally:
+        if bar is not None:
+            bar.n = tracked()
+            bar.close()
+
+
+# --- evaluation and outputs -----------------------------------------------------------------
+def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, mapper,
+                  info: dict) -> dict:
+    """Evaluate a run and write trajectory.txt, map.ply, results.json and the PNGs."""
+    from mmdslam_ros.evaluation.report import plot_trajectory, write_results_json
+    from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    stamps = np.asarray(stamps, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    write_tum_trajectory(out / 'trajectory.txt', stamps, poses)
+    results = {'mode': info.get('mode'), 'frames': n_frames,
+               'frames_tracked': int(len(stamps)), 'keyframes': int(len(kf_stamps)),
+               'wall_s': info['wall_s'],
+               'system_fps': n_frames / info['wall_s'] if info['wall_s'] > 0 else 0.0,
+               'tracker_fps': (len(stamps) / info['track_s']
+                               if info.get('track_s') else None),
+               'mapper_its_per_s': (info['iterations'] / info['train_s']
+                                    if info.get('train_s') else None),
+               'mapper_iterations': info.get('iterations', 0)}
+    results.update({k: v for k, v in info.items()
+                    if k not in results and k not in ('track_s', 'train_s', 'iterations')})
+    gt_stamps, gt_poses, gt_index = _ground_truth(sequence, n_frames)
+    ate = None
+    if len(gt_stamps) >= 3 and len(stamps) >= 3:
+        from mmdslam_ros.evaluation.ate import ate_rmse
+        try:
+            ate = ate_rmse(gt_stamps, gt_poses, stamps, poses)
+            results['ate'] = ate.summary()
+            results['ate_rmse_m'] = ate.rmse
+            plot_trajectory(ate.gt_positions, ate.aligned_positions, out / 'trajectory.png',
+                            title='trajectory (top view)', ate_m=ate.rmse)
+        except ValueError as exc:
+            results['ate_error'] = str(exc)
+    else:
+        results['ate_error'] = 'no ground truth' if len(gt_stamps) < 3 else 'too few poses'
+    if mapper is not None:
+        mapper.save_ply(out / 'map.ply')
+        results['map_ply'] = str(out / 'map.ply')
+        try:
+            results['mapper'] = {k: v for k, v in mapper.stats().items()
+                                 if isinstance(v, (int, float, str, bool))}
+        except Exception as exc:  # noqa: BLE001 - statistics are informative only
+            results['mapper'] = {'error': repr(exc)}
+        if ate is not None:
+            results.update(_render_metrics(out, sequence, n_frames, kf_stamps, mapper, ate,
+                                           gt_index))
+    write_results_json(out / 'results.json', results)
+    return results
+
+
+def _ground_truth(sequence, n_frames):
+    gt = getattr(sequence, 'gt_poses', None)
+    st = getattr(sequence, 'stamps', None)
+    if gt is None or st is None:
+        return np.zeros(0), np.zeros((0, 4, 4)), np.zeros(0, int)
+    gt = np.asarray(gt, dtype=np.float64)[:n_frames]
+    st = np.asarray(st, dtype=np.float64)[:n_frames]
+    if gt.ndim != 3 or len(gt) != len(st):
+        return np.zeros(0), np.zeros((0, 4, 4)), np.zeros(0, int)
+    ok = np.all(np.isfinite(gt.reshape(len(gt), -1)), axis=1)
+    return st[ok], gt[ok], np.flatnonzero(ok)
+
+
+def eval_frame_indices(stamps, kf_stamps, every: int = EVAL_EVERY) -> list[int]:
+    """Return the indices of every `every`-th frame, keyframes (stamps within 1 ms) out."""
+    kf = np.sort(np.asarray(list(kf_stamps), dtype=np.float64))
+    out = []
+    for i in range(0, len(stamps), every):
+        if len(kf):
+            j = np.searchsorted(kf, stamps[i])
+            near = [abs(kf[k] - stamps[i]) for k in (j - 1, j) if 0 <= k < len(kf)]
+            if near and min(near) < 1e-3:
+                continue
+        out.append(i)
+    return out
+
+
+def _render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate, gt_index) -> dict:
+    from mmdslam_ros.evaluation.image_metrics import psnr, ssim
+    from mmdslam_ros.evaluation.report import image_strip
+
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = ate.R, ate.t
+    A_inv = np.linalg.inv(A)
+    stamps = np.asarray(sequence.stamps, dtype=np.float64)[:n_frames]
+    picks = [i for i in eval_frame_indices(stamps, kf_stamps) if i in set(gt_index.tolist())]
+    psnrs, ssims, pairs, labels = [], [], [], []
+    for i in picks:
+        frame = sequence[i]
+        T_map = A_inv @ frame.gt_pose      # ground truth moved into the map's frame
+        color, _, _ = mapper.render(frame.camera, T_map)
+        color = np.asarray(color)
+        mask = frame.depth > 0
+        p = psnr(color, frame.color, mask=mask if mask.any() else None)
+        s = ssim(color, frame.color)
+        psnrs.append(p)
+        ssims.append(s)
+        if len(pairs) < 4 or i == picks[-1]:
+            pairs.append((color, frame.color))
+            labels.append(f'frame {i}: PSNR {p:.1f} dB')
+    res = {'eval_frames': len(picks), 'eval_every': EVAL_EVERY,
+           'eval_resolution': 'full (sequence camera)',
+           'psnr_masked_by': 'valid ground-truth depth'}
+    if psnrs:
+        res.update({'psnr_db': float(np.mean(psnrs)), 'ssim': float(np.mean(ssims)),
+                    'psnr_per_frame': [float(p) for p in psnrs]})
+        if len(pairs) > 5:
+            pairs, labels = pairs[:4] + pairs[-1:], labels[:4] + labels[-1:]
+        image_strip(pairs, out / 'renders.png', labels)
+    return res
+
+
+# --- command line -----------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add `mmdslam run` options."""
+    parser.add_argument('src', help='TUM / Replica / ScanNet folder, or a rosbag2 bag')
+    parser.add_argument('--out', required=True, help='results folder')
+    parser.add_argument('--no-ros', action='store_true',
+                        help='plain Python on the cores (no DDS)')
+    parser.add_argument('--frames', type=int, default=None, help='first N frames only')
+    parser.add_argument('--no-mapper', action='store_true',
+                        help='track only (plain Python path)')
+    parser.add_argument('--tracker-params', help='tracker YAML (tracker: ros__parameters:)')
+    parser.add_argument('--mapper-params', help='mapper YAML (mapper: ros__parameters:)')
+    parser.add_argument('--rate', type=float, default=1.0, help='replay speed factor (ROS)')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bars')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run `mmdslam run`."""
+    from mmdslam_ros.datasets.sources import open_source
+    try:
+        tracker_cfg, mapper_cfg = _load_configs(args.tracker_params, args.mapper_params)
+        if args.no_ros:
+            seq = open_source(args.src)
+            res = run_slam(seq, tracker_cfg, mapper_cfg, args.out, max_frames=args.frames,
+                           use_mapper=not args.no_mapper, progress=not args.no_progress)
+        else:
+            if args.no_mapper:
+                print('mmdslam run: --no-mapper applies to --no-ros only', file=sys.stderr)
+                return 2
+            os.makedirs(args.out, exist_ok=True)
+            bag = ensure_bag(args.src, Path(args.out), args.frames, not args.no_progress)
+            seq = open_source(bag)
+            res = run_ros(bag, tracker_cfg, mapper_cfg, args.out, sequence=seq,
+                          rate=args.rate, progress=not args.no_progress)
+    except (ValueError, FileNotFoundError, TimeoutError, RuntimeError) as exc:
+        print(f'mmdslam run: {exc}', file=sys.stderr)
+        return 1
+    print(summary_text(res, args.out))
+    return 0
+
+
+def summary_text(res: dict, out_dir) -> str:
+    """Return a short human-readable summary of a results dict."""
+    def fmt(v, f):
+        return format(v, f) if isinstance(v, (int, float)) else 'n/a'
+    lines = [f'results in {out_dir}:',
+             f'  frames {res.get("frames")} (tracked {res.get("frames_tracked")}), '
+             f'keyframes {res.get("keyframes")}',
+             f'  ATE RMSE {fmt(res.get("ate_rmse_m"), ".4f")} m' +
+             (f'  ({res["ate_error"]})' if 'ate_error' in res else ''),
+             f'  PSNR {fmt(res.get("psnr_db"), ".2f")} dB, SSIM {fmt(res.get("ssim"), ".3f")}'
+             f' over {res.get("eval_frames", 0)} renders at ground-truth poses',
+             f'  tracker {fmt(res.get("tracker_fps"), ".1f")} FPS, mapper '
+             f'{fmt(res.get("mapper_its_per_s"), ".1f")} its/s, system '
+             f'{fmt(res.get("system_fps"), ".2f")} FPS, wall {fmt(res.get("wall_s"), ".1f")} s']
+    return '\n'.join(lines)
+

@@ -1,0 +1,224 @@
+"""Build the tracker's optimisation problems for the generic LM solver (paper eqs. 1-8).
+
+Turns matched observations into `optimizer.ResidualBlock`s of the four error terms:
+point 2D (eq. 1) for keypoints without depth, point RGB-D (eq. 2) for keypoints with
+depth, line 2D (eq. 3) and line 3D (eqs. 4-6). Information is 1/sigma^2 of the pyramid
+level for the image terms and 1/(sigma_3d z)^2 for the metric line term, whose depth
+noise grows with range. The same blocks serve the pose-only fit (`refine_pose`) and the
+local BA of eq. 7 (`local_bundle_adjust`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import transform_points
+from mmdslam_ros.tracking import factors
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.features import LineFeatures, PointFeatures
+from mmdslam_ros.tracking.optimizer import (LandmarkGroup, ResidualBlock, bundle_adjust,
+                                            optimize_pose)
+from mmdslam_ros.tracking.robust import CHI2_95
+
+
+@dataclass
+class PoseObservations:
+    """Matched observations of one frame: map landmarks and what the frame measured."""
+
+    P_w: np.ndarray        # [N, 3] matched map points
+    uv: np.ndarray         # [N, 2] keypoints
+    depth: np.ndarray      # [N] measured depth, 0 where none (eq. 1 instead of eq. 2)
+    sigma2: np.ndarray     # [N] level variance
+    L_P: np.ndarray        # [M, 3] matched map line endpoints P
+    L_Q: np.ndarray        # [M, 3] matched map line endpoints Q
+    seg: np.ndarray        # [M, 4] observed segments, ordered like P -> Q
+    Bp: np.ndarray         # [M, 3] back-projected observed endpoints (camera frame)
+    Bq: np.ndarray         # [M, 3]
+
+    @staticmethod
+    def from_points(P_w: np.ndarray, points: PointFeatures, idx: np.ndarray
+                    ) -> PoseObservations:
+        """Pair map points [N, 3] with the keypoints `idx` [N] of a frame."""
+        z3 = np.zeros((0, 3))
+        return PoseObservations(P_w, points.uv[idx], points.depth[idx], points.sigma2[idx],
+                                z3, z3, np.zeros((0, 4)), z3, z3)
+
+    def with_lines(self, L_P: np.ndarray, L_Q: np.ndarray, lines: LineFeatures,
+                   idx: np.ndarray, T_cw: np.ndarray) -> PoseObservations:
+        """Add matched map lines [M, 3]x2 and the frame's segments `idx` [M]."""
+        seg, Bp, Bq = orient_observations(L_P, L_Q, lines.seg[idx], lines.P_c[idx],
+                                          lines.Q_c[idx], T_cw)
+        return PoseObservations(self.P_w, self.uv, self.depth, self.sigma2, L_P, L_Q, seg,
+                                Bp, Bq)
+
+
+def orient_observations(L_P, L_Q, seg, Bp, Bq, T_cw) -> tuple:
+    """Swap observed endpoints so that Bp is the one nearer map endpoint P (eq. 6 pairs them).
+
+    Args:
+        L_P, L_Q: [M, 3] world endpoints; seg: [M, 4]; Bp, Bq: [M, 3] camera frame;
+        T_cw: [4, 4] pose used to compare them.
+    """
+    if len(L_P) == 0:
+        return seg, Bp, Bq
+    Pc, Qc = transform_points(T_cw, L_P), transform_points(T_cw, L_Q)
+    straight = np.linalg.norm(Pc - Bp, axis=1) + np.linalg.norm(Qc - Bq, axis=1)
+    crossed = np.linalg.norm(Pc - Bq, axis=1) + np.linalg.norm(Qc - Bp, axis=1)
+    swap = crossed < straight
+    seg, Bp, Bq = seg.copy(), Bp.copy(), Bq.copy()
+    seg[swap] = seg[swap][:, [2, 3, 0, 1]]
+    Bp[swap], Bq[swap] = Bq[swap], Bp[swap].copy()
+    return seg, Bp, Bq
+
+
+def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float) -> np.ndarray:
+    z = np.maximum(0.5 * (Bp[:, 2] + Bq[:, 2]), 0.1)
+    return 1.0 / (sigma * z) ** 2
+
+
+def point_blocks(cam: Camera, bf: float, pose_idx, uv, depth, sigma2, lm_idx=None,
+                 P_w=None) -> list[ResidualBlock]:
+    """Return the RGB-D (eq. 2) and 2D (eq. 1) point blocks; order: [rgbd, 2d].
+
+    With `lm_idx` the blocks read landmarks from group 0 (BA); with `P_w` [N, 3] they
+    use fixed points (pose-only). Blocks may be empty.
+    """
+    has_d = depth > 0
+    blocks = []
+    for mask, name in ((has_d, 'point_rgbd'), (~has_d, 'point_2d')):
+        sel = np.flatnonzero(mask)
+        pi = np.asarray(pose_idx)[sel] if np.ndim(pose_idx) else np.zeros(len(sel), np.int64)
+        li = None if lm_idx is None else np.asarray(lm_idx)[sel]
+        Pf = None if P_w is None else P_w[sel]
+        if name == 'point_rgbd':
+            obs = np.column_stack([uv[sel], uv[sel, 0] - bf / np.maximum(depth[sel], 1e-9)])
+            evaluate = _point_eval(factors.point_rgbd, cam, obs, pi, li, Pf, bf)
+            chi2 = CHI2_95[3]
+        else:
+            evaluate = _point_eval(factors.point_2d, cam, uv[sel], pi, li, Pf, None)
+            chi2 = CHI2_95[2]
+        blocks.append(ResidualBlock(evaluate, pi, 1.0 / sigma2[sel], chi2, lm_idx=li,
+                                    group=0, name=name))
+    return blocks
+
+
+def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf):
+    extra = () if bf is None else (bf,)
+
+    def evaluate(poses, landmarks):
+        T = poses[pose_idx]
+        P = P_fixed if lm_idx is None else landmarks[lm_idx]
+        if len(obs) == 0:
+            m = obs.shape[1] if obs.ndim == 2 else 2
+            return np.zeros((0, m)), np.zeros((0, m, 6)), np.zeros((0, m, 3))
+        r, J_pose, J_P = fn(T, P, obs, cam.fx, cam.fy, cam.cx, cam.cy, *extra)
+        return r, J_pose, (None if lm_idx is None else J_P)
+    return evaluate
+
+
+def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
+                L_P=None, L_Q=None) -> list[ResidualBlock]:
+    """Return the line 2D (eq. 3) and line 3D (eqs. 4-6) blocks; order: [2d, 3d].
+
+    Landmarks of group 1 are [P, Q] rows of 6 values (BA); `L_P`, `L_Q` fix them instead.
+    """
+    n = len(seg)
+    pi = np.asarray(pose_idx) if np.ndim(pose_idx) else np.zeros(n, np.int64)
+    l = factors.line_coefficients(seg[:, :2], seg[:, 2:]) if n else np.zeros((0, 3))
+
+    def endpoints(landmarks):
+        if lm_idx is None:
+            return L_P, L_Q
+        rows = landmarks[lm_idx]
+        return rows[:, :3], rows[:, 3:]
+
+    def wrap(r, J_pose, J_P, J_Q):
+        return r, J_pose, (None if lm_idx is None else np.concatenate([J_P, J_Q], axis=2))
+
+    def eval_2d(poses, landmarks):
+        if n == 0:
+            return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
+        P, Q = endpoints(landmarks)
+        return wrap(*factors.line_2d(poses[pi], P, Q, l, cam.fx, cam.fy, cam.cx, cam.cy))
+
+    def eval_3d(poses, landmarks):
+        if n == 0:
+            return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
+        P, Q = endpoints(landmarks)
+        return wrap(*factors.line_3d(poses[pi], P, Q, Bp, Bq, cfg.line_omega))
+
+    li = None if lm_idx is None else np.asarray(lm_idx)
+    return [ResidualBlock(eval_2d, pi, np.ones(n), CHI2_95[2], lm_idx=li, group=1,
+                          name='line_2d'),
+            ResidualBlock(eval_3d, pi, _line_info(Bp, Bq, cfg.line_3d_sigma), CHI2_95[2],
+                          lm_idx=li, group=1, name='line_3d')]
+
+
+def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: TrackerConfig
+                ) -> tuple:
+    """Fit one pose to its matched points and lines (motion-only BA with outlier rounds).
+
+    Returns:
+        (T_cw [4, 4], point inliers [N] bool, line inliers [M] bool).
+    """
+    pblocks = point_blocks(cam, cfg.bf, 0, obs.uv, obs.depth, obs.sigma2, P_w=obs.P_w)
+    lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P, L_Q=obs.L_Q)
+               if len(obs.seg) else [])
+    blocks = [b for b in pblocks + lblocks if len(b)]
+    res = optimize_pose(T_cw0, blocks, cfg.pose_iterations, cfg.pose_rounds)
+    inl = {b.name: m for b, m in zip(blocks, res.inliers)}
+    has_d = obs.depth > 0
+    p_in = np.zeros(len(obs.uv), bool)
+    p_in[has_d] = inl.get('point_rgbd', np.zeros(0, bool))
+    p_in[~has_d] = inl.get('point_2d', np.zeros(0, bool))
+    n_l = len(obs.seg)
+    l_in = (inl['line_2d'] & inl['line_3d']) if n_l else np.zeros(0, bool)
+    return res.T_cw, p_in, l_in
+
+
+@dataclass
+class BAObservations:
+    """All observations of a local BA window, one row per (keyframe, landmark) pair."""
+
+    pt_pose: np.ndarray    # [N] pose index
+    pt_lm: np.ndarray      # [N] point index into the point group
+    pt_uv: np.ndarray      # [N, 2]
+    pt_depth: np.ndarray   # [N] (0 = no depth)
+    pt_sigma2: np.ndarray  # [N]
+    ln_pose: np.ndarray    # [M] pose index
+    ln_lm: np.ndarray      # [M] line index into the line group
+    ln_seg: np.ndarray     # [M, 4] observed segments ordered like P -> Q
+    ln_Bp: np.ndarray      # [M, 3]
+    ln_Bq: np.ndarray      # [M, 3]
+
+
+def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
+                        lines: np.ndarray, obs: BAObservations, cam: Camera,
+                        cfg: TrackerConfig) -> tuple:
+    """Jointly refine keyframe poses, points and lines (eq. 7) with LM + Schur.
+
+    Args:
+        poses_cw: [K, 4, 4] world-to-camera poses; fixed: [K] bool.
+        points: [L, 3] world points; lines: [M, 6] world endpoints [P, Q].
+
+    Returns:
+        (poses_cw [K, 4, 4], points [L, 3], lines [M, 6], point inliers [N] bool,
+        line inliers [M_obs] bool, BAResult).
+    """
+    pblocks = point_blocks(cam, cfg.bf, obs.pt_pose, obs.pt_uv, obs.pt_depth, obs.pt_sigma2,
+                           lm_idx=obs.pt_lm)
+    lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
+                           lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])
+    blocks = [b for b in pblocks + lblocks if len(b)]
+    groups = [LandmarkGroup(points.reshape(-1, 3)), LandmarkGroup(lines.reshape(-1, 6))]
+    res = bundle_adjust(poses_cw, fixed, groups, blocks, iterations=cfg.ba_iterations)
+    inl = {b.name: m for b, m in zip(blocks, res.inliers)}
+    has_d = obs.pt_depth > 0
+    p_in = np.zeros(len(obs.pt_uv), bool)
+    p_in[has_d] = inl.get('point_rgbd', np.zeros(0, bool))
+    p_in[~has_d] = inl.get('point_2d', np.zeros(0, bool))
+    l_in = (inl['line_2d'] & inl['line_3d']) if len(obs.ln_seg) else np.zeros(0, bool)
+    return (res.poses_cw, res.landmark_groups[0].values, res.landmark_groups[1].values,
+            p_in, l_in, res)

@@ -1,0 +1,53 @@
+"""Tracker configuration: every tunable of the point-line tracker (paper §III-A).
+
+One frozen dataclass of scalars (STYLE §2); `config/tracker.yaml` mirrors it.
+Pixel radii are given for 640 px wide images and scaled with the image width.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tunables of the point-line RGB-D tracker (defaults as ORB-SLAM3 / PLVS RGB-D)."""
+
+    use_lines: bool = True              # PLFC switch (Table III): line detection + residuals
+    n_features: int = 1000              # ORB features kept per frame
+    scale_factor: float = 1.2           # ORB pyramid scale between levels
+    n_levels: int = 8                   # ORB pyramid levels
+    fast_threshold: int = 12            # FAST corner threshold (lower = more candidates)
+    grid_cell: int = 40                 # cell size (px at 640 wide) for spreading features
+    bf: float = 40.0                    # baseline x fx (px*m) for the virtual right coordinate
+    depth_min: float = 0.1              # nearest usable depth (m)
+    depth_max: float = 8.0              # farthest usable depth (m)
+    min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)
+    max_lines: int = 100                # longest line segments kept per frame (caps LBD cost)
+    line_samples: int = 24              # depth samples along a segment for its 3D fit
+    line_min_valid: float = 0.5         # fraction of samples that must support the 3D fit
+    line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
+    line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
+    line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
+    match_radius_coarse: float = 15.0   # projection search radius after a motion prediction
+    match_radius_fine: float = 4.0      # projection search radius after the first pose fit
+    match_max_hamming: int = 60         # largest ORB Hamming distance accepted
+    match_ratio: float = 0.9            # best / second-best ratio for ORB matches
+    line_max_hamming: int = 80          # largest LBD Hamming distance accepted
+    line_ratio: float = 0.9             # best / second-best ratio for LBD matches
+    line_max_angle_deg: float = 10.0    # largest angle between a predicted and detected line
+    line_max_dist: float = 15.0         # largest distance of a detected line to the prediction
+    min_inliers: int = 20               # fewer pose inliers than this means tracking is lost
+    min_features: int = 30              # fewer ORB features than this skips the frame
+    min_valid_depth: float = 0.01       # fraction of valid depth pixels below which frame skips
+    kf_ratio: float = 0.85              # new keyframe when tracked < ratio x reference's
+    kf_max_frames: int = 20             # new keyframe at least every this many frames
+    kf_min_frames: int = 2              # no new keyframe within this many frames of the last
+    kf_line_ratio: float = 0.6          # new keyframe when tracked lines < ratio x reference's
+    local_window: int = 10              # keyframes optimised in local BA
+    ba_iterations: int = 10             # LM iterations of local BA
+    pose_iterations: int = 10           # LM iterations per pose-only round
+    pose_rounds: int = 4                # chi2 outlier-rejection rounds of pose-only optimisation
+    cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
+    local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
+    reloc_keyframes: int = 8            # candidate keyframes tried when relocalising
+    reloc_min_inliers: int = 30         # PnP inliers needed to accept a relocalisation

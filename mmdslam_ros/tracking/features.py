@@ -1,0 +1,291 @@
+"""Point and line features of one RGB-D frame (paper §III-A, eqs. 1-6 inputs).
+
+Points: ORB on an 8-level pyramid (scale 1.2), spread over a grid of cells, with the
+per-level noise variance sigma^2 = scale^(2 level) that weights eq. 1 and eq. 2.
+Lines: EDLines (`cv2.ximgproc` EdgeDrawing) on the full-resolution image, LBD
+descriptors (`cv2.line_descriptor`), and 3D endpoints fitted robustly to the
+back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.tracking.config import TrackerConfig
+
+
+@dataclass
+class PointFeatures:
+    """ORB keypoints of a frame."""
+
+    uv: np.ndarray        # [N, 2] float64 pixel positions (level-0 coordinates)
+    octave: np.ndarray    # [N] int pyramid level
+    angle: np.ndarray     # [N] float orientation (degrees)
+    sigma2: np.ndarray    # [N] float noise variance scale^(2 level)
+    desc: np.ndarray      # [N, 32] uint8 ORB descriptors
+    depth: np.ndarray     # [N] float metres, 0 where invalid
+
+    def __len__(self) -> int:
+        return len(self.uv)
+
+
+@dataclass
+class LineFeatures:
+    """Line segments of a frame with LBD descriptors and depth-fitted 3D endpoints."""
+
+    seg: np.ndarray       # [M, 4] float64 endpoints (px, py, qx, qy)
+    desc: np.ndarray      # [M, 32] uint8 LBD descriptors
+    P_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of p (beta(p))
+    Q_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of q (beta(q))
+
+    def __len__(self) -> int:
+        return len(self.seg)
+
+    @staticmethod
+    def empty() -> LineFeatures:
+        """Return a frame's line features when lines are off or none were found."""
+        return LineFeatures(np.zeros((0, 4)), np.zeros((0, 32), np.uint8),
+                            np.zeros((0, 3)), np.zeros((0, 3)))
+
+
+@dataclass
+class FrameFeatures:
+    """Everything the tracker extracts from one frame."""
+
+    points: PointFeatures
+    lines: LineFeatures
+
+
+def clean_depth(depth: np.ndarray, depth_min: float, depth_max: float) -> np.ndarray:
+    """Return depth [H, W] float32 with NaN, inf, negative and out-of-range values set to 0."""
+    d = np.asarray(depth, dtype=np.float32)
+    bad = ~np.isfinite(d) | (d < depth_min) | (d > depth_max)
+    if bad.any():
+        d = d.copy()
+        d[bad] = 0.0
+    return d
+
+
+def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Read depth [H, W] at the nearest pixel of each uv [N, 2]; 0 outside the image."""
+    h, w = depth.shape
+    u = np.rint(uv[:, 0]).astype(np.int64)
+    v = np.rint(uv[:, 1]).astype(np.int64)
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    out = np.zeros(len(uv), dtype=np.float64)
+    out[inside] = depth[v[inside], u[inside]]
+    return out
+
+
+def spread_over_grid(uv: np.ndarray, response: np.ndarray, cell: float, n_keep: int,
+                     ) -> np.ndarray:
+    """Pick up to `n_keep` keypoints, taking the best of every cell before any second-best.
+
+    Args:
+        uv: [N, 2] keypoint positions.
+        response: [N] corner scores (higher is better).
+        cell: cell size in pixels.
+        n_keep: number of keypoints to keep.
+
+    Returns:
+        [K] indices into the keypoints, K = min(N, n_keep).
+    """
+    if len(uv) <= n_keep:
+        return np.arange(len(uv))
+    cells = np.floor(uv / cell).astype(np.int64)
+    cell_id = cells[:, 0] * 100003 + cells[:, 1]
+    # Rank every keypoint inside its cell by response: round-robin over cells.
+    order = np.lexsort((-response, cell_id))
+    sorted_cells = cell_id[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(sorted_cells)) + 1]
+    run_start = np.repeat(starts, np.diff(np.r_[starts, len(order)]))
+    rank = np.empty(len(uv), dtype=np.int64)
+    rank[order] = np.arange(len(order)) - run_start
+    pick = np.lexsort((-response, rank))[:n_keep]
+    return np.sort(pick)
+
+
+class FeatureExtractor:
+    """Extract ORB points and EDLines+LBD lines from RGB-D frames of one camera."""
+
+    def __init__(self, camera: Camera, config: TrackerConfig = TrackerConfig()):
+        """Create the detectors for `camera` images with the tunables of `config`."""
+        self.camera = camera
+        self.cfg = config
+        self.px_scale = camera.width / 640.0
+        self._orb = cv2.ORB_create(nfeatures=int(2 * config.n_features),
+                                   scaleFactor=config.scale_factor, nlevels=config.n_levels,
+                                   edgeThreshold=19, patchSize=31,
+                                   fastThreshold=config.fast_threshold)
+        self.sigma2_levels = config.scale_factor ** (2.0 * np.arange(config.n_levels))
+        if config.use_lines:
+            self._ed = cv2.ximgproc.createEdgeDrawing()
+            params = cv2.ximgproc.EdgeDrawing.Params()
+            params.MinLineLength = int(max(10, config.min_line_length * self.px_scale))
+            params.NFAValidation = True
+            self._ed.setParams(params)
+            self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
+
+    def extract(self, gray: np.ndarray, depth: np.ndarray) -> FrameFeatures:
+        """Extract the features of one frame.
+
+        Args:
+            gray: [H, W] uint8 image.
+            depth: [H, W] float32 metres, 0 = invalid (already cleaned).
+        """
+        points = self.extract_points(gray, depth)
+        lines = self.extract_lines(gray, depth) if self.cfg.use_lines else LineFeatures.empty()
+        return FrameFeatures(points, lines)
+
+    def extract_points(self, gray: np.ndarray, depth: np.ndarray) -> PointFeatures:
+        """Detect grid-spread ORB keypoints with descriptors, levels and depths."""
+        kps, desc = self._orb.detectAndCompute(gray, None)
+        if desc is None or len(kps) == 0:
+            return PointFeatures(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0),
+                                 np.zeros(0), np.zeros((0, 32), np.uint8), np.zeros(0))
+        uv = np.array([k.pt for k in kps], dtype=np.float64)
+        response = np.array([k.response for k in kps])
+        octave = np.array([k.octave for k in kps], dtype=np.int64)
+        angle = np.array([k.angle for k in kps])
+        keep = spread_over_grid(uv, response, self.cfg.grid_cell * self.px_scale,
+                                self.cfg.n_features)
+        uv, octave, angle, desc = uv[keep], octave[keep], angle[keep], desc[keep]
+        return PointFeatures(uv, octave, angle, self.sigma2_levels[octave], desc,
+                             sample_depth(depth, uv))
+
+    def detect_segments(self, gray: np.ndarray) -> np.ndarray:
+        """Run EDLines and return the longest segments [M, 4] above the minimum length."""
+        self._ed.detectEdges(gray)
+        lines = self._ed.detectLines()
+        if lines is None or len(lines) == 0:
+            return np.zeros((0, 4))
+        seg = lines.reshape(-1, 4).astype(np.float64)
+        length = np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1])
+        keep = np.flatnonzero(length >= self.cfg.min_line_length * self.px_scale)
+        keep = keep[np.argsort(-length[keep], kind='stable')[:self.cfg.max_lines]]
+        return seg[keep]
+
+    def describe_segments(self, gray: np.ndarray, seg: np.ndarray) -> tuple:
+        """Compute LBD descriptors of segments [M, 4]; return (kept indices [K], desc [K, 32])."""
+        keylines = [_keyline(i, s) for i, s in enumerate(seg)]
+        if not keylines:
+            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        out_lines, desc = self._lbd.compute(gray, keylines)
+        if desc is None or len(out_lines) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        # LBD may drop lines it cannot describe; class_id tells which survived.
+        ids = np.array([k.class_id for k in out_lines], dtype=np.int64)
+        return ids, desc
+
+    def extract_lines(self, gray: np.ndarray, depth: np.ndarray) -> LineFeatures:
+        """Detect, describe and lift line segments; drop those without a 3D fit."""
+        seg = self.detect_segments(gray)
+        if len(seg) == 0:
+            return LineFeatures.empty()
+        P, Q, ok = fit_segment_endpoints(seg, depth, self.camera, self.cfg.line_samples,
+                                         self.cfg.line_min_valid, self.cfg.line_fit_tol)
+        seg, P, Q = seg[ok], P[ok], Q[ok]
+        if len(seg) == 0:
+            return LineFeatures.empty()
+        ids, desc = self.describe_segments(gray, seg)
+        return LineFeatures(seg[ids], desc, P[ids], Q[ids])
+
+
+def _keyline(i: int, s: np.ndarray):
+    kl = cv2.line_descriptor.KeyLine()
+    x1, y1, x2, y2 = (float(v) for v in s)
+    kl.startPointX, kl.startPointY, kl.endPointX, kl.endPointY = x1, y1, x2, y2
+    kl.sPointInOctaveX, kl.sPointInOctaveY = x1, y1
+    kl.ePointInOctaveX, kl.ePointInOctaveY = x2, y2
+    length = float(np.hypot(x2 - x1, y2 - y1))
+    kl.lineLength, kl.size, kl.numOfPixels = length, length, int(length)
+    kl.angle = float(np.arctan2(y2 - y1, x2 - x1))
+    kl.pt = ((x1 + x2) / 2.0, (y1 + y2) / 2.0)
+    kl.octave, kl.class_id, kl.response = 0, i, length
+    return kl
+
+
+def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
+                          n_samples: int = 24, min_valid: float = 0.5, tol: float = 0.02,
+                          n_hypotheses: int = 24, seed: int = 0) -> tuple:
+    """Fit 3D endpoints to segments from the depth sampled along them (RANSAC + PCA).
+
+    Depth is read a little on both sides of a segment too, since an edge pixel often sits on
+    a depth discontinuity; RANSAC keeps the 3D line most samples agree on. The endpoints are
+    the points of the fitted 3D line closest to the viewing rays of the 2D endpoints.
+
+    Args:
+        seg: [M, 4] 2D segments (px, py, qx, qy).
+        depth: [H, W] float32 metres, 0 = invalid.
+        camera: intrinsics of the image.
+        n_samples: samples along each segment (per side offset).
+        min_valid: fraction of the samples that must be inliers of the fit.
+        tol: inlier distance in metres at 1 m depth (scaled linearly with depth).
+        n_hypotheses: RANSAC hypotheses per segment.
+        seed: random seed for the hypotheses (deterministic output).
+
+    Returns:
+        (P [M, 3], Q [M, 3], ok [M] bool) camera-frame endpoints and which fits succeeded.
+    """
+    M = len(seg)
+    if M == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool)
+    p, q = seg[:, :2], seg[:, 2:]
+    t = np.linspace(0.0, 1.0, n_samples)
+    d = q - p
+    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    normal = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
+    offsets = np.array([0.0, -2.0, 2.0])
+    # uv [M, S*3, 2]: on the segment and 2 px to either side.
+    base = p[:, None, :] + t[None, :, None] * d[:, None, :]
+    uv = (base[:, None, :, :] + offsets[None, :, None, None] * normal[:, None, None, :])
+    uv = uv.reshape(M, -1, 2)
+    S = uv.shape[1]
+    z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M, S)
+    X = camera.backproject(uv.reshape(-1, 2), z.reshape(-1)).reshape(M, S, 3)
+    valid = z > 0
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, S, size=(M, n_hypotheses))
+    j = rng.integers(0, S, size=(M, n_hypotheses))
+    rows = np.arange(M)[:, None]
+    A, B = X[rows, i], X[rows, j]                         # [M, H, 3]
+    hyp_ok = valid[rows, i] & valid[rows, j] & (np.linalg.norm(B - A, axis=-1) > 1e-3)
+    u = (B - A) / np.maximum(np.linalg.norm(B - A, axis=-1, keepdims=True), 1e-9)
+    diff = X[:, None, :, :] - A[:, :, None, :]            # [M, H, S, 3]
+    along = np.einsum('mhsk,mhk->mhs', diff, u)
+    dist = np.linalg.norm(diff - along[..., None] * u[:, :, None, :], axis=-1)
+    thr = tol * np.maximum(z, 1e-3)[:, None, :]
+    inl = (dist < thr) & valid[:, None, :] & hyp_ok[..., None]
+    count = inl.sum(-1)
+    best = np.argmax(count, axis=1)
+    inliers = inl[np.arange(M), best]                     # [M, S]
+    # A line must be supported along its length on the segment itself, not only beside it.
+    ok = inliers.sum(1) >= min_valid * n_samples
+    P = np.zeros((M, 3))
+    Q = np.zeros((M, 3))
+    rays_p = camera.backproject(p, np.ones(M))
+    rays_q = camera.backproject(q, np.ones(M))
+    for m in np.flatnonzero(ok):
+        pts = X[m, inliers[m]]
+        c = pts.mean(0)
+        _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
+        direction = vt[0]
+        P[m] = _closest_on_line(c, direction, rays_p[m])
+        Q[m] = _closest_on_line(c, direction, rays_q[m])
+    # Endpoints behind the camera or collapsed mean the ray and line were near-parallel.
+    ok &= (P[:, 2] > 0) & (Q[:, 2] > 0) & (np.linalg.norm(P - Q, axis=1) > 1e-3)
+    return P, Q, ok
+
+
+def _closest_on_line(c: np.ndarray, u: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    # The point c + s u closest to the ray through the origin along `ray`.
+    r = ray / np.linalg.norm(ray)
+    b = u @ r
+    denom = 1.0 - b * b
+    if denom < 1e-9:
+        return c
+    s = (b * (c @ r) - (c @ u)) / denom
+    return c + s * u

@@ -1,0 +1,190 @@
+"""The tracker's sparse map: keyframes, map points and map lines (paper §III-A).
+
+Landmarks live in column tables (`MapPoints`, `MapLines`) indexed by landmark id, so the
+per-frame path projects and matches them with numpy instead of Python objects; a row
+holds what ORB-SLAM keeps per MapPoint (position, descriptor, viewing normal, found and
+visible counts, observation count) or per MapLine (two endpoints instead of one
+position). Observations are the keyframes' landmark-id arrays. One re-entrant lock
+guards the whole map: the tracker reads it, local mapping writes it from its thread.
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.tracking.features import FrameFeatures
+
+
+class _Table:
+    """Growable column table; subclasses name the columns and their trailing shapes."""
+
+    COLUMNS: dict = {}
+
+    def __init__(self, capacity: int = 1024):
+        self._n = 0
+        self._cols = {name: np.zeros((capacity,) + shape, dtype)
+                      for name, (shape, dtype) in self.COLUMNS.items()}
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getattr__(self, name):
+        cols = self.__dict__.get('_cols')
+        if cols is not None and name in cols:
+            return cols[name][:self._n]
+        raise AttributeError(name)
+
+    def add(self, **values) -> np.ndarray:
+        """Append rows given as column arrays of equal length; return their new ids [K]."""
+        k = len(next(iter(values.values())))
+        need = self._n + k
+        cap = len(next(iter(self._cols.values())))
+        if need > cap:
+            new_cap = max(need, 2 * cap)
+            for name, col in self._cols.items():
+                grown = np.zeros((new_cap,) + col.shape[1:], col.dtype)
+                grown[:self._n] = col[:self._n]
+                self._cols[name] = grown
+        for name, (shape, dtype) in self.COLUMNS.items():
+            if name in values:
+                self._cols[name][self._n:need] = values[name]
+            elif name == 'alive':
+                self._cols[name][self._n:need] = True
+        ids = np.arange(self._n, need)
+        self._n = need
+        return ids
+
+
+class MapPoints(_Table):
+    """Map points: one row per point id."""
+
+    COLUMNS = {
+        'pos': ((3,), np.float64),       # world position
+        'desc': ((32,), np.uint8),       # ORB descriptor of the creating observation
+        'normal': ((3,), np.float64),    # mean viewing direction (unit)
+        'color': ((3,), np.uint8),       # RGB at the creating observation
+        'found': ((), np.int64),         # frames in which it was matched
+        'visible': ((), np.int64),       # frames in whose view it projected
+        'n_obs': ((), np.int64),         # keyframes observing it
+        'first_kf': ((), np.int64),      # keyframe that created it
+        'alive': ((), bool),             # False once culled
+    }
+
+
+class MapLines(_Table):
+    """Map lines: one row per 3D segment id."""
+
+    COLUMNS = {
+        'P': ((3,), np.float64),         # world endpoint P
+        'Q': ((3,), np.float64),         # world endpoint Q
+        'desc': ((32,), np.uint8),       # LBD descriptor of the creating observation
+        'found': ((), np.int64),
+        'visible': ((), np.int64),
+        'n_obs': ((), np.int64),
+        'first_kf': ((), np.int64),
+        'alive': ((), bool),
+    }
+
+
+@dataclass
+class KeyFrame:
+    """A keyframe of the tracker's map: its features and which landmark each one sees."""
+
+    id: int
+    stamp: float
+    T_wc: np.ndarray                  # [4, 4] camera-to-world (updated by BA)
+    features: FrameFeatures
+    point_lm: np.ndarray              # [N] map point id per keypoint, -1 if none
+    line_lm: np.ndarray               # [M] map line id per segment, -1 if none
+    color: np.ndarray                 # [H, W, 3] uint8
+    depth: np.ndarray                 # [H, W] float32 metres
+    camera: Camera
+    n_tracked: int = 0                # landmarks tracked when it was made (keyframe cue)
+    n_tracked_lines: int = 0
+    processed: bool = field(default=False)  # local mapping has seen it
+
+
+class Map:
+    """Keyframes plus landmark tables, guarded by one re-entrant lock."""
+
+    def __init__(self):
+        self.lock = threading.RLock()
+        self.keyframes: dict[int, KeyFrame] = {}
+        self.points = MapPoints()
+        self.lines = MapLines()
+        self._next_kf = 0
+
+    def new_keyframe_id(self) -> int:
+        """Reserve the next keyframe id."""
+        with self.lock:
+            kf_id = self._next_kf
+            self._next_kf += 1
+            return kf_id
+
+    def add_keyframe(self, kf: KeyFrame) -> None:
+        """Insert a keyframe and count its observations."""
+        with self.lock:
+            self.keyframes[kf.id] = kf
+            self._count_observations(kf, +1)
+
+    def _count_observations(self, kf: KeyFrame, sign: int) -> None:
+        pts = kf.point_lm[kf.point_lm >= 0]
+        np.add.at(self.points._cols['n_obs'], pts, sign)
+        lns = kf.line_lm[kf.line_lm >= 0]
+        np.add.at(self.lines._cols['n_obs'], lns, sign)
+
+    def covisible(self, kf_id: int, n: int) -> list[int]:
+        """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first)."""
+        with self.lock:
+            ref = self.keyframes[kf_id].point_lm
+            ref = ref[ref >= 0]
+            scores = []
+            for other_id, other in self.keyframes.items():
+                if other_id == kf_id:
+                    continue
+                shared = np.count_nonzero(np.isin(other.point_lm, ref))
+                if shared > 0:
+                    scores.append((shared, other_id))
+            scores.sort(reverse=True)
+            return [kf_id] + [i for _, i in scores[:max(0, n - 1)]]
+
+    def local_points(self, kf_ids: list[int]) -> np.ndarray:
+        """Return the alive map point ids seen by the keyframes `kf_ids` [K]."""
+        with self.lock:
+            ids = [self.keyframes[i].point_lm for i in kf_ids if i in self.keyframes]
+            if not ids:
+                return np.zeros(0, np.int64)
+            ids = np.unique(np.concatenate(ids))
+            ids = ids[ids >= 0]
+            return ids[self.points.alive[ids]]
+
+    def local_lines(self, kf_ids: list[int]) -> np.ndarray:
+        """Return the alive map line ids seen by the keyframes `kf_ids` [K]."""
+        with self.lock:
+            ids = [self.keyframes[i].line_lm for i in kf_ids if i in self.keyframes]
+            if not ids:
+                return np.zeros(0, np.int64)
+            ids = np.unique(np.concatenate(ids))
+            ids = ids[ids >= 0]
+            return ids[self.lines.alive[ids]]
+
+    def cull_points(self, ids: np.ndarray) -> None:
+        """Mark map points dead and remove them from every keyframe's observations."""
+        if len(ids) == 0:
+            return
+        with self.lock:
+            self.points._cols['alive'][ids] = False
+            for kf in self.keyframes.values():
+                kf.point_lm[np.isin(kf.point_lm, ids)] = -1
+
+    def cull_lines(self, ids: np.ndarray) -> None:
+        """Mark map lines dead and remove them from every keyframe's observations."""
+        if len(ids) == 0:
+            return
+        with self.lock:
+            self.lines._cols['alive'][ids] = False
+            for kf in self.keyframes.values():
+                kf.line_lm[np.isin(kf.line_lm, ids)] = -1

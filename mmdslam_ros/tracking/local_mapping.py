@@ -1,0 +1,225 @@
+"""Local mapping: new landmarks, culling and local BA over the covisible window (eq. 7).
+
+New keyframes get map points for their unmatched keypoints with depth and map lines for
+their unmatched depth-fitted segments (done at once, on the tracking thread, so the next
+frame can match them). The mapper thread then culls landmarks that are rarely found
+where they should be visible, and runs local BA over the keyframe and its covisible
+neighbours (`local_window` keyframes free; others that see those landmarks, and the
+first keyframe, fixed), writing poses and landmarks back under the map lock and
+publishing the keyframe poses as corrections.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+import warnings
+
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.tracking.ba_problem import (BAObservations, local_bundle_adjust,
+                                             orient_observations)
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.landmarks import KeyFrame, Map
+
+
+def create_landmarks(map_: Map, kf: KeyFrame, cfg: TrackerConfig) -> None:
+    """Create map points / lines for the keyframe's unmatched features that have depth."""
+    pts = kf.features.points
+    new = np.flatnonzero((kf.point_lm < 0) & (pts.depth > 0))
+    if len(new):
+        P_c = kf.camera.backproject(pts.uv[new], pts.depth[new])
+        P_w = transform_points(kf.T_wc, P_c)
+        normal = P_w - kf.T_wc[:3, 3]
+        normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+        h, w = kf.color.shape[:2]
+        u = np.clip(np.rint(pts.uv[new, 0]).astype(int), 0, w - 1)
+        v = np.clip(np.rint(pts.uv[new, 1]).astype(int), 0, h - 1)
+        ids = map_.points.add(pos=P_w, desc=pts.desc[new], normal=normal,
+                              color=kf.color[v, u], first_kf=np.full(len(new), kf.id),
+                              found=np.ones(len(new)), visible=np.ones(len(new)))
+        kf.point_lm[new] = ids
+    lines = kf.features.lines
+    new_l = np.flatnonzero(kf.line_lm < 0)
+    if len(new_l):
+        ids = map_.lines.add(P=transform_points(kf.T_wc, lines.P_c[new_l]),
+                             Q=transform_points(kf.T_wc, lines.Q_c[new_l]),
+                             desc=lines.desc[new_l], first_kf=np.full(len(new_l), kf.id),
+                             found=np.ones(len(new_l)), visible=np.ones(len(new_l)))
+        kf.line_lm[new_l] = ids
+
+
+class LocalMapper:
+    """Consume keyframes: cull landmarks and run local BA, on a thread or inline."""
+
+    def __init__(self, map_: Map, camera: Camera, cfg: TrackerConfig):
+        """Start the mapping thread if `cfg.local_mapping_thread`."""
+        self.map = map_
+        self.camera = camera
+        self.cfg = cfg
+        self.ba_runs = 0
+        self.ba_ms_total = 0.0
+        self._corrections: dict[int, np.ndarray] | None = None
+        self._corr_lock = threading.Lock()
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = None
+        if cfg.local_mapping_thread:
+            self._thread = threading.Thread(target=self._run, name='local_mapping', daemon=True)
+            self._thread.start()
+
+    @property
+    def mean_ba_ms(self) -> float:
+        """Mean wall time of one local BA (ms)."""
+        return self.ba_ms_total / self.ba_runs if self.ba_runs else 0.0
+
+    def submit(self, kf: KeyFrame) -> None:
+        """Queue a keyframe (or process it now when running inline)."""
+        if self._thread is None:
+            self.process(kf)
+        else:
+            self._queue.put(kf)
+
+    def close(self) -> None:
+        """Finish the queued keyframes and stop the thread."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def pop_corrections(self) -> dict[int, np.ndarray] | None:
+        """Return {keyframe id: T_wc} after the BAs since the last call, or None."""
+        with self._corr_lock:
+            out, self._corrections = self._corrections, None
+            return out
+
+    def _run(self) -> None:
+        while True:
+            kf = self._queue.get()
+            if kf is None:
+                return
+            # Several queued keyframes: optimise once, around the newest.
+            while not self._queue.empty():
+                nxt = self._queue.get()
+                if nxt is None:
+                    self._process_safely(kf)
+                    return
+                self._cull(kf)
+                kf = nxt
+            self._process_safely(kf)
+
+    def _process_safely(self, kf: KeyFrame) -> None:
+        try:
+            self.process(kf)
+        except Exception as exc:  # noqa: BLE001 - the thread must survive a failed BA
+            warnings.warn(f'local mapping of keyframe {kf.id} failed: {exc!r}', RuntimeWarning,
+                          stacklevel=2)
+
+    def process(self, kf: KeyFrame) -> None:
+        """Cull landmarks around `kf` and run local BA over its covisible window."""
+        self._cull(kf)
+        t0 = time.perf_counter()
+        if self._local_ba(kf):
+            self.ba_runs += 1
+            self.ba_ms_total += 1e3 * (time.perf_counter() - t0)
+        kf.processed = True
+
+    def _cull(self, kf: KeyFrame) -> None:
+        with self.map.lock:
+            pts = self.map.points
+            recent = pts.alive & (pts.first_kf >= kf.id - 3) & (pts.first_kf < kf.id)
+            ratio = pts.found / np.maximum(pts.visible, 1)
+            bad = recent & (pts.visible >= 5) & (ratio < self.cfg.cull_min_ratio)
+            # Three keyframes after its birth a point must have been seen again.
+            bad |= pts.alive & (pts.first_kf == kf.id - 3) & (pts.n_obs < 2)
+            self.map.cull_points(np.flatnonzero(bad))
+            ln = self.map.lines
+            recent_l = ln.alive & (ln.first_kf >= kf.id - 3) & (ln.first_kf < kf.id)
+            bad_l = recent_l & (ln.visible >= 5) & (ln.found / np.maximum(ln.visible, 1) <
+                                                     self.cfg.cull_min_ratio)
+            self.map.cull_lines(np.flatnonzero(bad_l))
+
+    def _local_ba(self, kf: KeyFrame) -> bool:
+        cfg = self.cfg
+        with self.map.lock:
+            window = self.map.covisible(kf.id, cfg.local_window)
+            pt_ids = self.map.local_points(window)
+            ln_ids = self.map.local_lines(window) if cfg.use_lines else np.zeros(0, np.int64)
+            others = [i for i in self.map.keyframes if i not in window]
+            seen_by = [i for i in others
+                       if np.isin(self.map.keyframes[i].point_lm, pt_ids).any()]
+            kf_ids = window + seen_by
+            fixed = np.array([i not in window or i == 0 for i in kf_ids])
+            if fixed.all() or len(pt_ids) == 0:
+                return False
+            if not fixed.any():
+                fixed[np.argmin(kf_ids)] = True  # the gauge needs one fixed pose
+            kfs = [self.map.keyframes[i] for i in kf_ids]
+            poses_cw = np.array([se3_inverse(k.T_wc) for k in kfs])
+            points = self.map.points.pos[pt_ids].copy()
+            lines = np.hstack([self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]])
+            obs, refs = self._gather(kfs, pt_ids, ln_ids, poses_cw, lines)
+        new_poses, new_points, new_lines, p_in, l_in, _ = local_bundle_adjust(
+            poses_cw, fixed, points, lines, obs, self.camera, cfg)
+        if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()):
+            warnings.warn(f'local BA at keyframe {kf.id} diverged; results dropped',
+                          RuntimeWarning, stacklevel=2)
+            return False
+        with self.map.lock:
+            for k, is_fixed, T_cw in zip(kfs, fixed, new_poses):
+                if not is_fixed:
+                    k.T_wc = se3_inverse(T_cw)
+            alive = self.map.points.alive[pt_ids]
+            self.map.points._cols['pos'][pt_ids[alive]] = new_points[alive]
+            if len(ln_ids):
+                alive_l = self.map.lines.alive[ln_ids]
+                self.map.lines._cols['P'][ln_ids[alive_l]] = new_lines[alive_l, :3]
+                self.map.lines._cols['Q'][ln_ids[alive_l]] = new_lines[alive_l, 3:]
+            # Outlier observations are erased, as ORB-SLAM does after local BA.
+            pt_kf, pt_feat, ln_kf, ln_feat = refs
+            for pose_i, feat_i in zip(pt_kf[~p_in], pt_feat[~p_in]):
+                kfs[pose_i].point_lm[feat_i] = -1
+            for pose_i, feat_i in zip(ln_kf[~l_in], ln_feat[~l_in]):
+                kfs[pose_i].line_lm[feat_i] = -1
+            snapshot = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
+        with self._corr_lock:
+            self._corrections = snapshot
+        return True
+
+    def _gather(self, kfs, pt_ids, ln_ids, poses_cw, lines) -> tuple:
+        # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows.
+        cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
+                                'bq', 'lf')}
+        for k_i, kf in enumerate(kfs):
+            feat = np.flatnonzero(np.isin(kf.point_lm, pt_ids))
+            pts = kf.features.points
+            cols['pp'].append(np.full(len(feat), k_i))
+            cols['pl'].append(np.searchsorted(pt_ids, kf.point_lm[feat]))
+            cols['uv'].append(pts.uv[feat])
+            cols['d'].append(pts.depth[feat])
+            cols['s2'].append(pts.sigma2[feat])
+            cols['pf'].append(feat)
+            if len(ln_ids):
+                lf = np.flatnonzero(np.isin(kf.line_lm, ln_ids))
+                li = np.searchsorted(ln_ids, kf.line_lm[lf])
+                lns = kf.features.lines
+                seg, bp, bq = orient_observations(lines[li, :3], lines[li, 3:], lns.seg[lf],
+                                                  lns.P_c[lf], lns.Q_c[lf], poses_cw[k_i])
+                cols['lp'].append(np.full(len(lf), k_i))
+                cols['ll'].append(li)
+                cols['seg'].append(seg)
+                cols['bp'].append(bp)
+                cols['bq'].append(bq)
+                cols['lf'].append(lf)
+
+        def cat(name, shape):
+            return np.concatenate(cols[name]) if cols[name] else np.zeros(shape)
+        obs = BAObservations(cat('pp', 0).astype(np.int64), cat('pl', 0).astype(np.int64),
+                             cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
+                             cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
+                             cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)))
+        refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
+                cat('lf', 0).astype(np.int64))
+        return obs, refs
+

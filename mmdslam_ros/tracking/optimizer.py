@@ -1,0 +1,542 @@
+"""Levenberg–Marquardt pose optimisation and bundle adjustment (paper §III-A, eqs. 7–8).
+
+The solver is generic: it sees parameter blocks (SE(3) poses T_cw, groups of landmarks of
+dimension d) and residual blocks that return residuals and analytic Jacobians; it knows
+nothing of points or lines (those live in `factors`). Each step solves the augmented
+normal equations (J^T Σ^-1 J + λI) Δ = −J^T Σ^-1 ε (eq. 8) with the Huber kernel applied by
+iteratively reweighted least squares. Poses move by a left perturbation
+T_cw <- se3_exp(δ) @ T_cw, δ = [ρ, φ].
+
+Bundle adjustment eliminates the landmarks with a Schur complement: every residual ties
+one pose to at most one landmark, so the landmark block of the Hessian is block-diagonal
+and is inverted as a stack of d×d matrices; the reduced camera system is dense (local BA
+has a few tens of keyframes) and is solved by Cholesky.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+
+from mmdslam_ros.geometry import se3_exp
+from mmdslam_ros.tracking.robust import huber_weights, robust_cost
+
+# The evaluate callable of a residual block:
+# (poses_cw [K, 4, 4], landmarks [L, d] or None) -> (r [N, m], J_pose [N, m, 6], J_lm [N, m, d]
+# or None), one row per observation of the block, in the order of pose_idx / lm_idx.
+Evaluate = Callable[[np.ndarray, 'np.ndarray | None'], tuple]
+
+_MAX_TRIES = 10  # damping increases tried per iteration before declaring convergence
+_STEP_TOL = 1e-10  # stop when the update's largest entry is below this (m or rad)
+_COST_TOL = 1e-12  # stop when an accepted step lowers the cost by less than this fraction
+
+
+@dataclass
+class LandmarkGroup:
+    """Landmarks of one kind optimised together: points [L, 3], lines as [P, Q] [L, 6]."""
+
+    values: np.ndarray  # [L, d] landmark parameters
+    fixed: np.ndarray | None = None  # [L] bool, True keeps that landmark constant
+
+    def __post_init__(self):
+        self.values = np.array(self.values, dtype=np.float64)
+        if self.values.ndim != 2:
+            raise ValueError(f'LandmarkGroup.values must be [L, d], got {self.values.shape}')
+        n = len(self.values)
+        self.fixed = (np.zeros(n, bool) if self.fixed is None
+                      else np.asarray(self.fixed, dtype=bool).copy())
+        if self.fixed.shape != (n,):
+            raise ValueError(f'LandmarkGroup.fixed must be [{n}], got {self.fixed.shape}')
+
+
+@dataclass
+class ResidualBlock:
+    """N observations of one residual type, each tying one pose to at most one landmark."""
+
+    evaluate: Evaluate  # see `Evaluate` above
+    pose_idx: np.ndarray  # [N] int, the pose each observation constrains
+    info: np.ndarray  # [N] scalar information 1/σ² of each observation
+    chi2_threshold: float  # an observation with info·‖r‖² above this is an outlier
+    huber_delta: float | None = None  # Huber threshold on √χ²; None: √chi2_threshold
+    lm_idx: np.ndarray | None = None  # [N] int into the landmark group; None: pose only
+    group: int = 0  # index of the landmark group lm_idx refers to (bundle_adjust)
+    active: np.ndarray | None = None  # [N] bool, observations to use; None: all
+    name: str = 'block'  # used in messages
+
+    def __post_init__(self):
+        self.pose_idx = np.asarray(self.pose_idx, dtype=np.int64).reshape(-1)
+        n = len(self.pose_idx)
+        self.info = np.broadcast_to(np.asarray(self.info, dtype=np.float64), (n,)).copy()
+        if self.huber_delta is None:
+            self.huber_delta = float(np.sqrt(self.chi2_threshold))
+        if self.lm_idx is not None:
+            self.lm_idx = np.asarray(self.lm_idx, dtype=np.int64).reshape(-1)
+            if len(self.lm_idx) != n:
+                raise ValueError(f'{self.name}: lm_idx has {len(self.lm_idx)} entries, '
+                                 f'pose_idx {n}')
+        self.active = (np.ones(n, bool) if self.active is None
+                       else np.asarray(self.active, dtype=bool).copy())
+        if self.active.shape != (n,):
+            raise ValueError(f'{self.name}: active must be [{n}], got {self.active.shape}')
+        if np.any(~np.isfinite(self.info)) or np.any(self.info < 0):
+            raise ValueError(f'{self.name}: info must be finite and non-negative')
+
+    def __len__(self) -> int:
+        return len(self.pose_idx)
+
+
+@dataclass
+class PoseResult:
+    """Outcome of `optimize_pose`."""
+
+    T_cw: np.ndarray  # [4, 4] optimised world-to-camera pose
+    inliers: list  # per block, [N] bool: active and χ² within threshold at T_cw
+    chi2: list  # per block, [N] float: info·‖r‖² at T_cw (inf where not finite)
+    n_iterations: int  # LM iterations over all rounds
+    final_cost: float  # cost of the last round's observations at T_cw
+
+
+@dataclass
+class BAResult:
+    """Outcome of `bundle_adjust`."""
+
+    poses_cw: np.ndarray  # [K, 4, 4] optimised world-to-camera poses
+    landmark_groups: list  # updated copies of the input LandmarkGroups
+    inliers: list  # per block, [N] bool: active and χ² within threshold after the run
+    chi2: list  # per block, [N] float after the run
+    cost_history: list  # cost at the start and after every accepted step (non-increasing)
+    n_iterations: int  # LM iterations run
+    time_s: float  # wall time of the optimisation
+
+
+@dataclass
+class NormalEquations:
+    """Normal equations of a BA problem in block form (only free parameters appear).
+
+    H = [[Hpp, W], [Wᵀ, Hll]] with Hpp block-diagonal over poses and Hll block-diagonal
+    over landmarks of each group; g = Jᵀ Σ^-1 ε.
+    """
+
+    Hpp: np.ndarray  # [Kf, 6, 6] pose blocks
+    gp: np.ndarray  # [Kf, 6]
+    Hll: list = field(default_factory=list)  # per group [Lf, d, d]
+    gl: list = field(default_factory=list)  # per group [Lf, d]
+    W: list = field(default_factory=list)  # per group [Kf, Lf, 6, d] pose-landmark blocks
+
+    def max_diagonal(self) -> float:
+        """Return the largest diagonal entry of H (sets the scale of the damping)."""
+        diags = [np.einsum('kii->ki', self.Hpp).ravel()]
+        diags += [np.einsum('lii->li', h).ravel() for h in self.Hll]
+        values = np.concatenate(diags)
+        return float(values.max()) if values.size else 0.0
+
+
+def _segment_sum(idx: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Sum rows of values [M, ...] that share idx [M] into [n, ...]."""
+    flat = values.reshape(len(values), -1)
+    if len(idx) == 0:
+        return np.zeros((n,) + values.shape[1:])
+    # A 0/1 sparse matrix product adds the rows without a Python loop or np.add.at.
+    S = scipy.sparse.csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))),
+                                shape=(n, len(idx)))
+    return np.asarray(S @ flat).reshape((n,) + values.shape[1:])
+
+
+@dataclass
+class _Linearization:
+    r: np.ndarray  # [N, m]
+    J_pose: np.ndarray  # [N, m, 6]
+    J_lm: np.ndarray | None  # [N, m, d]
+    chi2: np.ndarray  # [N], inf where the block returned non-finite values
+
+
+def _linearize(block: ResidualBlock, poses: np.ndarray, landmarks) -> _Linearization:
+    """Evaluate one block, checking shapes and zeroing non-finite rows (χ² = inf)."""
+    out = block.evaluate(poses, landmarks)
+    r, J_pose, J_lm = (np.asarray(a, dtype=np.float64) if a is not None else None
+                       for a in out)
+    n = len(block)
+    if r.ndim == 1:
+        r = r[:, None]
+        J_pose = J_pose.reshape(n, 1, 6)
+        J_lm = None if J_lm is None else J_lm.reshape(n, 1, -1)
+    m = r.shape[1]
+    if r.shape[0] != n or J_pose.shape != (n, m, 6):
+        raise ValueError(f'{block.name}: evaluate returned r {r.shape}, J_pose {J_pose.shape}'
+                         f' for {n} observations (expected [N, m], [N, m, 6])')
+    if block.lm_idx is not None and (J_lm is None or J_lm.shape[:2] != (n, m)):
+        raise ValueError(f'{block.name}: has landmarks but evaluate returned J_lm '
+                         f'{None if J_lm is None else J_lm.shape}')
+    finite = np.isfinite(r).all(1) & np.isfinite(J_pose).all((1, 2))
+    if J_lm is not None:
+        finite &= np.isfinite(J_lm).all((1, 2))
+    chi2 = block.info * np.einsum('nm,nm->n', r, r)
+    if not finite.all():
+        bad = ~finite
+        r, J_pose = r.copy(), J_pose.copy()
+        r[bad], J_pose[bad] = 0.0, 0.0
+        if J_lm is not None:
+            J_lm = J_lm.copy()
+            J_lm[bad] = 0.0
+        chi2[bad] = np.inf
+    return _Linearization(r, J_pose, J_lm if block.lm_idx is not None else None, chi2)
+
+
+def _weights(block: ResidualBlock, lin: _Linearization, use: np.ndarray, robust: bool):
+    """Return the per-observation weight info·ρ'(χ²) [N], zero where not used."""
+    w = np.where(use, block.info, 0.0)
+    if robust:
+        w = w * huber_weights(np.where(use, lin.chi2, 0.0), block.huber_delta)
+    return w
+
+
+def _cost(blocks, lins, uses, robust: bool) -> float:
+    total = 0.0
+    for block, lin, use in zip(blocks, lins, uses):
+        if use.any():
+            total += float(robust_cost(lin.chi2[use], block.huber_delta if robust else None)
+                           .sum())
+    return total
+
+
+def _next_damping(lam: float, gain: float) -> float:
+    """Shrink λ after an accepted step by Nielsen's rule (between /3 and ×1)."""
+    return lam * max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+
+
+# ----------------------------------------------------------------------------- pose only
+
+
+def _pose_system(blocks, lins, uses, robust):
+    H = np.zeros((6, 6))
+    g = np.zeros(6)
+    for block, lin, use in zip(blocks, lins, uses):
+        w = _weights(block, lin, use, robust)
+        Jw = (lin.J_pose * w[:, None, None]).reshape(-1, 6)
+        H += Jw.T @ lin.J_pose.reshape(-1, 6)
+        g += Jw.T @ lin.r.reshape(-1)
+    return H, g
+
+
+def _lm_pose(T, blocks, uses, robust, iterations):
+    """Run LM on one pose with fixed observation sets; return (T, iterations, cost)."""
+    poses = T[None]
+    lins = [_linearize(b, poses, None) for b in blocks]
+    cost = _cost(blocks, lins, uses, robust)
+    H, g = _pose_system(blocks, lins, uses, robust)
+    lam = None
+    nu = 2.0
+    its = 0
+    for _ in range(iterations):
+        its += 1
+        if lam is None:
+            lam = 1e-5 * max(float(np.diag(H).max()), 1e-12)
+        accepted = False
+        for _ in range(_MAX_TRIES):
+            delta = np.linalg.solve(H + lam * np.eye(6), -g)
+            T_new = se3_exp(delta) @ T
+            lins_new = [_linearize(b, T_new[None], None) for b in blocks]
+            cost_new = _cost(blocks, lins_new, uses, robust)
+            if cost_new < cost:
+                predicted = float(delta @ (lam * delta - g))
+                gain = (cost - cost_new) / max(predicted, 1e-300)
+                lam = _next_damping(lam, gain)
+                nu = 2.0
+                decrease = cost - cost_new
+                T, lins, cost = T_new, lins_new, cost_new
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2.0
+        if not accepted:
+            break
+        H, g = _pose_system(blocks, lins, uses, robust)
+        if np.abs(delta).max() < _STEP_TOL or decrease <= _COST_TOL * max(cost, 1e-300):
+            break
+    return T, its, cost
+
+
+def optimize_pose(T_cw0: np.ndarray, blocks: list, iterations: int = 10,
+                  rounds: int = 4) -> PoseResult:
+    """Optimise one camera pose against fixed landmarks (motion-only BA, ORB-SLAM style).
+
+    Runs `rounds` rounds of at most `iterations` LM iterations. After each round every
+    active observation is re-tested: χ² above its block's threshold makes it an outlier
+    for the next round (an outlier may come back). The Huber kernel is dropped in the last
+    round (kept when rounds == 1).
+
+    Args:
+        T_cw0: initial world-to-camera pose [4, 4].
+        blocks: ResidualBlocks; evaluate is called with poses [1, 4, 4] and landmarks None
+            (pose_idx should be all zeros).
+        iterations: LM iterations per round.
+        rounds: outlier-classification rounds.
+
+    Returns:
+        PoseResult with the pose, per-block inlier masks and χ² at the final pose.
+    """
+    T = np.array(T_cw0, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f'optimize_pose needs a finite [4, 4] initial pose, got {T.shape}')
+    lins = [_linearize(b, T[None], None) for b in blocks]
+    _warn_non_finite('optimize_pose', blocks, lins)
+    inliers = [b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)]
+    total_its = 0
+    cost = 0.0
+    for rnd in range(rounds):
+        robust = rnd < rounds - 1 or rounds == 1
+        T, its, cost = _lm_pose(T, blocks, inliers, robust, iterations)
+        total_its += its
+        lins = [_linearize(b, T[None], None) for b in blocks]
+        inliers = [b.active & (lin.chi2 <= b.chi2_threshold) for b, lin in zip(blocks, lins)]
+    return PoseResult(T, inliers, [lin.chi2 for lin in lins], total_its, cost)
+
+
+def _warn_non_finite(where, blocks, lins):
+    for block, lin in zip(blocks, lins):
+        bad = np.count_nonzero(block.active & ~np.isfinite(lin.chi2))
+        if bad:
+            warnings.warn(f'{where}: {bad} of {len(block)} observations of {block.name!r} '
+                          'gave non-finite residuals and are treated as outliers',
+                          RuntimeWarning, stacklevel=3)
+
+
+# ----------------------------------------------------------------------- bundle adjustment
+
+
+class _BAProblem:
+    """Index bookkeeping of a BA problem: which poses and landmarks are free."""
+
+    def __init__(self, poses_cw, fixed_poses, groups, blocks):
+        self.K = len(poses_cw)
+        fixed_poses = np.asarray(fixed_poses, dtype=bool)
+        if fixed_poses.shape != (self.K,):
+            raise ValueError(f'fixed_poses must be [{self.K}] bool, got {fixed_poses.shape}')
+        self.free_poses = np.flatnonzero(~fixed_poses)
+        self.pose_map = np.full(self.K, -1)
+        self.pose_map[self.free_poses] = np.arange(len(self.free_poses))
+        self.blocks = blocks
+        observed = [np.zeros(len(g.values), bool) for g in groups]
+        for b in blocks:
+            if len(b) and (b.pose_idx.min() < 0 or b.pose_idx.max() >= self.K):
+                raise ValueError(f'{b.name}: pose_idx outside [0, {self.K})')
+            if b.lm_idx is None:
+                continue
+            if not 0 <= b.group < len(groups):
+                raise ValueError(f'{b.name}: landmark group {b.group} does not exist')
+            L = len(groups[b.group].values)
+            if len(b) and (b.lm_idx.min() < 0 or b.lm_idx.max() >= L):
+                raise ValueError(f'{b.name}: lm_idx outside [0, {L}) of group {b.group}')
+            observed[b.group][b.lm_idx[b.active]] = True
+        # Only free landmarks that some active observation sees get unknowns.
+        self.free_lms = [np.flatnonzero(obs & ~g.fixed) for obs, g in zip(observed, groups)]
+        self.lm_maps = []
+        for g, free in zip(groups, self.free_lms):
+            m = np.full(len(g.values), -1)
+            m[free] = np.arange(len(free))
+            self.lm_maps.append(m)
+        self.dims = [g.values.shape[1] for g in groups]
+
+    def linearize(self, poses, groups):
+        return [_linearize(b, poses, None if b.lm_idx is None else groups[b.group].values)
+                for b in self.blocks]
+
+    def normal_equations(self, lins, uses, robust) -> NormalEquations:
+        Kf = len(self.free_poses)
+        Hpp = np.zeros((Kf, 6, 6))
+        gp = np.zeros((Kf, 6))
+        Hll = [np.zeros((len(f), d, d)) for f, d in zip(self.free_lms, self.dims)]
+        gl = [np.zeros((len(f), d)) for f, d in zip(self.free_lms, self.dims)]
+        W = [np.zeros((Kf, len(f), 6, d)) for f, d in zip(self.free_lms, self.dims)]
+        for block, lin, use in zip(self.blocks, lins, uses):
+            w = _weights(block, lin, use, robust)
+            kp = self.pose_map[block.pose_idx]
+            Jp_w = lin.J_pose * w[:, None, None]
+            sel = use & (kp >= 0)
+            if sel.any():
+                Hpp += _segment_sum(kp[sel], np.einsum('nmi,nmj->nij', Jp_w[sel],
+                                                       lin.J_pose[sel]), Kf)
+                gp += _segment_sum(kp[sel], np.einsum('nmi,nm->ni', Jp_w[sel], lin.r[sel]), Kf)
+            if block.lm_idx is None:
+                continue
+            gi = block.group
+            kl = self.lm_maps[gi][block.lm_idx]
+            Lf = len(self.free_lms[gi])
+            sel_l = use & (kl >= 0)
+            if not sel_l.any():
+                continue
+            Jl_w = lin.J_lm[sel_l] * w[sel_l, None, None]
+            Hll[gi] += _segment_sum(kl[sel_l], np.einsum('nmi,nmj->nij', Jl_w,
+                                                         lin.J_lm[sel_l]), Lf)
+            gl[gi] += _segment_sum(kl[sel_l], np.einsum('nmi,nm->ni', Jl_w, lin.r[sel_l]), Lf)
+            both = sel_l & (kp >= 0)
+            if both.any():
+                pair = kp[both] * Lf + kl[both]
+                B = np.einsum('nmi,nmj->nij', Jp_w[both], lin.J_lm[both])
+                W[gi] += _segment_sum(pair, B, Kf * Lf).reshape(W[gi].shape)
+        return NormalEquations(Hpp, gp, Hll, gl, W)
+
+
+def build_normal_equations(poses_cw, fixed_poses, landmark_groups, blocks,
+                           robust: bool = True) -> NormalEquations:
+    """Return the block normal equations of a BA problem at its current values.
+
+    Args:
+        poses_cw: world-to-camera poses [K, 4, 4].
+        fixed_poses: [K] bool, poses kept constant.
+        landmark_groups: list of LandmarkGroup.
+        blocks: list of ResidualBlock (all observations active are used).
+        robust: apply the Huber weights of each block.
+    """
+    groups = list(landmark_groups)
+    problem = _BAProblem(np.asarray(poses_cw), fixed_poses, groups, blocks)
+    lins = problem.linearize(np.asarray(poses_cw, dtype=np.float64), groups)
+    uses = [b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)]
+    return problem.normal_equations(lins, uses, robust)
+
+
+def solve_schur(eq: NormalEquations, lam: float):
+    """Solve (H + λI) Δ = −g by eliminating the landmarks (Schur complement).
+
+    Returns:
+        (Δ_poses [Kf, 6], [Δ_landmarks [Lf, d] per group]).
+    """
+    Kf = len(eq.Hpp)
+    n = 6 * Kf
+    S = np.zeros((Kf, 6, Kf, 6))
+    ar = np.arange(Kf)
+    S[ar, :, ar, :] = eq.Hpp + lam * np.eye(6)
+    S = S.reshape(n, n)
+    b = -eq.gp.reshape(n)
+    inverses = []
+    for Hll, gl, W in zip(eq.Hll, eq.gl, eq.W):
+        Lf, d = gl.shape
+        Hinv = np.linalg.inv(Hll + lam * np.eye(d)) if Lf else Hll
+        inverses.append(Hinv)
+        if Kf == 0 or Lf == 0:
+            continue
+        Y = np.einsum('klid,lde->klie', W, Hinv)
+        Yf = Y.transpose(0, 2, 1, 3).reshape(n, Lf * d)
+        Wf = W.transpose(0, 2, 1, 3).reshape(n, Lf * d)
+        S -= Yf @ Wf.T
+        b += Yf @ gl.reshape(-1)
+    if Kf:
+        try:
+            dp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), b)
+        except np.linalg.LinAlgError:
+            dp = np.linalg.lstsq(S, b, rcond=None)[0]
+    else:
+        dp = np.zeros(0)
+    dp = dp.reshape(Kf, 6)
+    dls = []
+    for Hinv, gl, W in zip(inverses, eq.gl, eq.W):
+        rhs = -gl - np.einsum('klid,ki->ld', W, dp)
+        dls.append(np.einsum('lde,le->ld', Hinv, rhs))
+    return dp, dls
+
+
+def solve_dense(eq: NormalEquations, lam: float):
+    """Solve the same system as `solve_schur` with one dense matrix (a reference for tests)."""
+    Kf = len(eq.Hpp)
+    sizes = [6 * Kf] + [g.size for g in eq.gl]
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    H = np.zeros((offsets[-1], offsets[-1]))
+    H[:6 * Kf, :6 * Kf] = scipy.linalg.block_diag(*eq.Hpp) if Kf else 0.0
+    g = np.concatenate([eq.gp.reshape(-1)] + [gl.reshape(-1) for gl in eq.gl])
+    for i, (Hll, W) in enumerate(zip(eq.Hll, eq.W)):
+        a, z = offsets[i + 1], offsets[i + 2]
+        if z > a:
+            H[a:z, a:z] = scipy.linalg.block_diag(*Hll)
+            Wf = W.transpose(0, 2, 1, 3).reshape(6 * Kf, -1)
+            H[:6 * Kf, a:z] = Wf
+            H[a:z, :6 * Kf] = Wf.T
+    x = np.linalg.solve(H + lam * np.eye(len(H)), -g)
+    dp = x[:6 * Kf].reshape(Kf, 6)
+    dls = [x[offsets[i + 1]:offsets[i + 2]].reshape(gl.shape) for i, gl in enumerate(eq.gl)]
+    return dp, dls
+
+
+def _apply_update(problem, poses, groups, dp, dls):
+    poses = poses.copy()
+    for k, delta in zip(problem.free_poses, dp):
+        poses[k] = se3_exp(delta) @ poses[k]
+    new_groups = []
+    for g, free, dl in zip(groups, problem.free_lms, dls):
+        values = g.values.copy()
+        values[free] += dl
+        new_groups.append(LandmarkGroup(values, g.fixed))
+    return poses, new_groups
+
+
+def bundle_adjust(poses_cw: np.ndarray, fixed_poses: np.ndarray, landmark_groups: list,
+                  blocks: list, iterations: int = 10, lambda0: float = 1e-3,
+                  robust: bool = True) -> BAResult:
+    """Jointly optimise poses and landmarks with LM and a Schur complement (eqs. 7–8).
+
+    Args:
+        poses_cw: world-to-camera poses [K, 4, 4]; at least one should be fixed to remove
+            the gauge freedom.
+        fixed_poses: [K] bool, poses kept constant.
+        landmark_groups: list of LandmarkGroup (their `fixed` masks are honoured).
+        blocks: ResidualBlocks; evaluate is called with all K poses and the values [L, d]
+            of the block's landmark group (None for a block without landmarks).
+        iterations: maximum LM iterations (each may retry with larger damping).
+        lambda0: initial damping relative to the largest diagonal entry of the Hessian.
+        robust: use each block's Huber kernel.
+
+    Returns:
+        BAResult; its inlier masks flag observations with χ² above their block's threshold
+        after the run (the run itself uses every active observation).
+    """
+    start = time.perf_counter()
+    poses = np.array(poses_cw, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or not np.isfinite(poses).all():
+        raise ValueError(f'bundle_adjust needs finite poses [K, 4, 4], got {poses.shape}')
+    groups = [LandmarkGroup(g.values, g.fixed) for g in landmark_groups]
+    for i, g in enumerate(groups):
+        if not np.isfinite(g.values).all():
+            raise ValueError(f'bundle_adjust: landmark group {i} has non-finite values')
+    problem = _BAProblem(poses, fixed_poses, groups, blocks)
+    lins = problem.linearize(poses, groups)
+    _warn_non_finite('bundle_adjust', blocks, lins)
+    uses = [b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)]
+    cost = _cost(blocks, lins, uses, robust)
+    history = [cost]
+    eq = problem.normal_equations(lins, uses, robust)
+    lam = lambda0 * max(eq.max_diagonal(), 1e-12)
+    nu = 2.0
+    its = 0
+    for _ in range(iterations):
+        its += 1
+        accepted = False
+        for _ in range(_MAX_TRIES):
+            dp, dls = solve_schur(eq, lam)
+            new_poses, new_groups = _apply_update(problem, poses, groups, dp, dls)
+            new_lins = problem.linearize(new_poses, new_groups)
+            new_cost = _cost(blocks, new_lins, uses, robust)
+            if new_cost < cost:
+                step = np.concatenate([dp.ravel()] + [d.ravel() for d in dls])
+                grad = np.concatenate([eq.gp.ravel()] + [g.ravel() for g in eq.gl])
+                predicted = float(step @ (lam * step - grad))
+                lam = _next_damping(lam, (cost - new_cost) / max(predicted, 1e-300))
+                nu = 2.0
+                decrease = cost - new_cost
+                poses, groups, lins, cost = new_poses, new_groups, new_lins, new_cost
+                history.append(cost)
+                accepted = True
+                break
+            lam *= nu
+            nu *= 2.0
+        if not accepted:
+            break
+        eq = problem.normal_equations(lins, uses, robust)
+        if np.abs(step).max() < _STEP_TOL or decrease <= _COST_TOL * max(cost, 1e-300):
+            break
+    chi2 = [lin.chi2 for lin in lins]
+    inliers = [b.active & (c <= b.chi2_threshold) for b, c in zip(blocks, chi2)]
+    return BAResult(poses, groups, inliers, chi2, history, its, time.perf_counter() - start)

@@ -1,0 +1,397 @@
+"""The point-line RGB-D tracker (paper §III-A): initialise, track, decide keyframes.
+
+Per frame: extract ORB points and EDLines+LBD lines, predict the pose with a constant
+velocity model, match the local map (landmarks of the keyframes covisible with the
+reference keyframe) by projection, and refine the pose with the four error terms of
+eqs. 1-6 (point 2D / point RGB-D / line 2D / line 3D) under Huber with chi-square
+outlier rounds. Keyframes are decided ORB-SLAM-style and handed to local mapping
+(its own thread, or inline), which runs the local BA of eq. 7. When too few inliers
+remain the tracker is lost and relocalises against keyframes without a new map.
+
+Frames are stored relative to their reference keyframe, so BA corrections of the
+keyframes move the whole trajectory, as in ORB-SLAM.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.frame import RGBDFrame
+from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.features import FeatureExtractor, FrameFeatures, clean_depth
+from mmdslam_ros.tracking.landmarks import KeyFrame, Map
+from mmdslam_ros.tracking.local_mapping import LocalMapper, create_landmarks
+from mmdslam_ros.tracking.matching import match_by_projection, match_lines
+from mmdslam_ros.tracking.relocalisation import relocalise
+
+STATES = ('initialised', 'ok', 'lost', 'relocalised', 'skipped')
+
+
+@dataclass
+class TrackResult:
+    """The outcome of tracking one frame."""
+
+    stamp: float
+    T_wc: np.ndarray           # [4, 4] camera-to-world estimate (last good pose if lost)
+    state: str                 # one of STATES
+    is_keyframe: bool
+    keyframe_id: int | None    # the new keyframe's id when is_keyframe
+    n_points: int              # point inliers of the pose fit
+    n_lines: int               # line inliers of the pose fit
+    time_ms: float
+    message: str = ''
+
+
+@dataclass
+class _FrameState:
+    """What tracking one frame yields: pose, matches and their inlier flags."""
+
+    T_cw: np.ndarray
+    point_lm: np.ndarray       # [N] map point id per keypoint (-1 none), inliers only
+    line_lm: np.ndarray        # [M] map line id per segment (-1 none), inliers only
+    n_points: int
+    n_lines: int
+
+
+class Tracker:
+    """Track RGB-D frames of one camera against a point-line map."""
+
+    def __init__(self, camera: Camera, config: TrackerConfig = TrackerConfig()):
+        """Create a tracker for `camera` images; local mapping starts if configured."""
+        self.camera = camera
+        self.cfg = config
+        self.px = camera.width / 640.0
+        self.extractor = FeatureExtractor(camera, config)
+        self._mapper: LocalMapper | None = None
+        self.reset()
+
+    # --- lifecycle -----------------------------------------------------------------------
+    def reset(self) -> None:
+        """Drop the map and trajectory; the next frame initialises a new map."""
+        if self._mapper is not None:
+            self._mapper.close()
+        self.map = Map()
+        self._mapper = LocalMapper(self.map, self.camera, self.cfg)
+        self._initialised = False
+        self._lost = False
+        self._ref_kf: int | None = None
+        self._last_rel: np.ndarray | None = None    # T_ref_c of the last tracked frame
+        self._velocity = np.eye(4)                  # T_c(k) c(k-1)
+        self._last_stamp: float | None = None
+        self._frames_since_kf = 0
+        self._frames: list[tuple[float, int, np.ndarray]] = []
+        self._records: list[Keyframe] = []
+        self._frame_times: list[float] = []
+        self.stats = {'frames': 0, 'keyframes': 0, 'lost': 0, 'relocalised': 0, 'skipped': 0,
+                      'ba_runs': 0, 'mean_ba_ms': 0.0, 'lines_matched': 0,
+                      'line_residuals': 0}
+
+    def close(self) -> None:
+        """Stop the local-mapping thread (after it finished the queued keyframes)."""
+        if self._mapper is not None:
+            self._mapper.close()
+
+    # --- public queries --------------------------------------------------------------------
+    def pop_keyframes(self) -> list[Keyframe]:
+        """Return the keyframe records made since the last call."""
+        out, self._records = self._records, []
+        return out
+
+    def pop_pose_corrections(self) -> dict[int, np.ndarray] | None:
+        """Return {keyframe id: T_wc} of all keyframes after the BAs since the last call."""
+        return self._mapper.pop_corrections()
+
+    def keyframe_poses(self) -> dict[int, tuple[float, np.ndarray]]:
+        """Return {keyframe id: (stamp, T_wc)} of every keyframe."""
+        with self.map.lock:
+            return {i: (kf.stamp, kf.T_wc.copy()) for i, kf in self.map.keyframes.items()}
+
+    def map_points(self) -> np.ndarray:
+        """Return the alive map points [N, 3] (world)."""
+        with self.map.lock:
+            pts = self.map.points
+            return pts.pos[pts.alive].copy()
+
+    def line_ids(self) -> np.ndarray:
+        """Return the ids [M] of the alive map lines (rows of `line_map`)."""
+        with self.map.lock:
+            return np.flatnonzero(self.map.lines.alive)
+
+    def line_map(self) -> np.ndarray:
+        """Return the alive 3D line segments [M, 2, 3] (world)."""
+        with self.map.lock:
+            ln = self.map.lines
+            return np.stack([ln.P[ln.alive], ln.Q[ln.alive]], axis=1).copy()
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return stamps [N] and T_wc [N, 4, 4] of every tracked frame (after BA)."""
+        with self.map.lock:
+            poses = [self.map.keyframes[ref].T_wc @ rel for _, ref, rel in self._frames]
+        stamps = np.array([s for s, _, _ in self._frames])
+        return stamps, (np.array(poses) if poses else np.zeros((0, 4, 4)))
+
+    # --- tracking ----------------------------------------------------------------------------
+    def track(self, frame: RGBDFrame) -> TrackResult:
+        """Track one frame and return its pose and state (never raises on bad input)."""
+        t0 = time.perf_counter()
+        self.stats['frames'] += 1
+        problem = self._check_frame(frame)
+        if problem:
+            return self._skip(frame, problem, t0)
+        depth = clean_depth(frame.depth, self.cfg.depth_min, self.cfg.depth_max)
+        valid = np.count_nonzero(depth) / depth.size
+        if valid < self.cfg.min_valid_depth:
+            return self._skip(frame, f'frame {frame.index}: only {100 * valid:.1f}% of depth '
+                                     'pixels are valid (NaN, zero or out of range)', t0)
+        gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
+        feats = self.extractor.extract(gray, depth)
+        n_depth = int(np.count_nonzero(feats.points.depth > 0))
+        if len(feats.points) < self.cfg.min_features or n_depth < self.cfg.min_features // 2:
+            return self._skip(frame, f'frame {frame.index}: too few features '
+                                     f'({len(feats.points)} ORB, {n_depth} with depth)', t0)
+        self._last_stamp = frame.stamp
+        if not self._initialised:
+            return self._initialise(frame, feats, depth, t0)
+        if self._lost:
+            return self._try_relocalise(frame, feats, depth, t0)
+        state = self._track_local_map(feats, self._predict())
+        if state is None:
+            self._lost = True
+            self.stats['lost'] += 1
+            result = self._try_relocalise(frame, feats, depth, t0)
+            if result.state == 'lost':
+                result.message = 'tracking lost: too few inliers; ' + result.message
+            return result
+        return self._accept(frame, feats, depth, state, 'ok', t0)
+
+    def _check_frame(self, frame: RGBDFrame) -> str:
+        h, w = self.camera.height, self.camera.width
+        color, depth = np.asarray(frame.color), np.asarray(frame.depth)
+        if color.shape != (h, w, 3) or color.dtype != np.uint8:
+            return (f'frame {frame.index}: colour is {color.shape} {color.dtype}, '
+                    f'expected ({h}, {w}, 3) uint8')
+        if depth.shape != (h, w):
+            return f'frame {frame.index}: depth is {depth.shape}, expected ({h}, {w})'
+        if self._last_stamp is not None and not frame.stamp > self._last_stamp:
+            return (f'frame {frame.index}: stamp {frame.stamp:.6f} is not after the last '
+                    f'tracked one {self._last_stamp:.6f}')
+        return ''
+
+    def _skip(self, frame: RGBDFrame, message: str, t0: float) -> TrackResult:
+        self.stats['skipped'] += 1
+        warnings.warn(message, stacklevel=3)
+        return TrackResult(frame.stamp, self._current_T_wc(), 'skipped', False, None, 0, 0,
+                           self._elapsed(t0), message)
+
+    def _elapsed(self, t0: float) -> float:
+        ms = 1e3 * (time.perf_counter() - t0)
+        self._frame_times.append(ms)
+        return ms
+
+    def _current_T_wc(self) -> np.ndarray:
+        if self._ref_kf is None or self._last_rel is None:
+            return np.eye(4)
+        with self.map.lock:
+            return self.map.keyframes[self._ref_kf].T_wc @ self._last_rel
+
+    def _predict(self) -> np.ndarray:
+        return self._velocity @ se3_inverse(self._current_T_wc())
+
+    # --- initialisation and keyframes ---------------------------------------------------
+    def _initialise(self, frame, feats: FrameFeatures, depth, t0) -> TrackResult:
+        # Identity gauge: the first camera is the world frame (ATE aligns it later).
+        T_wc = np.eye(4)
+        n_pts, n_lines = len(feats.points), len(feats.lines)
+        state = _FrameState(np.eye(4), np.full(n_pts, -1), np.full(n_lines, -1), 0, 0)
+        kf = self._make_keyframe(frame, feats, depth, state, T_wc)
+        self._initialised = True
+        self._ref_kf = kf.id
+        self._last_rel = np.eye(4)
+        self._velocity = np.eye(4)
+        self._frames.append((frame.stamp, kf.id, np.eye(4)))
+        self._mapper.submit(kf)
+        self._after_mapping()
+        return TrackResult(frame.stamp, T_wc, 'initialised', True, kf.id,
+                           int(np.count_nonzero(kf.point_lm >= 0)),
+                           int(np.count_nonzero(kf.line_lm >= 0)), self._elapsed(t0),
+                           f'map initialised with {np.count_nonzero(kf.point_lm >= 0)} points '
+                           f'and {np.count_nonzero(kf.line_lm >= 0)} lines')
+
+    def _make_keyframe(self, frame, feats, depth, state: _FrameState, T_wc) -> KeyFrame:
+        kf = KeyFrame(self.map.new_keyframe_id(), frame.stamp, T_wc.copy(), feats,
+                      state.point_lm.copy(), state.line_lm.copy(), frame.color, depth,
+                      self.camera)
+        with self.map.lock:
+            create_landmarks(self.map, kf, self.cfg)
+            kf.n_tracked = int(np.count_nonzero(kf.point_lm >= 0))
+            kf.n_tracked_lines = int(np.count_nonzero(kf.line_lm >= 0))
+            self.map.add_keyframe(kf)
+            self._records.append(self._record(kf))
+        self.stats['keyframes'] += 1
+        self._frames_since_kf = 0
+        return kf
+
+    def _record(self, kf: KeyFrame) -> Keyframe:
+        pid = kf.point_lm[kf.point_lm >= 0]
+        lid = kf.line_lm[kf.line_lm >= 0]
+        pts, lns = self.map.points, self.map.lines
+        return Keyframe(kf.id, kf.stamp, kf.color, kf.depth, kf.camera, kf.T_wc.copy(),
+                        pid.astype(np.int64), pts.pos[pid].copy(), pts.color[pid].copy(),
+                        lid.astype(np.int64),
+                        np.stack([lns.P[lid], lns.Q[lid]], axis=1).reshape(-1, 2, 3))
+
+    def _need_keyframe(self, state: _FrameState) -> bool:
+        cfg = self.cfg
+        if self._frames_since_kf < cfg.kf_min_frames:
+            return False
+        if self._frames_since_kf >= cfg.kf_max_frames:
+            return True
+        with self.map.lock:
+            ref = self.map.keyframes[self._ref_kf]
+            min_obs = 1 if len(self.map.keyframes) == 1 else 2
+            lm = ref.point_lm[ref.point_lm >= 0]
+            ref_tracked = int(np.count_nonzero(self.map.points.n_obs[lm] >= min_obs))
+            ref_lines = ref.n_tracked_lines
+        if state.n_points < cfg.kf_ratio * ref_tracked:
+            return True
+        return cfg.use_lines and ref_lines >= 10 and state.n_lines < cfg.kf_line_ratio * ref_lines
+
+    def _accept(self, frame, feats, depth, state: _FrameState, label: str, t0) -> TrackResult:
+        T_wc = se3_inverse(state.T_cw)
+        self.last_state = state
+        last_T_wc = self._current_T_wc()
+        self._velocity = state.T_cw @ last_T_wc if label == 'ok' else np.eye(4)
+        self._frames_since_kf += 1
+        kf_id = None
+        if self._need_keyframe(state) or label == 'relocalised':
+            kf = self._make_keyframe(frame, feats, depth, state, T_wc)
+            kf_id = kf.id
+            self._ref_kf = kf.id
+            self._mapper.submit(kf)
+        with self.map.lock:
+            T_ref = self.map.keyframes[self._ref_kf].T_wc
+        self._last_rel = se3_inverse(T_ref) @ T_wc
+        self._frames.append((frame.stamp, self._ref_kf, self._last_rel.copy()))
+        self._after_mapping()
+        return TrackResult(frame.stamp, T_wc, label, kf_id is not None, kf_id, state.n_points,
+                           state.n_lines, self._elapsed(t0))
+
+    def _after_mapping(self) -> None:
+        self.stats['ba_runs'] = self._mapper.ba_runs
+        self.stats['mean_ba_ms'] = self._mapper.mean_ba_ms
+
+    # --- matching and pose fit ------------------------------------------------------------------
+    def _track_local_map(self, feats: FrameFeatures, T_cw_pred: np.ndarray,
+                         kf_ids: list[int] | None = None) -> _FrameState | None:
+        cfg = self.cfg
+        with self.map.lock:
+            kf_ids = kf_ids or self.map.covisible(self._ref_kf, cfg.local_window)
+            pt_ids = self.map.local_points(kf_ids)
+            P_w = self.map.points.pos[pt_ids]
+            P_desc = self.map.points.desc[pt_ids]
+            if cfg.use_lines:
+                ln_ids = self.map.local_lines(kf_ids)
+                L_P, L_Q = self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]
+                L_desc = self.map.lines.desc[ln_ids]
+            else:
+                ln_ids = np.zeros(0, np.int64)
+        state = None
+        for radius in (cfg.match_radius_coarse, 3 * cfg.match_radius_coarse):
+            state = self._match_and_fit(feats, T_cw_pred, pt_ids, P_w, P_desc, radius * self.px)
+            if state is not None:
+                break
+        if state is None:
+            return None
+        # Second pass: with a good pose, a tight radius finds many more correct matches.
+        state = self._match_and_fit(feats, state.T_cw, pt_ids, P_w, P_desc,
+                                    cfg.match_radius_fine * self.px,
+                                    lines=(ln_ids, L_P, L_Q, L_desc) if len(ln_ids) else None)
+        if state is None:
+            return None
+        self._count_visibility(state.T_cw, pt_ids, P_w, state)
+        return state
+
+    def _match_and_fit(self, feats, T_cw, pt_ids, P_w, P_desc, radius, lines=None):
+        cfg, cam = self.cfg, self.camera
+        P_c = transform_points(T_cw, P_w)
+        front = P_c[:, 2] > cfg.depth_min
+        uv = np.full((len(P_c), 2), -1e6)
+        uv[front] = cam.project(P_c[front])
+        inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
+            (uv[:, 1] < cam.height)
+        sel = np.flatnonzero(inside)
+        qi, ti, _ = match_by_projection(uv[sel], P_desc[sel], feats.points.uv, feats.points.desc,
+                                        radius, cfg.match_max_hamming, cfg.match_ratio)
+        qi = sel[qi]
+        if len(qi) < cfg.min_inliers:
+            return None
+        obs = PoseObservations.from_points(P_w[qi], feats.points, ti)
+        line_q = line_t = np.zeros(0, np.int64)
+        if lines is not None:
+            ln_ids, L_P, L_Q, L_desc = lines
+            line_q, line_t = self._match_lines(T_cw, L_P, L_Q, L_desc, feats)
+            obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
+        T_new, p_in, l_in = refine_pose(T_cw, obs, cam, cfg)
+        n_pts = int(np.count_nonzero(p_in))
+        if n_pts < cfg.min_inliers or not np.all(np.isfinite(T_new)):
+            return None
+        point_lm = np.full(len(feats.points), -1, np.int64)
+        point_lm[ti[p_in]] = pt_ids[qi[p_in]]
+        line_lm = np.full(len(feats.lines), -1, np.int64)
+        if lines is not None and len(line_q):
+            line_lm[line_t[l_in]] = lines[0][line_q[l_in]]
+            self.stats['lines_matched'] += len(line_q)
+            self.stats['line_residuals'] += int(np.count_nonzero(l_in))
+        return _FrameState(T_new, point_lm, line_lm, n_pts, int(np.count_nonzero(l_in)))
+
+    def _match_lines(self, T_cw, L_P, L_Q, L_desc, feats: FrameFeatures):
+        cfg, cam = self.cfg, self.camera
+        if len(feats.lines) == 0 or len(L_P) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        Pc, Qc = transform_points(T_cw, L_P), transform_points(T_cw, L_Q)
+        front = np.flatnonzero((Pc[:, 2] > cfg.depth_min) & (Qc[:, 2] > cfg.depth_min))
+        if len(front) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        seg_pred = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
+        qi, ti, _ = match_lines(seg_pred, L_desc[front], feats.lines.seg, feats.lines.desc,
+                                cfg.line_max_angle_deg, cfg.line_max_dist * self.px,
+                                cfg.line_max_hamming, cfg.line_ratio)
+        return front[qi], ti
+
+    def _count_visibility(self, T_cw, pt_ids, P_w, state: _FrameState) -> None:
+        cam = self.camera
+        P_c = transform_points(T_cw, P_w)
+        front = P_c[:, 2] > self.cfg.depth_min
+        uv = np.full((len(P_c), 2), -1.0)
+        uv[front] = cam.project(P_c[front])
+        visible = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
+            (uv[:, 1] < cam.height)
+        found = state.point_lm[state.point_lm >= 0]
+        with self.map.lock:
+            np.add.at(self.map.points._cols['visible'], pt_ids[visible], 1)
+            np.add.at(self.map.points._cols['found'], found, 1)
+
+    # --- relocalisation -------------------------------------------------------------------------
+    def _try_relocalise(self, frame, feats, depth, t0) -> TrackResult:
+        found = relocalise(self.map, feats, self.camera, self.cfg)
+        if found is not None:
+            kf_id, T_cw = found
+            state = self._track_local_map(feats, T_cw,
+                                          self.map.covisible(kf_id, self.cfg.local_window))
+            if state is not None and state.n_points >= self.cfg.reloc_min_inliers:
+                self._lost = False
+                self._ref_kf = kf_id
+                self.stats['relocalised'] += 1
+                result = self._accept(frame, feats, depth, state, 'relocalised', t0)
+                result.message = f'relocalised against keyframe {kf_id}'
+                return result
+        return TrackResult(frame.stamp, self._current_T_wc(), 'lost', False, None, 0, 0,
+                           self._elapsed(t0), 'relocalisation failed')
