@@ -10,7 +10,8 @@ over loopback DDS. Both end in `write_outputs`, which evaluates as DESIGN §6 sa
 - PSNR (pixels with valid ground-truth depth only) and plain SSIM of renders at the
   ground-truth poses of every 5th non-keyframe frame, at the sequence's full resolution.
   The map lives in the tracker's frame, so each ground-truth pose is first moved into
-  it with the inverse of the ATE alignment;
+  it by the rigid transform that best maps estimated onto ground-truth poses
+  (`map_to_world`);
 - tracker FPS (frames / tracking time), mapper its/s (iterations / training time) and
   system FPS (frames / wall time of the whole run).
 
@@ -135,93 +136,133 @@ def ensure_bag(src: str | Path, work_dir: Path, max_frames: int | None = None,
     return bag
 
 
+class InProcessSlam:
+    """Tracker and mapper nodes (plus any others) on one MultiThreadedExecutor.
+
+    A context manager: entering confines DDS to loopback, starts a private rclpy
+    context, creates the nodes and spins them on a background thread; leaving shuts
+    everything down. Node parameters are rclpy parameter overrides built from the core
+    configs plus `tracker_params` / `mapper_params` (node fields).
+    """
+
+    def __init__(self, tracker_cfg, mapper_cfg, tracker_params: dict | None = None,
+                 mapper_params: dict | None = None, threads: int = 4):
+        self._cfgs = (tracker_cfg, mapper_cfg)
+        self._params = (dict(tracker_params or {}), dict(mapper_params or {}))
+        self._threads = threads
+        self.nodes: list = []
+
+    def __enter__(self) -> InProcessSlam:
+        from mmdslam_ros.ros_env import apply_loopback_env
+        apply_loopback_env()
+        import rclpy
+        from rclpy.executors import MultiThreadedExecutor
+
+        from mmdslam_ros.nodes.mapper_node import MapperNode
+        from mmdslam_ros.nodes.tracker_node import TrackerNode
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.executor = MultiThreadedExecutor(num_threads=self._threads, context=self.context)
+        try:
+            self.tracker_node = self.add_node(TrackerNode(
+                context=self.context,
+                parameter_overrides=node_parameters(self._cfgs[0], **self._params[0])))
+            self.mapper_node = self.add_node(MapperNode(
+                context=self.context,
+                parameter_overrides=node_parameters(self._cfgs[1], **self._params[1])))
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+        return self
+
+    def add_node(self, node):
+        """Spin `node` (created with this context) on the executor too; return it."""
+        self.nodes.append(node)
+        self.executor.add_node(node)
+        return node
+
+    def create_node(self, name: str):
+        """Create a plain node in this context, spun on the executor."""
+        import rclpy
+        return self.add_node(rclpy.create_node(name, context=self.context))
+
+    def replay(self, bag_path, rate: float = 1.0):
+        """Start replaying `bag_path` from a new 'replay' node; return the BagReplayer."""
+        from mmdslam_ros.nodes.replay_node import BagReplayer
+        replayer = BagReplayer(self.create_node('replay'), str(bag_path), rate=rate)
+        # Volatile topics lose what is sent before a subscriber matched: wait for the
+        # tracker's colour, depth and camera_info subscriptions first.
+        if not wait_until(lambda: sum(p.get_subscription_count() > 0
+                                      for p in replayer.publishers.values()) >= 3, 10.0):
+            warnings.warn('replay: the tracker has not subscribed to colour, depth and '
+                          'camera_info after 10 s; playing anyway', stacklevel=2)
+        replayer.start()
+        return replayer
+
+    def __exit__(self, *exc) -> None:
+        import rclpy
+        self.executor.shutdown(timeout_sec=5.0)
+        for node in reversed(self.nodes):
+            node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+        spin = getattr(self, '_spin', None)
+        if spin is not None:
+            spin.join(timeout=5.0)
+
+
 def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=None,
-            rate: float = 1.0, timeout_s: float = 1800.0, progress: bool = True,
-            device=None) -> dict:
+            rate: float = 1.0, timeout_s: float = 1800.0, progress: bool = True) -> dict:
     """Replay a bag through the tracker and mapper nodes in this process; write results.
 
-    DDS is confined to loopback first (apply_loopback_env), so this never talks to
-    other machines. Every frame is queued for the tracker (no latest-wins drops) and the
-    inputs are reliable, so the evaluation sees the whole sequence.
+    DDS is confined to loopback first, so this never talks to other machines. Inputs
+    are reliable and every frame is queued for the tracker (no latest-wins drops), so
+    the evaluation sees the whole sequence; the mapper trains its
+    `iterations_per_keyframe` per keyframe.
 
     Args:
         bag_path: rosbag2 folder or file with the RealSense topic names.
         tracker_cfg, mapper_cfg: core configs, passed to the nodes as parameters.
         out_dir: results folder.
-        sequence: the same frames as a reader (for ground truth); opened from the bag if
-            None.
+        sequence: the same frames as a reader (ground truth); opened from the bag if None.
         rate: replay speed factor.
-        timeout_s: give up (and say so) after this long.
-        progress: show tqdm bars for replay and mapping.
-        device: unused by the nodes (the mapper config's `device` decides); kept for
-            symmetry with run_slam.
+        timeout_s: give up (and say which stage did not finish) after this long.
+        progress: show a tqdm bar.
     """
-    from mmdslam_ros.ros_env import apply_loopback_env
-    apply_loopback_env()
-    import rclpy
-    from rclpy.executors import MultiThreadedExecutor
-
     from mmdslam_ros.datasets.sources import open_source
-    from mmdslam_ros.nodes.mapper_node import MapperNode
-    from mmdslam_ros.nodes.replay_node import BagReplayer
-    from mmdslam_ros.nodes.tracker_node import TrackerNode
 
     if sequence is None:
         sequence = open_source(bag_path)
     n_frames = len(sequence)
     out_dir = Path(out_dir)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    nodes = []
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
-    spin_thread = None
-    try:
-        tracker_node = TrackerNode(context=context, parameter_overrides=node_parameters(
-            tracker_cfg, sensor_qos=False, max_pending_frames=100000,
-            output_dir=str(out_dir)))
-        mapper_node = MapperNode(context=context, parameter_overrides=node_parameters(
-            mapper_cfg, output_dir=str(out_dir), train_when_idle=False,
-            save_on_shutdown=False))
-        replay_node = rclpy.create_node('replay', context=context)
-        nodes = [tracker_node, mapper_node, replay_node]
-        for node in nodes:
-            executor.add_node(node)
+    with InProcessSlam(tracker_cfg, mapper_cfg,
+                       {'sensor_qos': False, 'max_pending_frames': 100000, 'queue_size': 100,
+                        'output_dir': str(out_dir)},
+                       {'output_dir': str(out_dir), 'train_when_idle': False,
+                        'save_on_shutdown': False}) as slam:
+        tn, mn = slam.tracker_node, slam.mapper_node
         t_start = time.perf_counter()
-        replayer = BagReplayer(replay_node, str(bag_path), rate=rate)
-        spin_thread = threading.Thread(target=executor.spin, daemon=True)
-        spin_thread.start()
-        wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames, timeout_s, progress)
+        replayer = slam.replay(bag_path, rate)
+        wait_for_pipeline(tn, mn, replayer, n_frames, timeout_s, progress)
         wall = time.perf_counter() - t_start
-        tracker = tracker_node.tracker
-        if tracker is None:
+        if tn.tracker is None:
             raise RuntimeError('the tracker node received no frame (check the bag topics)')
-        tracker.close()
-        tracker_node.publish_keyframe_path()     # the last local BA, after the last frame
-        wait_until(lambda: mapper_node.counts['bundles_received']
-                   >= tracker_node.counts['keyframes_sent'], 30.0)
-        mapper_node.wait_idle(60.0)
-        stamps, poses = tracker.trajectory()
-        kf_stamps = [t for t, _ in tracker.keyframe_poses().values()]
-        state = tracker_node.state()
-        mstats = mapper_node.stats()
+        tn.tracker.close()
+        tn.publish_keyframe_path()     # the last local BA can end after the last frame
+        mn.wait_idle(60.0)
+        stamps, poses = tn.tracker.trajectory()
+        kf_stamps = [t for t, _ in tn.tracker.keyframe_poses().values()]
+        state, mstats = tn.state(), mn.stats()
         info = {'mode': 'ros-nodes', 'frames': n_frames, 'wall_s': wall,
-                'frames_tracked': tracker_node.counts['frames_tracked'],
-                'keyframes_sent': tracker_node.counts['keyframes_sent'],
-                'bundles_received': mapper_node.counts['bundles_received'],
+                'keyframes_sent': tn.counts['keyframes_sent'],
+                'bundles_received': mn.counts['bundles_received'],
                 'tracker_warnings': state['warnings'], 'mapper_warnings': mstats['warnings'],
-                'bundle_counters': mstats['bundles'],
-                'track_s': tracker_node.track_time_s,
-                'train_s': mapper_node._its_time, 'iterations': mapper_node.counts['iterations'],
-                'tracker_stats': dict(tracker.stats)}
+                'bundle_counters': mstats['bundles'], 'sync': state['sync'],
+                'track_s': tn.track_time_s, 'train_s': mn.train_time_s,
+                'iterations': mn.counts['iterations'], 'tracker_stats': dict(tn.tracker.stats)}
         return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps,
-                             mapper_node.mapper, info)
-    finally:
-        executor.shutdown(timeout_sec=5.0)
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        if spin_thread is not None:
-            spin_thread.join(timeout=5.0)
+                             mn.mapper, info)
 
 
 def node_parameters(core_cfg, **node_values) -> list:
@@ -324,6 +365,8 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
     else:
         results['ate_error'] = 'no ground truth' if len(gt_stamps) < 3 else 'too few poses'
     if mapper is not None:
+        if hasattr(mapper, 'apply_pending'):
+            mapper.apply_pending()      # pose corrections queued after the last iteration
         mapper.save_ply(out / 'map.ply')
         results['map_ply'] = str(out / 'map.ply')
         try:
@@ -332,10 +375,17 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
         except Exception as exc:  # noqa: BLE001 - statistics are informative only
             results['mapper'] = {'error': repr(exc)}
         if ate is not None:
-            results.update(_render_metrics(out, sequence, n_frames, kf_stamps, mapper, ate,
+            results.update(_render_metrics(out, sequence, n_frames, kf_stamps, mapper,
+                                           _pairs(gt_stamps, gt_poses, stamps, poses),
                                            gt_index))
     write_results_json(out / 'results.json', results)
     return results
+
+
+def _pairs(gt_stamps, gt_poses, stamps, poses):
+    from mmdslam_ros.evaluation.trajectory import associate
+    i_gt, i_est = associate(gt_stamps, stamps, 0.02)
+    return gt_poses[i_gt], poses[i_est]
 
 
 def _ground_truth(sequence, n_frames):
@@ -365,13 +415,33 @@ def eval_frame_indices(stamps, kf_stamps, every: int = EVAL_EVERY) -> list[int]:
     return out
 
 
-def _render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate, gt_index) -> dict:
+def map_to_world(gt_poses: np.ndarray, est_poses: np.ndarray) -> np.ndarray:
+    """Return the rigid A [4, 4] that best maps estimated poses onto ground truth.
+
+    Uses whole poses (A = T_gt T_est^-1 averaged: chordal rotation mean, then the mean
+    translation), not positions only: on a short, nearly straight trajectory the
+    position-only Umeyama rotation of the ATE is ill-conditioned, and a render at a
+    slightly wrong rotation would be scored as a bad map.
+
+    Args:
+        gt_poses: [K, 4, 4] ground-truth T_wc of associated frames.
+        est_poses: [K, 4, 4] estimated T_wc of the same frames.
+    """
+    rel = gt_poses @ np.linalg.inv(est_poses)
+    U, _, Vt = np.linalg.svd(rel[:, :3, :3].sum(axis=0))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    t = np.mean(gt_poses[:, :3, 3] - est_poses[:, :3, 3] @ R.T, axis=0)
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = R, t
+    return A
+
+
+def _render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
+                    gt_index) -> dict:
     from mmdslam_ros.evaluation.image_metrics import psnr, ssim
     from mmdslam_ros.evaluation.report import image_strip
 
-    A = np.eye(4)
-    A[:3, :3], A[:3, 3] = ate.R, ate.t
-    A_inv = np.linalg.inv(A)
+    A_inv = np.linalg.inv(map_to_world(ate_pairs[0], ate_pairs[1]))
     stamps = np.asarray(sequence.stamps, dtype=np.float64)[:n_frames]
     picks = [i for i in eval_frame_indices(stamps, kf_stamps) if i in set(gt_index.tolist())]
     psnrs, ssims, pairs, labels = [], [], [], []

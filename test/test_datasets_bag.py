@@ -122,7 +122,38 @@ def test_corrupt_and_missing_bag(tmp_path):
         write_bag(make_sequence(1), tmp_path / 'cut.bag', progress=False)
 
 
-def _write_realsense_style_bag(path: Path, color_enc: str, depth: np.ndarray) -> np.ndarray:
+def test_write_rejects_mismatched_frame_and_leaves_no_bag(tmp_path):
+    seq = make_sequence(3)
+    seq.frames[2].depth = seq.frames[2].depth[:40]
+    with pytest.raises(DatasetError, match=r'frame 2: colour \(48, 64, 3\) / depth \(40, 64\)'):
+        write_bag(seq, tmp_path / 'm.bag', progress=False)
+    assert not (tmp_path / 'm.bag').exists()
+
+
+def test_out_of_order_stamps_warn_on_write(tmp_path):
+    seq = make_sequence(3)
+    seq.frames[1].stamp, seq.frames[2].stamp = seq.frames[2].stamp, seq.frames[1].stamp
+    with pytest.warns(UserWarning, match='frame 2 stamp .* is not after the previous one'):
+        write_bag(seq, tmp_path / 'o.bag', progress=False)
+    with BagSequence(tmp_path / 'o.bag') as back:  # log time = stamp: read back in order
+        np.testing.assert_allclose(back.stamps, sorted(seq.stamps), atol=1e-9)
+        np.testing.assert_array_equal(back[1].color, seq[2].color)
+
+
+def test_recorded_stamps_out_of_log_order_are_sorted_with_warning(tmp_path):
+    depth = np.ones((48, 64), np.float32)
+    _write_realsense_style_bag(tmp_path / 'rs.bag', 'bgr8', depth, order=(1, 0))
+    topics = TopicNames(color='/camera/camera/color/image_raw',
+                        depth='/camera/camera/aligned_depth_to_color/image_raw')
+    with pytest.warns(UserWarning, match='colour stamps .* are out of order'):
+        seq = BagSequence(tmp_path / 'rs.bag', topics=topics, camera=CAMERA)
+    with seq:
+        np.testing.assert_allclose(seq.stamps, [100.0, 100.033])
+        assert seq[1].stamp == pytest.approx(100.033)
+
+
+def _write_realsense_style_bag(path: Path, color_enc: str, depth: np.ndarray,
+                               order=(0, 1)) -> np.ndarray:
     """Write a bag like realsense-ros with rs_launch.py: doubled namespace, no ground truth."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     store = typestore()
@@ -137,7 +168,7 @@ def _write_realsense_style_bag(path: Path, color_enc: str, depth: np.ndarray) ->
         depth_c = writer.add_connection('/camera/camera/aligned_depth_to_color/image_raw',
                                         IMAGE_TYPE, typestore=store)
         for k in range(2):
-            header = Header(stamp=Time(sec=100, nanosec=k * 33_000_000), frame_id='cam')
+            header = Header(stamp=Time(sec=100, nanosec=order[k] * 33_000_000), frame_id='cam')
             # Raw bytes built here, not by encode_image, so the reader is checked on its own.
             for conn, image, enc in ((color_c, src, color_enc), (depth_c, depth, '32FC1')):
                 data = np.ascontiguousarray(image).astype(image.dtype.newbyteorder('<'))
@@ -197,6 +228,29 @@ def test_convert_command_writes_bag(tmp_path, capsys):
         np.testing.assert_allclose(seq.stamps, stamps[:2], atol=1e-9)
     assert convert.run(args) == 2  # exists
     assert 'already exists' in capsys.readouterr().err
+    args = parser.parse_args(['tum', str(folder), str(folder), '--overwrite'])
+    assert convert.run(args) == 2
+    assert 'is not a rosbag2 bag; not overwriting' in capsys.readouterr().err
+    assert (folder / 'rgb.txt').is_file()
     args = parser.parse_args(['tum', str(tmp_path / 'none'), str(tmp_path / 'x.bag')])
     assert convert.run(args) == 2
     assert 'TUM sequence folder does not exist' in capsys.readouterr().err
+
+
+def test_convert_synthetic_scene(tmp_path):
+    import argparse
+
+    from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+    parser = argparse.ArgumentParser()
+    convert.add_arguments(parser)
+    out = tmp_path / 'syn.bag'
+    args = parser.parse_args(['synthetic', 'atlanta_room', str(out), '--no-progress',
+                              '--max-frames', '1', '--depth-encoding', '32FC1'])
+    assert convert.run(args) == 0
+    expected = SyntheticSequence(SyntheticConfig(scene='atlanta_room'))[0]
+    with BagSequence(out) as seq:
+        frame = seq[0]
+        assert len(seq) == 1 and seq.camera == expected.camera
+        np.testing.assert_array_equal(frame.color, expected.color)
+        np.testing.assert_array_equal(frame.depth, expected.depth)
+        np.testing.assert_allclose(frame.gt_pose, expected.gt_pose, atol=1e-9)

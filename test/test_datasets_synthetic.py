@@ -264,3 +264,33 @@ def test_bad_config_and_index_give_clear_errors():
     with pytest.raises(IndexError, match='out of range'):
         seq[3]
     assert set(SCENES) == {'atlanta_room', 'office_boxes', 'lowtex_lines'}
+
+
+def test_frames_are_painted_where_the_scene_says():
+    """Door and window frames appear in the image at their 3D outline, in their colour."""
+    seq = SyntheticSequence(replace(SMALL, scene='lowtex_lines', width=320, height=240))
+    cam, scene = seq.camera, seq.scene
+    errors = []
+    for i in (0, 30, 59):
+        frame = seq[i]
+        T_cw = se3_inverse(frame.gt_pose)
+        for k in range(len(scene.room.offsets)):
+            surf = scene.surfaces[2 + k]
+            for rect in surf.texture.rects():
+                st = rect.outline()                                    # [4, 2, 2]
+                f = np.linspace(0.05, 0.95, 40)[:, None, None]
+                pts = (st[None, :, 0] + f * (st[None, :, 1] - st[None, :, 0])).reshape(-1, 2)
+                pts = pts[(pts[:, 1] > 0.15) & (pts[:, 1] < scene.room.height - 0.1)]
+                p_w = surf.origin + pts[:, :1] * surf.axis_s + pts[:, 1:] * surf.axis_t
+                q = transform_points(T_cw, p_w)
+                uv = np.round(cam.project(q)).astype(int)
+                ok = ((q[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width)
+                      & (uv[:, 1] >= 0) & (uv[:, 1] < cam.height))
+                uv, z = uv[ok], q[ok, 2]
+                visible = np.abs(frame.depth[uv[:, 1], uv[:, 0]] - z) < 0.01 * z
+                want = np.asarray(rect.frame_color) * surf.shade * 255
+                got = frame.color[uv[visible, 1], uv[visible, 0]].astype(float)
+                errors.append(np.abs(got - want).max(axis=1))
+    errors = np.concatenate(errors)
+    assert len(errors) > 100
+    assert np.median(errors) < 12.0

@@ -101,9 +101,9 @@ def ros_context():
 class Recorder:
     """A subscriber node that keeps every message of the topics it listens to."""
 
-    def __init__(self, context, topics: dict):
+    def __init__(self, context, topics: dict, depth: int = 200):
         self.node = rclpy.create_node('recorder', context=context)
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200,
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth,
                          reliability=ReliabilityPolicy.RELIABLE)
         self.received = {topic: [] for topic in topics}
         for topic, cls in topics.items():
@@ -119,13 +119,18 @@ def _spin_until(executor, condition, timeout=TIMEOUT_S):
     return True
 
 
-def _play(context, bag, topics, rate, remap=None, loop=False, expected=N_FRAMES):
+def _play(context, bag, topics, rate, remap=None, loop=False, expected=N_FRAMES, depth=200,
+          gated=False, **options):
     player = rclpy.create_node('replay', context=context)
-    recorder = Recorder(context, topics)
+    recorder = Recorder(context, topics, depth)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(player)
     executor.add_node(recorder.node)
-    replayer = BagReplayer(player, bag, rate=rate, remap=remap, loop=loop)
+    if gated:  # lockstep: publish only once the recorder has taken all sent so far
+        options['gate'] = lambda: (sum(len(v) for v in recorder.received.values())
+                                   >= sum(replayer.published.values()))
+    replayer = BagReplayer(player, bag, rate=rate, remap=remap, loop=loop,
+                           topics=list(topics) if gated else None, **options)
     try:
         # Volatile publishers: play only once every subscriber is matched.
         outputs = set(topics)
@@ -182,6 +187,17 @@ def test_replay_loops(ros_context, bag):
     assert replayer.loops >= 1 and not replayer.done
     stamps = [rc.stamp_to_float(m.header.stamp) for m in received[names.color]]
     assert stamps[N_FRAMES] == stamps[0] and stamps[N_FRAMES + 1] == stamps[1]
+
+
+def test_gate_holds_back_for_a_consumer_with_history_one(ros_context, bag):
+    names = TopicNames()
+    topics = {names.color: Image, names.depth: Image}
+    replayer, received, _ = _play(ros_context, bag, topics, rate=0.0, depth=1, gated=True,
+                                  burst=1)
+    seq = make_sequence(N_FRAMES)
+    for topic in topics:
+        stamps = [rc.stamp_to_float(m.header.stamp) for m in received[topic]]
+        np.testing.assert_allclose(stamps, seq.stamps, atol=1e-9, rtol=0)
 
 
 def test_replayer_errors(ros_context, bag, tmp_path):

@@ -108,15 +108,15 @@ def test_line_coefficients_normalised_and_zero_on_the_line():
     rng = np.random.default_rng(3)
     p = rng.uniform(0, 640, (40, 2))
     q = rng.uniform(0, 640, (40, 2))
-    l = factors.line_coefficients(p, q)
-    np.testing.assert_allclose(np.linalg.norm(l[:, :2], axis=1), 1.0)
+    lc = factors.line_coefficients(p, q)
+    np.testing.assert_allclose(np.linalg.norm(lc[:, :2], axis=1), 1.0)
     s = rng.uniform(-1.0, 2.0, (40, 1))
     on_line = p + s * (q - p)
-    np.testing.assert_allclose(np.einsum('nk,nk->n', l[:, :2], on_line) + l[:, 2], 0.0,
+    np.testing.assert_allclose(np.einsum('nk,nk->n', lc[:, :2], on_line) + lc[:, 2], 0.0,
                                atol=1e-9)
     # A point moved by 3 px along the normal is 3 px away.
-    off = on_line + 3.0 * l[:, :2]
-    np.testing.assert_allclose(np.einsum('nk,nk->n', l[:, :2], off) + l[:, 2], 3.0)
+    off = on_line + 3.0 * lc[:, :2]
+    np.testing.assert_allclose(np.einsum('nk,nk->n', lc[:, :2], off) + lc[:, 2], 3.0)
     with pytest.raises(ValueError, match='degenerate'):
         factors.line_coefficients(p[:1], p[:1])
 
@@ -130,18 +130,19 @@ def test_line_2d_jacobians_and_zero_residual():
         # Observed endpoints anywhere along the projected line: eq. 3 is zero for all.
         p, q = project(T, P), project(T, Q)
         s = rng.uniform(-0.3, 0.3, (30, 1))
-        l = factors.line_coefficients(p + s * (q - p), q + s * (q - p))
-        r, _, _, _ = factors.line_2d(T, P, Q, l, FX, FY, CX, CY)
+        lc = factors.line_coefficients(p + s * (q - p), q + s * (q - p))
+        r, _, _, _ = factors.line_2d(T, P, Q, lc, FX, FY, CX, CY)
         np.testing.assert_allclose(r, 0.0, atol=1e-7)
-        l = factors.line_coefficients(p + rng.normal(0, 4, p.shape), q + rng.normal(0, 4, q.shape))
-        r, J_pose, J_P, J_Q = factors.line_2d(T, P, Q, l, FX, FY, CX, CY)
+        lc = factors.line_coefficients(p + rng.normal(0, 4, p.shape),
+                                       q + rng.normal(0, 4, q.shape))
+        r, J_pose, J_P, J_Q = factors.line_2d(T, P, Q, lc, FX, FY, CX, CY)
         assert r.shape == (30, 2) and J_P.shape == (30, 2, 3)
         assert_jacobian(J_pose, numeric_pose_jacobian(
-            lambda Tp: factors.line_2d(Tp, P, Q, l, FX, FY, CX, CY)[0], T))
+            lambda Tp: factors.line_2d(Tp, P, Q, lc, FX, FY, CX, CY)[0], T))
         assert_jacobian(J_P, numeric_point_jacobian(
-            lambda X: factors.line_2d(T, X, Q, l, FX, FY, CX, CY)[0], P))
+            lambda X: factors.line_2d(T, X, Q, lc, FX, FY, CX, CY)[0], P))
         assert_jacobian(J_Q, numeric_point_jacobian(
-            lambda X: factors.line_2d(T, P, X, l, FX, FY, CX, CY)[0], Q))
+            lambda X: factors.line_2d(T, P, X, lc, FX, FY, CX, CY)[0], Q))
         assert np.all(J_P[:, 1] == 0) and np.all(J_Q[:, 0] == 0)
 
 
@@ -157,19 +158,23 @@ def test_line_3d_jacobians_and_zero_residual():
         np.testing.assert_allclose(r, 0.0, atol=1e-12)
         # Endpoints slid along the observed line have d_3D = 0, so r = ω·d_P exactly.
         shift = rng.uniform(-0.2, 0.2, (30, 1)) * (Bq - Bp)
-        r, _, _, _ = factors.line_3d(T, transform_points(se3_inverse(T), Bp + shift), Q,
-                                     Bp, Bq, omega)
+        moved = transform_points(se3_inverse(T), Bp + shift)
+        r, _, _, _ = factors.line_3d(T, moved, Q, Bp, Bq, omega, eps=0.0)
         np.testing.assert_allclose(r[:, 0], omega * np.linalg.norm(shift, axis=1), atol=1e-9)
+        # The default rounding of the norms' kink changes each distance by less than eps.
+        r_eps, _, _, _ = factors.line_3d(T, moved, Q, Bp, Bq, omega)
+        assert np.all(np.abs(r_eps - r) <= (1 + omega) * factors.LINE_3D_EPS)
         Bp_obs = Bp + rng.normal(0, 0.05, Bp.shape)
         Bq_obs = Bq + rng.normal(0, 0.05, Bq.shape)
-        r, J_pose, J_P, J_Q = factors.line_3d(T, P, Q, Bp_obs, Bq_obs, omega)
-        assert np.all(r > 0)
-        assert_jacobian(J_pose, numeric_pose_jacobian(
-            lambda Tp: factors.line_3d(Tp, P, Q, Bp_obs, Bq_obs, omega)[0], T))
-        assert_jacobian(J_P, numeric_point_jacobian(
-            lambda X: factors.line_3d(T, X, Q, Bp_obs, Bq_obs, omega)[0], P))
-        assert_jacobian(J_Q, numeric_point_jacobian(
-            lambda X: factors.line_3d(T, P, X, Bp_obs, Bq_obs, omega)[0], Q))
+        for eps in (0.0, factors.LINE_3D_EPS, 0.02):
+            r, J_pose, J_P, J_Q = factors.line_3d(T, P, Q, Bp_obs, Bq_obs, omega, eps)
+            assert np.all(r > 0)
+            assert_jacobian(J_pose, numeric_pose_jacobian(
+                lambda Tp: factors.line_3d(Tp, P, Q, Bp_obs, Bq_obs, omega, eps)[0], T))
+            assert_jacobian(J_P, numeric_point_jacobian(
+                lambda X: factors.line_3d(T, X, Q, Bp_obs, Bq_obs, omega, eps)[0], P))
+            assert_jacobian(J_Q, numeric_point_jacobian(
+                lambda X: factors.line_3d(T, P, X, Bp_obs, Bq_obs, omega, eps)[0], Q))
 
 
 def test_line_3d_distance_is_the_point_to_line_distance():
@@ -178,7 +183,7 @@ def test_line_3d_distance_is_the_point_to_line_distance():
     Bp = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.0]])
     Bq = np.array([[1.0, 0.0, 2.0], [5.0, 0.0, 2.0]])
     X = np.array([[0.5, 0.3, 2.0], [0.5, 0.3, 2.0]])
-    r, _, _, _ = factors.line_3d(T, X, X, Bp, Bq, 0.0)
+    r, _, _, _ = factors.line_3d(T, X, X, Bp, Bq, 0.0, eps=0.0)
     np.testing.assert_allclose(r, 0.3)
 
 
@@ -213,8 +218,8 @@ def test_line_blocks_pose_only_recover_pose():
     P = points_in_front(rng, T, 40)
     Q = points_in_front(rng, T, 40)
     lines_w = np.hstack([P, Q])
-    l = factors.line_coefficients(project(T, P), project(T, Q))
-    b2 = factors.line_2d_block(l, FX, FY, CX, CY, lines_w=lines_w)
+    lc = factors.line_coefficients(project(T, P), project(T, Q))
+    b2 = factors.line_2d_block(lc, FX, FY, CX, CY, lines_w=lines_w)
     b3 = factors.line_3d_block(transform_points(T, P), transform_points(T, Q), 0.3,
                                info=1e4, lines_w=lines_w)
     T0 = se3_exp(np.array([0.03, -0.02, 0.04, 0.02, -0.03, 0.01])) @ T

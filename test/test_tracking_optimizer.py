@@ -61,8 +61,8 @@ def pose_blocks(rng, T, n_points=300, n_lines=40, noise_px=0.0, noise_m=0.0):
     uv = project(T, P) + rng.normal(0, 1, (n_points, 2)) * noise_px
     depth = transform_points(T, P)[:, 2]
     half = n_points // 2
-    uvr = factors.virtual_right(uv[half:], depth[half:], BF)
-    uvr[:, 2] += rng.normal(0, 1, len(uvr)) * noise_px
+    uvr = factors.virtual_right(project(T, P[half:]), depth[half:], BF)
+    uvr += rng.normal(0, 1, uvr.shape) * noise_px
     Lp, Lq = scene_lines(rng, n_lines)
     lp = project(T, Lp) + rng.normal(0, 1, (n_lines, 2)) * noise_px
     lq = project(T, Lq) + rng.normal(0, 1, (n_lines, 2)) * noise_px
@@ -118,9 +118,10 @@ def test_optimize_pose_with_noise_is_accurate():
         blocks = pose_blocks(rng, T, noise_px=1.0, noise_m=0.01)
         result = optimize_pose(perturb(T, seed=seed), blocks)
         errors.append(pose_error(result.T_cw, T))
-        # Unit-variance noise: about 5 % of inliers exceed the 95 % threshold.
-        inlier_rate = np.concatenate(result.inliers).mean()
-        assert 0.85 < inlier_rate <= 1.0
+        # Unit-variance pixel noise: about 5 % of point observations exceed the 95 %
+        # threshold. (The 3D line error is a sum of norms, not chi-square distributed.)
+        for inliers in result.inliers[:2]:
+            assert 0.88 < inliers.mean() <= 1.0
     errors = np.array(errors)
     assert errors[:, 0].max() < 0.01 and errors[:, 1].max() < 0.15
 
@@ -211,7 +212,7 @@ def ba_problem(rng, n_poses=5, n_points=200, n_lines=30, noise_px=0.0):
                                  lm_idx=i_pt[~mono], group=0),
         factors.line_2d_block(factors.line_coefficients(lp, lq), FX, FY, CX, CY,
                               pose_idx=k_ln, lm_idx=i_ln, group=1),
-        factors.line_3d_block(Bp, Bq, 0.3, info=1e4, pose_idx=k_ln, lm_idx=i_ln, group=1),
+        factors.line_3d_block(Bp, Bq, 0.5, info=1e4, pose_idx=k_ln, lm_idx=i_ln, group=1),
     ]
     return poses, P, lines, blocks
 
@@ -228,8 +229,10 @@ def test_bundle_adjust_converges_to_ground_truth():
     fixed = np.zeros(len(poses), bool)
     fixed[0] = True
     start, P0, L0 = perturbed_start(rng, poses, P, lines, fixed)
+    # The 3D line error is a sum of norms, whose kink at zero slows LM's endgame: give it
+    # enough iterations to reach the exact solution.
     result = bundle_adjust(start, fixed, [LandmarkGroup(P0), LandmarkGroup(L0)], blocks,
-                           iterations=30)
+                           iterations=80)
     np.testing.assert_array_equal(result.poses_cw[0], poses[0])
     for T, T_ref in zip(result.poses_cw, poses):
         dt, dr = pose_error(T, T_ref)
@@ -262,7 +265,7 @@ def test_bundle_adjust_landmarks_only():
     fixed = np.ones(len(poses), bool)
     _, P0, L0 = perturbed_start(rng, poses, P, lines, fixed)
     result = bundle_adjust(poses, fixed, [LandmarkGroup(P0), LandmarkGroup(L0)], blocks,
-                           iterations=30)
+                           iterations=80)
     np.testing.assert_array_equal(result.poses_cw, poses)
     np.testing.assert_allclose(result.landmark_groups[0].values, P, atol=1e-6)
     np.testing.assert_allclose(result.landmark_groups[1].values, lines, atol=1e-4)
@@ -290,7 +293,7 @@ def test_bundle_adjust_partly_fixed_landmarks_stay_put():
     keep = np.arange(len(P)) < 10
     P0[keep] = P[keep]
     result = bundle_adjust(start, fixed, [LandmarkGroup(P0, fixed=keep), LandmarkGroup(L0)],
-                           blocks, iterations=30)
+                           blocks, iterations=80)
     np.testing.assert_array_equal(result.landmark_groups[0].values[keep], P[keep])
     np.testing.assert_allclose(result.landmark_groups[0].values, P, atol=1e-6)
 
@@ -305,16 +308,37 @@ def test_schur_solution_equals_dense_solve():
     point_fixed[3] = True
     groups = [LandmarkGroup(np.vstack([P0, [0.0, 0.0, 5.0]]), fixed=point_fixed),
               LandmarkGroup(L0)]
-    eq = build_normal_equations(start, fixed, groups, blocks)
+    eq = build_normal_equations(start, fixed, groups, blocks, robust=False)
     assert eq.Hpp.shape == (2, 6, 6) and eq.Hll[0].shape == (11, 3, 3)
+    # Reference: the full Jacobian assembled column by column from the blocks' outputs.
+    free_pts = [i for i in range(len(P) + 1) if i != 3 and i < len(P)]
+    col_pose = {1: 0, 2: 6}
+    col_pt = {i: 12 + 3 * j for j, i in enumerate(free_pts)}
+    col_ln = {i: 12 + 3 * len(free_pts) + 6 * i for i in range(len(lines))}
+    rows, res, info = [], [], []
+    for b in blocks:
+        r, J_pose, J_lm = b.evaluate(start, groups[b.group].values)
+        cols = col_pt if b.group == 0 else col_ln
+        for n in range(len(b)):
+            J = np.zeros((r.shape[1], 12 + 3 * len(free_pts) + 6 * len(lines)))
+            k, lm = b.pose_idx[n], b.lm_idx[n]
+            if k in col_pose:
+                J[:, col_pose[k]:col_pose[k] + 6] = J_pose[n]
+            if lm in cols:
+                J[:, cols[lm]:cols[lm] + J_lm.shape[2]] = J_lm[n]
+            rows.append(J)
+            res.append(r[n])
+            info.append(np.full(r.shape[1], b.info[n]))
+    J, r, w = np.vstack(rows), np.concatenate(res), np.concatenate(info)
+    H_ref, g_ref = J.T @ (w[:, None] * J), J.T @ (w * r)
     for lam in (1e-6, 1e-2, 10.0):
+        x_ref = np.linalg.solve(H_ref + lam * np.eye(len(H_ref)), -g_ref)
         dp_s, dl_s = solve_schur(eq, lam)
         dp_d, dl_d = solve_dense(eq, lam)
-        np.testing.assert_allclose(dp_s, dp_d, rtol=1e-7, atol=1e-10)
-        for a, b in zip(dl_s, dl_d):
-            np.testing.assert_allclose(a, b, rtol=1e-7, atol=1e-10)
-    # The dense reference itself solves the normal equations: the Gauss–Newton step from
-    # a noise-free, slightly perturbed state lands on the truth to first order.
+        x_s = np.concatenate([dp_s.ravel()] + [d.ravel() for d in dl_s])
+        x_d = np.concatenate([dp_d.ravel()] + [d.ravel() for d in dl_d])
+        np.testing.assert_allclose(x_s, x_d, rtol=1e-7, atol=1e-10)
+        np.testing.assert_allclose(x_s, x_ref, rtol=1e-6, atol=1e-9)
 
 
 def test_bundle_adjust_rejects_bad_input():
@@ -325,7 +349,40 @@ def test_bundle_adjust_rejects_bad_input():
         bundle_adjust(poses, np.zeros(3, bool), groups, blocks)
     with pytest.raises(ValueError, match='lm_idx'):
         bundle_adjust(poses, np.zeros(5, bool), [LandmarkGroup(P[:5]), groups[1]], blocks)
+    with pytest.raises(ValueError, match='dimension'):
+        bundle_adjust(poses, np.zeros(5, bool), [LandmarkGroup(P), LandmarkGroup(P)], blocks)
     bad = P.copy()
     bad[0] = np.nan
     with pytest.raises(ValueError, match='non-finite'):
         bundle_adjust(poses, np.zeros(5, bool), [LandmarkGroup(bad), groups[1]], blocks)
+
+
+def test_bundle_adjust_reaches_the_least_squares_minimum_of_scipy():
+    # With noise the minimum is not the truth; an independent solver must find the same one.
+    from scipy.optimize import least_squares
+    rng = np.random.default_rng(27)
+    poses, P, lines, blocks = ba_problem(rng, n_poses=3, n_points=25, n_lines=1, noise_px=1.5)
+    blocks = blocks[:2]  # 2D and RGB-D points
+    fixed = np.array([True, False, False])
+    start, P0, _ = perturbed_start(rng, poses, P, lines, fixed)
+    result = bundle_adjust(start, fixed, [LandmarkGroup(P0)], blocks, iterations=50,
+                           robust=False)
+
+    def residuals(x):
+        Ts = start.copy()
+        for j, k in enumerate((1, 2)):
+            Ts[k] = se3_exp(x[6 * j:6 * j + 6]) @ start[k]
+        pts = x[12:].reshape(-1, 3)
+        return np.concatenate([
+            (b.evaluate(Ts, pts)[0] * np.sqrt(b.info)[:, None]).ravel() for b in blocks])
+
+    ref = least_squares(residuals, np.concatenate([np.zeros(12), P0.ravel()]), method='lm',
+                        xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    ref_cost = float(ref.fun @ ref.fun)
+    assert result.cost_history[-1] <= ref_cost * (1 + 1e-9)
+    for j, k in enumerate((1, 2)):
+        T_ref = se3_exp(ref.x[6 * j:6 * j + 6]) @ start[k]
+        dt, dr = pose_error(result.poses_cw[k], T_ref)
+        assert dt < 1e-6 and dr < 1e-5
+    np.testing.assert_allclose(result.landmark_groups[0].values, ref.x[12:].reshape(-1, 3),
+                               atol=1e-5)

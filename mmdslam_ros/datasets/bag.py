@@ -132,11 +132,15 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
     out_path = Path(out_path)
     if out_path.exists():
         if not overwrite:
-            raise DatasetError(out_path, 'output bag already exists (pass overwrite)')
-        if out_path.is_dir():
+            raise DatasetError(out_path, 'output bag already exists (overwrite=True / '
+                               '--overwrite replaces it)')
+        # Only ever delete what is a bag: a mistyped OUT must not erase a dataset folder.
+        if out_path.is_dir() and (out_path / 'metadata.yaml').is_file():
             shutil.rmtree(out_path)
-        else:
+        elif out_path.is_file() and out_path.suffix in ('.mcap', '.db3'):
             out_path.unlink()
+        else:
+            raise DatasetError(out_path, 'exists and is not a rosbag2 bag; not overwriting it')
     count = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     store = typestore()
     make = _MessageFactory(store)
@@ -147,33 +151,49 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
         from tqdm import tqdm
         frames = tqdm(frames, desc=f'{getattr(seq, "name", "sequence")} -> {out_path.name}',
                       unit='frame')
-    with Writer(out_path, version=9, storage_plugin=plugin) as writer:
-        conns = {
-            'color': writer.add_connection(topics.color, IMAGE_TYPE, typestore=store),
-            'depth': writer.add_connection(topics.depth, IMAGE_TYPE, typestore=store),
-            'info': writer.add_connection(topics.camera_info, CAMERA_INFO_TYPE, typestore=store),
-            'gt': writer.add_connection(topics.groundtruth, POSE_TYPE, typestore=store),
-        }
-        last_ns = None
-        for i in frames:
-            frame: RGBDFrame = seq[i]
-            ns = stamp_to_ns(frame.stamp)
-            if last_ns is not None and ns <= last_ns:
-                warnings.warn(f'{out_path}: frame {i} stamp {frame.stamp:.6f} s is not after '
-                              'the previous one; written as is', stacklevel=2)
-            last_ns = ns
-            messages = [
-                ('info', make.camera_info(ns, frame.camera), CAMERA_INFO_TYPE),
-                ('color', make.image(ns, frame.color, 'rgb8'), IMAGE_TYPE),
-                ('depth', make.image(ns, frame.depth, depth_encoding), IMAGE_TYPE),
-            ]
-            if frame.gt_pose is not None and np.all(np.isfinite(frame.gt_pose)):
-                messages.append(('gt', make.pose(ns, frame.gt_pose), POSE_TYPE))
-            for key, msg, msgtype in messages:
-                writer.write(conns[key], ns, store.serialize_cdr(msg, msgtype))
+    try:
+        with Writer(out_path, version=9, storage_plugin=plugin) as writer:
+            _write_frames(writer, store, make, seq, frames, depth_encoding, topics, out_path)
+    except BaseException:
+        # A half-written bag would pass for a short recording: remove it.
+        shutil.rmtree(out_path, ignore_errors=True)
+        raise
     seconds = time.perf_counter() - start
     size = sum(p.stat().st_size for p in out_path.rglob('*') if p.is_file())
     return WriteStats(count, size, seconds)
+
+
+def _write_frames(writer, store, make: _MessageFactory, seq, frames, depth_encoding: str,
+                  topics: TopicNames, out_path: Path) -> None:
+    conns = {
+        'color': writer.add_connection(topics.color, IMAGE_TYPE, typestore=store),
+        'depth': writer.add_connection(topics.depth, IMAGE_TYPE, typestore=store),
+        'info': writer.add_connection(topics.camera_info, CAMERA_INFO_TYPE, typestore=store),
+        'gt': writer.add_connection(topics.groundtruth, POSE_TYPE, typestore=store),
+    }
+    last_ns = None
+    for i in frames:
+        frame: RGBDFrame = seq[i]
+        cam = frame.camera
+        if frame.color.shape != (cam.height, cam.width, 3) or frame.depth.shape != (
+                cam.height, cam.width):
+            raise DatasetError(out_path, f'frame {i}: colour {frame.color.shape} / depth '
+                               f'{frame.depth.shape} do not match the camera '
+                               f'{cam.width}x{cam.height}; nothing written')
+        ns = stamp_to_ns(frame.stamp)
+        if last_ns is not None and ns <= last_ns:
+            warnings.warn(f'{out_path}: frame {i} stamp {frame.stamp:.6f} s is not after '
+                          'the previous one; written as is', stacklevel=3)
+        last_ns = ns
+        messages = [
+            ('info', make.camera_info(ns, cam), CAMERA_INFO_TYPE),
+            ('color', make.image(ns, frame.color, 'rgb8'), IMAGE_TYPE),
+            ('depth', make.image(ns, frame.depth, depth_encoding), IMAGE_TYPE),
+        ]
+        if frame.gt_pose is not None and np.all(np.isfinite(frame.gt_pose)):
+            messages.append(('gt', make.pose(ns, frame.gt_pose), POSE_TYPE))
+        for key, msg, msgtype in messages:
+            writer.write(conns[key], ns, store.serialize_cdr(msg, msgtype))
 
 
 def resolve_bag_path(path: str | Path) -> Path:
@@ -264,40 +284,39 @@ class BagSequence:
             self.close()
             raise
 
-    def _connection(self, topic: str, what: str, required: bool = True):
+    def _connections(self, topic: str, what: str, want: str, required: bool = True) -> list:
         conns = [c for c in self._reader.connections if c.topic == topic]
-        if not conns:
-            if not required:
-                return None
+        if not conns and required:
             available = {n: (i.msgtype, i.msgcount) for n, i in self._reader.topics.items()}
             raise DatasetError(self.path, f'{what} topic {topic!r} is not in the bag; it has: '
                                f'{_describe(available)}')
-        return conns[0]
+        wrong = [c.msgtype for c in conns if c.msgtype != want]
+        if wrong:
+            raise DatasetError(self.path, f'{what} topic {topic!r} has type {wrong[0]}, '
+                               f'expected {want}')
+        return conns
 
     def _index(self, max_dt: float, camera: Camera | None) -> None:
-        color = self._connection(self.topics.color, 'colour')
-        depth = self._connection(self.topics.depth, 'depth')
-        info = self._connection(self.topics.camera_info, 'camera_info', required=camera is None)
-        gt = self._connection(self.topics.groundtruth, 'ground truth', required=False)
-        for conn, want in ((color, IMAGE_TYPE), (depth, IMAGE_TYPE), (info, CAMERA_INFO_TYPE)):
-            if conn is not None and conn.msgtype != want:
-                raise DatasetError(self.path, f'topic {conn.topic!r} has type {conn.msgtype}, '
-                                   f'expected {want}')
-        if gt is not None and gt.msgtype != POSE_TYPE:
-            warnings.warn(f'{self.path}: ground truth topic {gt.topic!r} is {gt.msgtype}, not '
-                          f'{POSE_TYPE}; ignoring it', stacklevel=3)
-            gt = None
-        stamps = {color.id: [], depth.id: []}  # (header ns, log ns)
-        gt_ns, gt_T = [], []
-        wanted = [c for c in (color, depth, info, gt) if c is not None]
+        t = self.topics
+        color = self._connections(t.color, 'colour', IMAGE_TYPE)
+        depth = self._connections(t.depth, 'depth', IMAGE_TYPE)
+        info = self._connections(t.camera_info, 'camera_info', CAMERA_INFO_TYPE,
+                                 required=camera is None)
         try:
-            for conn, log_ns, raw in self._reader.messages(connections=wanted):
-                if conn.id in stamps:
-                    stamps[conn.id].append((header_stamp_ns(raw), log_ns))
-                elif info is not None and conn.id == info.id:
+            gt = self._connections(t.groundtruth, 'ground truth', POSE_TYPE, required=False)
+        except DatasetError as exc:
+            warnings.warn(f'{exc}; ignoring it', stacklevel=3)
+            gt = []
+        stamps = {t.color: [], t.depth: []}  # topic -> [(header ns, log ns)]
+        gt_ns, gt_T = [], []
+        try:
+            for conn, log_ns, raw in self._reader.messages(connections=color + depth + info + gt):
+                if conn.topic in stamps:
+                    stamps[conn.topic].append((header_stamp_ns(raw), log_ns))
+                elif conn.topic == t.camera_info:
                     if camera is None:
                         camera = self._camera_from_info(raw)
-                elif gt is not None and conn.id == gt.id:
+                else:
                     msg = self._store.deserialize_cdr(raw, POSE_TYPE)
                     gt_ns.append(msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec)
                     gt_T.append(_pose_matrix(msg.pose))
@@ -306,19 +325,24 @@ class BagSequence:
         except Exception as exc:
             raise DatasetError(self.path, f'corrupt bag while indexing: {exc}') from None
         if camera is None:
-            raise DatasetError(self.path, f'camera_info topic {info.topic!r} has no messages')
+            raise DatasetError(self.path, f'camera_info topic {t.camera_info!r} has no messages')
         self.camera = camera
-        c_stamps = np.array([s for s, _ in stamps[color.id]], dtype=np.int64)
-        d_stamps = np.array([s for s, _ in stamps[depth.id]], dtype=np.int64)
+        color_msgs, depth_msgs = stamps[t.color], stamps[t.depth]
+        c_stamps = np.array([s for s, _ in color_msgs], dtype=np.int64)
+        d_stamps = np.array([s for s, _ in depth_msgs], dtype=np.int64)
         pairs = associate(c_stamps / 1e9, d_stamps / 1e9, max_dt)
         if not pairs:
-            raise DatasetError(self.path, f'no colour message on {color.topic!r} has a depth '
-                               f'message on {depth.topic!r} within {max_dt} s '
+            raise DatasetError(self.path, f'no colour message on {t.color!r} has a depth '
+                               f'message on {t.depth!r} within {max_dt} s '
                                f'({len(c_stamps)} colour, {len(d_stamps)} depth)')
+        if np.any(np.diff([c_stamps[i] for i, _ in pairs]) < 0):
+            warnings.warn(f'{self.path}: colour stamps on {t.color!r} are out of order; '
+                          'frames are sorted by stamp', stacklevel=3)
+            pairs.sort(key=lambda p: c_stamps[p[0]])
         self.unmatched_color = len(c_stamps) - len(pairs)
         self._conns = (color, depth)
-        self._color_log = [stamps[color.id][i][1] for i, _ in pairs]
-        self._depth_log = [stamps[depth.id][j][1] for _, j in pairs]
+        self._color_log = [color_msgs[i][1] for i, _ in pairs]
+        self._depth_log = [depth_msgs[j][1] for _, j in pairs]
         self._color_ns = [int(c_stamps[i]) for i, _ in pairs]
         self._depth_ns = [int(d_stamps[j]) for _, j in pairs]
         self.stamps = np.array(self._color_ns, dtype=np.float64) / 1e9
@@ -341,13 +365,13 @@ class BagSequence:
                           stacklevel=4)
         return Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(msg.width), int(msg.height))
 
-    def _fetch(self, conn, log_ns: int, header_ns: int):
+    def _fetch(self, conns: list, log_ns: int, header_ns: int):
         # A log time can be shared by several messages of a topic: pick ours by its stamp.
-        for _, _, raw in self._reader.messages(connections=[conn], start=log_ns,
+        for _, _, raw in self._reader.messages(connections=conns, start=log_ns,
                                                stop=log_ns + 1):
             if header_stamp_ns(raw) == header_ns:
                 return self._store.deserialize_cdr(raw, IMAGE_TYPE)
-        raise DatasetError(self.path, f'message of {conn.topic!r} at {log_ns} ns vanished')
+        raise DatasetError(self.path, f'message of {conns[0].topic!r} at {log_ns} ns vanished')
 
     def _decode(self, msg, topic: str, kinds: tuple[str, ...]) -> np.ndarray:
         if msg.encoding not in kinds:
@@ -368,20 +392,20 @@ class BagSequence:
         if self._reader is None:
             raise DatasetError(self.path, 'bag is closed')
         i %= len(self)
-        color_conn, depth_conn = self._conns
+        color_conns, depth_conns = self._conns
         try:
-            color_msg = self._fetch(color_conn, self._color_log[i], self._color_ns[i])
-            depth_msg = self._fetch(depth_conn, self._depth_log[i], self._depth_ns[i])
+            color_msg = self._fetch(color_conns, self._color_log[i], self._color_ns[i])
+            depth_msg = self._fetch(depth_conns, self._depth_log[i], self._depth_ns[i])
         except DatasetError:
             raise
         except Exception as exc:
             raise DatasetError(self.path, f'corrupt message at frame {i}: {exc}') from None
-        color = self._decode(color_msg, color_conn.topic, ('rgb8', 'bgr8', 'mono8'))
+        color = self._decode(color_msg, self.topics.color, ('rgb8', 'bgr8', 'mono8'))
         if color.ndim == 2:
             color = np.repeat(color[..., None], 3, axis=2)
-        depth = self._decode(depth_msg, depth_conn.topic, ('16UC1', 'mono16', '32FC1'))
+        depth = self._decode(depth_msg, self.topics.depth, ('16UC1', 'mono16', '32FC1'))
         size = (self.camera.height, self.camera.width)
-        for topic, image in ((color_conn.topic, color), (depth_conn.topic, depth)):
+        for topic, image in ((self.topics.color, color), (self.topics.depth, depth)):
             if image.shape[:2] != size:
                 raise DatasetError(self.path, f'topic {topic!r} image is {image.shape[1]}x'
                                    f'{image.shape[0]}, camera_info says {size[1]}x{size[0]}')

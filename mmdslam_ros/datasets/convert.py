@@ -50,6 +50,9 @@ def run(args: argparse.Namespace) -> int:
     except (DatasetError, ValueError) as exc:
         print(f'mmdslam convert: {exc}', file=sys.stderr)
         return 2
+    except OSError as exc:
+        print(f'mmdslam convert: cannot write {args.out}: {exc}', file=sys.stderr)
+        return 1
     rate = stats.frames / stats.seconds if stats.seconds > 0 else float('inf')
     print(f'wrote {stats.frames} frames ({seq.camera.width}x{seq.camera.height}) to {args.out}'
           f' [{args.storage}, depth {args.depth_encoding}]: {stats.bytes / 1e6:.1f} MB in '

@@ -166,7 +166,7 @@ def render_view(scene: Scene, camera: Camera, T_wc: np.ndarray) -> tuple:
     d_w = d_c @ R.T
     z, sid = scene.cast(o, d_w, _box_rays(scene, camera, T_wc))
     hit = np.isfinite(z)
-    rgb = np.zeros((h * w, 3))
+    rgb = np.zeros((h * w, 3), dtype=np.float32)
     # Group pixels by surface with one sort instead of a mask per surface.
     order = np.argsort(np.where(hit, sid, -1), kind='stable')
     ids, starts = np.unique(sid[order], return_index=True)
@@ -182,7 +182,9 @@ def render_view(scene: Scene, camera: Camera, T_wc: np.ndarray) -> tuple:
         ray_len = np.sqrt(np.einsum('ij,ij->i', d_m, d_m))
         cos = np.abs(d_m @ surf.normal) / ray_len
         fw = z_m * ray_len / camera.fx / np.maximum(cos, 0.15)
-        rgb[m] = surf.texture.color(s, t, fw) * surf.shade
+        # float32 is ample for centimetre-scale patterns and halves the memory traffic.
+        rgb[m] = surf.texture.color(s.astype(np.float32), t.astype(np.float32),
+                                    fw.astype(np.float32)) * np.float32(surf.shade)
     color = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(h, w, 3)
     depth = np.where(hit, z, 0.0).astype(np.float32).reshape(h, w)
     return color, depth

@@ -242,12 +242,32 @@ class Scene:
         return np.concatenate(out, axis=0)
 
     def painted_edges(self) -> np.ndarray:
-        """Return the 3D outlines [M, 2, 3] of rectangles (doors, windows, posters) on walls."""
+        """Return painted straight edges [M, 2, 3] on the walls (world).
+
+        Outlines of doors, windows, posters and panels, and both edges of painted
+        stripes, clipped to the wall; as painted, before later layers cover parts.
+        """
         segs = []
-        for surf in self.surfaces[2:]:
-            for rect in surf.texture.rects():
-                st = rect.outline()                                    # [4, 2, 2]
-                segs.append(surf.origin + st[..., :1] * surf.axis_s + st[..., 1:] * surf.axis_t)
+        lengths = self.room.wall_lengths()
+        for k, length in enumerate(lengths):
+            surf = self.surfaces[2 + k]
+            st = [rect.outline() for rect in surf.texture.rects()]     # [4, 2, 2] each
+            for band in surf.texture.bands():
+                for x in (band.lo, band.hi):
+                    if not band.along_s and not 0.0 < x < self.room.height:
+                        continue                 # on the wall-floor / ceiling edge
+                    if band.along_s:
+                        st.append(np.array([[[x, 0.0], [x, self.room.height]]]))
+                    else:
+                        st.append(np.array([[[0.0, x], [length, x]]]))
+            if not st:
+                continue
+            st = np.concatenate(st, axis=0)
+            s_vals = st[..., 0]
+            inside = ~(np.all(s_vals <= 0, axis=1) | np.all(s_vals >= length, axis=1))
+            st = st[inside]
+            st[..., 0] = np.clip(st[..., 0], 0.0, length)
+            segs.append(surf.origin + st[..., :1] * surf.axis_s + st[..., 1:] * surf.axis_t)
         if not segs:
             return np.zeros((0, 2, 3))
         return np.concatenate(segs, axis=0)
@@ -355,47 +375,56 @@ def _poster(rng, s0, t0, w, h) -> Rect:
     return Rect(s0, t0, s0 + w, t0 + h, inner, frame=0.025, frame_color=_color(rng, 0.0, 0.25))
 
 
-def _door(rng, s0, color) -> Rect:
-    wood = [Fill(color), Noise(0.3, 0.08, _seed(rng), octaves=2),
-            Rect(0.72, 0.95, 0.80, 1.0, [Fill((0.85, 0.8, 0.3))])]
+def _door(rng, s0, color, flat=False) -> Rect:
+    wood = [Fill(color)] + ([] if flat else [Noise(0.3, 0.08, _seed(rng), octaves=2)])
+    wood.append(Rect(0.72, 0.95, 0.80, 1.0, [Fill((0.85, 0.8, 0.3))]))
     return Rect(s0, 0.0, s0 + 0.9, 2.05, wood, frame=0.06, frame_color=(0.12, 0.1, 0.08))
 
 
-def _window(rng, s0, w) -> Rect:
-    inner = [Fill((0.62, 0.78, 0.92)), Noise(0.5, 0.12, _seed(rng), octaves=2),
-             Band(0.5 * w - 0.02, 0.5 * w + 0.02, (0.95, 0.95, 0.95), along_s=True),
-             Band(0.58, 0.62, (0.95, 0.95, 0.95))]
+def _window(rng, s0, w, flat=False) -> Rect:
+    inner = [Fill((0.62, 0.78, 0.92))]
+    if not flat:
+        inner.append(Noise(0.5, 0.12, _seed(rng), octaves=2))
+    inner += [Band(0.5 * w - 0.02, 0.5 * w + 0.02, (0.95, 0.95, 0.95), along_s=True),
+              Band(0.58, 0.62, (0.95, 0.95, 0.95))]
     return Rect(s0, 0.9, s0 + w, 2.1, inner, frame=0.06, frame_color=(0.92, 0.92, 0.9))
 
 
-def _wall_items(rng, length: float, n_items: int, makers) -> list:
-    """Lay out up to n_items non-overlapping wall items left to right."""
-    items, s = [], rng.uniform(0.25, 0.6)
-    for k in range(n_items):
-        make = makers[int(rng.integers(0, len(makers)))]
-        width = make('width')
-        if s + width > length - 0.25:
+def _poster_column(rng, s0, w) -> list:
+    """Return one poster, or two stacked, hung between 0.9 m and 2.5 m."""
+    if rng.random() < 0.5:
+        h_lo, h_hi = rng.uniform(0.3, 0.55, 2)
+        return [_poster(rng, s0, 0.9, w, h_lo), _poster(rng, s0, 2.5 - h_hi, w, h_hi)]
+    h = float(rng.uniform(0.4, 0.9))
+    return [_poster(rng, s0, float(rng.uniform(0.9, 2.4 - h)), w, h)]
+
+
+def _wall_items(rng, length: float, n_items: int, kinds: tuple, door_color, flat=False,
+                gap=(0.25, 0.7)) -> list:
+    """Lay out up to n_items non-overlapping doors / windows / posters left to right."""
+    items, s = [], rng.uniform(0.2, 0.5)
+    for _ in range(n_items):
+        kind = kinds[int(rng.integers(0, len(kinds)))]
+        width = {'door': 0.9, 'window': 1.1}.get(kind) or float(rng.uniform(0.4, 1.0))
+        if s + width > length - 0.2:
             break
-        items.append(make(s))
-        s += width + rng.uniform(0.25, 0.7)
+        if kind == 'door':
+            items.append(_door(rng, s, door_color, flat))
+        elif kind == 'window':
+            items.append(_window(rng, s, width, flat))
+        else:
+            items.extend(_poster_column(rng, s, width))
+        s += width + rng.uniform(*gap)
     return items
 
 
-def _item_makers(rng, door_color, allow_posters=True) -> list:
-    def door(s):
-        return 0.9 if s == 'width' else _door(rng, s, door_color)
-
-    def window(s):
-        return 1.1 if s == 'width' else _window(rng, s, 1.1)
-
-    def poster(s):
-        if s == 'width':
-            poster.w = float(rng.uniform(0.4, 1.0))
-            return poster.w
-        h = float(rng.uniform(0.4, 0.9))
-        return _poster(rng, s, float(rng.uniform(0.9, 2.4 - h)), poster.w, h)
-
-    return [door, window] + ([poster, poster] if allow_posters else [])
+def _wainscot(rng, length) -> Rect:
+    """Return a tiled lower-wall panel with a chair rail (strong horizontal line)."""
+    size = float(rng.uniform(0.12, 0.2))
+    tiles = [Fill(_color(rng, 0.4, 0.8)),
+             Grid(size, size, 0.008, (0.9, 0.9, 0.88), stagger=False, jitter=0.12,
+                  seed=_seed(rng))]
+    return Rect(-0.1, 0.0, length + 0.1, 0.9, tiles, frame=0.04, frame_color=(0.3, 0.22, 0.15))
 
 
 def _plaster(rng, amp=0.06) -> list:
@@ -415,9 +444,16 @@ def _baseboard():
 def _atlanta_room(rng, lengths, height):
     walls = []
     for k, length in enumerate(lengths):
-        base = _bricks(rng) if k % 3 == 1 else _plaster(rng)
-        items = _wall_items(rng, length, 3, _item_makers(rng, _color(rng, 0.3, 0.6)))
-        walls.append(Texture(base + items + [_baseboard()]))
+        door = _color(rng, 0.3, 0.6)
+        if k % 3 == 0:
+            layers = _plaster(rng) + [_wainscot(rng, length)]
+            layers += _wall_items(rng, length, 5, ('door', 'window', 'poster'), door)
+        elif k % 3 == 1:
+            layers = _bricks(rng) + _wall_items(rng, length, 3, ('window', 'poster'), door)
+        else:
+            layers = _plaster(rng) + _wall_items(rng, length, 6, ('door', 'poster', 'poster'),
+                                                 door, gap=(0.15, 0.4))
+        walls.append(Texture(layers + [_baseboard()]))
     floor = Texture([Checker(0.6, (0.55, 0.52, 0.48), (0.35, 0.33, 0.3)),
                      Noise(0.3, 0.06, _seed(rng))])
     ceiling = Texture([Fill((0.92, 0.92, 0.9)),
@@ -429,7 +465,8 @@ def _office_boxes(rng, lengths, height):
     walls = []
     for length in lengths:
         base = _plaster(rng, 0.1) + [Blobs(0.12, 0.7, _color(rng, 0.2, 0.6), _seed(rng))]
-        items = _wall_items(rng, length, 4, _item_makers(rng, _color(rng, 0.3, 0.6)))
+        items = _wall_items(rng, length, 6, ('door', 'window', 'poster', 'poster'),
+                            _color(rng, 0.3, 0.6), gap=(0.15, 0.4))
         walls.append(Texture(base + items + [_baseboard()]))
     floor = Texture([Fill((0.4, 0.42, 0.45)), Noise(0.25, 0.1, _seed(rng)),
                      Blobs(0.08, 0.68, (0.25, 0.27, 0.3), _seed(rng)),
@@ -443,14 +480,15 @@ def _lowtex_lines(rng, lengths, height):
     walls = []
     for length in lengths:
         layers = [Fill(_color(rng, 0.55, 0.85))]
-        layers += _wall_items(rng, length, 2, _item_makers(rng, _color(rng, 0.25, 0.5),
-                                                           allow_posters=False))
+        # Painted stripes first, so doors and windows cover them.
         for k in range(int(rng.integers(1, 3))):
             lo = float(rng.uniform(0.3, 2.4))
             layers.append(Band(lo, lo + rng.uniform(0.03, 0.08), _color(rng, 0.1, 0.5)))
         if rng.random() < 0.5:
             lo = float(rng.uniform(0.3, length - 0.3))
             layers.append(Band(lo, lo + 0.05, _color(rng, 0.1, 0.5), along_s=True))
+        layers += _wall_items(rng, length, 2, ('door', 'window'), _color(rng, 0.25, 0.5),
+                              flat=True)
         walls.append(Texture(layers + [_baseboard()]))
     floor = Texture([Fill((0.5, 0.47, 0.42))])
     ceiling = Texture([Fill((0.93, 0.93, 0.92))])

@@ -39,7 +39,7 @@ def _hash(ix: np.ndarray, iy: np.ndarray, seed: int) -> np.ndarray:
     return h.astype(np.float64) / 4294967296.0
 
 
-_TABLE = 256        # lattice period of value noise (cells); far larger than any room
+_TABLE = 256        # lattice period of value noise (cells, a power of 2); >> any room
 
 
 @functools.lru_cache(maxsize=256)
@@ -47,7 +47,7 @@ def _lattice(seed: int) -> np.ndarray:
     """Return the random lattice values [TABLE + 1, TABLE + 1] of one noise seed."""
     i = np.arange(_TABLE + 1) % _TABLE
     ix, iy = np.meshgrid(i, i, indexing='ij')
-    table = _hash(ix, iy, seed)
+    table = _hash(ix, iy, seed).astype(np.float32)
     table.flags.writeable = False
     return table
 
@@ -56,7 +56,8 @@ def value_noise(s: np.ndarray, t: np.ndarray, cell: float, seed: int) -> np.ndar
     """Return smooth value noise [N] in [0, 1] with lattice spacing `cell` (m)."""
     x, y = s / cell, t / cell
     fx, fy = np.floor(x), np.floor(y)
-    ix, iy = fx.astype(np.int64) % _TABLE, fy.astype(np.int64) % _TABLE
+    # & wraps negatives too (two's complement) and is far cheaper than %.
+    ix, iy = fx.astype(np.int64) & (_TABLE - 1), fy.astype(np.int64) & (_TABLE - 1)
     fx, fy = x - fx, y - fy
     fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
     lat = _lattice(seed).ravel()
@@ -78,10 +79,10 @@ def _blend(rgb: np.ndarray, color, alpha: np.ndarray) -> None:
     # Most layers touch a small part of a surface: blend only where they cover it.
     nz = np.flatnonzero(alpha)
     if len(nz) == len(alpha):
-        rgb += alpha[:, None] * (np.asarray(color, dtype=np.float64)[None] - rgb)
+        rgb += alpha[:, None] * (np.asarray(color, dtype=rgb.dtype)[None] - rgb)
     elif len(nz):
         sub = rgb[nz]
-        sub += alpha[nz, None] * (np.asarray(color, dtype=np.float64)[None] - sub)
+        sub += alpha[nz, None] * (np.asarray(color, dtype=rgb.dtype)[None] - sub)
         rgb[nz] = sub
 
 
@@ -92,7 +93,7 @@ class Fill(Layer):
     color: Sequence[float]
 
     def apply(self, rgb, s, t, fw):
-        rgb[:] = np.asarray(self.color, dtype=np.float64)
+        rgb[:] = np.asarray(self.color, dtype=rgb.dtype)
 
 
 @dataclass
@@ -178,8 +179,8 @@ class Checker(Layer):
             return np.clip(tri * 0.5 * self.size / fwc, -1.0, 1.0)
 
         a = 0.5 + 0.5 * wave(s) * wave(t) * _fade(self.size, fw)
-        ca = np.asarray(self.color_a, dtype=np.float64)
-        cb = np.asarray(self.color_b, dtype=np.float64)
+        ca = np.asarray(self.color_a, dtype=rgb.dtype)
+        cb = np.asarray(self.color_b, dtype=rgb.dtype)
         rgb[:] = a[:, None] * ca + (1 - a[:, None]) * cb
 
 
@@ -247,11 +248,15 @@ class Texture:
 
     def color(self, s: np.ndarray, t: np.ndarray, fw: np.ndarray) -> np.ndarray:
         """Return colours [N, 3] in 0..1 at surface coords s, t [N] with footprint fw [N]."""
-        rgb = np.full((s.shape[0], 3), 0.5)
+        rgb = np.full((s.shape[0], 3), 0.5, dtype=s.dtype)
         for layer in self.layers:
             layer.apply(rgb, s, t, fw)
         return np.clip(rgb, 0.0, 1.0)
 
     def rects(self) -> list:
-        """Return the framed rectangles (doors, windows, posters) drawn on this texture."""
+        """Return the top-level rectangles (doors, windows, posters, panels) of this texture."""
         return [layer for layer in self.layers if isinstance(layer, Rect)]
+
+    def bands(self) -> list:
+        """Return the top-level painted stripes (and baseboards) of this texture."""
+        return [layer for layer in self.layers if isinstance(layer, Band)]

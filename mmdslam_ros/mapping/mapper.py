@@ -275,8 +275,9 @@ class Mapper:
         m.optimizer.step()
         m.optimizer.zero_grad(set_to_none=True)
         self.strategy.step_post_backward(m, out, self.strategy_state, self.iteration)
-        self._last = {'loss': float(loss), 'l_rgb': float(l_rgb), 'l_depth': float(l_depth),
-                      'l_shape': float(l_shape), 'l_dir': float(l_dir)}
+        self._last = {k: float(v.detach()) for k, v in (
+            ('loss', loss), ('l_rgb', l_rgb), ('l_depth', l_depth), ('l_shape', l_shape),
+            ('l_dir', l_dir))}
 
     def _direction_loss(self) -> torch.Tensor:
         """L_dir of eq. 18 over line axes, plus surface normals guided to Atlanta directions."""

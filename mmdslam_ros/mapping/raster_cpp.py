@@ -28,7 +28,7 @@ from torch import Tensor
 from mmdslam_ros.camera import Camera
 
 SOURCE = Path(__file__).with_name('csrc') / 'blend_tiles.cpp'
-FLAGS = ('-O3', '-march=native', '-fopenmp', '-shared', '-fPIC', '-std=c++17')
+FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-fopenmp', '-shared', '-fPIC', '-std=c++17')
 _status = {'why': ''}
 
 

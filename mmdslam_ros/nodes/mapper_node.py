@@ -78,7 +78,7 @@ class MapperNode(Node):
         self._busy = False
         self._stop = False
         self._saved = False
-        self._its_time = 0.0
+        self.train_time_s = 0.0
         self._last_render = 0.0
         self._last_stats = 0.0
         self._latest_id: int | None = None
@@ -146,7 +146,12 @@ class MapperNode(Node):
     def _step(self, new: list[Keyframe], path: PathMsg | None) -> None:
         with self._train_lock:
             for kf in new:
-                self.mapper.add_keyframe(kf)
+                try:
+                    self.mapper.add_keyframe(kf)
+                except ValueError as exc:
+                    self.warnings.warn('keyframe_rejected', f'mapper rejected keyframe '
+                                       f'{kf.id}: {exc}')
+                    continue
                 self.keyframes[kf.id] = kf
                 self._stamp_to_id[int(round(kf.stamp * 1e9))] = kf.id
                 self._latest_id = kf.id
@@ -162,7 +167,7 @@ class MapperNode(Node):
                     n = min(n, self._budget)
                 t0 = time.perf_counter()
                 self.mapper.train(n)
-                self._its_time += time.perf_counter() - t0
+                self.train_time_s += time.perf_counter() - t0
                 self._budget = max(0, self._budget - n)
                 self.counts['iterations'] += n
         if self.node_cfg.render_rate_hz > 0 and \
@@ -212,8 +217,8 @@ class MapperNode(Node):
                    'bundles': {'completed': a.completed, 'timed_out': a.timed_out,
                                'malformed': a.malformed, 'duplicate_part': a.duplicate_part,
                                'late_part': a.late_part, 'pending': self.assembler.pending()},
-                   'its_per_s': (self.counts['iterations'] / self._its_time
-                                 if self._its_time > 0 else 0.0)}
+                   'its_per_s': (self.counts['iterations'] / self.train_time_s
+                                 if self.train_time_s > 0 else 0.0)}
         try:
             core = self.mapper.stats()
             out['mapper'] = {k: v for k, v in core.items()
@@ -259,6 +264,8 @@ class MapperNode(Node):
                 self.mapper.add_keyframe(kf)
                 self.keyframes[kf.id] = kf
                 self.counts['keyframes_added'] += 1
+            if hasattr(self.mapper, 'apply_pending'):
+                self.mapper.apply_pending()
             if self.node_cfg.save_on_shutdown and self.keyframes:
                 path = self.save_map()
                 self.get_logger().info(f'map saved to {path}')

@@ -22,6 +22,7 @@ from mmdslam_ros.datasets.errors import DatasetError
 
 TIMER_PERIOD_S = 0.002      # scheduling granularity at rate > 0
 ACK_TIMEOUT_S = 2.0         # rate 0: longest wait for subscribers to take a burst
+WAIT_SUBSCRIBERS_S = 30.0   # --wait-subscribers: longest wait before playing anyway
 
 
 def parse_remaps(items) -> dict[str, str]:
@@ -57,7 +58,7 @@ class BagReplayer:
 
     def __init__(self, node: Node, bag_path, rate: float = 1.0, remap: dict | None = None,
                  topics=None, loop: bool = False, qos_depth: int = 100,
-                 sensor_qos: bool = False, burst: int = 10):
+                 sensor_qos: bool = False, burst: int = 10, gate=None):
         """Open the bag and create one publisher per playable topic.
 
         Args:
@@ -70,6 +71,9 @@ class BagReplayer:
             qos_depth: history depth of the reliable publishers.
             sensor_qos: publish with sensor-data QoS (best effort) instead of reliable.
             burst: rate 0: messages per step before waiting for acknowledgements.
+            gate: optional callable; while it returns False nothing is published (flow
+                control: DDS acknowledges on receipt, so a slow consumer with a short
+                history still loses samples at rate 0 unless it holds the replay back).
 
         Raises:
             DatasetError: missing or corrupt bag, or a requested topic not in it.
@@ -78,6 +82,7 @@ class BagReplayer:
         if rate < 0:
             raise ValueError(f'rate must be >= 0, got {rate}')
         self.node, self.rate, self.loop, self.burst = node, float(rate), loop, max(1, burst)
+        self.gate = gate
         self.bag_path = bag_path
         self.remap = dict(remap or {})
         self._reader = open_reader(bag_path)
@@ -125,6 +130,7 @@ class BagReplayer:
         self._pending = self._next()
         self._bag_t0 = self._pending[1] if self._pending else 0
         self._wall_t0 = None
+        self._paused_at = None
         if self._pending is None:
             self.done = True
 
@@ -156,6 +162,15 @@ class BagReplayer:
         if self.done:
             return 0
         now = time.monotonic()
+        if self.gate is not None and not self.gate():
+            if self._paused_at is None:
+                self._paused_at = now
+            return 0
+        if self._paused_at is not None:
+            # Shift the schedule by the pause, so holding back does not cause a burst.
+            if self._wall_t0 is not None:
+                self._wall_t0 += now - self._paused_at
+            self._paused_at = None
         if self._wall_t0 is None:
             self._wall_t0 = now
         count, used = 0, set()
@@ -186,14 +201,14 @@ class BagReplayer:
         return count
 
     def publish_all(self) -> int:
-        """Publish the rest of the bag now, ignoring its timing; return how many."""
+        """Publish the rest of the bag now, ignoring its timing and the gate."""
         total = 0
-        rate, self.rate = self.rate, 0.0
+        rate, gate, self.rate, self.gate = self.rate, self.gate, 0.0, None
         try:
             while not self.done:
                 total += self.step()
         finally:
-            self.rate = rate
+            self.rate, self.gate = rate, gate
         return total
 
     def close(self) -> None:
@@ -222,6 +237,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--qos-depth', type=int, default=100, help='reliable history depth')
     parser.add_argument('--start-delay', type=float, default=0.5,
                         help='seconds to wait for subscribers to discover us before playing')
+    parser.add_argument('--wait-subscribers', type=int, default=0, metavar='N',
+                        help='before playing, also wait (up to 30 s) until N of the replayed '
+                        'topics have a subscriber')
+
+
+def _topics_with_subscribers(replayer: BagReplayer) -> int:
+    return sum(p.get_subscription_count() > 0 for p in replayer.publishers.values())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -246,9 +268,16 @@ def run(args: argparse.Namespace) -> int:
             return 2
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        deadline = time.monotonic() + max(0.0, args.start_delay)
-        while time.monotonic() < deadline:
+        delay_end = time.monotonic() + max(0.0, args.start_delay)
+        wait_end = delay_end + WAIT_SUBSCRIBERS_S
+        while rclpy.ok() and (time.monotonic() < delay_end or (
+                _topics_with_subscribers(replayer) < args.wait_subscribers
+                and time.monotonic() < wait_end)):
             executor.spin_once(timeout_sec=0.05)
+        if _topics_with_subscribers(replayer) < args.wait_subscribers:
+            node.get_logger().warning(f'only {_topics_with_subscribers(replayer)} of '
+                                      f'{args.wait_subscribers} topics have subscribers; '
+                                      'playing anyway')
         start = time.monotonic()
         replayer.start()
         while rclpy.ok() and not replayer.done:

@@ -28,6 +28,7 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
+from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import (
     QoSDurabilityPolicy,
@@ -137,6 +138,8 @@ class TrackerNode(Node):
         self.track_time_s = 0.0                # summed Tracker.track time (tracker FPS)
         self._last_message = ''
         self._lock = threading.Condition()
+        self._sync_lock = threading.Lock()     # synchroniser and camera_info
+        self._waiting_info: list = []          # pairs that came before any camera_info
         self._queue: collections.deque = collections.deque()
         self._busy = False
         self._stop = False
@@ -146,9 +149,15 @@ class TrackerNode(Node):
         self._frames_since_map = 0
 
         in_qos = sensor_qos(cfg.queue_size) if cfg.sensor_qos else reliable_qos(cfg.queue_size)
-        self.create_subscription(Image, cfg.color_topic, self._on_color, in_qos)
-        self.create_subscription(Image, cfg.depth_topic, self._on_depth, in_qos)
-        self.create_subscription(CameraInfo, cfg.camera_info_topic, self._on_info, in_qos)
+        # Reentrant: on a MultiThreadedExecutor several threads drain the inputs, so a
+        # busy interpreter does not overflow the readers' histories.
+        group = ReentrantCallbackGroup()
+        self.create_subscription(Image, cfg.color_topic, self._on_color, in_qos,
+                                 callback_group=group)
+        self.create_subscription(Image, cfg.depth_topic, self._on_depth, in_qos,
+                                 callback_group=group)
+        self.create_subscription(CameraInfo, cfg.camera_info_topic, self._on_info, in_qos,
+                                 callback_group=group)
 
         out = reliable_qos(10)
         self.pub_pose = self.create_publisher(PoseStamped, '~/pose', out)
@@ -178,24 +187,38 @@ class TrackerNode(Node):
 
     # --- input callbacks (never block) -------------------------------------------------------
     def _on_info(self, msg: CameraInfo) -> None:
-        self.camera_info = msg
+        with self._sync_lock:
+            self.camera_info = msg
+            waiting, self._waiting_info = list(self._waiting_info), []
+        self._enqueue(waiting)
 
     def _on_color(self, msg: Image) -> None:
-        self.counts['color_in'] += 1
-        self._enqueue(self.sync.add_color(messages.stamp_ns(msg.header.stamp), msg))
+        with self._sync_lock:
+            self.counts['color_in'] += 1
+            pairs = self.sync.add_color(messages.stamp_ns(msg.header.stamp), msg)
+        self._enqueue(pairs)
 
     def _on_depth(self, msg: Image) -> None:
-        self.counts['depth_in'] += 1
-        self._enqueue(self.sync.add_depth(messages.stamp_ns(msg.header.stamp), msg))
+        with self._sync_lock:
+            self.counts['depth_in'] += 1
+            pairs = self.sync.add_depth(messages.stamp_ns(msg.header.stamp), msg)
+        self._enqueue(pairs)
 
     def _enqueue(self, pairs) -> None:
         for ns, color, depth in pairs:
-            info = self.camera_info
-            if info is None:
-                self.warnings.warn('missing_camera_info',
-                                   f'no camera_info on {self.node_cfg.camera_info_topic} yet; '
-                                   'dropping frames until it arrives')
-                continue
+            with self._sync_lock:
+                info = self.camera_info
+                if info is None:
+                    # Hold a few frames: camera_info often arrives just after the first
+                    # images; beyond queue_size the oldest is dropped and counted.
+                    self._waiting_info.append((ns, color, depth))
+                    if len(self._waiting_info) > self.node_cfg.queue_size:
+                        self._waiting_info.pop(0)
+                        self.counts['frames_dropped_no_camera_info'] += 1
+                    self.warnings.warn('missing_camera_info',
+                                       f'no camera_info on {self.node_cfg.camera_info_topic} '
+                                       'yet; holding frames until it arrives')
+                    continue
             with self._lock:
                 if self._last_stamp_ns is not None and ns <= self._last_stamp_ns:
                     self.warnings.warn('stamp_backwards',

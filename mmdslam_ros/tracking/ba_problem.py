@@ -78,8 +78,8 @@ def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float) -> np.ndarray:
     return 1.0 / (sigma * z) ** 2
 
 
-def point_blocks(cam: Camera, bf: float, pose_idx, uv, depth, sigma2, lm_idx=None,
-                 P_w=None) -> list[ResidualBlock]:
+def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth, sigma2,
+                 lm_idx=None, P_w=None) -> list[ResidualBlock]:
     """Return the RGB-D (eq. 2) and 2D (eq. 1) point blocks; order: [rgbd, 2d].
 
     With `lm_idx` the blocks read landmarks from group 0 (BA); with `P_w` [N, 3] they
@@ -94,7 +94,9 @@ def point_blocks(cam: Camera, bf: float, pose_idx, uv, depth, sigma2, lm_idx=Non
         Pf = None if P_w is None else P_w[sel]
         if name == 'point_rgbd':
             obs = np.column_stack([uv[sel], uv[sel, 0] - bf / np.maximum(depth[sel], 1e-9)])
-            evaluate = _point_eval(factors.point_rgbd, cam, obs, pi, li, Pf, bf)
+            # With depth noise sigma_z = k z^2, bf/z has the constant std bf k.
+            row_scale = np.sqrt(sigma2[sel]) / max(bf * depth_sigma, 1e-9)
+            evaluate = _point_eval(factors.point_rgbd, cam, obs, pi, li, Pf, bf, row_scale)
             chi2 = CHI2_95[3]
         else:
             evaluate = _point_eval(factors.point_2d, cam, uv[sel], pi, li, Pf, None)
@@ -104,7 +106,7 @@ def point_blocks(cam: Camera, bf: float, pose_idx, uv, depth, sigma2, lm_idx=Non
     return blocks
 
 
-def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf):
+def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf, row_scale=None):
     extra = () if bf is None else (bf,)
 
     def evaluate(poses, landmarks):
@@ -114,6 +116,12 @@ def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf):
             m = obs.shape[1] if obs.ndim == 2 else 2
             return np.zeros((0, m)), np.zeros((0, m, 6)), np.zeros((0, m, 3))
         r, J_pose, J_P = fn(T, P, obs, cam.fx, cam.fy, cam.cx, cam.cy, *extra)
+        if row_scale is not None:
+            # Whiten eq. 2 under its full covariance: u_r shares the keypoint error of u,
+            # so (u_r - u) = bf (1/z - 1/d) carries the depth error alone.
+            r[:, 2] = (r[:, 2] - r[:, 0]) * row_scale
+            J_pose[:, 2] = (J_pose[:, 2] - J_pose[:, 0]) * row_scale[:, None]
+            J_P[:, 2] = (J_P[:, 2] - J_P[:, 0]) * row_scale[:, None]
         return r, J_pose, (None if lm_idx is None else J_P)
     return evaluate
 
@@ -163,7 +171,7 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: Trac
     Returns:
         (T_cw [4, 4], point inliers [N] bool, line inliers [M] bool).
     """
-    pblocks = point_blocks(cam, cfg.bf, 0, obs.uv, obs.depth, obs.sigma2, P_w=obs.P_w)
+    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth, obs.sigma2, P_w=obs.P_w)
     lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P, L_Q=obs.L_Q)
                if len(obs.seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]
@@ -207,7 +215,7 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
         (poses_cw [K, 4, 4], points [L, 3], lines [M, 6], point inliers [N] bool,
         line inliers [M_obs] bool, BAResult).
     """
-    pblocks = point_blocks(cam, cfg.bf, obs.pt_pose, obs.pt_uv, obs.pt_depth, obs.pt_sigma2,
+    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv, obs.pt_depth, obs.pt_sigma2,
                            lm_idx=obs.pt_lm)
     lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
                            lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])

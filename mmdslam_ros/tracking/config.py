@@ -19,6 +19,7 @@ class TrackerConfig:
     fast_threshold: int = 12            # FAST corner threshold (lower = more candidates)
     grid_cell: int = 40                 # cell size (px at 640 wide) for spreading features
     bf: float = 40.0                    # baseline x fx (px*m) for the virtual right coordinate
+    depth_sigma: float = 0.003          # depth noise std at 1 m (m, grows with z^2): RGB-D row
     depth_min: float = 0.1              # nearest usable depth (m)
     depth_max: float = 8.0              # farthest usable depth (m)
     min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)

@@ -31,14 +31,14 @@ def _to_camera(T_cw: np.ndarray, P_w: np.ndarray):
     R = T_cw[..., :3, :3]
     if T_cw.ndim == 2:
         return P_w @ R.T + T_cw[:3, 3], R
-    return np.einsum('nij,nj->ni', R, P_w) + T_cw[:, :3, 3], R
+    return np.matmul(R, P_w[:, :, None])[:, :, 0] + T_cw[:, :3, 3], R
 
 
 def _chain_rotation(J_X: np.ndarray, R: np.ndarray) -> np.ndarray:
     """Return ∂r/∂P_w = ∂r/∂X_c · R for J_X [N, m, 3]."""
     if R.ndim == 2:
         return J_X @ R
-    return np.einsum('nmi,nij->nmj', J_X, R)
+    return np.matmul(J_X, R)
 
 
 def _pose_jacobian(J_X: np.ndarray, X_c: np.ndarray) -> np.ndarray:
@@ -171,7 +171,7 @@ def line_2d(T_cw, P_w, Q_w, lines, fx, fy, cx, cy):
         X_c, R = _to_camera(T_cw, X_w)
         proj, J_pi = _projection(X_c, fx, fy, cx, cy)
         r[:, row] = l[:, 0] * proj[:, 0] + l[:, 1] * proj[:, 1] + l[:, 2]
-        J_X = np.einsum('nk,nkj->nj', l[:, :2], J_pi)[:, None, :]
+        J_X = (l[:, 0, None] * J_pi[:, 0] + l[:, 1, None] * J_pi[:, 1])[:, None, :]
         J_pose[:, row] = _pose_jacobian(J_X, X_c)[:, 0]
         J_X_w[:, row] = _chain_rotation(J_X, R)[:, 0]
     return r, J_pose, J_P, J_Q

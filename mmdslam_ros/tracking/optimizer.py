@@ -126,7 +126,8 @@ class NormalEquations:
     gp: np.ndarray  # [Kf, 6]
     Hll: list = field(default_factory=list)  # per group [Lf, d, d]
     gl: list = field(default_factory=list)  # per group [Lf, d]
-    W: list = field(default_factory=list)  # per group [Kf, Lf, 6, d] pose-landmark blocks
+    # per group [6·Kf, d·Lf] pose-landmark block row (row 6k+i, column d·l+j)
+    W: list = field(default_factory=list)
 
     def max_diagonal(self) -> float:
         """Return the largest diagonal entry of H (sets the scale of the damping)."""
@@ -136,15 +137,13 @@ class NormalEquations:
         return float(values.max()) if values.size else 0.0
 
 
-def _segment_sum(idx: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Sum rows of values [M, ...] that share idx [M] into [n, ...]."""
-    flat = values.reshape(len(values), -1)
-    if len(idx) == 0:
-        return np.zeros((n,) + values.shape[1:])
-    # A 0/1 sparse matrix product adds the rows without a Python loop or np.add.at.
-    S = scipy.sparse.csr_matrix((np.ones(len(idx)), (idx, np.arange(len(idx)))),
-                                shape=(n, len(idx)))
-    return np.asarray(S @ flat).reshape((n,) + values.shape[1:])
+def _summing_operator(rows: np.ndarray, cols: np.ndarray, shape) -> scipy.sparse.csr_matrix:
+    """Return the 0/1 matrix that adds observation cols into parameter rows.
+
+    Multiplying it with per-observation blocks [N, ...] sums them per parameter without a
+    Python loop or np.add.at; it is built once per problem and reused every iteration.
+    """
+    return scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=shape)
 
 
 @dataclass
@@ -172,10 +171,14 @@ def _linearize(block: ResidualBlock, poses: np.ndarray, landmarks) -> _Lineariza
     if block.lm_idx is not None and (J_lm is None or J_lm.shape[:2] != (n, m)):
         raise ValueError(f'{block.name}: has landmarks but evaluate returned J_lm '
                          f'{None if J_lm is None else J_lm.shape}')
+    chi2 = block.info * np.einsum('nm,nm->n', r, r)
+    # The whole-array test is cheap; rows are only inspected when it fails.
+    if np.isfinite(r).all() and np.isfinite(J_pose).all() and (
+            J_lm is None or np.isfinite(J_lm).all()):
+        return _Linearization(r, J_pose, J_lm if block.lm_idx is not None else None, chi2)
     finite = np.isfinite(r).all(1) & np.isfinite(J_pose).all((1, 2))
     if J_lm is not None:
         finite &= np.isfinite(J_lm).all((1, 2))
-    chi2 = block.info * np.einsum('nm,nm->n', r, r)
     if not finite.all():
         bad = ~finite
         r, J_pose = r.copy(), J_pose.copy()
@@ -343,42 +346,64 @@ class _BAProblem:
         self.dims = [g.values.shape[1] for g in groups]
 
     def linearize(self, poses, groups):
-        return [_linearize(b, poses, None if b.lm_idx is None else groups[b.group].values)
+        lins = [_linearize(b, poses, None if b.lm_idx is None else groups[b.group].values)
                 for b in self.blocks]
+        for b, lin in zip(self.blocks, lins):
+            if lin.J_lm is not None and lin.J_lm.shape[2] != self.dims[b.group]:
+                raise ValueError(f'{b.name}: J_lm has {lin.J_lm.shape[2]} columns but landmark '
+                                 f'group {b.group} has dimension {self.dims[b.group]}')
+        return lins
 
-    def normal_equations(self, lins, uses, robust) -> NormalEquations:
+    def prepare(self, uses):
+        """Build the summing operators for the observations in uses (per block, [N] bool)."""
+        self.uses = uses
+        self.ops = []
+        Kf = len(self.free_poses)
+        for block, use in zip(self.blocks, uses):
+            n = len(block)
+            kp = self.pose_map[block.pose_idx]
+            sel_p = np.flatnonzero(use & (kp >= 0))
+            ops = {'pose': _summing_operator(kp[sel_p], sel_p, (Kf, n))}
+            if block.lm_idx is not None:
+                Lf = len(self.free_lms[block.group])
+                kl = self.lm_maps[block.group][block.lm_idx]
+                sel_l = np.flatnonzero(use & (kl >= 0))
+                sel_b = np.flatnonzero(use & (kl >= 0) & (kp >= 0))
+                ops['lm'] = _summing_operator(kl[sel_l], sel_l, (Lf, n))
+                ops['pair'] = _summing_operator(kp[sel_b] * Lf + kl[sel_b], sel_b, (Kf * Lf, n))
+            self.ops.append(ops)
+
+    def normal_equations(self, lins, robust) -> NormalEquations:
+        """Assemble the block normal equations at a linearisation (after `prepare`)."""
         Kf = len(self.free_poses)
         Hpp = np.zeros((Kf, 6, 6))
         gp = np.zeros((Kf, 6))
         Hll = [np.zeros((len(f), d, d)) for f, d in zip(self.free_lms, self.dims)]
         gl = [np.zeros((len(f), d)) for f, d in zip(self.free_lms, self.dims)]
-        W = [np.zeros((Kf, len(f), 6, d)) for f, d in zip(self.free_lms, self.dims)]
-        for block, lin, use in zip(self.blocks, lins, uses):
+        W = [np.zeros((Kf * len(f), 6 * d)) for f, d in zip(self.free_lms, self.dims)]
+        for block, lin, use, ops in zip(self.blocks, lins, self.uses, self.ops):
+            n = len(block)
+            if n == 0:
+                continue
             w = _weights(block, lin, use, robust)
-            kp = self.pose_map[block.pose_idx]
-            Jp_w = lin.J_pose * w[:, None, None]
-            sel = use & (kp >= 0)
-            if sel.any():
-                Hpp += _segment_sum(kp[sel], np.einsum('nmi,nmj->nij', Jp_w[sel],
-                                                       lin.J_pose[sel]), Kf)
-                gp += _segment_sum(kp[sel], np.einsum('nmi,nm->ni', Jp_w[sel], lin.r[sel]), Kf)
-            if block.lm_idx is None:
+            J = lin.J_pose if lin.J_lm is None else np.concatenate([lin.J_pose, lin.J_lm], 2)
+            JtW = (J * w[:, None, None]).transpose(0, 2, 1)
+            # One batched product gives every per-observation block [[A, B], [Bᵀ, C]].
+            blocks_n = np.matmul(JtW, J)
+            grad_n = np.matmul(JtW, lin.r[:, :, None])[:, :, 0]
+            Hpp += (ops['pose'] @ blocks_n[:, :6, :6].reshape(n, 36)).reshape(Kf, 6, 6)
+            gp += ops['pose'] @ grad_n[:, :6]
+            if lin.J_lm is None:
                 continue
             gi = block.group
-            kl = self.lm_maps[gi][block.lm_idx]
+            d = self.dims[gi]
             Lf = len(self.free_lms[gi])
-            sel_l = use & (kl >= 0)
-            if not sel_l.any():
-                continue
-            Jl_w = lin.J_lm[sel_l] * w[sel_l, None, None]
-            Hll[gi] += _segment_sum(kl[sel_l], np.einsum('nmi,nmj->nij', Jl_w,
-                                                         lin.J_lm[sel_l]), Lf)
-            gl[gi] += _segment_sum(kl[sel_l], np.einsum('nmi,nm->ni', Jl_w, lin.r[sel_l]), Lf)
-            both = sel_l & (kp >= 0)
-            if both.any():
-                pair = kp[both] * Lf + kl[both]
-                B = np.einsum('nmi,nmj->nij', Jp_w[both], lin.J_lm[both])
-                W[gi] += _segment_sum(pair, B, Kf * Lf).reshape(W[gi].shape)
+            Hll[gi] += (ops['lm'] @ blocks_n[:, 6:, 6:].reshape(n, d * d)).reshape(Lf, d, d)
+            gl[gi] += ops['lm'] @ grad_n[:, 6:]
+            W[gi] += ops['pair'] @ blocks_n[:, :6, 6:].reshape(n, 6 * d)
+        # Rows (k, l) of 6×d blocks -> one dense [6·Kf, d·Lf] matrix for the Schur products.
+        W = [w.reshape(Kf, len(f), 6, d).transpose(0, 2, 1, 3).reshape(6 * Kf, len(f) * d)
+             for w, f, d in zip(W, self.free_lms, self.dims)]
         return NormalEquations(Hpp, gp, Hll, gl, W)
 
 
@@ -396,8 +421,34 @@ def build_normal_equations(poses_cw, fixed_poses, landmark_groups, blocks,
     groups = list(landmark_groups)
     problem = _BAProblem(np.asarray(poses_cw), fixed_poses, groups, blocks)
     lins = problem.linearize(np.asarray(poses_cw, dtype=np.float64), groups)
-    uses = [b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)]
-    return problem.normal_equations(lins, uses, robust)
+    problem.prepare([b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)])
+    return problem.normal_equations(lins, robust)
+
+
+def _inverse_blocks(A: np.ndarray) -> np.ndarray:
+    """Invert a stack of symmetric positive-definite d×d blocks [L, d, d]."""
+    if A.shape[1] == 3:
+        # Closed-form adjugate: a LAPACK call per 3×3 block costs more than the arithmetic.
+        a, b, c = A[:, 0, 0], A[:, 0, 1], A[:, 0, 2]
+        e, f, i = A[:, 1, 1], A[:, 1, 2], A[:, 2, 2]
+        co = np.stack([e * i - f * f, c * f - b * i, b * f - c * e,
+                       a * i - c * c, b * c - a * f, a * e - b * b], axis=1)
+        det = a * co[:, 0] + b * co[:, 1] + c * co[:, 2]
+        scale = np.abs(A).max(axis=(1, 2)) ** 3
+        if np.all(np.abs(det) > 1e-12 * scale):
+            inv = co[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]] / det[:, None]
+            return inv.reshape(-1, 3, 3)
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A)
+
+
+def _block_diagonal(blocks: np.ndarray) -> scipy.sparse.bsr_matrix:
+    """Return the sparse block-diagonal matrix of blocks [L, d, d]."""
+    L, d, _ = blocks.shape
+    return scipy.sparse.bsr_matrix((blocks, np.arange(L), np.arange(L + 1)),
+                                   shape=(L * d, L * d))
 
 
 def solve_schur(eq: NormalEquations, lam: float):
@@ -416,15 +467,14 @@ def solve_schur(eq: NormalEquations, lam: float):
     inverses = []
     for Hll, gl, W in zip(eq.Hll, eq.gl, eq.W):
         Lf, d = gl.shape
-        Hinv = np.linalg.inv(Hll + lam * np.eye(d)) if Lf else Hll
+        Hinv = _inverse_blocks(Hll + lam * np.eye(d)) if Lf else Hll
         inverses.append(Hinv)
         if Kf == 0 or Lf == 0:
             continue
-        Y = np.einsum('klid,lde->klie', W, Hinv)
-        Yf = Y.transpose(0, 2, 1, 3).reshape(n, Lf * d)
-        Wf = W.transpose(0, 2, 1, 3).reshape(n, Lf * d)
-        S -= Yf @ Wf.T
-        b += Yf @ gl.reshape(-1)
+        # Y = W·Hll⁻¹, computed as (Hll⁻¹·Wᵀ)ᵀ since the blocks are symmetric.
+        Y = (_block_diagonal(Hinv) @ W.T).T
+        S -= Y @ W.T
+        b += Y @ gl.reshape(-1)
     if Kf:
         try:
             dp = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S), b)
@@ -435,8 +485,12 @@ def solve_schur(eq: NormalEquations, lam: float):
     dp = dp.reshape(Kf, 6)
     dls = []
     for Hinv, gl, W in zip(inverses, eq.gl, eq.W):
-        rhs = -gl - np.einsum('klid,ki->ld', W, dp)
-        dls.append(np.einsum('lde,le->ld', Hinv, rhs))
+        Lf, d = gl.shape
+        if Lf == 0:
+            dls.append(np.zeros((0, d)))
+            continue
+        rhs = -gl - (dp.reshape(-1) @ W).reshape(Lf, d)
+        dls.append(np.matmul(Hinv, rhs[:, :, None])[:, :, 0])
     return dp, dls
 
 
@@ -452,9 +506,8 @@ def solve_dense(eq: NormalEquations, lam: float):
         a, z = offsets[i + 1], offsets[i + 2]
         if z > a:
             H[a:z, a:z] = scipy.linalg.block_diag(*Hll)
-            Wf = W.transpose(0, 2, 1, 3).reshape(6 * Kf, -1)
-            H[:6 * Kf, a:z] = Wf
-            H[a:z, :6 * Kf] = Wf.T
+            H[:6 * Kf, a:z] = W
+            H[a:z, :6 * Kf] = W.T
     x = np.linalg.solve(H + lam * np.eye(len(H)), -g)
     dp = x[:6 * Kf].reshape(Kf, 6)
     dls = [x[offsets[i + 1]:offsets[i + 2]].reshape(gl.shape) for i, gl in enumerate(eq.gl)]
@@ -505,9 +558,10 @@ def bundle_adjust(poses_cw: np.ndarray, fixed_poses: np.ndarray, landmark_groups
     lins = problem.linearize(poses, groups)
     _warn_non_finite('bundle_adjust', blocks, lins)
     uses = [b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)]
+    problem.prepare(uses)
     cost = _cost(blocks, lins, uses, robust)
     history = [cost]
-    eq = problem.normal_equations(lins, uses, robust)
+    eq = problem.normal_equations(lins, robust)
     lam = lambda0 * max(eq.max_diagonal(), 1e-12)
     nu = 2.0
     its = 0
@@ -534,7 +588,7 @@ def bundle_adjust(poses_cw: np.ndarray, fixed_poses: np.ndarray, landmark_groups
             nu *= 2.0
         if not accepted:
             break
-        eq = problem.normal_equations(lins, uses, robust)
+        eq = problem.normal_equations(lins, robust)
         if np.abs(step).max() < _STEP_TOL or decrease <= _COST_TOL * max(cost, 1e-300):
             break
     chi2 = [lin.chi2 for lin in lins]

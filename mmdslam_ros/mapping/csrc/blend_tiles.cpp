@@ -4,8 +4,10 @@
 // Plain C ABI over raw arrays so that it loads with ctypes: no torch headers, builds in a
 // second or two. OpenMP runs one tile per task. The formulas are exactly those of
 // raster_torch.blend_tiles (the reference); the tests hold the two together.
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <vector>
 
 #ifdef _OPENMP
@@ -46,17 +48,54 @@ struct TileData {
   }
 };
 
+// exp() that the compiler can vectorise: Cephes' single-precision polynomial (about 1 ulp,
+// as torch's own vectorised expf). Double precision keeps std::exp, for the exact tests.
+inline float vexp(float x) {
+  x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
+  const float n = std::nearbyint(x * 1.44269504088896341f);
+  const float r = (x - n * 0.693359375f) + n * 2.12194440e-4f;
+  float p = 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  int32_t bits;
+  const int32_t e = (static_cast<int32_t>(n) + 127) << 23;
+  std::memcpy(&bits, &p, sizeof(bits));
+  bits += e - (127 << 23);
+  float out;
+  std::memcpy(&out, &bits, sizeof(out));
+  return out;
+}
+inline double vexp(double x) { return std::exp(x); }
+
+struct Span {
+  int32_t k, x0, x1;  // list entry k may reach alpha >= 1/255 only on pixels x0..x1
+};
+
+// For one pixel row, the entries of the tile list whose footprint crosses it and the
+// pixel span where each can matter: power >= skip solved for dx (a quadratic), widened by
+// a margin so that the exact per-pixel test, not this bound, decides. Keeps list order.
 template <typename S>
-inline bool eval_alpha(const TileData<S>& t, int64_t k, S px, S py, S& dx, S& dy, S& power,
-                       S& G, S& raw, S& a) {
-  dx = t.mx[k] - px;
-  dy = t.my[k] - py;
-  power = S(-0.5) * (t.ca[k] * dx * dx + t.cc[k] * dy * dy) - t.cb[k] * dx * dy;
-  if (power > 0 || power < t.skip[k]) return false;
-  G = std::exp(power);
-  raw = t.op[k] * G;
-  a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
-  return a >= S(kAlphaMin);
+void row_spans(const TileData<S>& t, int64_t n, int64_t y, int64_t xa, int64_t xb,
+               std::vector<Span>& spans) {
+  spans.clear();
+  for (int64_t k = 0; k < n; ++k) {
+    const double ca = t.ca[k], cb = t.cb[k], cc = t.cc[k];
+    const double dy = double(t.my[k]) - double(y);
+    // 0.5 ca dx^2 + cb dy dx + 0.5 cc dy^2 + skip <= 0
+    const double disc = cb * cb * dy * dy - ca * (cc * dy * dy + 2.0 * double(t.skip[k]));
+    if (!(disc >= 0.0) || !(ca > 0.0)) continue;
+    const double root = std::sqrt(disc);
+    const double dx_lo = (-cb * dy - root) / ca, dx_hi = (-cb * dy + root) / ca;
+    const double mx = t.mx[k];
+    const double lo = std::ceil(mx - dx_hi - 1e-3), hi = std::floor(mx - dx_lo + 1e-3);
+    const int64_t x0 = lo > double(xa) ? int64_t(lo) : xa;
+    const int64_t x1 = hi < double(xb) ? int64_t(hi) : xb;
+    if (x0 <= x1) spans.push_back({int32_t(k), int32_t(x0), int32_t(x1)});
+  }
 }
 
 template <typename S>
@@ -68,37 +107,67 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
 #pragma omp parallel num_threads(n_threads)
   {
     TileData<S> t;
+    std::vector<Span> spans;
+    std::vector<S> T, r, g, b, d;
+    std::vector<int32_t> count;
+    std::vector<int32_t> done;
 #pragma omp for schedule(dynamic, 1)
     for (int64_t ti = 0; ti < n_tiles; ++ti) {
       const int64_t start = ranges[2 * ti], n = ranges[2 * ti + 1] - start;
       t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
-      const int64_t x0 = (ti % tiles_x) * tile, y0 = (ti / tiles_x) * tile;
+      const int64_t xa = (ti % tiles_x) * tile, y0 = (ti / tiles_x) * tile;
+      const int64_t xb = std::min(xa + tile, width) - 1;
+      const int64_t nx = xb - xa + 1;
       for (int64_t y = y0; y < y0 + tile && y < height; ++y) {
-        for (int64_t x = x0; x < x0 + tile && x < width; ++x) {
-          const S px = S(x), py = S(y);
-          S T = 1, r = 0, g = 0, b = 0, d = 0;
-          int32_t count = 0;
-          for (int64_t k = 0; k < n; ++k) {
-            S dx, dy, power, G, raw, a;
-            if (!eval_alpha(t, k, px, py, dx, dy, power, G, raw, a)) continue;
-            const S test_T = T * (S(1) - a);
-            if (test_T < S(kTMin)) break;
-            const S w = a * T;
-            r += t.c0[k] * w;
-            g += t.c1[k] * w;
-            b += t.c2[k] * w;
-            d += t.z[k] * w;
-            T = test_T;
-            count = static_cast<int32_t>(k + 1);
+        row_spans(t, n, y, xa, xb, spans);
+        T.assign(nx, S(1));
+        for (auto* v : {&r, &g, &b, &d}) v->assign(nx, S(0));
+        count.assign(nx, 0);
+        done.assign(nx, 0);
+        int64_t active = nx;
+        const S py = S(y);
+        // Gaussian-major order visits only candidate pixels; per pixel the list order,
+        // and so the result, is that of the pixel-by-pixel loop.
+        for (const Span& sp : spans) {
+          const int64_t k = sp.k;
+          const S mx = t.mx[k], dy = t.my[k] - py, ca = t.ca[k], cb = t.cb[k], cc = t.cc[k];
+          const S op = t.op[k], c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
+          const int32_t kk = static_cast<int32_t>(k + 1);
+          int64_t stopped = 0;
+          // Branch-free so that it vectorises over the pixels of the span.
+#pragma omp simd reduction(+ : stopped)
+          for (int64_t x = sp.x0; x <= sp.x1; ++x) {
+            const int64_t i = x - xa;
+            const S dx = mx - S(x);
+            const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+            const S raw = op * vexp(power);
+            const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
+            const bool valid = !done[i] && power <= S(0) && a >= S(kAlphaMin);
+            const S test_T = T[i] * (S(1) - a);
+            const bool stop = valid && test_T < S(kTMin);
+            const bool use = valid && !stop;
+            done[i] = done[i] || stop;
+            stopped += stop ? 1 : 0;
+            const S w = use ? a * T[i] : S(0);
+            r[i] += c0 * w;
+            g[i] += c1 * w;
+            b[i] += c2 * w;
+            d[i] += z * w;
+            T[i] = use ? test_T : T[i];
+            count[i] = use ? kk : count[i];
           }
-          const int64_t p = y * width + x;
-          out_color[3 * p] = r + T * bg[0];
-          out_color[3 * p + 1] = g + T * bg[1];
-          out_color[3 * p + 2] = b + T * bg[2];
-          out_depth[p] = d;
-          out_alpha[p] = S(1) - T;
-          out_T[p] = T;
-          out_count[p] = count;
+          active -= stopped;
+          if (active == 0) break;
+        }
+        for (int64_t i = 0; i < nx; ++i) {
+          const int64_t p = y * width + xa + i;
+          out_color[3 * p] = r[i] + T[i] * bg[0];
+          out_color[3 * p + 1] = g[i] + T[i] * bg[1];
+          out_color[3 * p + 2] = b[i] + T[i] * bg[2];
+          out_depth[p] = d[i];
+          out_alpha[p] = S(1) - T[i];
+          out_T[p] = T[i];
+          out_count[p] = count[i];
         }
       }
     }
@@ -112,6 +181,21 @@ inline void atomic_add(S* dst, S v) {
 }
 
 template <typename S>
+struct PixelGrads {
+  // Back-to-front state of the pixels of one tile row, one array per quantity (vectorises).
+  std::vector<S> T, T_final, dC0, dC1, dC2, dD, bg_term;
+  std::vector<S> acc_r, acc_g, acc_b, acc_d, last_a, last_r, last_g, last_b, last_d;
+  std::vector<int32_t> count;
+
+  void reset(int64_t n) {
+    for (auto* v : {&T, &T_final, &dC0, &dC1, &dC2, &dD, &bg_term}) v->resize(n);
+    for (auto* v : {&acc_r, &acc_g, &acc_b, &acc_d, &last_a, &last_r, &last_g, &last_b,
+                    &last_d}) v->assign(n, S(0));
+    count.resize(n);
+  }
+};
+
+template <typename S>
 void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
               const S* means2d, const S* conics, const S* colors, const S* opac,
               const S* depths, const S* bg, int64_t width, int64_t height, int64_t tiles_x,
@@ -121,6 +205,8 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
 #pragma omp parallel num_threads(n_threads)
   {
     TileData<S> t;
+    std::vector<Span> spans;
+    PixelGrads<S> ps;
     std::vector<S> acc;  // per list entry: mx, my, ca, cb, cc, r, g, b, o, z
     constexpr int kG = 10;
 #pragma omp for schedule(dynamic, 1)
@@ -129,52 +215,90 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
       if (n == 0) continue;
       t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
       acc.assign(n * kG, S(0));
-      const int64_t x0 = (ti % tiles_x) * tile, y0 = (ti / tiles_x) * tile;
+      const int64_t xa = (ti % tiles_x) * tile, y0 = (ti / tiles_x) * tile;
+      const int64_t xb = std::min(xa + tile, width) - 1;
+      const int64_t nx = xb - xa + 1;
       for (int64_t y = y0; y < y0 + tile && y < height; ++y) {
-        for (int64_t x = x0; x < x0 + tile && x < width; ++x) {
-          const int64_t p = y * width + x;
-          const S px = S(x), py = S(y);
-          const S T_final = final_T[p];
-          const S dC0 = dl_color[3 * p], dC1 = dl_color[3 * p + 1], dC2 = dl_color[3 * p + 2];
-          const S dD = dl_depth[p], dA = dl_alpha[p];
-          const S bg_dot = bg[0] * dC0 + bg[1] * dC1 + bg[2] * dC2;
-          S T = T_final;
-          S acc_r = 0, acc_g = 0, acc_b = 0, acc_d = 0;
-          S last_a = 0, last_r = 0, last_g = 0, last_b = 0, last_d = 0;
-          for (int64_t k = counts[p] - 1; k >= 0; --k) {
-            S dx, dy, power, G, raw, a;
-            if (!eval_alpha(t, k, px, py, dx, dy, power, G, raw, a)) continue;
+        ps.reset(nx);
+        int32_t max_count = 0;
+        for (int64_t i = 0; i < nx; ++i) {
+          const int64_t p = y * width + xa + i;
+          ps.T[i] = ps.T_final[i] = final_T[p];
+          ps.dC0[i] = dl_color[3 * p];
+          ps.dC1[i] = dl_color[3 * p + 1];
+          ps.dC2[i] = dl_color[3 * p + 2];
+          ps.dD[i] = dl_depth[p];
+          // alpha = 1 - prod(1 - a_j) and background * prod(1 - a_j).
+          ps.bg_term[i] = dl_alpha[p] - (bg[0] * ps.dC0[i] + bg[1] * ps.dC1[i]
+                                         + bg[2] * ps.dC2[i]);
+          ps.count[i] = counts[p];
+          max_count = std::max(max_count, ps.count[i]);
+        }
+        if (max_count == 0) continue;
+        row_spans(t, max_count, y, xa, xb, spans);
+        const S py = S(y);
+        for (auto it = spans.rbegin(); it != spans.rend(); ++it) {
+          const int64_t k = it->k;
+          const S mx = t.mx[k], dy = t.my[k] - py, ca = t.ca[k], cb = t.cb[k], cc = t.cc[k];
+          const S op = t.op[k], c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
+          const int32_t kk = static_cast<int32_t>(k);
+          S g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0, g7 = 0, g8 = 0, g9 = 0;
+#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
+          for (int64_t x = it->x0; x <= it->x1; ++x) {
+            const int64_t i = x - xa;
+            const S dx = mx - S(x);
+            const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+            const S G = vexp(power);
+            const S raw = op * G;
+            const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
+            const bool valid = kk < ps.count[i] && power <= S(0) && a >= S(kAlphaMin);
             const S one_minus = S(1) - a;
-            T = T / one_minus;  // transmittance in front of Gaussian k
-            const S w = a * T;
-            S* gk = &acc[k * kG];
-            gk[5] += w * dC0;
-            gk[6] += w * dC1;
-            gk[7] += w * dC2;
-            gk[9] += w * dD;
+            const S T = valid ? ps.T[i] / one_minus : ps.T[i];  // in front of Gaussian k
+            const S w = valid ? a * T : S(0);
+            g5 += w * ps.dC0[i];
+            g6 += w * ps.dC1[i];
+            g7 += w * ps.dC2[i];
+            g9 += w * ps.dD[i];
             // Colour / depth of everything behind k, as seen through k.
-            acc_r = last_a * last_r + (S(1) - last_a) * acc_r;
-            acc_g = last_a * last_g + (S(1) - last_a) * acc_g;
-            acc_b = last_a * last_b + (S(1) - last_a) * acc_b;
-            acc_d = last_a * last_d + (S(1) - last_a) * acc_d;
-            last_a = a;
-            last_r = t.c0[k];
-            last_g = t.c1[k];
-            last_b = t.c2[k];
-            last_d = t.z[k];
-            S dl_da = ((t.c0[k] - acc_r) * dC0 + (t.c1[k] - acc_g) * dC1
-                       + (t.c2[k] - acc_b) * dC2 + (t.z[k] - acc_d) * dD) * T;
-            // alpha = 1 - prod(1 - a_j) and background * prod(1 - a_j).
-            dl_da += (dA - bg_dot) * T_final / one_minus;
-            if (raw > S(kAlphaMax)) continue;  // clamped: no gradient to o or G
-            gk[8] += G * dl_da;
-            const S dl_dpower = t.op[k] * G * dl_da;
-            gk[0] += -dl_dpower * (t.ca[k] * dx + t.cb[k] * dy);
-            gk[1] += -dl_dpower * (t.cc[k] * dy + t.cb[k] * dx);
-            gk[2] += S(-0.5) * dl_dpower * dx * dx;
-            gk[3] += -dl_dpower * dx * dy;
-            gk[4] += S(-0.5) * dl_dpower * dy * dy;
+            const S la = ps.last_a[i];
+            const S acc_r = valid ? la * ps.last_r[i] + (S(1) - la) * ps.acc_r[i] : ps.acc_r[i];
+            const S acc_g = valid ? la * ps.last_g[i] + (S(1) - la) * ps.acc_g[i] : ps.acc_g[i];
+            const S acc_b = valid ? la * ps.last_b[i] + (S(1) - la) * ps.acc_b[i] : ps.acc_b[i];
+            const S acc_d = valid ? la * ps.last_d[i] + (S(1) - la) * ps.acc_d[i] : ps.acc_d[i];
+            const S dl_da = ((c0 - acc_r) * ps.dC0[i] + (c1 - acc_g) * ps.dC1[i]
+                             + (c2 - acc_b) * ps.dC2[i] + (z - acc_d) * ps.dD[i]) * T
+                            + ps.bg_term[i] * ps.T_final[i] / one_minus;
+            // A clamped alpha passes no gradient to the opacity or the Gaussian's shape.
+            const S dl_dG = valid && raw <= S(kAlphaMax) ? dl_da : S(0);
+            g8 += G * dl_dG;
+            const S dl_dpower = op * G * dl_dG;
+            g0 += -dl_dpower * (ca * dx + cb * dy);
+            g1 += -dl_dpower * (cc * dy + cb * dx);
+            g2 += S(-0.5) * dl_dpower * dx * dx;
+            g3 += -dl_dpower * dx * dy;
+            g4 += S(-0.5) * dl_dpower * dy * dy;
+            ps.T[i] = T;
+            ps.acc_r[i] = acc_r;
+            ps.acc_g[i] = acc_g;
+            ps.acc_b[i] = acc_b;
+            ps.acc_d[i] = acc_d;
+            ps.last_a[i] = valid ? a : la;
+            ps.last_r[i] = valid ? c0 : ps.last_r[i];
+            ps.last_g[i] = valid ? c1 : ps.last_g[i];
+            ps.last_b[i] = valid ? c2 : ps.last_b[i];
+            ps.last_d[i] = valid ? z : ps.last_d[i];
           }
+          S* gk = &acc[k * kG];
+          gk[0] += g0;
+          gk[1] += g1;
+          gk[2] += g2;
+          gk[3] += g3;
+          gk[4] += g4;
+          gk[5] += g5;
+          gk[6] += g6;
+          gk[7] += g7;
+          gk[8] += g8;
+          gk[9] += g9;
         }
       }
       // A Gaussian appears once per tile but may appear in several tiles at once.

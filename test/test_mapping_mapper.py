@@ -1,0 +1,107 @@
+"""Mapper core: fitting a tiny synthetic scene, pose updates, input checks, threading."""
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+from mmdslam_ros.evaluation.image_metrics import psnr
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping.config import MapperConfig
+from mmdslam_ros.mapping.mapper import Mapper
+
+KEYFRAMES = (0, 6, 12, 18, 24)
+HELD_OUT = (3, 9, 15, 21)
+
+
+@pytest.fixture(scope='module')
+def seq():
+    torch.set_num_threads(1)
+    return SyntheticSequence(SyntheticConfig(scene='atlanta_room', width=64, height=48,
+                                             n_frames=25, seed=0))
+
+
+def keyframe(seq, i, lines=True):
+    f = seq[i]
+    return Keyframe(i, f.stamp, f.color, f.depth, f.camera, f.gt_pose,
+                    lines_w=seq.line_segments_world() if lines else np.zeros((0, 2, 3)))
+
+
+def held_out_psnr(mapper, seq):
+    vals = []
+    for i in HELD_OUT:
+        f = seq[i]
+        color, _, _ = mapper.render(f.camera, f.gt_pose)
+        vals.append(psnr(color, f.color, mask=f.depth > 0))
+    return float(np.mean(vals))
+
+
+def test_training_raises_held_out_psnr(seq):
+    cfg = MapperConfig(train_scale=1.0, init_stride=2, conversion_interval=50, tss_n=2)
+    mapper = Mapper(cfg, device='cpu')
+    for i in KEYFRAMES:
+        mapper.add_keyframe(keyframe(seq, i))
+    mapper.apply_pending()
+    before = held_out_psnr(mapper, seq)
+    out = mapper.train(300)
+    after = held_out_psnr(mapper, seq)
+    # Seeded from exact depth the map already looks roughly right (~24 dB); 300 steps must
+    # add a clear margin on views it never trained on (it reaches ~27-28 dB here).
+    assert after > before + 2.0 and after > 25.5, (before, after)
+    assert out['iterations'] == 300 and out['keyframes'] == len(KEYFRAMES)
+    counts = out['counts']
+    assert sum(counts.values()) == out['n_gaussians'] == len(mapper.model)
+    assert sum(v for k, v in counts.items() if k.startswith('stable')) > 0  # TSS promoted some
+    assert out['l_shape'] >= 0 and 0 <= out['l_dir'] <= 1
+
+
+def test_update_poses_moves_the_training_keyframe(seq):
+    mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, densify_start=10_000))
+    mapper.add_keyframe(keyframe(seq, 0, lines=False))
+    fitted = mapper.train(60)['l_rgb']
+    moved = seq[0].gt_pose.copy()
+    moved[:3, 3] += moved[:3, :3] @ np.array([0.15, 0.0, 0.0])
+    mapper.update_poses({0: moved, 99: np.eye(4)})     # 99: not a keyframe (ignored)
+    shifted = mapper.train(1)['l_rgb']
+    assert np.allclose(mapper.views[0].T_wc, moved)
+    # The image no longer matches the map seen from the corrected pose.
+    assert shifted > 1.5 * fitted
+    with pytest.raises(ValueError, match='finite 4x4'):
+        mapper.update_poses({0: np.full((4, 4), np.nan)})
+
+
+def test_bad_keyframes_are_named(seq):
+    mapper = Mapper(MapperConfig(train_scale=1.0))
+    f = seq[0]
+    with pytest.raises(ValueError, match='sizes differ'):
+        mapper.add_keyframe(Keyframe(0, f.stamp, f.color, f.depth[:-1], f.camera, f.gt_pose))
+    with pytest.raises(ValueError, match='uint8'):
+        mapper.add_keyframe(Keyframe(0, f.stamp, f.color.astype(np.float32), f.depth,
+                                     f.camera, f.gt_pose))
+    depth = f.depth.copy()
+    depth[:5] = np.nan
+    with pytest.warns(UserWarning, match='NaN'):
+        mapper.add_keyframe(Keyframe(0, f.stamp, f.color, depth, f.camera, f.gt_pose))
+    mapper.apply_pending()
+    assert bool((mapper.views[0].depth[:5] == 0).all())
+    assert np.isfinite(mapper.model.means.detach().numpy()).all()
+
+
+def test_keyframes_added_while_training_run_queue_up(seq):
+    mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=4))
+    mapper.add_keyframe(keyframe(seq, 0, lines=False))
+    worker = threading.Thread(target=mapper.train, args=(40,))
+    worker.start()
+    for i in (6, 12):
+        mapper.add_keyframe(keyframe(seq, i, lines=False))
+    worker.join(timeout=120)
+    assert not worker.is_alive()
+    mapper.apply_pending()
+    assert sorted(mapper.views) == [0, 6, 12]
+    color, depth, alpha = mapper.render(seq[6].camera, seq[6].gt_pose)
+    assert color.shape == (48, 64, 3) and color.dtype == np.uint8
+    assert depth.dtype == np.float32 and alpha.max() > 0.9
+    valid = (depth > 0) & (seq[6].depth > 0)
+    rel = np.abs(depth[valid] - seq[6].depth[valid]) / seq[6].depth[valid]
+    assert np.median(rel) < 0.05      # the map sits on the true surfaces
