@@ -39,7 +39,10 @@ def run(tmp_path_factory):
     from mmdslam_ros.nodes.tracker_node import reliable_qos
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp('integration')
-    seq = SyntheticSequence(noisy(SyntheticConfig(width=320, height=240, n_frames=N_FRAMES)))
+    # 10 Hz: 40 frames span 4 s of the hand-held path (~0.2 m RMS spread), enough motion
+    # for the ATE to mean something.
+    seq = SyntheticSequence(noisy(SyntheticConfig(width=320, height=240, n_frames=N_FRAMES,
+                                                  fps=10.0)))
     bag = tmp / 'bag'
     write_bag(seq, bag, progress=False)
     seen = {k: [] for k in ('pose', 'odom', 'path', 'lines', 'state', 'render', 'stats')}
@@ -61,7 +64,7 @@ def run(tmp_path_factory):
                     bundles.append(kf)
         return cb
 
-    mapper_cfg = MapperConfig(iterations_per_keyframe=30)
+    mapper_cfg = MapperConfig(iterations_per_keyframe=20)
     with InProcessSlam(TrackerConfig(), mapper_cfg,
                        {'sensor_qos': False, 'max_pending_frames': 1000, 'queue_size': 100,
                         'publish_map_every_n': 5, 'output_dir': str(tmp / 'tracker')},
@@ -170,8 +173,11 @@ def test_trajectory_and_renders_beat_trivial_baselines(run):
     gt = seq.gt_poses[:N_FRAMES, :3, 3]
     # Standing still at the mean position: the ATE a tracker that learnt nothing would get.
     still = float(np.sqrt(np.mean(np.sum((gt - gt.mean(axis=0)) ** 2, axis=1))))
-    assert res['ate_rmse_m'] < 0.15, res['ate']
-    assert res['ate_rmse_m'] < 0.75 * still, (res['ate_rmse_m'], still)
+    assert still > 0.1
+    # The plain-Python tracker reaches a few mm here; 3 cm leaves room for the thread
+    # timing of local BA under DDS while still failing a tracker that drifts or jumps.
+    assert res['ate_rmse_m'] < 0.03, res['ate']
+    assert res['ate_rmse_m'] < 0.2 * still, (res['ate_rmse_m'], still)
     # A render must explain the view better than the image's own mean colour: that
     # flat image scores ~10-12 dB on these textured rooms; a trained map is far above.
     flat = []

@@ -225,3 +225,17 @@ def test_line_blocks_pose_only_recover_pose():
     T0 = se3_exp(np.array([0.03, -0.02, 0.04, 0.02, -0.03, 0.01])) @ T
     result = optimize_pose(T0, [b2, b3])
     np.testing.assert_allclose(result.T_cw, T, atol=1e-6)
+
+
+def test_points_behind_the_camera_give_nan_rows():
+    T = np.eye(4)
+    P = np.array([[0.1, 0.2, 2.0], [0.1, 0.2, -2.0], [0.0, 0.0, 0.0]])
+    uv = np.full((3, 2), 300.0)
+    for r, J_pose, J_P in (factors.point_2d(T, P, uv, FX, FY, CX, CY),
+                           factors.point_rgbd(T, P, np.full((3, 3), 300.0), FX, FY, CX, CY,
+                                              BF)):
+        assert np.isfinite(r[0]).all() and np.isfinite(J_pose[0]).all()
+        assert np.isnan(r[1:]).all() and np.isnan(J_P[1:]).all()
+    lc = factors.line_coefficients(np.array([[0.0, 0.0]] * 3), np.array([[5.0, 1.0]] * 3))
+    r, _, _, _ = factors.line_2d(T, P, P[[0, 0, 0]], lc, FX, FY, CX, CY)
+    assert np.isfinite(r[0]).all() and np.isnan(r[1:, 0]).all() and np.isfinite(r[:, 1]).all()

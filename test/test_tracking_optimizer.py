@@ -308,6 +308,12 @@ def test_schur_solution_equals_dense_solve():
     point_fixed[3] = True
     groups = [LandmarkGroup(np.vstack([P0, [0.0, 0.0, 5.0]]), fixed=point_fixed),
               LandmarkGroup(L0)]
+    # A block that sees the same landmarks twice from the same keyframe.
+    k_dup = np.r_[1, 1, 2, 2]
+    i_dup = np.r_[5, 5, 7, 7]
+    blocks.append(factors.point_2d_block(project(poses[1], P[[5, 5]]).tolist()
+                                         + project(poses[2], P[[7, 7]]).tolist(),
+                                         FX, FY, CX, CY, pose_idx=k_dup, lm_idx=i_dup))
     eq = build_normal_equations(start, fixed, groups, blocks, robust=False)
     assert eq.Hpp.shape == (2, 6, 6) and eq.Hll[0].shape == (11, 3, 3)
     # Reference: the full Jacobian assembled column by column from the blocks' outputs.
@@ -386,3 +392,18 @@ def test_bundle_adjust_reaches_the_least_squares_minimum_of_scipy():
         assert dt < 1e-6 and dr < 1e-5
     np.testing.assert_allclose(result.landmark_groups[0].values, ref.x[12:].reshape(-1, 3),
                                atol=1e-5)
+
+
+def test_optimize_pose_flags_points_behind_the_camera():
+    rng = np.random.default_rng(28)
+    T = look_pose(rng)
+    P = scene_points(rng, 100)
+    uv = project(T, P)
+    # Mirror five points through the camera centre: behind it, projecting to the same pixel.
+    C = se3_inverse(T)[:3, 3]
+    P[:5] = 2 * C - P[:5]
+    block = factors.point_2d_block(uv, FX, FY, CX, CY, points_w=P)
+    with pytest.warns(RuntimeWarning, match='behind'):
+        result = optimize_pose(perturb(T, 0.01, 0.5), [block])
+    assert not result.inliers[0][:5].any() and result.inliers[0][5:].all()
+    assert pose_error(result.T_cw, T)[0] < 1e-7

@@ -26,6 +26,7 @@ class MapperConfig:
     tss_n: int = 3                       # promote Weak -> Stable when TSS reaches this
     line_ratio: float = 3.0              # line when s_max / s_mid exceeds this
     surface_ratio: float = 3.0           # surface when s_mid / s_min exceeds this (and not line)
+    point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
     split_phi: float = 1.0               # eq. 13 scaling factor phi of typed splits
     merge_distance: float = 0.02         # metres: neighbourhood (voxel) size for merging
     merge_scale: float = 0.01            # metres: only Stable ones with dominant scale below merge

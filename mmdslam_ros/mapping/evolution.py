@@ -40,8 +40,15 @@ def classify(scales: torch.Tensor, line_ratio: float, surface_ratio: float) -> t
     return t
 
 
-def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, tss_n: int) -> int:
+def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, tss_n: int,
+               point_ratio: float = float('inf')) -> int:
     """Reclassify Weak Gaussians, update their TSS and promote those reaching `tss_n`.
+
+    Args:
+        point_ratio: a point is promoted only if s_max / s_min is below this. Our addition:
+            "point" is the catch-all class, so a Gaussian with both ratios just under the
+            line/surface thresholds (s_max / s_min up to their product) would otherwise be
+            forced isotropic; such ones stay Weak (their TSS keeps counting).
 
     Returns:
         The number of Gaussians promoted to Stable.
@@ -50,11 +57,14 @@ def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, ts
         weak = torch.nonzero(model.states == WEAK)[:, 0]
         if weak.numel() == 0:
             return 0
-        new_t = classify(model.effective_scales()[weak], line_ratio, surface_ratio)
+        scales = model.effective_scales()[weak]
+        new_t = classify(scales, line_ratio, surface_ratio)
         same = new_t == model.types[weak]
         model.tss[weak] = torch.where(same, model.tss[weak] + 1, torch.zeros_like(new_t))
         model.types[weak] = new_t
-        ready = weak[model.tss[weak] >= tss_n]
+        ok = model.tss[weak] >= tss_n
+        ok &= (new_t != POINT) | (scales.max(1).values / scales.min(1).values < point_ratio)
+        ready = weak[ok]
         model.promote(ready)
         return int(ready.numel())
 
@@ -342,6 +352,7 @@ class MultiMetaStrategy(DefaultStrategy):
     tss_n: int = 3                       # promote at TSS = n
     line_ratio: float = 3.0              # line when s_max / s_mid > this
     surface_ratio: float = 3.0           # surface when s_mid / s_min > this
+    point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
     split_phi: float = 1.0               # phi of eq. 13
     merge_distance: float = 0.02         # voxel size of the merge neighbourhood (metres)
     merge_scale: float = 0.01            # merge only Stable ones with dominant scale below
@@ -352,7 +363,7 @@ class MultiMetaStrategy(DefaultStrategy):
         super().step_post_backward(model, info, state, step)
         if step > 0 and step % self.conversion_interval == 0:
             state['n_promoted'] += update_tss(model, self.line_ratio, self.surface_ratio,
-                                              self.tss_n)
+                                              self.tss_n, self.point_ratio)
 
     def split_rows(self, model: GaussianModel, idx: torch.Tensor, state: dict) -> dict:
         """Stable lines split along u, Stable surfaces in plane, the rest as 3DGS."""
@@ -397,5 +408,6 @@ def strategy_from_config(cfg) -> DefaultStrategy:
         return DefaultStrategy(**common)
     return MultiMetaStrategy(conversion_interval=cfg.conversion_interval, tss_n=cfg.tss_n,
                              line_ratio=cfg.line_ratio, surface_ratio=cfg.surface_ratio,
+                             point_ratio=cfg.point_ratio,
                              split_phi=cfg.split_phi, merge_distance=cfg.merge_distance,
                              merge_scale=cfg.merge_scale, max_merges=cfg.max_merges, **common)

@@ -19,6 +19,7 @@ import collections
 import json
 import threading
 import time
+import traceback
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -259,7 +260,9 @@ class TrackerNode(Node):
                 else:
                     self._process(*item)
             except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the node
-                self.warnings.warn('tracker_error', f'tracking failed on a frame: {exc!r}')
+                where = traceback.extract_tb(exc.__traceback__)[-1]
+                self.warnings.warn('tracker_error', f'tracking failed on a frame: {exc!r} '
+                                   f'({Path(where.filename).name}:{where.lineno})')
             finally:
                 with self._lock:
                     self._busy = False

@@ -18,8 +18,12 @@ from mmdslam_ros.geometry import transform_points
 from mmdslam_ros.tracking import factors
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.features import LineFeatures, PointFeatures
-from mmdslam_ros.tracking.optimizer import (LandmarkGroup, ResidualBlock, bundle_adjust,
-                                            optimize_pose)
+from mmdslam_ros.tracking.optimizer import (
+    LandmarkGroup,
+    ResidualBlock,
+    bundle_adjust,
+    optimize_pose,
+)
 from mmdslam_ros.tracking.robust import CHI2_95
 
 
@@ -164,9 +168,12 @@ def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=N
                           lm_idx=li, group=1, name='line_3d')]
 
 
-def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: TrackerConfig
-                ) -> tuple:
+def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: TrackerConfig,
+                coarse: bool = False) -> tuple:
     """Fit one pose to its matched points and lines (motion-only BA with outlier rounds).
+
+    `coarse` runs fewer rounds and iterations: enough to re-project the map for a second,
+    tighter search, whose fit is the one that counts.
 
     Returns:
         (T_cw [4, 4], point inliers [N] bool, line inliers [M] bool).
@@ -175,7 +182,10 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: Trac
     lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P, L_Q=obs.L_Q)
                if len(obs.seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]
-    res = optimize_pose(T_cw0, blocks, cfg.pose_iterations, cfg.pose_rounds)
+    if coarse:
+        res = optimize_pose(T_cw0, blocks, max(2, cfg.pose_iterations // 2), 2)
+    else:
+        res = optimize_pose(T_cw0, blocks, cfg.pose_iterations, cfg.pose_rounds)
     inl = {b.name: m for b, m in zip(blocks, res.inliers)}
     has_d = obs.depth > 0
     p_in = np.zeros(len(obs.uv), bool)

@@ -24,7 +24,7 @@ class TrackerConfig:
     depth_max: float = 8.0              # farthest usable depth (m)
     min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)
     max_lines: int = 100                # longest line segments kept per frame (caps LBD cost)
-    line_samples: int = 24              # depth samples along a segment for its 3D fit
+    line_samples: int = 16              # depth samples along a segment for its 3D fit
     line_min_valid: float = 0.5         # fraction of samples that must support the 3D fit
     line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
     line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
@@ -43,7 +43,7 @@ class TrackerConfig:
     kf_ratio: float = 0.85              # new keyframe when tracked < ratio x reference's
     kf_max_frames: int = 20             # new keyframe at least every this many frames
     kf_min_frames: int = 2              # no new keyframe within this many frames of the last
-    kf_line_ratio: float = 0.6          # new keyframe when tracked lines < ratio x reference's
+    kf_line_ratio: float = 0.4          # new keyframe when tracked lines < ratio x reference's
     local_window: int = 10              # keyframes optimised in local BA
     ba_iterations: int = 10             # LM iterations of local BA
     pose_iterations: int = 10           # LM iterations per pose-only round

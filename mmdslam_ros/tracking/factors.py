@@ -7,7 +7,9 @@ Every factor is a pure, vectorised function of N observations. Conventions:
 - Jacobians with respect to the pose are for the LEFT perturbation
   T_cw <- se3_exp(δ) @ T_cw with δ = [ρ, φ], so ∂X_c/∂δ = [I | −[X_c]×];
 - pixels are u = fx·x/z + cx, v = fy·y/z + cy;
-- residuals are unweighted: the per-observation information (1/σ²) is the solver's.
+- residuals are unweighted: the per-observation information (1/σ²) is the solver's;
+- a projected point behind the camera (z <= 0) gets NaN residuals and Jacobians, which
+  the optimiser counts as an outlier.
 
 The `*_block` helpers at the end wrap a factor as an `optimizer.ResidualBlock`.
 """
@@ -56,14 +58,20 @@ def _pose_jacobian(J_X: np.ndarray, X_c: np.ndarray) -> np.ndarray:
     return J
 
 
-def _safe_depth(z: np.ndarray) -> np.ndarray:
-    return np.where(np.abs(z) < _EPS, _EPS, z)
+def _inverse_depth(z: np.ndarray) -> np.ndarray:
+    """Return 1/z, NaN where z <= 0: a point behind the camera has no projection.
+
+    The NaN rows make the optimiser treat those observations as outliers (χ² = inf) and
+    reject any step that moves a point behind its camera.
+    """
+    with np.errstate(divide='ignore', invalid='ignore'):
+        return np.where(z > 0, 1.0 / z, np.nan)
 
 
 def _projection(X_c: np.ndarray, fx: float, fy: float, cx: float, cy: float):
     """Return pixels π(X_c) [N, 2] and ∂π/∂X_c [N, 2, 3]."""
     x, y = X_c[:, 0], X_c[:, 1]
-    inv_z = 1.0 / _safe_depth(X_c[:, 2])
+    inv_z = _inverse_depth(X_c[:, 2])
     uv = np.stack([fx * x * inv_z + cx, fy * y * inv_z + cy], axis=1)
     J = np.zeros((len(X_c), 2, 3))
     J[:, 0, 0] = fx * inv_z
@@ -110,7 +118,7 @@ def point_rgbd(T_cw, P_w, uvr, fx, fy, cx, cy, bf):
     """
     X_c, R = _to_camera(T_cw, P_w)
     proj, J_pi = _projection(X_c, fx, fy, cx, cy)
-    inv_z = 1.0 / _safe_depth(X_c[:, 2])
+    inv_z = _inverse_depth(X_c[:, 2])
     uvr = np.asarray(uvr, dtype=np.float64)
     r = np.empty((len(X_c), 3))
     r[:, :2] = uvr[:, :2] - proj

@@ -210,7 +210,7 @@ def _keyline(i: int, s: np.ndarray):
 
 def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
                           n_samples: int = 24, min_valid: float = 0.5, tol: float = 0.02,
-                          n_hypotheses: int = 24, seed: int = 0) -> tuple:
+                          n_hypotheses: int = 16, seed: int = 0) -> tuple:
     """Fit 3D endpoints to segments from the depth sampled along them (RANSAC + PCA).
 
     Depth is read a little on both sides of a segment too, since an edge pixel often sits on
@@ -264,28 +264,26 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     inliers = inl[np.arange(M), best]                     # [M, S]
     # A line must be supported along its length on the segment itself, not only beside it.
     ok = inliers.sum(1) >= min_valid * n_samples
-    P = np.zeros((M, 3))
-    Q = np.zeros((M, 3))
-    rays_p = camera.backproject(p, np.ones(M))
-    rays_q = camera.backproject(q, np.ones(M))
-    for m in np.flatnonzero(ok):
-        pts = X[m, inliers[m]]
-        c = pts.mean(0)
-        _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
-        direction = vt[0]
-        P[m] = _closest_on_line(c, direction, rays_p[m])
-        Q[m] = _closest_on_line(c, direction, rays_q[m])
+    # Least-squares 3D line through each segment's inliers: weighted mean + principal axis.
+    w = inliers.astype(np.float64)
+    n_in = np.maximum(w.sum(1), 1.0)
+    c = np.einsum('ms,msk->mk', w, X) / n_in[:, None]
+    Xc = (X - c[:, None, :]) * w[..., None]
+    cov = np.einsum('msi,msj->mij', Xc, Xc)
+    direction = np.linalg.eigh(cov)[1][:, :, -1]
+    P = _closest_on_lines(c, direction, camera.backproject(p, np.ones(M)))
+    Q = _closest_on_lines(c, direction, camera.backproject(q, np.ones(M)))
     # Endpoints behind the camera or collapsed mean the ray and line were near-parallel.
     ok &= (P[:, 2] > 0) & (Q[:, 2] > 0) & (np.linalg.norm(P - Q, axis=1) > 1e-3)
     return P, Q, ok
 
 
-def _closest_on_line(c: np.ndarray, u: np.ndarray, ray: np.ndarray) -> np.ndarray:
-    # The point c + s u closest to the ray through the origin along `ray`.
-    r = ray / np.linalg.norm(ray)
-    b = u @ r
+def _closest_on_lines(c: np.ndarray, u: np.ndarray, ray: np.ndarray) -> np.ndarray:
+    """Return the points c + s u [M, 3] of 3D lines closest to rays from the origin [M, 3]."""
+    r = ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    b = np.einsum('mk,mk->m', u, r)
     denom = 1.0 - b * b
-    if denom < 1e-9:
-        return c
-    s = (b * (c @ r) - (c @ u)) / denom
-    return c + s * u
+    s = (b * np.einsum('mk,mk->m', c, r) - np.einsum('mk,mk->m', c, u)) / np.maximum(denom, 1e-9)
+    # A ray nearly parallel to the line has no stable closest point: keep the centroid.
+    s = np.where(denom < 1e-9, 0.0, s)
+    return c + s[:, None] * u

@@ -19,8 +19,11 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
-from mmdslam_ros.tracking.ba_problem import (BAObservations, local_bundle_adjust,
-                                             orient_observations)
+from mmdslam_ros.tracking.ba_problem import (
+    BAObservations,
+    local_bundle_adjust,
+    orient_observations,
+)
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.landmarks import KeyFrame, Map
 

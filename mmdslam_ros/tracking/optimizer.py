@@ -226,10 +226,12 @@ def _pose_system(blocks, lins, uses, robust):
     return H, g
 
 
-def _lm_pose(T, blocks, uses, robust, iterations):
-    """Run LM on one pose with fixed observation sets; return (T, iterations, cost)."""
-    poses = T[None]
-    lins = [_linearize(b, poses, None) for b in blocks]
+def _lm_pose(T, lins, blocks, uses, robust, iterations):
+    """Run LM on one pose from its linearisation lins with fixed observation sets.
+
+    Returns:
+        (T, linearisations at T, iterations, cost).
+    """
     cost = _cost(blocks, lins, uses, robust)
     H, g = _pose_system(blocks, lins, uses, robust)
     lam = None
@@ -261,7 +263,7 @@ def _lm_pose(T, blocks, uses, robust, iterations):
         H, g = _pose_system(blocks, lins, uses, robust)
         if np.abs(delta).max() < _STEP_TOL or decrease <= _COST_TOL * max(cost, 1e-300):
             break
-    return T, its, cost
+    return T, lins, its, cost
 
 
 def optimize_pose(T_cw0: np.ndarray, blocks: list, iterations: int = 10,
@@ -293,9 +295,8 @@ def optimize_pose(T_cw0: np.ndarray, blocks: list, iterations: int = 10,
     cost = 0.0
     for rnd in range(rounds):
         robust = rnd < rounds - 1 or rounds == 1
-        T, its, cost = _lm_pose(T, blocks, inliers, robust, iterations)
+        T, lins, its, cost = _lm_pose(T, lins, blocks, inliers, robust, iterations)
         total_its += its
-        lins = [_linearize(b, T[None], None) for b in blocks]
         inliers = [b.active & (lin.chi2 <= b.chi2_threshold) for b, lin in zip(blocks, lins)]
     return PoseResult(T, inliers, [lin.chi2 for lin in lins], total_its, cost)
 
@@ -305,7 +306,8 @@ def _warn_non_finite(where, blocks, lins):
         bad = np.count_nonzero(block.active & ~np.isfinite(lin.chi2))
         if bad:
             warnings.warn(f'{where}: {bad} of {len(block)} observations of {block.name!r} '
-                          'gave non-finite residuals and are treated as outliers',
+                          'gave non-finite residuals (NaN input, or a point behind the '
+                          'camera) and are treated as outliers',
                           RuntimeWarning, stacklevel=3)
 
 
@@ -370,7 +372,8 @@ class _BAProblem:
                 sel_l = np.flatnonzero(use & (kl >= 0))
                 sel_b = np.flatnonzero(use & (kl >= 0) & (kp >= 0))
                 ops['lm'] = _summing_operator(kl[sel_l], sel_l, (Lf, n))
-                ops['pair'] = _summing_operator(kp[sel_b] * Lf + kl[sel_b], sel_b, (Kf * Lf, n))
+                pair = kp[sel_b] * Lf + kl[sel_b]
+                ops['pair'] = (sel_b, kp[sel_b], kl[sel_b], len(np.unique(pair)) == len(pair))
             self.ops.append(ops)
 
     def normal_equations(self, lins, robust) -> NormalEquations:
@@ -380,14 +383,15 @@ class _BAProblem:
         gp = np.zeros((Kf, 6))
         Hll = [np.zeros((len(f), d, d)) for f, d in zip(self.free_lms, self.dims)]
         gl = [np.zeros((len(f), d)) for f, d in zip(self.free_lms, self.dims)]
-        W = [np.zeros((Kf * len(f), 6 * d)) for f, d in zip(self.free_lms, self.dims)]
+        W = [np.zeros((Kf, len(f), 6, d)) for f, d in zip(self.free_lms, self.dims)]
         for block, lin, use, ops in zip(self.blocks, lins, self.uses, self.ops):
             n = len(block)
             if n == 0:
                 continue
             w = _weights(block, lin, use, robust)
             J = lin.J_pose if lin.J_lm is None else np.concatenate([lin.J_pose, lin.J_lm], 2)
-            JtW = (J * w[:, None, None]).transpose(0, 2, 1)
+            JtW = np.multiply(J.transpose(0, 2, 1), w[:, None, None],
+                              out=np.empty((n, J.shape[2], J.shape[1])))
             # One batched product gives every per-observation block [[A, B], [Bᵀ, C]].
             blocks_n = np.matmul(JtW, J)
             grad_n = np.matmul(JtW, lin.r[:, :, None])[:, :, 0]
@@ -400,9 +404,13 @@ class _BAProblem:
             Lf = len(self.free_lms[gi])
             Hll[gi] += (ops['lm'] @ blocks_n[:, 6:, 6:].reshape(n, d * d)).reshape(Lf, d, d)
             gl[gi] += ops['lm'] @ grad_n[:, 6:]
-            W[gi] += ops['pair'] @ blocks_n[:, :6, 6:].reshape(n, 6 * d)
-        # Rows (k, l) of 6×d blocks -> one dense [6·Kf, d·Lf] matrix for the Schur products.
-        W = [w.reshape(Kf, len(f), 6, d).transpose(0, 2, 1, 3).reshape(6 * Kf, len(f) * d)
+            sel_b, kp_b, kl_b, unique = ops['pair']
+            if unique:  # the usual case: a block sees each landmark once per keyframe
+                W[gi][kp_b, kl_b] += blocks_n[sel_b, :6, 6:]
+            else:
+                np.add.at(W[gi], (kp_b, kl_b), blocks_n[sel_b, :6, 6:])
+        # [Kf, Lf, 6, d] -> one dense [6·Kf, d·Lf] matrix for the Schur products.
+        W = [w.transpose(0, 2, 1, 3).reshape(6 * Kf, len(f) * d)
              for w, f, d in zip(W, self.free_lms, self.dims)]
         return NormalEquations(Hpp, gp, Hll, gl, W)
 

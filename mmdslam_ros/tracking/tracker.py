@@ -35,6 +35,18 @@ from mmdslam_ros.tracking.relocalisation import relocalise
 STATES = ('initialised', 'ok', 'lost', 'relocalised', 'skipped')
 
 
+def orthonormalise(T: np.ndarray) -> np.ndarray:
+    """Project the rotation of a 4x4 transform back onto SO(3) (SVD).
+
+    Poses are chained every frame (velocity model, frames relative to keyframes); without
+    this, round-off in R grows geometrically and the pose turns into a similarity.
+    """
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.array(T, dtype=np.float64)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    return out
+
+
 @dataclass
 class TrackResult:
     """The outcome of tracking one frame."""
@@ -265,10 +277,12 @@ class Tracker:
         return cfg.use_lines and ref_lines >= 10 and state.n_lines < cfg.kf_line_ratio * ref_lines
 
     def _accept(self, frame, feats, depth, state: _FrameState, label: str, t0) -> TrackResult:
+        state.T_cw = orthonormalise(state.T_cw)
         T_wc = se3_inverse(state.T_cw)
         self.last_state = state
         last_T_wc = self._current_T_wc()
-        self._velocity = state.T_cw @ last_T_wc if label == 'ok' else np.eye(4)
+        self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
+                          else np.eye(4))
         self._frames_since_kf += 1
         kf_id = None
         if self._need_keyframe(state) or label == 'relocalised':
@@ -278,7 +292,7 @@ class Tracker:
             self._mapper.submit(kf)
         with self.map.lock:
             T_ref = self.map.keyframes[self._ref_kf].T_wc
-        self._last_rel = se3_inverse(T_ref) @ T_wc
+        self._last_rel = orthonormalise(se3_inverse(T_ref) @ T_wc)
         self._frames.append((frame.stamp, self._ref_kf, self._last_rel.copy()))
         self._after_mapping()
         return TrackResult(frame.stamp, T_wc, label, kf_id is not None, kf_id, state.n_points,
@@ -305,7 +319,8 @@ class Tracker:
                 ln_ids = np.zeros(0, np.int64)
         state = None
         for radius in (cfg.match_radius_coarse, 3 * cfg.match_radius_coarse):
-            state = self._match_and_fit(feats, T_cw_pred, pt_ids, P_w, P_desc, radius * self.px)
+            state = self._match_and_fit(feats, T_cw_pred, pt_ids, P_w, P_desc, radius * self.px,
+                                        coarse=True)
             if state is not None:
                 break
         if state is None:
@@ -319,7 +334,8 @@ class Tracker:
         self._count_visibility(state.T_cw, pt_ids, P_w, state)
         return state
 
-    def _match_and_fit(self, feats, T_cw, pt_ids, P_w, P_desc, radius, lines=None):
+    def _match_and_fit(self, feats, T_cw, pt_ids, P_w, P_desc, radius, lines=None,
+                       coarse=False):
         cfg, cam = self.cfg, self.camera
         P_c = transform_points(T_cw, P_w)
         front = P_c[:, 2] > cfg.depth_min
@@ -339,7 +355,7 @@ class Tracker:
             ln_ids, L_P, L_Q, L_desc = lines
             line_q, line_t = self._match_lines(T_cw, L_P, L_Q, L_desc, feats)
             obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
-        T_new, p_in, l_in = refine_pose(T_cw, obs, cam, cfg)
+        T_new, p_in, l_in = refine_pose(T_cw, obs, cam, cfg, coarse)
         n_pts = int(np.count_nonzero(p_in))
         if n_pts < cfg.min_inliers or not np.all(np.isfinite(T_new)):
             return None

@@ -24,10 +24,13 @@ template <typename S>
 struct TileData {
   // Structure of arrays of one tile's depth-sorted list, gathered for locality.
   std::vector<S> mx, my, ca, cb, cc, op, c0, c1, c2, z, skip;
+  std::vector<double> inv_ca, ey;  // 1 / conic_a; half height of the power >= skip ellipse
 
   void gather(const int64_t* ids, int64_t n, const S* means2d, const S* conics,
               const S* colors, const S* opac, const S* depths) {
     for (auto* v : {&mx, &my, &ca, &cb, &cc, &op, &c0, &c1, &c2, &z, &skip}) v->resize(n);
+    inv_ca.resize(n);
+    ey.resize(n);
     for (int64_t k = 0; k < n; ++k) {
       const int64_t g = ids[k];
       mx[k] = means2d[2 * g];
@@ -44,6 +47,10 @@ struct TileData {
       // test in charge near the threshold), so exp() need not run.
       skip[k] = op[k] > 0 ? static_cast<S>(std::log(kAlphaMin / op[k]) - 1e-3)
                           : static_cast<S>(INFINITY);
+      const double det = double(ca[k]) * double(cc[k]) - double(cb[k]) * double(cb[k]);
+      const bool ok = ca[k] > 0 && det > 0 && skip[k] < 0;
+      inv_ca[k] = ok ? 1.0 / double(ca[k]) : 0.0;
+      ey[k] = ok ? std::sqrt(-2.0 * double(skip[k]) * double(ca[k]) / det) + 1e-3 : -1.0;
     }
   }
 };
@@ -83,13 +90,14 @@ void row_spans(const TileData<S>& t, int64_t n, int64_t y, int64_t xa, int64_t x
                std::vector<Span>& spans) {
   spans.clear();
   for (int64_t k = 0; k < n; ++k) {
-    const double ca = t.ca[k], cb = t.cb[k], cc = t.cc[k];
     const double dy = double(t.my[k]) - double(y);
+    if (!(std::fabs(dy) <= t.ey[k])) continue;  // the ellipse misses this row
+    const double ca = t.ca[k], cb = t.cb[k], cc = t.cc[k];
     // 0.5 ca dx^2 + cb dy dx + 0.5 cc dy^2 + skip <= 0
     const double disc = cb * cb * dy * dy - ca * (cc * dy * dy + 2.0 * double(t.skip[k]));
-    if (!(disc >= 0.0) || !(ca > 0.0)) continue;
+    if (!(disc >= 0.0)) continue;
     const double root = std::sqrt(disc);
-    const double dx_lo = (-cb * dy - root) / ca, dx_hi = (-cb * dy + root) / ca;
+    const double dx_lo = (-cb * dy - root) * t.inv_ca[k], dx_hi = (-cb * dy + root) * t.inv_ca[k];
     const double mx = t.mx[k];
     const double lo = std::ceil(mx - dx_hi - 1e-3), hi = std::floor(mx - dx_lo + 1e-3);
     const int64_t x0 = lo > double(xa) ? int64_t(lo) : xa;
