@@ -16,7 +16,7 @@ from mmdslam_ros.datasets.bag import (
     write_bag,
 )
 from mmdslam_ros.datasets.errors import DatasetError
-from mmdslam_ros.datasets.images import decode_image
+from mmdslam_ros.datasets.images import decode_image, encode_image
 from mmdslam_ros.datasets.sources import detect_kind, open_source
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import se3_exp
@@ -198,6 +198,13 @@ def test_recorded_bag_encodings_and_given_camera(tmp_path, color_enc):
         np.testing.assert_array_equal(frame.color, expected)
         assert frame.depth[0, :3].tolist() == [0.0, 0.0, 0.0]  # NaN, inf, negative -> invalid
         assert np.all(frame.depth.reshape(-1)[3:] == np.float32(1.25))
+
+
+def test_16uc1_marks_unrepresentable_depth_invalid():
+    depth = np.array([[np.nan, -1.0, np.inf, 70.0, 65.535, 1.2]], np.float32)
+    step, data = encode_image(depth, '16UC1')
+    assert step == 12
+    np.testing.assert_array_equal(np.frombuffer(data, '<u2'), [0, 0, 0, 0, 65535, 1200])
 
 
 def test_decode_honours_step_and_endianness():

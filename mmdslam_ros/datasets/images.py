@@ -170,8 +170,8 @@ def encode_image(image: np.ndarray, encoding: str) -> tuple[int, bytes]:
 
     Args:
         image: [H, W, 3] uint8 RGB for rgb8/bgr8, [H, W] uint8 for mono8, [H, W] float
-            metres for 16UC1 (written as rounded millimetres, clipped to 65.535 m, invalid
-            -> 0) and 32FC1.
+            metres for 16UC1 (written as rounded millimetres; NaN, negative and beyond
+            65.535 m -> 0 = invalid; a uint16 array is taken as millimetres) and 32FC1.
         encoding: one of rgb8, bgr8, mono8, 16UC1, 32FC1.
 
     Returns:
@@ -197,8 +197,11 @@ def encode_image(image: np.ndarray, encoding: str) -> tuple[int, bytes]:
         if image.dtype == np.uint16:
             out = image
         else:
-            mm = np.nan_to_num(image.astype(np.float64) * MM_PER_M, nan=0.0, posinf=0.0)
-            out = np.clip(np.rint(mm), 0, 65535).astype(np.uint16)
+            mm = image.astype(np.float64) * MM_PER_M
+            np.rint(mm, out=mm)
+            # Beyond 65.535 m a saturated value would be a wrong depth: mark it invalid.
+            mm[~np.isfinite(mm) | (mm < 0) | (mm > 65535)] = 0.0
+            out = mm.astype(np.uint16)
     else:
         out = image.astype(np.float32, copy=False)
     if sys.byteorder == 'big' and out.dtype.itemsize > 1:

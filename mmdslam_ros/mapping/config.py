@@ -33,6 +33,7 @@ class MapperConfig:
     max_merges: int = 2000               # bound on merges per densification step (CPU cost)
     dir_radius: float = 0.05             # metres: nearest 3D segment search radius (eq. 18)
     atlanta_snap_deg: float = 20.0       # guide to an Atlanta direction only within this angle
+    dir_stable_only: bool = True         # direction loss on Stable lines/surfaces only (typed)
     # --- density control (3DGS) ---
     densify_interval: int = 100          # iterations between clone/split/prune/merge
     densify_start: int = 50              # first iteration with density control

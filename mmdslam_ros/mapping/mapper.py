@@ -26,7 +26,7 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping import atlanta, init, ply
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.evolution import strategy_from_config
-from mmdslam_ros.mapping.gaussians import LINE, SURFACE, GaussianModel
+from mmdslam_ros.mapping.gaussians import LINE, STABLE, SURFACE, GaussianModel
 from mmdslam_ros.mapping.losses import (
     direction_loss, l1_color, l1_depth, reference_directions, shape_loss, total_loss,
 )
@@ -291,8 +291,10 @@ class Mapper:
             atl = (torch.as_tensor(self.atlanta_frame.directions(), dtype=torch.float32,
                                    device=self.device) if self.atlanta_frame else None)
             cfg = self.config
-            lines = torch.nonzero(m.types == LINE)[:, 0]
-            surfs = torch.nonzero(m.types == SURFACE)[:, 0]
+            guided = (m.states == STABLE) if cfg.dir_stable_only else torch.ones_like(
+                m.types, dtype=torch.bool)
+            lines = torch.nonzero(guided & (m.types == LINE))[:, 0]
+            surfs = torch.nonzero(guided & (m.types == SURFACE))[:, 0]
             t_l, ok_l = _chunked_reference(m.means.detach()[lines], axes.detach()[lines], seg_t,
                                            atl, cfg.dir_radius, cfg.atlanta_snap_deg)
             t_s, ok_s = reference_directions(m.means.detach()[surfs], axes.detach()[surfs],

@@ -93,12 +93,13 @@ def _library():
     for suffix in ('f32', 'f64'):
         fwd = getattr(lib, f'blend_forward_{suffix}')
         fwd.restype = None
-        fwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I,
+        fwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I,
                         _P, _P, _P, _P, _P, ctypes.c_int]
         bwd = getattr(lib, f'blend_backward_{suffix}')
         bwd.restype = None
-        bwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _P, _P,
+        bwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _P, _P,
                         _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
+        getattr(lib, f'blend_tile_size_{suffix}').restype = ctypes.c_int
     return lib
 
 
@@ -139,6 +140,8 @@ class _BlendTiles(torch.autograd.Function):
                 gauss_ids, width, height, tiles_x, tile_size):
         lib = _library()
         sfx = _suffix(means2d.dtype)
+        if tile_size != getattr(lib, f'blend_tile_size_{sfx}')():
+            raise ValueError(f'the cpp kernel blends 16x16 tiles, got tile size {tile_size}')
         ins = [t.detach().contiguous() for t in (means2d, conics, colors, opacities, depths,
                                                  background)]
         ranges = ranges.contiguous()
@@ -151,7 +154,7 @@ class _BlendTiles(torch.autograd.Function):
         count = torch.empty(height, width, dtype=torch.int32)
         getattr(lib, f'blend_forward_{sfx}')(
             ranges.shape[0], _ptr(ranges), _ptr(gauss_ids), *(_ptr(t) for t in ins),
-            width, height, tiles_x, tile_size, _ptr(color), _ptr(depth), _ptr(alpha),
+            width, height, tiles_x, _ptr(color), _ptr(depth), _ptr(alpha),
             _ptr(final_T), _ptr(count), torch.get_num_threads())
         ctx.save_for_backward(*ins, ranges, gauss_ids, final_T, count)
         ctx.dims = (width, height, tiles_x, tile_size)
@@ -173,7 +176,7 @@ class _BlendTiles(torch.autograd.Function):
         getattr(lib, f'blend_backward_{sfx}')(
             ranges.shape[0], _ptr(ranges), _ptr(gauss_ids),
             *(_ptr(t) for t in (means2d, conics, colors, opacities, depths, background)),
-            width, height, tiles_x, tile_size, _ptr(final_T), _ptr(count),
+            width, height, tiles_x, _ptr(final_T), _ptr(count),
             *(_ptr(t) for t in dl), *(_ptr(t) for t in grads_out), torch.get_num_threads())
         g_bg = None
         if ctx.needs_input_grad[5]:

@@ -10,12 +10,14 @@ once per `warn_period_s`, and visible on `~/state`.
 Keyframes are never dropped: the bundle topics are reliable with a deep history, and a
 keyframe is published as soon as the tracker makes it (see `keyframe_topics`).
 Parameters: every `TrackerConfig` field plus `TrackerNodeConfig`; changes to them are
-validated when set and take effect at the next `~/reset`.
+validated when set; queue bound, map rate, warning period, frames and output folder apply
+at once, the others at the next `~/reset`.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import dataclasses
 import json
 import threading
 import time
@@ -74,6 +76,9 @@ class TrackerNodeConfig:
     output_dir: str = 'results/tracker'    # where ~/save_map writes trajectory and lines
 
 
+# Node parameters applied as soon as they are set; the rest take effect at ~/reset.
+LIVE_PARAMETERS = {'max_pending_frames', 'publish_map_every_n', 'warn_period_s', 'frame_id',
+                   'camera_frame_id', 'output_dir'}
 RANGES = {'approx_sync_max_interval': (0.0, 1.0), 'queue_size': (1, 10000),
           'max_pending_frames': (1, 10000), 'publish_map_every_n': (1, 100000),
           'bundle_qos_depth': (50, 100000)}
@@ -99,7 +104,7 @@ class WarningCounters:
     def __init__(self, logger, period_s: float):
         self.counts: dict[str, int] = collections.Counter()
         self._logger = logger
-        self._period = period_s
+        self.period_s = period_s
         self._last: dict[str, float] = {}
         self._lock = threading.Lock()
 
@@ -109,7 +114,7 @@ class WarningCounters:
             self.counts[kind] += 1
             n = self.counts[kind]
             now = time.monotonic()
-            if now - self._last.get(kind, -1e9) < self._period:
+            if now - self._last.get(kind, -1e9) < self.period_s:
                 return
             self._last[kind] = now
         self._logger.warning(f'{text} [{kind}: {n} so far]')
@@ -127,7 +132,8 @@ class TrackerNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, TrackerNodeConfig)
         self.tracker_cfg = params.declare_config(self, TrackerConfig)
-        params.add_validation(self, [TrackerNodeConfig, TrackerConfig], RANGES)
+        params.add_validation(self, [TrackerNodeConfig, TrackerConfig], RANGES,
+                              on_change=self._on_params)
         cfg = self.node_cfg
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
         self.sync = StampSynchronizer(cfg.approx_sync, cfg.approx_sync_max_interval,
@@ -185,6 +191,12 @@ class TrackerNode(Node):
         self.get_logger().info(
             f'tracker waiting for {cfg.color_topic}, {cfg.depth_topic}, '
             f'{cfg.camera_info_topic} ({"approximate" if cfg.approx_sync else "exact"} sync)')
+
+    def _on_params(self, changes: dict) -> None:
+        live = {k: v for k, v in changes.items() if k in LIVE_PARAMETERS}
+        if live:
+            self.node_cfg = dataclasses.replace(self.node_cfg, **live)
+            self.warnings.period_s = self.node_cfg.warn_period_s
 
     # --- input callbacks (never block) -------------------------------------------------------
     def _on_info(self, msg: CameraInfo) -> None:

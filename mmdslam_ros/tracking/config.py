@@ -46,8 +46,8 @@ class TrackerConfig:
     kf_line_ratio: float = 0.4          # new keyframe when tracked lines < ratio x reference's
     local_window: int = 10              # keyframes optimised in local BA
     ba_iterations: int = 10             # LM iterations of local BA
-    pose_iterations: int = 10           # LM iterations per pose-only round
-    pose_rounds: int = 4                # chi2 outlier-rejection rounds of pose-only optimisation
+    pose_iterations: int = 5            # LM iterations per pose-only round
+    pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
     local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
     reloc_keyframes: int = 8            # candidate keyframes tried when relocalising

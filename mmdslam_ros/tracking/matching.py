@@ -12,12 +12,12 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-_POPCOUNT = np.array([bin(i).count('1') for i in range(256)], dtype=np.int32)
-
-
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return Hamming distances between binary descriptors a [..., 32] and b [..., 32]."""
-    return _POPCOUNT[np.bitwise_xor(a, b)].sum(-1)
+    # Popcount over 64-bit words: 4 words per 256-bit descriptor instead of 32 bytes.
+    x = np.bitwise_xor(np.ascontiguousarray(a).view(np.uint64),
+                       np.ascontiguousarray(b).view(np.uint64))
+    return np.bitwise_count(x).sum(-1, dtype=np.int64)
 
 
 def resolve_conflicts(query: np.ndarray, train: np.ndarray, dist: np.ndarray) -> np.ndarray:
