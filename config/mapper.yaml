@@ -1,5 +1,6 @@
-# Parameters of the mapper node: ros2 run mmdslam_ros mapper --ros-args --params-file config/mapper.yaml
-# Mirrors the config dataclasses field by field (test/test_config_yaml.py checks).
+# Mapper node: ros2 run mmdslam_ros mapper --ros-args --params-file config/mapper.yaml
+# Mirrors the config dataclasses field by field (test/test_config_yaml.py checks);
+# regenerate with: python -m mmdslam_ros.nodes.params
 mapper:
   ros__parameters:
     # --- node (MapperNodeConfig) ---
@@ -13,6 +14,7 @@ mapper:
     stats_period_s: 1.0                   # ~/stats publication period (s)
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
     frame_id: 'map'                       # frame of the rendered view's camera pose
+    torch_threads: 0                      # torch intra-op threads (0 = torch's default)
     # --- mapper core (MapperConfig) ---
     use_multimeta: true                   # MMGE: typed Gaussians, TSS conversion, typed split/merge
     use_structural_losses: true           # SSO: shape (eqs. 16-17) and direction (eq. 18) losses
@@ -23,12 +25,14 @@ mapper:
     tss_n: 3                              # promote Weak -> Stable when TSS reaches this
     line_ratio: 3.0                       # line when s_max / s_mid exceeds this
     surface_ratio: 3.0                    # surface when s_mid / s_min exceeds this (and not line)
+    point_ratio: 1.5                      # promote a point only if s_max / s_min is below this
     split_phi: 1.0                        # eq. 13 scaling factor phi of typed splits
     merge_distance: 0.02                  # metres: neighbourhood (voxel) size for merging
     merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
     max_merges: 2000                      # bound on merges per densification step (CPU cost)
     dir_radius: 0.05                      # metres: nearest 3D segment search radius (eq. 18)
     atlanta_snap_deg: 20.0                # guide to an Atlanta direction only within this angle
+    dir_stable_only: true                 # direction loss on Stable lines/surfaces only (typed)
     densify_interval: 100                 # iterations between clone/split/prune/merge
     densify_start: 50                     # first iteration with density control
     densify_grad_threshold: 0.0002        # mean view-space gradient (NDC units) to densify

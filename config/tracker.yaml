@@ -1,5 +1,6 @@
-# Parameters of the tracker node: ros2 run mmdslam_ros tracker --ros-args --params-file config/tracker.yaml
-# Mirrors the config dataclasses field by field (test/test_config_yaml.py checks).
+# Tracker node: ros2 run mmdslam_ros tracker --ros-args --params-file config/tracker.yaml
+# Mirrors the config dataclasses field by field (test/test_config_yaml.py checks);
+# regenerate with: python -m mmdslam_ros.nodes.params
 tracker:
   ros__parameters:
     # --- node (TrackerNodeConfig) ---
@@ -25,12 +26,13 @@ tracker:
     fast_threshold: 12                    # FAST corner threshold (lower = more candidates)
     grid_cell: 40                         # cell size (px at 640 wide) for spreading features
     bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
+    depth_sigma: 0.003                    # depth noise std at 1 m (m, grows with z^2): RGB-D row
     depth_min: 0.1                        # nearest usable depth (m)
     depth_max: 8.0                        # farthest usable depth (m)
     min_line_length: 25.0                 # shortest kept line segment (px at 640 wide)
     max_lines: 100                        # longest line segments kept per frame (caps LBD cost)
-    line_samples: 24                      # depth samples along a segment for its 3D fit
-    line_min_valid: 0.5                   # fraction of samples that must support the 3D fit
+    line_samples: 16                      # depth samples along a segment for its 3D fit
+    line_min_valid: 0.6                   # fraction of the segment whose depth must fit the line
     line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)
     line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
     line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
@@ -48,11 +50,11 @@ tracker:
     kf_ratio: 0.85                        # new keyframe when tracked < ratio x reference's
     kf_max_frames: 20                     # new keyframe at least every this many frames
     kf_min_frames: 2                      # no new keyframe within this many frames of the last
-    kf_line_ratio: 0.6                    # new keyframe when tracked lines < ratio x reference's
+    kf_line_ratio: 0.4                    # new keyframe when tracked lines < ratio x reference's
     local_window: 10                      # keyframes optimised in local BA
     ba_iterations: 10                     # LM iterations of local BA
-    pose_iterations: 10                   # LM iterations per pose-only round
-    pose_rounds: 4                        # chi2 outlier-rejection rounds of pose-only optimisation
+    pose_iterations: 5                    # LM iterations per pose-only round
+    pose_rounds: 3                        # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     reloc_keyframes: 8                    # candidate keyframes tried when relocalising

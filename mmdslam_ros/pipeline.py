@@ -240,7 +240,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=Non
                        {'sensor_qos': False, 'max_pending_frames': 100000, 'queue_size': 100,
                         'output_dir': str(out_dir)},
                        {'output_dir': str(out_dir), 'train_when_idle': False,
-                        'save_on_shutdown': False}) as slam:
+                        'save_on_shutdown': False,
+                        'torch_threads': max(1, (os.cpu_count() or 2) // 2)}) as slam:
         tn, mn = slam.tracker_node, slam.mapper_node
         t_start = time.perf_counter()
         replayer = slam.replay(bag_path, rate)
@@ -300,6 +301,7 @@ def wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames: int, timeou
     try:
         def tracked():
             return tracker_node.counts['frames_tracked']
+        idle_since = None
         while time.monotonic() < end:
             if bar is not None:
                 bar.n = tracked()
@@ -308,7 +310,12 @@ def wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames: int, timeou
                                 its=mapper_node.counts['iterations'], refresh=False)
                 bar.refresh()
             if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
-                break
+                # Idle for a second after the last publish: nothing is left in flight.
+                idle_since = idle_since or time.monotonic()
+                if time.monotonic() - idle_since > 1.0:
+                    break
+            else:
+                idle_since = None
             time.sleep(0.2)
         else:
             raise TimeoutError(f'replay/tracking did not finish in {timeout_s:.0f} s '
@@ -319,11 +326,37 @@ def wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames: int, timeou
             warnings.warn(f'mapper received {mapper_node.counts["bundles_received"]} of '
                           f'{tracker_node.counts["keyframes_sent"]} keyframe bundles',
                           stacklevel=2)
-        if not mapper_node.wait_idle(max(1.0, end - time.monotonic())):
-            raise TimeoutError(f'the mapper did not finish training in {timeout_s:.0f} s')
+        if bar is not None:
+            bar.n = tracked()
+            bar.close()
+            bar = None
+        _wait_mapper(mapper_node, end, progress)
     finally:
         if bar is not None:
             bar.n = tracked()
+            bar.close()
+
+
+def _wait_mapper(mapper_node, end: float, progress: bool) -> None:
+    per_kf = mapper_node.mapper_cfg.iterations_per_keyframe
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=mapper_node.counts['bundles_received'] * per_kf,
+                   initial=mapper_node.counts['iterations'], desc='mapper training',
+                   unit='it')
+    try:
+        while not mapper_node.wait_idle(0.5):
+            if time.monotonic() > end:
+                raise TimeoutError('the mapper did not finish training in time '
+                                   f'({mapper_node.counts["iterations"]} iterations done)')
+            if bar is not None:
+                bar.total = max(bar.total, mapper_node.counts['bundles_received'] * per_kf)
+                bar.n = mapper_node.counts['iterations']
+                bar.refresh()
+    finally:
+        if bar is not None:
+            bar.n = mapper_node.counts['iterations']
             bar.close()
 
 

@@ -5,7 +5,12 @@ import pytest
 import torch
 
 from mmdslam_ros.mapping.evolution import (
-    DefaultStrategy, MultiMetaStrategy, align_axis_quats, classify, clone_rows, update_tss,
+    DefaultStrategy,
+    MultiMetaStrategy,
+    align_axis_quats,
+    classify,
+    clone_rows,
+    update_tss,
 )
 from mmdslam_ros.mapping.gaussians import LINE, POINT, STABLE, SURFACE, WEAK, GaussianModel
 

@@ -5,7 +5,14 @@ import pytest
 import torch
 
 from mmdslam_ros.mapping.gaussians import (
-    LINE, POINT, STABLE, SURFACE, WEAK, GaussianModel, matrix_to_quat, quat_to_matrix,
+    LINE,
+    POINT,
+    STABLE,
+    SURFACE,
+    WEAK,
+    GaussianModel,
+    matrix_to_quat,
+    quat_to_matrix,
 )
 
 LRS = {'means': 1e-2, 'quats': 1e-2, 'log_scales': 1e-2, 'opacity_logits': 1e-2,

@@ -5,11 +5,18 @@ import torch
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.mapping.atlanta import (
-    depth_normals, estimate_from_lines, estimate_from_normals,
+    depth_normals,
+    estimate_from_lines,
+    estimate_from_normals,
 )
 from mmdslam_ros.mapping.gaussians import LINE, POINT, SURFACE
 from mmdslam_ros.mapping.losses import (
-    direction_loss, l1_color, l1_depth, reference_directions, shape_loss, shape_terms,
+    direction_loss,
+    l1_color,
+    l1_depth,
+    reference_directions,
+    shape_loss,
+    shape_terms,
     total_loss,
 )
 

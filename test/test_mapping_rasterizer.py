@@ -361,3 +361,41 @@ def test_gsplat_matches_torch():
     for name in ('color', 'depth', 'alpha'):
         torch.testing.assert_close(getattr(out, name), getattr(ref, name), rtol=1e-3,
                                    atol=1e-3, msg=name)
+
+
+def test_non_finite_parameters_are_named():
+    means, quats, scales, opacities, colors = random_scene(5, 10)
+    scales = scales.clone()
+    scales[2, 1] = float('nan')
+    with pytest.raises(ValueError, match=r'scales has NaN or inf in 1 of 5 Gaussians'):
+        render(means, quats, scales, opacities, colors, CAM, np.eye(4))
+
+
+def test_cpp_build_failure_falls_back_to_torch(monkeypatch, tmp_path):
+    monkeypatch.setenv('MMDSLAM_CACHE_DIR', str(tmp_path))
+    monkeypatch.setenv('CXX', str(tmp_path / 'no-such-compiler'))
+    raster_cpp._library.cache_clear()
+    try:
+        with pytest.warns(RuntimeWarning, match='cpp rasteriser unavailable'):
+            assert not raster_cpp.is_available()
+        assert 'failed' in raster_cpp.why()
+        scene = random_scene(10, 11)
+        out = render(*scene, CAM, np.eye(4), backend='auto')
+        ref = render(*scene, CAM, np.eye(4), backend='torch')
+        assert torch.equal(out.color, ref.color)
+        with pytest.raises(RuntimeError, match='cpp rasteriser backend is not available'):
+            render(*scene, CAM, np.eye(4), backend='cpp')
+    finally:
+        raster_cpp._library.cache_clear()
+
+
+@needs_cpp
+def test_cpp_tile_lists_equal_torch_tile_lists():
+    from mmdslam_ros.mapping.raster_torch import intersect_tiles, project_gaussians
+    cam = Camera(fx=40.0, fy=40.0, cx=23.5, cy=17.5, width=48, height=36)
+    scene = random_scene(60, 14, spread=1.4)  # some Gaussians fall outside the image
+    proj = project_gaussians(*scene, cam, torch.from_numpy(random_pose(14)))
+    a = intersect_tiles(proj, cam)
+    b = raster_cpp.intersect_tiles_cpp(proj, cam, 16)
+    assert a.gauss_ids.numel() > 60 and a.grid == b.grid
+    assert torch.equal(a.ranges, b.ranges) and torch.equal(a.gauss_ids, b.gauss_ids)

@@ -9,6 +9,7 @@ thresholds' comments).
 import json
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,12 +92,15 @@ def run(tmp_path_factory):
         tn.publish_keyframe_path()
         tn.publish_map()
         assert mn.wait_idle(60.0)
-        client = probe.create_client(Trigger, '/mapper/save_map')
-        assert client.wait_for_service(timeout_sec=10.0)
-        future = client.call_async(Trigger.Request())
-        end = time.monotonic() + 60.0
-        while not future.done() and time.monotonic() < end:
-            time.sleep(0.05)
+        responses = {}
+        for name in ('mapper', 'tracker'):
+            client = probe.create_client(Trigger, f'/{name}/save_map')
+            assert client.wait_for_service(timeout_sec=10.0)
+            future = client.call_async(Trigger.Request())
+            end = time.monotonic() + 60.0
+            while not future.done() and time.monotonic() < end:
+                time.sleep(0.05)
+            responses[name] = future.result()
         time.sleep(0.5)          # let the last ~/state, ~/stats and renders arrive
         stamps, poses = tn.tracker.trajectory()
         kf_stamps = [t for t, _ in tn.tracker.keyframe_poses().values()]
@@ -108,7 +112,7 @@ def run(tmp_path_factory):
                    'tracker_keyframes': tn.tracker.stats['keyframes'],
                    'mapper_bundles': mn.counts['bundles_received'],
                    'mapper_added': mn.counts['keyframes_added'],
-                   'assembler': mn.assembler.counters, 'service': future.result(),
+                   'assembler': mn.assembler.counters, 'service': responses,
                    'results': results, 'seq': seq, 'stamps': stamps, 'poses': poses,
                    'tmp': tmp}
     return out
@@ -159,13 +163,20 @@ def test_mapper_publishes_renders_and_stats(run):
     assert stats['mapper']['n_gaussians'] > 0
 
 
-def test_save_map_service_writes_the_ply(run):
-    response = run['service']
+def test_save_map_services_write_the_ply_and_the_trajectory(run):
+    response = run['service']['mapper']
     assert response.success, response.message
     path = run['tmp'] / 'mapper' / 'map.ply'
     assert response.message == str(path)
     head = path.read_bytes()[:400]
     assert head.startswith(b'ply') and b'element vertex' in head
+    response = run['service']['tracker']
+    assert response.success, response.message
+    traj, lines = (Path(p) for p in response.message.split())
+    rows = [r for r in traj.read_text().splitlines() if r and not r.startswith('#')]
+    assert len(rows) == len(run['stamps']) and len(rows[0].split()) == 8
+    segs = np.loadtxt(lines, ndmin=2)
+    assert segs.shape[1] == 6 and len(segs) >= 1
 
 
 def test_trajectory_and_renders_beat_trivial_baselines(run):

@@ -21,7 +21,15 @@ from dataclasses import dataclass
 import torch
 
 from mmdslam_ros.mapping.gaussians import (
-    LINE, POINT, STABLE, SURFACE, WEAK, GaussianModel, log_scales_for, matrix_to_quat, unit,
+    LINE,
+    POINT,
+    STABLE,
+    SURFACE,
+    WEAK,
+    GaussianModel,
+    log_scales_for,
+    matrix_to_quat,
+    unit,
 )
 
 

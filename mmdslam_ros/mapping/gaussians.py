@@ -1,4 +1,4 @@
-"""Multi-Meta Gaussian model: Weak and Stable Point / Line / Surface Gaussians (§III-B1, eqs. 9-12).
+"""Multi-Meta Gaussians: Weak and Stable Point / Line / Surface (§III-B1, eqs. 9-12).
 
 Parameterisation (the choice the design asks to document): one raw log-scale tensor
 `log_scales [N, 3]` is the only scale parameter, and `effective_scales()` derives the

@@ -28,7 +28,12 @@ from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.evolution import strategy_from_config
 from mmdslam_ros.mapping.gaussians import LINE, STABLE, SURFACE, GaussianModel
 from mmdslam_ros.mapping.losses import (
-    direction_loss, l1_color, l1_depth, reference_directions, shape_loss, total_loss,
+    direction_loss,
+    l1_color,
+    l1_depth,
+    reference_directions,
+    shape_loss,
+    total_loss,
 )
 from mmdslam_ros.mapping.rasterizer import render as rasterize
 

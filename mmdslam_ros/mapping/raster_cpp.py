@@ -26,9 +26,11 @@ import torch
 from torch import Tensor
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.mapping.raster_torch import Projected, TileLists
 
 SOURCE = Path(__file__).with_name('csrc') / 'blend_tiles.cpp'
-FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-fopenmp', '-shared', '-fPIC', '-std=c++17')
+FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-fopenmp-simd', '-pthread', '-shared',
+         '-fPIC', '-std=c++17')
 _status = {'why': ''}
 
 
@@ -100,6 +102,9 @@ def _library():
         bwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _P, _P,
                         _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
         getattr(lib, f'blend_tile_size_{suffix}').restype = ctypes.c_int
+    lib.build_tile_lists.restype = ctypes.c_int64
+    lib.build_tile_lists.argtypes = [_I, _P, _P, _I, _I, _P, _P, _I]
+    _status['why'] = ''
     return lib
 
 
@@ -184,7 +189,25 @@ class _BlendTiles(torch.autograd.Function):
         return (*grads_out, g_bg, None, None, None, None, None, None)
 
 
-def blend_tiles_cpp(proj, tiles, camera: Camera,
+def intersect_tiles_cpp(proj: Projected, camera: Camera, tile_size: int) -> TileLists:
+    """Build the same depth-sorted tile lists as `raster_torch.intersect_tiles`, in C++."""
+    tiles_x = (camera.width + tile_size - 1) // tile_size
+    tiles_y = (camera.height + tile_size - 1) // tile_size
+    n_tiles = tiles_x * tiles_y
+    with torch.no_grad():
+        rect = proj.tile_rect.contiguous()
+        total = int(((rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])).sum())
+        order = torch.argsort(proj.depths.detach(), stable=True)
+        ranges = torch.empty(n_tiles, 2, dtype=torch.int64)
+        ids = torch.empty(total, dtype=torch.int64)
+        got = _library().build_tile_lists(rect.shape[0], _ptr(order), _ptr(rect), n_tiles,
+                                          tiles_x, _ptr(ranges), _ptr(ids), total)
+    if got != total:
+        raise RuntimeError(f'tile lists hold {abs(got)} entries, expected {total}')
+    return TileLists(ranges, ids, (tiles_x, tiles_y), tile_size)
+
+
+def blend_tiles_cpp(proj: Projected, tiles: TileLists, camera: Camera,
                     background: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Alpha-blend like `raster_torch.blend_tiles`, in C++; colour [H,W,3], depth, alpha."""
     dtype = proj.means2d.dtype

@@ -89,6 +89,13 @@ def _check_inputs(means, quats, scales, opacities, colors, sh_degree) -> None:
     if sh_degree is not None and colors.ndim != 3:
         raise ValueError(f'sh_degree={sh_degree} needs SH colors [N, K, 3], '
                          f'got {tuple(colors.shape)}')
+    for name, t in (('means', means), ('quats', quats), ('scales', scales),
+                    ('opacities', opacities), ('colors', colors)):
+        bad = ~torch.isfinite(t.detach())
+        if bad.any():
+            rows = bad.reshape(n, -1).any(dim=1).nonzero().squeeze(-1)
+            raise ValueError(f'{name} has NaN or inf in {rows.numel()} of {n} Gaussians '
+                             f'(first: {rows[:5].tolist()})')
 
 
 def render(means: Tensor,      # [N, 3] world
@@ -127,9 +134,10 @@ def render(means: Tensor,      # [N, 3] world
                              sh_degree=sh_degree, near=near, far=far, tile_size=TILE_SIZE)
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
-    tiles = intersect_tiles(proj, camera, TILE_SIZE)
     if name == 'cpp':
+        tiles = raster_cpp.intersect_tiles_cpp(proj, camera, TILE_SIZE)
         color, depth, alpha = raster_cpp.blend_tiles_cpp(proj, tiles, camera, background)
     else:
+        tiles = intersect_tiles(proj, camera, TILE_SIZE)
         color, depth, alpha = blend_tiles(proj, tiles, camera, background)
     return RenderOutput(color, depth, alpha, proj.radii, proj.means2d, proj.radii > 0)

@@ -47,11 +47,12 @@ class MapperNodeConfig:
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
     frame_id: str = 'map'              # frame of the rendered view's camera pose
+    torch_threads: int = 0             # torch intra-op threads (0 = torch's default)
 
 
 RANGES = {'render_rate_hz': (0.0, 100.0), 'bundle_timeout_s': (0.1, 3600.0),
           'train_chunk': (1, 100000), 'bundle_qos_depth': (50, 100000),
-          'stats_period_s': (0.05, 3600.0)}
+          'stats_period_s': (0.05, 3600.0), 'torch_threads': (0, 256)}
 
 
 class MapperNode(Node):
@@ -66,6 +67,10 @@ class MapperNode(Node):
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
         self.assembler = keyframe_topics.BundleAssembler(
             cfg.bundle_timeout_s, warn=lambda m: self.warnings.warn('bundle_dropped', m))
+        if cfg.torch_threads > 0:
+            # The tracker shares these cores; oversubscribed OpenMP threads stall badly.
+            import torch
+            torch.set_num_threads(cfg.torch_threads)
         self.mapper = Mapper(self.mapper_cfg)
         self.counts = collections.Counter()
         self.keyframes: dict[int, Keyframe] = {}       # id -> latest record (for renders)
@@ -165,10 +170,11 @@ class MapperNode(Node):
                 n = self.node_cfg.train_chunk
                 if self._budget > 0:
                     n = min(n, self._budget)
+                # Spend the budget first: a failing step must not be retried forever.
+                self._budget = max(0, self._budget - n)
                 t0 = time.perf_counter()
                 self.mapper.train(n)
                 self.train_time_s += time.perf_counter() - t0
-                self._budget = max(0, self._budget - n)
                 self.counts['iterations'] += n
         if self.node_cfg.render_rate_hz > 0 and \
                 time.monotonic() - self._last_render >= 1.0 / self.node_cfg.render_rate_hz:

@@ -142,3 +142,68 @@ def add_validation(node, classes: list[type], ranges: dict | None = None,
         return SetParametersResult(successful=True)
 
     node.add_on_set_parameters_callback(callback)
+
+
+def _yaml_scalar(value) -> str:
+    if isinstance(value, bool):
+        return 'true' if value else 'false'
+    if isinstance(value, (int, float)):
+        return repr(value)
+    return "'" + str(value).replace("'", "''") + "'"
+
+
+def parameter_file_text(section: str, blocks: list[tuple[type, str]], title: str) -> str:
+    """Return a `<section>: ros__parameters:` YAML of dataclass defaults with comments.
+
+    Args:
+        section: the node name.
+        blocks: (config dataclass, heading) in order.
+        title: first comment line.
+    """
+    lines = [f'# {title}',
+             '# Mirrors the config dataclasses field by field (test/test_config_yaml.py '
+             'checks);',
+             '# regenerate with: python -m mmdslam_ros.nodes.params',
+             f'{section}:', '  ros__parameters:']
+    for cls, heading in blocks:
+        lines.append(f'    # --- {heading} ---')
+        comments = field_comments(cls)
+        for name, value in dataclasses.asdict(cls()).items():
+            line = f'    {name}: {_yaml_scalar(value)}'
+            if comments.get(name):
+                line = line.ljust(40) + '  # ' + comments[name]
+            lines.append(line)
+    return '\n'.join(lines) + '\n'
+
+
+def write_default_parameter_files(config_dir) -> list:
+    """Write config/tracker.yaml and config/mapper.yaml from the dataclasses' defaults."""
+    from pathlib import Path
+
+    from mmdslam_ros.mapping.config import MapperConfig
+    from mmdslam_ros.nodes.mapper_node import MapperNodeConfig
+    from mmdslam_ros.nodes.tracker_node import TrackerNodeConfig
+    from mmdslam_ros.tracking.config import TrackerConfig
+    out = Path(config_dir)
+    files = {
+        'tracker': ([(TrackerNodeConfig, 'node (TrackerNodeConfig)'),
+                     (TrackerConfig, 'tracker core (TrackerConfig)')],
+                    'Tracker node: ros2 run mmdslam_ros tracker --ros-args --params-file '
+                    'config/tracker.yaml'),
+        'mapper': ([(MapperNodeConfig, 'node (MapperNodeConfig)'),
+                    (MapperConfig, 'mapper core (MapperConfig)')],
+                   'Mapper node: ros2 run mmdslam_ros mapper --ros-args --params-file '
+                   'config/mapper.yaml'),
+    }
+    written = []
+    for section, (blocks, title) in files.items():
+        path = out / f'{section}.yaml'
+        path.write_text(parameter_file_text(section, blocks, title))
+        written.append(path)
+    return written
+
+
+if __name__ == '__main__':
+    from mmdslam_ros.ros_env import find_config_file
+    for p in write_default_parameter_files(find_config_file('fastdds_localhost.xml').parent):
+        print(f'wrote {p}')

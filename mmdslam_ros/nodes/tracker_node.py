@@ -202,36 +202,34 @@ class TrackerNode(Node):
     def _on_info(self, msg: CameraInfo) -> None:
         with self._sync_lock:
             self.camera_info = msg
-            waiting, self._waiting_info = list(self._waiting_info), []
-        self._enqueue(waiting)
+            waiting, self._waiting_info = self._waiting_info, []
+            self._enqueue(waiting)
 
     def _on_color(self, msg: Image) -> None:
-        with self._sync_lock:
+        with self._sync_lock:     # held while queueing too, so frames keep stamp order
             self.counts['color_in'] += 1
-            pairs = self.sync.add_color(messages.stamp_ns(msg.header.stamp), msg)
-        self._enqueue(pairs)
+            self._enqueue(self.sync.add_color(messages.stamp_ns(msg.header.stamp), msg))
 
     def _on_depth(self, msg: Image) -> None:
         with self._sync_lock:
             self.counts['depth_in'] += 1
-            pairs = self.sync.add_depth(messages.stamp_ns(msg.header.stamp), msg)
-        self._enqueue(pairs)
+            self._enqueue(self.sync.add_depth(messages.stamp_ns(msg.header.stamp), msg))
 
     def _enqueue(self, pairs) -> None:
+        """Queue synchronised pairs for the worker (caller holds `_sync_lock`)."""
         for ns, color, depth in pairs:
-            with self._sync_lock:
-                info = self.camera_info
-                if info is None:
-                    # Hold a few frames: camera_info often arrives just after the first
-                    # images; beyond queue_size the oldest is dropped and counted.
-                    self._waiting_info.append((ns, color, depth))
-                    if len(self._waiting_info) > self.node_cfg.queue_size:
-                        self._waiting_info.pop(0)
-                        self.counts['frames_dropped_no_camera_info'] += 1
-                    self.warnings.warn('missing_camera_info',
-                                       f'no camera_info on {self.node_cfg.camera_info_topic} '
-                                       'yet; holding frames until it arrives')
-                    continue
+            info = self.camera_info
+            if info is None:
+                # Hold a few frames: camera_info often arrives just after the first
+                # images; beyond queue_size the oldest is dropped and counted.
+                self._waiting_info.append((ns, color, depth))
+                if len(self._waiting_info) > self.node_cfg.queue_size:
+                    self._waiting_info.pop(0)
+                    self.counts['frames_dropped_no_camera_info'] += 1
+                self.warnings.warn('missing_camera_info',
+                                   f'no camera_info on {self.node_cfg.camera_info_topic} '
+                                   'yet; holding frames until it arrives')
+                continue
             with self._lock:
                 if self._last_stamp_ns is not None and ns <= self._last_stamp_ns:
                     self.warnings.warn('stamp_backwards',
@@ -418,7 +416,7 @@ class TrackerNode(Node):
 
     # --- services ------------------------------------------------------------------------------
     def _on_reset(self, request, response):
-        with self._lock:
+        with self._sync_lock, self._lock:
             self._queue.clear()
             while self._busy:
                 self._lock.wait(0.1)

@@ -138,7 +138,7 @@ def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=N
     """
     n = len(seg)
     pi = np.asarray(pose_idx) if np.ndim(pose_idx) else np.zeros(n, np.int64)
-    l = factors.line_coefficients(seg[:, :2], seg[:, 2:]) if n else np.zeros((0, 3))
+    coeffs = factors.line_coefficients(seg[:, :2], seg[:, 2:]) if n else np.zeros((0, 3))
 
     def endpoints(landmarks):
         if lm_idx is None:
@@ -153,7 +153,7 @@ def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=N
         if n == 0:
             return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
         P, Q = endpoints(landmarks)
-        return wrap(*factors.line_2d(poses[pi], P, Q, l, cam.fx, cam.fy, cam.cx, cam.cy))
+        return wrap(*factors.line_2d(poses[pi], P, Q, coeffs, cam.fx, cam.fy, cam.cx, cam.cy))
 
     def eval_3d(poses, landmarks):
         if n == 0:
@@ -178,7 +178,8 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: Trac
     Returns:
         (T_cw [4, 4], point inliers [N] bool, line inliers [M] bool).
     """
-    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth, obs.sigma2, P_w=obs.P_w)
+    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth, obs.sigma2,
+                           P_w=obs.P_w)
     lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P, L_Q=obs.L_Q)
                if len(obs.seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]
@@ -225,8 +226,8 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
         (poses_cw [K, 4, 4], points [L, 3], lines [M, 6], point inliers [N] bool,
         line inliers [M_obs] bool, BAResult).
     """
-    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv, obs.pt_depth, obs.pt_sigma2,
-                           lm_idx=obs.pt_lm)
+    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv,
+                           obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm)
     lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
                            lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]

@@ -25,7 +25,7 @@ class TrackerConfig:
     min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)
     max_lines: int = 100                # longest line segments kept per frame (caps LBD cost)
     line_samples: int = 16              # depth samples along a segment for its 3D fit
-    line_min_valid: float = 0.5         # fraction of samples that must support the 3D fit
+    line_min_valid: float = 0.6         # fraction of the segment whose depth must fit the line
     line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
     line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
     line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale

@@ -150,6 +150,8 @@ class FeatureExtractor:
         response = np.array([k.response for k in kps])
         octave = np.array([k.octave for k in kps], dtype=np.int64)
         angle = np.array([k.angle for k in kps])
+        # Describing all candidates is cheaper than a second compute() pass over the kept
+        # ones, which rebuilds the pyramid.
         keep = spread_over_grid(uv, response, self.cfg.grid_cell * self.px_scale,
                                 self.cfg.n_features)
         uv, octave, angle, desc = uv[keep], octave[keep], angle[keep], desc[keep]
@@ -222,7 +224,7 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
         depth: [H, W] float32 metres, 0 = invalid.
         camera: intrinsics of the image.
         n_samples: samples along each segment (per side offset).
-        min_valid: fraction of the samples that must be inliers of the fit.
+        min_valid: fraction of the positions along the segment that must support the fit.
         tol: inlier distance in metres at 1 m depth (scaled linearly with depth).
         n_hypotheses: RANSAC hypotheses per segment.
         seed: random seed for the hypotheses (deterministic output).
@@ -262,8 +264,10 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     count = inl.sum(-1)
     best = np.argmax(count, axis=1)
     inliers = inl[np.arange(M), best]                     # [M, S]
-    # A line must be supported along its length on the segment itself, not only beside it.
-    ok = inliers.sum(1) >= min_valid * n_samples
+    # Support must span the segment: at an occluding edge only one side of it has the
+    # line's depth, so count positions along the segment where any offset agrees.
+    support = inliers.reshape(M, len(offsets), n_samples).any(1).mean(1)
+    ok = support >= min_valid
     # Least-squares 3D line through each segment's inliers: weighted mean + principal axis.
     w = inliers.astype(np.float64)
     n_in = np.maximum(w.sum(1), 1.0)

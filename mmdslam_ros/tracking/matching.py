@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return Hamming distances between binary descriptors a [..., 32] and b [..., 32]."""
     # Popcount over 64-bit words: 4 words per 256-bit descriptor instead of 32 bytes.
@@ -26,6 +27,8 @@ def resolve_conflicts(query: np.ndarray, train: np.ndarray, dist: np.ndarray) ->
     Returns:
         [K] bool mask over the matches that survive.
     """
+    if len(train) == 0:
+        return np.zeros(0, dtype=bool)
     order = np.lexsort((dist, train))
     first = np.r_[True, np.diff(train[order]) != 0]
     keep = np.zeros(len(train), dtype=bool)

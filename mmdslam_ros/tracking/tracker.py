@@ -177,7 +177,6 @@ class Tracker:
         state = self._track_local_map(feats, self._predict())
         if state is None:
             self._lost = True
-            self.stats['lost'] += 1
             result = self._try_relocalise(frame, feats, depth, t0)
             if result.state == 'lost':
                 result.message = 'tracking lost: too few inliers; ' + result.message
@@ -279,7 +278,6 @@ class Tracker:
     def _accept(self, frame, feats, depth, state: _FrameState, label: str, t0) -> TrackResult:
         state.T_cw = orthonormalise(state.T_cw)
         T_wc = se3_inverse(state.T_cw)
-        self.last_state = state
         last_T_wc = self._current_T_wc()
         self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
                           else np.eye(4))
@@ -326,11 +324,10 @@ class Tracker:
         if state is None:
             return None
         # Second pass: with a good pose, a tight radius finds many more correct matches.
-        state = self._match_and_fit(feats, state.T_cw, pt_ids, P_w, P_desc,
-                                    cfg.match_radius_fine * self.px,
-                                    lines=(ln_ids, L_P, L_Q, L_desc) if len(ln_ids) else None)
-        if state is None:
-            return None
+        fine = self._match_and_fit(feats, state.T_cw, pt_ids, P_w, P_desc,
+                                   cfg.match_radius_fine * self.px,
+                                   lines=(ln_ids, L_P, L_Q, L_desc) if len(ln_ids) else None)
+        state = fine if fine is not None else state
         self._count_visibility(state.T_cw, pt_ids, P_w, state)
         return state
 
@@ -409,5 +406,6 @@ class Tracker:
                 result = self._accept(frame, feats, depth, state, 'relocalised', t0)
                 result.message = f'relocalised against keyframe {kf_id}'
                 return result
+        self.stats['lost'] += 1  # frames spent lost
         return TrackResult(frame.stamp, self._current_T_wc(), 'lost', False, None, 0, 0,
                            self._elapsed(t0), 'relocalisation failed')

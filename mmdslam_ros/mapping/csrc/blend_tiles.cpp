@@ -2,15 +2,18 @@
 // backward (paper eqs. 14-15; the blending step of 3DGS's forward.cu / backward.cu).
 //
 // Plain C ABI over raw arrays so that it loads with ctypes: no torch headers, builds in a
-// second or two. OpenMP runs one 16x16 tile per task; inside a tile, one pixel row at a
-// time, each Gaussian of the depth-sorted list is evaluated on the 16 pixels of the row at
-// once (branch-free, so the compiler vectorises it). Per pixel the order of the list, and
-// so the result, is that of the pixel-by-pixel loop of raster_torch.blend_tiles (the
-// reference); the tests hold the two together.
+// second or two. Worker threads take 16x16 tiles from a shared counter (std::thread, not
+// an OpenMP runtime, whose spinning workers would fight torch's own on a busy 2-core
+// machine); inside a tile, one pixel row at a time, each Gaussian of the depth-sorted list
+// is evaluated on the 16 pixels of the row at once (branch-free; `omp simd` vectorises it).
+// Per pixel the order of the list, and so the result, is that of the pixel-by-pixel loop
+// of raster_torch.blend_tiles (the reference); the tests hold the two together.
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <thread>
 #include <vector>
 
 namespace {
@@ -41,6 +44,21 @@ inline float vexp(float x) {
   return out;
 }
 inline double vexp(double x) { return std::exp(x); }
+
+// Run body(state, tile) for every tile on n_threads threads, each with its own `State`.
+template <typename State, typename Body>
+void for_each_tile(int64_t n_tiles, int n_threads, Body body) {
+  std::atomic<int64_t> next{0};
+  auto worker = [&]() {
+    State state;
+    for (int64_t ti = next++; ti < n_tiles; ti = next++) body(state, ti);
+  };
+  const int n = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(n_threads, n_tiles)));
+  std::vector<std::thread> pool;
+  for (int i = 1; i < n; ++i) pool.emplace_back(worker);
+  worker();
+  for (auto& th : pool) th.join();
+}
 
 template <typename S>
 struct TileData {
@@ -87,75 +105,86 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
              const S* depths, const S* bg, int64_t width, int64_t height, int64_t tiles_x,
              S* out_color, S* out_depth, S* out_alpha, S* out_T, int32_t* out_count,
              int n_threads) {
-#pragma omp parallel num_threads(n_threads)
-  {
+  struct State {
     TileData<S> t;
     alignas(64) S T[kTile], r[kTile], g[kTile], b[kTile], d[kTile];
     alignas(64) int32_t count[kTile], done[kTile];
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t ti = 0; ti < n_tiles; ++ti) {
-      const int64_t start = ranges[2 * ti], n = ranges[2 * ti + 1] - start;
-      t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
-      const int64_t xa = (ti % tiles_x) * kTile, y0 = (ti / tiles_x) * kTile;
-      const int nx = static_cast<int>(std::min<int64_t>(kTile, width - xa));
-      const S xa_s = S(xa), xb_s = S(xa + nx - 1);
-      for (int64_t y = y0; y < y0 + kTile && y < height; ++y) {
-        for (int i = 0; i < kTile; ++i) {
-          T[i] = 1;
-          r[i] = g[i] = b[i] = d[i] = 0;
-          count[i] = 0;
-          done[i] = i >= nx;  // pixels right of the image never blend
-        }
-        int active = nx;
-        const S py = S(y);
-        for (int64_t k = 0; k < n && active > 0; ++k) {
-          if (!t.crosses(k, py, xa_s, xb_s)) continue;
-          const S dx0 = t.mx[k] - xa_s, dy = t.my[k] - py;
-          const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
-          const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
-          const int32_t kk = static_cast<int32_t>(k + 1);
-          int stopped = 0;
+  };
+  for_each_tile<State>(n_tiles, n_threads, [&](State& st, int64_t ti) {
+    TileData<S>& t = st.t;
+    S* T = st.T;
+    S* r = st.r;
+    S* g = st.g;
+    S* b = st.b;
+    S* d = st.d;
+    int32_t* count = st.count;
+    int32_t* done = st.done;
+    const int64_t start = ranges[2 * ti], n = ranges[2 * ti + 1] - start;
+    t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
+    const int64_t xa = (ti % tiles_x) * kTile, y0 = (ti / tiles_x) * kTile;
+    const int nx = static_cast<int>(std::min<int64_t>(kTile, width - xa));
+    const S xa_s = S(xa), xb_s = S(xa + nx - 1);
+    for (int64_t y = y0; y < y0 + kTile && y < height; ++y) {
+      for (int i = 0; i < kTile; ++i) {
+        T[i] = 1;
+        r[i] = g[i] = b[i] = d[i] = 0;
+        count[i] = 0;
+        done[i] = i >= nx;  // pixels right of the image never blend
+      }
+      int active = nx;
+      const S py = S(y);
+      for (int64_t k = 0; k < n && active > 0; ++k) {
+        if (!t.crosses(k, py, xa_s, xb_s)) continue;
+        const S dx0 = t.mx[k] - xa_s, dy = t.my[k] - py;
+        const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
+        const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
+        const int32_t kk = static_cast<int32_t>(k + 1);
+        int stopped = 0;
 #pragma omp simd reduction(+ : stopped)
-          for (int i = 0; i < kTile; ++i) {
-            const S dx = dx0 - S(i);
-            const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-            const S raw = op * vexp(power);
-            const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
-            const bool valid = !done[i] && power <= S(0) && a >= S(kAlphaMin);
-            const S test_T = T[i] * (S(1) - a);
-            const bool stop = valid && test_T < S(kTMin);  // 3DGS stops before this one
-            const bool use = valid && !stop;
-            done[i] = done[i] || stop;
-            stopped += stop ? 1 : 0;
-            const S w = use ? a * T[i] : S(0);
-            r[i] += c0 * w;
-            g[i] += c1 * w;
-            b[i] += c2 * w;
-            d[i] += z * w;
-            T[i] = use ? test_T : T[i];
-            count[i] = use ? kk : count[i];
-          }
-          active -= stopped;
+        for (int i = 0; i < kTile; ++i) {
+          const S dx = dx0 - S(i);
+          const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+          const S raw = op * vexp(power);
+          const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
+          const bool valid = !done[i] && power <= S(0) && a >= S(kAlphaMin);
+          const S test_T = T[i] * (S(1) - a);
+          const bool stop = valid && test_T < S(kTMin);  // 3DGS stops before this one
+          const bool use = valid && !stop;
+          done[i] = done[i] || stop;
+          stopped += stop ? 1 : 0;
+          const S w = use ? a * T[i] : S(0);
+          r[i] += c0 * w;
+          g[i] += c1 * w;
+          b[i] += c2 * w;
+          d[i] += z * w;
+          T[i] = use ? test_T : T[i];
+          count[i] = use ? kk : count[i];
         }
-        for (int i = 0; i < nx; ++i) {
-          const int64_t p = y * width + xa + i;
-          out_color[3 * p] = r[i] + T[i] * bg[0];
-          out_color[3 * p + 1] = g[i] + T[i] * bg[1];
-          out_color[3 * p + 2] = b[i] + T[i] * bg[2];
-          out_depth[p] = d[i];
-          out_alpha[p] = S(1) - T[i];
-          out_T[p] = T[i];
-          out_count[p] = count[i];
-        }
+        active -= stopped;
+      }
+      for (int i = 0; i < nx; ++i) {
+        const int64_t p = y * width + xa + i;
+        out_color[3 * p] = r[i] + T[i] * bg[0];
+        out_color[3 * p + 1] = g[i] + T[i] * bg[1];
+        out_color[3 * p + 2] = b[i] + T[i] * bg[2];
+        out_depth[p] = d[i];
+        out_alpha[p] = S(1) - T[i];
+        out_T[p] = T[i];
+        out_count[p] = count[i];
       }
     }
-  }
+  });
 }
 
 template <typename S>
 inline void atomic_add(S* dst, S v) {
-#pragma omp atomic
-  *dst += v;
+  S old;
+  __atomic_load(dst, &old, __ATOMIC_RELAXED);
+  S want = old + v;
+  while (!__atomic_compare_exchange(dst, &old, &want, true, __ATOMIC_RELAXED,
+                                    __ATOMIC_RELAXED)) {
+    want = old + v;
+  }
 }
 
 template <typename S>
@@ -174,122 +203,152 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
               const S* final_T, const int32_t* counts, const S* dl_color, const S* dl_depth,
               const S* dl_alpha, S* g_means2d, S* g_conics, S* g_colors, S* g_opac,
               S* g_depths, int n_threads) {
-#pragma omp parallel num_threads(n_threads)
-  {
+  constexpr int kG = 10;
+  struct State {
     TileData<S> t;
     RowGrads<S> s;
     std::vector<S> acc;  // per list entry: mx, my, ca, cb, cc, r, g, b, o, z
-    constexpr int kG = 10;
-#pragma omp for schedule(dynamic, 1)
-    for (int64_t ti = 0; ti < n_tiles; ++ti) {
-      const int64_t start = ranges[2 * ti], n = ranges[2 * ti + 1] - start;
-      if (n == 0) continue;
-      t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
-      acc.assign(n * kG, S(0));
-      const int64_t xa = (ti % tiles_x) * kTile, y0 = (ti / tiles_x) * kTile;
-      const int nx = static_cast<int>(std::min<int64_t>(kTile, width - xa));
-      const S xa_s = S(xa), xb_s = S(xa + nx - 1);
-      for (int64_t y = y0; y < y0 + kTile && y < height; ++y) {
-        int32_t max_count = 0;
-        for (int i = 0; i < kTile; ++i) {
-          const int64_t p = y * width + xa + std::min(i, nx - 1);
-          s.T[i] = s.T_final[i] = final_T[p];
-          s.dC0[i] = dl_color[3 * p];
-          s.dC1[i] = dl_color[3 * p + 1];
-          s.dC2[i] = dl_color[3 * p + 2];
-          s.dD[i] = dl_depth[p];
-          // alpha = 1 - prod(1 - a_j) and background * prod(1 - a_j).
-          s.bg_term[i] = dl_alpha[p] - (bg[0] * s.dC0[i] + bg[1] * s.dC1[i] + bg[2] * s.dC2[i]);
-          s.acc_r[i] = s.acc_g[i] = s.acc_b[i] = s.acc_d[i] = 0;
-          s.last_a[i] = s.last_r[i] = s.last_g[i] = s.last_b[i] = s.last_d[i] = 0;
-          s.count[i] = i < nx ? counts[p] : 0;
-          max_count = std::max(max_count, s.count[i]);
-        }
-        const S py = S(y);
-        for (int64_t k = max_count - 1; k >= 0; --k) {
-          if (!t.crosses(k, py, xa_s, xb_s)) continue;
-          const S dx0 = t.mx[k] - xa_s, dy = t.my[k] - py;
-          const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
-          const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
-          const int32_t kk = static_cast<int32_t>(k);
-          S g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0, g7 = 0, g8 = 0, g9 = 0;
-#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
-          for (int i = 0; i < kTile; ++i) {
-            const S dx = dx0 - S(i);
-            const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-            const S G = vexp(power);
-            const S raw = op * G;
-            const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
-            const bool valid = kk < s.count[i] && power <= S(0) && a >= S(kAlphaMin);
-            const S inv_one_minus = S(1) / (S(1) - a);
-            const S T = valid ? s.T[i] * inv_one_minus : s.T[i];  // in front of Gaussian k
-            const S w = valid ? a * T : S(0);
-            g5 += w * s.dC0[i];
-            g6 += w * s.dC1[i];
-            g7 += w * s.dC2[i];
-            g9 += w * s.dD[i];
-            // Colour / depth of everything behind k, as seen through k.
-            const S la = s.last_a[i];
-            const S acc_r = valid ? la * s.last_r[i] + (S(1) - la) * s.acc_r[i] : s.acc_r[i];
-            const S acc_g = valid ? la * s.last_g[i] + (S(1) - la) * s.acc_g[i] : s.acc_g[i];
-            const S acc_b = valid ? la * s.last_b[i] + (S(1) - la) * s.acc_b[i] : s.acc_b[i];
-            const S acc_d = valid ? la * s.last_d[i] + (S(1) - la) * s.acc_d[i] : s.acc_d[i];
-            const S dl_da = ((c0 - acc_r) * s.dC0[i] + (c1 - acc_g) * s.dC1[i]
-                             + (c2 - acc_b) * s.dC2[i] + (z - acc_d) * s.dD[i]) * T
-                            + s.bg_term[i] * s.T_final[i] * inv_one_minus;
-            // A clamped alpha passes no gradient to the opacity or the Gaussian's shape.
-            const S dl_dG = valid && raw <= S(kAlphaMax) ? dl_da : S(0);
-            g8 += G * dl_dG;
-            const S dl_dpower = op * G * dl_dG;
-            g0 += -dl_dpower * (ca * dx + cb * dy);
-            g1 += -dl_dpower * (cc * dy + cb * dx);
-            g2 += S(-0.5) * dl_dpower * dx * dx;
-            g3 += -dl_dpower * dx * dy;
-            g4 += S(-0.5) * dl_dpower * dy * dy;
-            s.T[i] = T;
-            s.acc_r[i] = acc_r;
-            s.acc_g[i] = acc_g;
-            s.acc_b[i] = acc_b;
-            s.acc_d[i] = acc_d;
-            s.last_a[i] = valid ? a : la;
-            s.last_r[i] = valid ? c0 : s.last_r[i];
-            s.last_g[i] = valid ? c1 : s.last_g[i];
-            s.last_b[i] = valid ? c2 : s.last_b[i];
-            s.last_d[i] = valid ? z : s.last_d[i];
-          }
-          S* gk = &acc[k * kG];
-          gk[0] += g0;
-          gk[1] += g1;
-          gk[2] += g2;
-          gk[3] += g3;
-          gk[4] += g4;
-          gk[5] += g5;
-          gk[6] += g6;
-          gk[7] += g7;
-          gk[8] += g8;
-          gk[9] += g9;
-        }
+  };
+  for_each_tile<State>(n_tiles, n_threads, [&](State& st, int64_t ti) {
+    TileData<S>& t = st.t;
+    RowGrads<S>& s = st.s;
+    std::vector<S>& acc = st.acc;
+    const int64_t start = ranges[2 * ti], n = ranges[2 * ti + 1] - start;
+    if (n == 0) return;
+    t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
+    acc.assign(n * kG, S(0));
+    const int64_t xa = (ti % tiles_x) * kTile, y0 = (ti / tiles_x) * kTile;
+    const int nx = static_cast<int>(std::min<int64_t>(kTile, width - xa));
+    const S xa_s = S(xa), xb_s = S(xa + nx - 1);
+    for (int64_t y = y0; y < y0 + kTile && y < height; ++y) {
+      int32_t max_count = 0;
+      for (int i = 0; i < kTile; ++i) {
+        const int64_t p = y * width + xa + std::min(i, nx - 1);
+        s.T[i] = s.T_final[i] = final_T[p];
+        s.dC0[i] = dl_color[3 * p];
+        s.dC1[i] = dl_color[3 * p + 1];
+        s.dC2[i] = dl_color[3 * p + 2];
+        s.dD[i] = dl_depth[p];
+        // alpha = 1 - prod(1 - a_j) and background * prod(1 - a_j).
+        s.bg_term[i] = dl_alpha[p] - (bg[0] * s.dC0[i] + bg[1] * s.dC1[i] + bg[2] * s.dC2[i]);
+        s.acc_r[i] = s.acc_g[i] = s.acc_b[i] = s.acc_d[i] = 0;
+        s.last_a[i] = s.last_r[i] = s.last_g[i] = s.last_b[i] = s.last_d[i] = 0;
+        s.count[i] = i < nx ? counts[p] : 0;
+        max_count = std::max(max_count, s.count[i]);
       }
-      // A Gaussian appears once per tile but may appear in several tiles at once.
-      for (int64_t k = 0; k < n; ++k) {
-        const int64_t gid = gauss_ids[start + k];
-        const S* gk = &acc[k * kG];
-        atomic_add(&g_means2d[2 * gid], gk[0]);
-        atomic_add(&g_means2d[2 * gid + 1], gk[1]);
-        atomic_add(&g_conics[3 * gid], gk[2]);
-        atomic_add(&g_conics[3 * gid + 1], gk[3]);
-        atomic_add(&g_conics[3 * gid + 2], gk[4]);
-        atomic_add(&g_colors[3 * gid], gk[5]);
-        atomic_add(&g_colors[3 * gid + 1], gk[6]);
-        atomic_add(&g_colors[3 * gid + 2], gk[7]);
-        atomic_add(&g_opac[gid], gk[8]);
-        atomic_add(&g_depths[gid], gk[9]);
+      const S py = S(y);
+      for (int64_t k = max_count - 1; k >= 0; --k) {
+        if (!t.crosses(k, py, xa_s, xb_s)) continue;
+        const S dx0 = t.mx[k] - xa_s, dy = t.my[k] - py;
+        const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
+        const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
+        const int32_t kk = static_cast<int32_t>(k);
+        S g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0, g7 = 0, g8 = 0, g9 = 0;
+#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
+        for (int i = 0; i < kTile; ++i) {
+          const S dx = dx0 - S(i);
+          const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+          const S G = vexp(power);
+          const S raw = op * G;
+          const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
+          const bool valid = kk < s.count[i] && power <= S(0) && a >= S(kAlphaMin);
+          const S inv_one_minus = S(1) / (S(1) - a);
+          const S T = valid ? s.T[i] * inv_one_minus : s.T[i];  // in front of Gaussian k
+          const S w = valid ? a * T : S(0);
+          g5 += w * s.dC0[i];
+          g6 += w * s.dC1[i];
+          g7 += w * s.dC2[i];
+          g9 += w * s.dD[i];
+          // Colour / depth of everything behind k, as seen through k.
+          const S la = s.last_a[i];
+          const S acc_r = valid ? la * s.last_r[i] + (S(1) - la) * s.acc_r[i] : s.acc_r[i];
+          const S acc_g = valid ? la * s.last_g[i] + (S(1) - la) * s.acc_g[i] : s.acc_g[i];
+          const S acc_b = valid ? la * s.last_b[i] + (S(1) - la) * s.acc_b[i] : s.acc_b[i];
+          const S acc_d = valid ? la * s.last_d[i] + (S(1) - la) * s.acc_d[i] : s.acc_d[i];
+          const S dl_da = ((c0 - acc_r) * s.dC0[i] + (c1 - acc_g) * s.dC1[i]
+                           + (c2 - acc_b) * s.dC2[i] + (z - acc_d) * s.dD[i]) * T
+                          + s.bg_term[i] * s.T_final[i] * inv_one_minus;
+          // A clamped alpha passes no gradient to the opacity or the Gaussian's shape.
+          const S dl_dG = valid && raw <= S(kAlphaMax) ? dl_da : S(0);
+          g8 += G * dl_dG;
+          const S dl_dpower = op * G * dl_dG;
+          g0 += -dl_dpower * (ca * dx + cb * dy);
+          g1 += -dl_dpower * (cc * dy + cb * dx);
+          g2 += S(-0.5) * dl_dpower * dx * dx;
+          g3 += -dl_dpower * dx * dy;
+          g4 += S(-0.5) * dl_dpower * dy * dy;
+          s.T[i] = T;
+          s.acc_r[i] = acc_r;
+          s.acc_g[i] = acc_g;
+          s.acc_b[i] = acc_b;
+          s.acc_d[i] = acc_d;
+          s.last_a[i] = valid ? a : la;
+          s.last_r[i] = valid ? c0 : s.last_r[i];
+          s.last_g[i] = valid ? c1 : s.last_g[i];
+          s.last_b[i] = valid ? c2 : s.last_b[i];
+          s.last_d[i] = valid ? z : s.last_d[i];
+        }
+        S* gk = &acc[k * kG];
+        gk[0] += g0;
+        gk[1] += g1;
+        gk[2] += g2;
+        gk[3] += g3;
+        gk[4] += g4;
+        gk[5] += g5;
+        gk[6] += g6;
+        gk[7] += g7;
+        gk[8] += g8;
+        gk[9] += g9;
       }
     }
-  }
+    // A Gaussian appears once per tile but may appear in several tiles at once.
+    for (int64_t k = 0; k < n; ++k) {
+      const int64_t gid = gauss_ids[start + k];
+      const S* gk = &acc[k * kG];
+      atomic_add(&g_means2d[2 * gid], gk[0]);
+      atomic_add(&g_means2d[2 * gid + 1], gk[1]);
+      atomic_add(&g_conics[3 * gid], gk[2]);
+      atomic_add(&g_conics[3 * gid + 1], gk[3]);
+      atomic_add(&g_conics[3 * gid + 2], gk[4]);
+      atomic_add(&g_colors[3 * gid], gk[5]);
+      atomic_add(&g_colors[3 * gid + 1], gk[6]);
+      atomic_add(&g_colors[3 * gid + 2], gk[7]);
+      atomic_add(&g_opac[gid], gk[8]);
+      atomic_add(&g_depths[gid], gk[9]);
+    }
+  });
 }
 
 }  // namespace
+
+// Per-tile Gaussian lists, depth-sorted: a counting sort by tile of the Gaussians taken in
+// depth order (`order`, a stable argsort of depth), so each list comes out sorted without
+// sorting the N x tiles pairs. rect [N, 4] = half-open tile rectangle (x0, y0, x1, y1).
+extern "C" int64_t build_tile_lists(int64_t n, const int64_t* order, const int64_t* rect,
+                                    int64_t n_tiles, int64_t tiles_x, int64_t* ranges,
+                                    int64_t* ids, int64_t capacity) {
+  std::vector<int64_t> fill(n_tiles, 0);
+  for (int64_t g = 0; g < n; ++g) {
+    const int64_t* r = rect + 4 * g;
+    for (int64_t ty = r[1]; ty < r[3]; ++ty)
+      for (int64_t tx = r[0]; tx < r[2]; ++tx) ++fill[ty * tiles_x + tx];
+  }
+  int64_t total = 0;
+  for (int64_t t = 0; t < n_tiles; ++t) {
+    ranges[2 * t] = total;
+    total += fill[t];
+    ranges[2 * t + 1] = total;
+    fill[t] = ranges[2 * t];
+  }
+  if (total > capacity) return -total;  // the caller sized `ids` wrongly
+  for (int64_t j = 0; j < n; ++j) {
+    const int64_t g = order[j];
+    const int64_t* r = rect + 4 * g;
+    for (int64_t ty = r[1]; ty < r[3]; ++ty)
+      for (int64_t tx = r[0]; tx < r[2]; ++tx) ids[fill[ty * tiles_x + tx]++] = g;
+  }
+  return total;
+}
 
 #define MMD_EXPORT(S, SUFFIX)                                                               \
   extern "C" int blend_tile_size_##SUFFIX() { return kTile; }                              \

@@ -1,0 +1,199 @@
+"""The point-line RGB-D tracker end to end on a short noisy synthetic sequence (paper §III-A)."""
+import warnings
+from dataclasses import replace
+
+import cv2
+import numpy as np
+import pytest
+
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
+from mmdslam_ros.evaluation.ate import ate_rmse
+from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.features import clean_depth
+from mmdslam_ros.tracking.relocalisation import relocalise
+from mmdslam_ros.tracking.tracker import Tracker
+
+N_FRAMES = 60
+
+
+@pytest.fixture(scope='module')
+def seq():
+    return SyntheticSequence(noisy(SyntheticConfig('atlanta_room', 320, 240, N_FRAMES)))
+
+
+@pytest.fixture(scope='module')
+def frames(seq):
+    return [seq[i] for i in range(len(seq))]
+
+
+def _run(camera, frames, **overrides):
+    cfg = TrackerConfig(local_mapping_thread=False, **overrides)
+    tracker = Tracker(camera, cfg)
+    results = [tracker.track(f) for f in frames]
+    return tracker, results
+
+
+@pytest.fixture(scope='module')
+def lines_on(seq, frames):
+    tracker, results = _run(seq.camera, frames)
+    # pop once here so that tests see what one BA-consuming caller would see
+    records = tracker.pop_keyframes()
+    corrections = tracker.pop_pose_corrections()
+    yield tracker, results, records, corrections
+    tracker.close()
+
+
+def _ate(seq, tracker):
+    stamps, poses = tracker.trajectory()
+    return ate_rmse(seq.stamps, seq.gt_poses, stamps, poses)
+
+
+def test_tracks_the_whole_sequence_accurately_with_lines(seq, lines_on):
+    tracker, results, _, _ = lines_on
+    states = [r.state for r in results]
+    assert states[0] == 'initialised'
+    assert states.count('ok') == N_FRAMES - 1
+    ate = _ate(seq, tracker)
+    assert ate.n_matched == N_FRAMES
+    # At 320x240 (fx = 256) one pixel spans ~1 cm on the walls 2.5-3 m away and ORB corners
+    # are located to ~0.7 px; with ~300 inliers per frame and BA, a few mm is expected, so
+    # 1 cm leaves room for noise without hiding a real failure (a lost track costs > 5 cm).
+    assert ate.rmse < 0.01
+    assert all(r.T_wc.shape == (4, 4) and r.time_ms > 0 for r in results)
+
+
+def test_lines_are_detected_matched_and_used(lines_on):
+    tracker, results, _, _ = lines_on
+    n_lines = np.array([r.n_lines for r in results[1:]])
+    assert np.median(n_lines) >= 15  # line inliers of the pose fit, per frame
+    assert tracker.stats['lines_matched'] >= tracker.stats['line_residuals'] > 20 * N_FRAMES
+    lines = tracker.line_map()
+    assert lines.ndim == 3 and lines.shape[1:] == (2, 3) and len(lines) >= 30
+    assert tracker.line_ids().shape == (len(lines),)
+    assert np.all(np.linalg.norm(lines[:, 0] - lines[:, 1], axis=1) > 0.02)
+
+
+def test_lines_off_runs_without_any_line_work(seq, frames):
+    tracker, results = _run(seq.camera, frames[:30], use_lines=False)
+    tracker.close()
+    assert all(r.n_lines == 0 for r in results)
+    assert tracker.stats['lines_matched'] == 0
+    assert len(tracker.line_map()) == 0
+    assert all(len(k.lines_w) == 0 for k in tracker.pop_keyframes())
+    assert _ate(seq, tracker).rmse < 0.015
+
+
+def test_keyframe_records_are_well_formed_and_on_the_surface(seq, frames, lines_on):
+    tracker, results, records, _ = lines_on
+    assert len(records) == sum(r.is_keyframe for r in results) >= 3
+    assert [k.id for k in records] == [r.keyframe_id for r in results if r.is_keyframe]
+    G0 = se3_inverse(seq.gt_poses[0])  # the tracker's world is the first camera
+    by_stamp = {f.stamp: f for f in frames}
+    for kf in records:
+        assert isinstance(kf, Keyframe)
+        n, m = len(kf.point_ids), len(kf.line_ids)
+        assert n >= 100 and kf.points_w.shape == (n, 3) and kf.point_colors.shape == (n, 3)
+        assert kf.lines_w.shape == (m, 2, 3) and m >= 10
+        assert kf.color.shape == (240, 320, 3) and kf.depth.dtype == np.float32
+        frame = by_stamp[kf.stamp]
+        # map points seen by the keyframe lie on the true surface: compare their depth in
+        # the true camera with the noise-free-ish rendered depth at their projection
+        T_cw = se3_inverse(G0 @ frame.gt_pose)
+        P_c = transform_points(T_cw, kf.points_w)
+        uv = np.rint(seq.camera.project(P_c)).astype(int)
+        inside = ((uv >= 0) & (uv < [320, 240])).all(1) & (P_c[:, 2] > 0)
+        assert inside.mean() > 0.95
+        d = clean_depth(frame.depth, 0.1, 8.0)[uv[inside, 1], uv[inside, 0]]
+        ok = d > 0
+        err = np.abs(P_c[inside, 2][ok] - d[ok])
+        assert np.median(err) < 0.02
+    assert tracker.pop_keyframes() == []  # popped once
+
+
+def test_pose_corrections_after_ba(lines_on):
+    tracker, _, records, corrections = lines_on
+    assert tracker.stats['ba_runs'] >= 2 and tracker.stats['mean_ba_ms'] > 0
+    assert corrections is not None
+    poses = tracker.keyframe_poses()
+    assert set(corrections) == set(poses) == {k.id for k in records}
+    for kf_id, T in corrections.items():
+        np.testing.assert_allclose(T, poses[kf_id][1])
+    # BA moved the keyframes off the poses they were created with, but only a little
+    moved = [np.linalg.norm(corrections[k.id][:3, 3] - k.T_wc[:3, 3]) for k in records]
+    assert max(moved) > 0 and max(moved) < 0.05
+    np.testing.assert_allclose(corrections[0], np.eye(4))  # the first keyframe is fixed
+    assert tracker.pop_pose_corrections() is None  # nothing new since
+
+
+def test_bad_frames_are_skipped_with_a_message(seq, frames):
+    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False))
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        blank = tracker.track(replace(frames[0], depth=np.zeros_like(frames[0].depth)))
+        nan = tracker.track(replace(frames[0], depth=np.full_like(frames[0].depth, np.nan)))
+        small = tracker.track(replace(frames[0], color=frames[0].color[:100]))
+        first = tracker.track(frames[0])
+        again = tracker.track(frames[0])  # same stamp: out of order
+        ok = tracker.track(frames[1])
+    tracker.close()
+    assert blank.state == nan.state == small.state == again.state == 'skipped'
+    assert 'depth' in blank.message and 'depth' in nan.message
+    assert 'colour' in small.message and 'stamp' in again.message
+    assert first.state == 'initialised' and ok.state == 'ok'
+    assert tracker.stats['skipped'] == 4
+    # NaN and negative depth count as invalid, valid pixels are kept
+    depth = frames[0].depth.copy()
+    depth[:10] = np.nan
+    depth[10:20] = -1.0
+    cleaned = clean_depth(depth, 0.1, 8.0)
+    assert np.all(cleaned[:20] == 0) and np.array_equal(cleaned[20:], frames[0].depth[20:])
+
+
+def test_recovers_after_a_gap_without_restarting_the_map(seq, frames):
+    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False))
+    for f in frames[:21]:
+        tracker.track(f)
+    n_kf = len(tracker.keyframe_poses())
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        gap = [tracker.track(replace(f, depth=np.zeros_like(f.depth))) for f in frames[21:26]]
+    # then the camera is 20 frames further on: the motion model cannot bridge that
+    after = [tracker.track(f) for f in frames[40:]]
+    tracker.close()
+    assert all(r.state == 'skipped' for r in gap)
+    assert after[0].state == 'relocalised' and 'keyframe' in after[0].message
+    assert all(r.state == 'ok' for r in after[1:])
+    assert tracker.stats['relocalised'] == 1
+    poses = tracker.keyframe_poses()
+    assert 0 in poses and len(poses) > n_kf  # the old map was kept and extended
+    np.testing.assert_allclose(poses[0][1], np.eye(4))
+    assert _ate(seq, tracker).rmse < 0.015
+
+
+def test_relocalise_finds_the_pose_from_keyframes_alone(seq, frames, lines_on):
+    tracker = lines_on[0]
+    gray = cv2.cvtColor(frames[45].color, cv2.COLOR_RGB2GRAY)
+    feats = tracker.extractor.extract(gray, clean_depth(frames[45].depth, 0.1, 8.0))
+    found = relocalise(tracker.map, feats, seq.camera, tracker.cfg)
+    assert found is not None
+    kf_id, T_cw = found
+    assert kf_id in tracker.keyframe_poses()
+    T_true = se3_inverse(seq.gt_poses[0]) @ frames[45].gt_pose
+    assert np.linalg.norm(se3_inverse(T_cw)[:3, 3] - T_true[:3, 3]) < 0.05
+
+
+def test_local_mapping_thread_matches_inline_mode(seq, frames):
+    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=True))
+    results = [tracker.track(f) for f in frames[:30]]
+    tracker.close()
+    assert tracker._mapper._thread is None  # stopped
+    assert all(r.state in ('initialised', 'ok') for r in results)
+    assert tracker.stats['ba_runs'] >= 1
+    stamps, poses = tracker.trajectory()
+    assert len(stamps) == 30 and poses.shape == (30, 4, 4)
+    assert _ate(seq, tracker).rmse < 0.015
+    tracker.reset()
+    assert len(tracker.keyframe_poses()) == 0 and len(tracker.trajectory()[0]) == 0
+    tracker.close()
