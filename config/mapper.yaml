@@ -21,26 +21,27 @@ mapper:
     lambda_depth: 0.1                     # weight of the L1 depth loss
     lambda_shape: 0.2                     # weight of the shape loss
     lambda_dir: 0.2                       # weight of the direction loss
-    conversion_interval: 200              # iterations between TSS reclassifications
-    tss_n: 3                              # promote Weak -> Stable when TSS reaches this
+    conversion_interval: 100              # iterations between TSS reclassifications
+    tss_n: 2                              # promote Weak -> Stable when TSS reaches this
     line_ratio: 3.0                       # line when s_max / s_mid exceeds this
     surface_ratio: 3.0                    # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: 1.5                      # promote a point only if s_max / s_min is below this
+    tss_min_seen: 10                      # training renders since last classification to count
     split_phi: 1.0                        # eq. 13 scaling factor phi of typed splits
     merge_distance: 0.02                  # metres: neighbourhood (voxel) size for merging
     merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
     max_merges: 2000                      # bound on merges per densification step (CPU cost)
     dir_radius: 0.05                      # metres: nearest 3D segment search radius (eq. 18)
-    atlanta_snap_deg: 20.0                # guide to an Atlanta direction only within this angle
+    atlanta_snap_deg: 10.0                # guide to an Atlanta direction only within this angle
     dir_stable_only: true                 # direction loss on Stable lines/surfaces only (typed)
     densify_interval: 100                 # iterations between clone/split/prune/merge
     densify_start: 50                     # first iteration with density control
-    densify_grad_threshold: 0.0002        # mean view-space gradient (NDC units) to densify
+    densify_grad_threshold: 0.0005        # mean view-space gradient (NDC units) to densify
     percent_dense: 0.01                   # size threshold clone vs split, times scene extent
     prune_opacity: 0.005                  # prune Gaussians with opacity below this
     prune_scale: 0.5                      # prune Gaussians larger than this times scene extent
     max_gaussians: 200000                 # hard cap on the number of Gaussians
-    lr_means: 0.00016                     # times scene extent, as 3DGS
+    lr_means: 0.0005                      # times scene extent (3DGS: 1.6e-4 for 30k its;
     lr_quats: 0.001                       # rotation quaternions
     lr_scales: 0.005                      # log-scales
     lr_opacity: 0.05                      # opacity logits

@@ -10,7 +10,7 @@ tracker:
     approx_sync: true                     # pair colour/depth within a slop (False: exact)
     approx_sync_max_interval: 0.02        # largest colour/depth stamp gap paired (s)
     queue_size: 10                        # per-topic queue of the synchroniser and QoS depth
-    sensor_qos: true                      # best-effort sensor QoS (False: reliable)
+    sensor_qos: true                      # best-effort sensor QoS (False: reliable, keep all)
     frame_id: 'map'                       # frame of poses, paths, lines and map points
     camera_frame_id: 'camera'             # child frame of ~/odom
     max_pending_frames: 2                 # frames queued for the tracker; oldest dropped
@@ -35,6 +35,7 @@ tracker:
     line_min_valid: 0.6                   # fraction of the segment whose depth must fit the line
     line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)
     line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
+    line_2d_sigma: 0.35                   # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
     match_radius_coarse: 15.0             # projection search radius after a motion prediction
     match_radius_fine: 4.0                # projection search radius after the first pose fit
@@ -48,11 +49,11 @@ tracker:
     min_features: 30                      # fewer ORB features than this skips the frame
     min_valid_depth: 0.01                 # fraction of valid depth pixels below which frame skips
     kf_ratio: 0.85                        # new keyframe when tracked < ratio x reference's
-    kf_max_frames: 20                     # new keyframe at least every this many frames
+    kf_max_frames: 10                     # new keyframe at least every this many frames
     kf_min_frames: 2                      # no new keyframe within this many frames of the last
     kf_line_ratio: 0.4                    # new keyframe when tracked lines < ratio x reference's
-    local_window: 10                      # keyframes optimised in local BA
-    ba_iterations: 10                     # LM iterations of local BA
+    local_window: 10                      # keyframes optimised in local BA (and most fixed)
+    ba_iterations: 5                      # LM iterations of local BA
     pose_iterations: 5                    # LM iterations per pose-only round
     pose_rounds: 3                        # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames

@@ -260,6 +260,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=Non
                 'bundles_received': mn.counts['bundles_received'],
                 'tracker_warnings': state['warnings'], 'mapper_warnings': mstats['warnings'],
                 'bundle_counters': mstats['bundles'], 'sync': state['sync'],
+                'tracker_counts': state['counts'],
                 'track_s': tn.track_time_s, 'train_s': mn.train_time_s,
                 'iterations': mn.counts['iterations'], 'tracker_stats': dict(tn.tracker.stats)}
         return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps,

@@ -74,6 +74,24 @@ def test_tss_increments_resets_and_promotes_at_n():
     assert m.types[0] == LINE and m.states[0] == STABLE
 
 
+def test_anisotropic_points_are_not_forced_isotropic():
+    # both ratios 2.5 < 3: a "point", yet s_max / s_min = 6.25
+    m = model_with(torch.zeros(2, 3), [[0.25, 0.1, 0.04], [0.1, 0.11, 0.1]])
+    for _ in range(3):
+        update_tss(m, 3.0, 3.0, tss_n=2, point_ratio=1.5)
+    assert m.types.tolist() == [POINT, POINT] and m.tss.tolist() == [3, 2]  # ball froze at 2
+    assert m.states.tolist() == [WEAK, STABLE]
+
+
+def test_tss_counts_only_gaussians_trained_since_the_last_classification():
+    m = model_with(torch.zeros(2, 3), [[0.1, 0.1, 0.1]] * 2)
+    for _ in range(3):
+        m.seen[:] = torch.tensor([12, 3])          # the second was barely rendered
+        update_tss(m, 3.0, 3.0, tss_n=3, min_seen=10)
+    assert m.tss.tolist() == [3, 0] and m.states.tolist() == [STABLE, WEAK]
+    assert m.seen.tolist() == [0, 0]
+
+
 def test_clone_keeps_type_and_is_weak():
     m = model_with(torch.zeros(1, 3), [[0.5, 0.02, 0.02]])
     m.types[:] = LINE

@@ -105,3 +105,17 @@ def test_keyframes_added_while_training_run_queue_up(seq):
     valid = (depth > 0) & (seq[6].depth > 0)
     rel = np.abs(depth[valid] - seq[6].depth[valid]) / seq[6].depth[valid]
     assert np.median(rel) < 0.05      # the map sits on the true surfaces
+
+
+def test_bench_holds_out_non_keyframes_and_samples_points_on_depth(seq):
+    from mmdslam_ros.evaluation.bench_mapping import sample_depth_points, split_frames
+    kfs, held = split_frames(60, 4)
+    assert kfs[:3] == [0, 4, 8] and not set(kfs) & set(held)
+    assert held == [i for i in range(0, 60, 5) if i % 4]
+    f = seq[3]
+    pts, cols = sample_depth_points(f, 50, np.random.default_rng(0))
+    assert pts.shape == (50, 3) and cols.dtype == np.uint8
+    T_cw = np.linalg.inv(f.gt_pose)
+    pc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
+    uv = np.round(f.camera.project(pc)).astype(int)
+    assert np.allclose(pc[:, 2], f.depth[uv[:, 1], uv[:, 0]], rtol=1e-4)

@@ -399,3 +399,38 @@ def test_cpp_tile_lists_equal_torch_tile_lists():
     b = raster_cpp.intersect_tiles_cpp(proj, cam, 16)
     assert a.gauss_ids.numel() > 60 and a.grid == b.grid
     assert torch.equal(a.ranges, b.ranges) and torch.equal(a.gauss_ids, b.gauss_ids)
+
+
+@needs_cpp
+def test_cpp_projection_matches_torch_including_guard_band_and_culling():
+    from mmdslam_ros.mapping.raster_torch import project_gaussians
+    cam = Camera(fx=40.0, fy=42.0, cx=23.5, cy=17.5, width=48, height=36)
+    means, quats, scales, opacities, colors = random_scene(60, 15, spread=2.4)
+    means = means.clone()
+    means[:5, 2] *= -1  # behind the camera
+    T_wc = torch.from_numpy(random_pose(15))
+    lim = 1.3 * 0.5 * cam.width / cam.fx
+    assert ((means[:, 0] / means[:, 2]).abs() > lim).sum() > 5  # the guard band clamps
+    outs, grads = [], []
+    g = torch.Generator().manual_seed(15)
+    w = [torch.randn(60, 2, generator=g, dtype=torch.float64),
+         torch.randn(60, 3, generator=g, dtype=torch.float64),
+         torch.randn(60, generator=g, dtype=torch.float64)]
+    for project in (project_gaussians, raster_cpp.project_gaussians_cpp):
+        params = [t.clone().requires_grad_(True) for t in (means, quats, scales)]
+        p = project(*params, opacities, colors, cam, T_wc)
+        vis = p.radii > 0
+        loss = ((p.means2d * w[0])[vis].sum() + (p.conics * w[1])[vis].sum()
+                + (p.depths * w[2])[vis].sum())
+        loss.backward()
+        outs.append(p)
+        grads.append([q.grad for q in params])
+    a, b = outs
+    assert torch.equal(a.radii, b.radii) and torch.equal(a.tile_rect, b.tile_rect)
+    vis = a.radii > 0
+    assert 10 < vis.sum() < 55
+    for name in ('means2d', 'conics', 'depths'):
+        torch.testing.assert_close(getattr(b, name)[vis], getattr(a, name)[vis], rtol=1e-10,
+                                   atol=1e-10, msg=name)
+    for name, ga, gb in zip(('means', 'quats', 'scales'), *grads):
+        torch.testing.assert_close(gb, ga, rtol=1e-9, atol=1e-9, msg=name)

@@ -89,6 +89,7 @@ def system():
 def _send(s, frame, stamp=None, color=None, depth=None, color_enc='rgb8', depth_enc='32FC1',
           info=True):
     t = frame.stamp if stamp is None else stamp
+    s['sent'] = s.get('sent', 0) + 1
     if info:
         s['pubs']['info'].publish(camera_to_camera_info(frame.camera, t, 'camera'))
     c = image_to_msg(frame.color if color is None else color, 'rgb8', t, 'camera')
@@ -100,9 +101,12 @@ def _send(s, frame, stamp=None, color=None, depth=None, color_enc='rgb8', depth_
 
 def _settle(s, timeout=60.0):
     tracker = s['tracker']
-    time.sleep(0.3)             # let DDS deliver what was published
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and min(tracker.counts['color_in'],
+                                         tracker.counts['depth_in']) < s['sent']:
+        time.sleep(0.02)        # DDS still delivering
+    assert min(tracker.counts['color_in'], tracker.counts['depth_in']) == s['sent']
     assert tracker.wait_idle(timeout)
-    time.sleep(0.2)
 
 
 def _warn(s, kind):
@@ -182,3 +186,24 @@ def test_bad_inputs_are_counted_and_survived(system):
     for kind in ('missing_camera_info', 'bad_encoding', 'size_mismatch', 'invalid_depth',
                  'stamp_backwards', 'frames_dropped_behind'):
         assert last['warnings'].get(kind, 0) >= 1, (kind, last['warnings'])
+
+
+def test_bad_parameters_are_refused_with_the_parameter_named():
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from mmdslam_ros.nodes.tracker_node import TrackerNode
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(ValueError, match='max_pending_frames'):
+            TrackerNode(context=context,
+                        parameter_overrides=[Parameter('max_pending_frames', value=0)])
+        node = TrackerNode(context=context)
+        result = node.set_parameters([Parameter('n_features', value=-5)])[0]
+        assert not result.successful and 'n_features' in result.reason
+        result = node.set_parameters([Parameter('approx_sync_max_interval', value=5.0)])[0]
+        assert not result.successful and 'outside' in result.reason
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

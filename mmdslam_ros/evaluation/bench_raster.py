@@ -68,12 +68,14 @@ def _list_stats(scene: dict, camera: Camera) -> tuple[float, int]:
     return lengths.mean().item(), int(lengths.max().item())
 
 
-def _time(fn, iters: int) -> float:
-    fn()  # warm-up: first-use compilation, allocator
-    t0 = time.perf_counter()
+def _time(fn, iters: int, warm_up: bool = True) -> tuple[float, float]:
+    """Return wall and process-CPU seconds per call (CPU time reads true on a busy machine)."""
+    if warm_up:  # first-use compilation, allocator
+        fn()
+    t0, c0 = time.perf_counter(), time.process_time()
     for _ in range(iters):
         fn()
-    return (time.perf_counter() - t0) / iters
+    return (time.perf_counter() - t0) / iters, (time.process_time() - c0) / iters
 
 
 def bench_rasterizer(resolutions=((320, 240), (640, 480)), counts=(20000, 100000),
@@ -82,7 +84,8 @@ def bench_rasterizer(resolutions=((320, 240), (640, 480)), counts=(20000, 100000
     """Time every backend on the room scene; return one dict per (resolution, count, backend).
 
     Each dict holds backend, width, height, n, fwd_bwd_its (forward+backward iterations per
-    second), fwd_ms (forward only, no autograd), mean_list / max_list (Gaussians per tile).
+    second, wall clock), fwd_ms (forward only, no autograd), fwd_bwd_cpu_ms (process CPU
+    time per forward+backward, all threads), mean_list / max_list (Gaussians per tile).
     """
     if backends is None:
         backends = [b for b in available_backends()
@@ -107,10 +110,13 @@ def bench_rasterizer(resolutions=((320, 240), (640, 480)), counts=(20000, 100000
                         render(**base, camera=camera, T_wc=T_wc, backend=backend)
                     _sync(device)
 
-                t_fb = _time(fwd_bwd, iters)
-                t_f = _time(fwd, iters)
+                # The torch reference compiles nothing; its slow large cases skip the warm-up.
+                warm = backend != 'torch'
+                t_fb, cpu_fb = _time(fwd_bwd, iters, warm)
+                t_f, _ = _time(fwd, iters, warm)
                 row = {'backend': backend, 'width': w, 'height': h, 'n': n,
                        'fwd_bwd_its': 1.0 / t_fb, 'fwd_ms': 1e3 * t_f,
+                       'fwd_bwd_cpu_ms': 1e3 * cpu_fb,
                        'mean_list': mean_list, 'max_list': max_list,
                        'threads': torch.get_num_threads()}
                 rows.append(row)
@@ -125,13 +131,13 @@ def _sync(device: str) -> None:
 
 
 HEADER = (f"{'backend':8s} {'res':>9s} {'N':>7s} {'list mean/max':>14s} "
-          f"{'fwd+bwd it/s':>13s} {'fwd ms':>9s} {'thr':>4s}")
+          f"{'fwd+bwd it/s':>13s} {'fwd ms':>9s} {'f+b cpu ms':>11s} {'thr':>4s}")
 
 
 def _format_row(r: dict) -> str:
     return (f"{r['backend']:8s} {r['width']:>4d}x{r['height']:<4d} {r['n']:>7d} "
             f"{r['mean_list']:>8.0f}/{r['max_list']:<5d} {r['fwd_bwd_its']:>13.2f} "
-            f"{r['fwd_ms']:>9.1f} {r['threads']:>4d}")
+            f"{r['fwd_ms']:>9.1f} {r['fwd_bwd_cpu_ms']:>11.1f} {r['threads']:>4d}")
 
 
 def print_table(rows: list[dict]) -> None:

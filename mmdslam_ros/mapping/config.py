@@ -20,30 +20,36 @@ class MapperConfig:
     lambda_shape: float = 0.2            # weight of the shape loss
     lambda_dir: float = 0.2              # weight of the direction loss
     # --- Multi-Meta evolution (§III-B2) ---
-    # The paper reclassifies every 1000 its over runs of ~30k its; our CPU runs are a few
-    # hundred to a few thousand its, so 200 keeps several reclassifications per run.
-    conversion_interval: int = 200       # iterations between TSS reclassifications
-    tss_n: int = 3                       # promote Weak -> Stable when TSS reaches this
+    # The paper reclassifies every 1000 its in runs of ~30k its; our CPU runs are 300 to a
+    # few thousand its, so every 100 its with n = 2 promotes from 200 its on and leaves
+    # several reclassifications per run (with 1000 / 3 nothing would be promoted at all).
+    conversion_interval: int = 100       # iterations between TSS reclassifications
+    tss_n: int = 2                       # promote Weak -> Stable when TSS reaches this
     line_ratio: float = 3.0              # line when s_max / s_mid exceeds this
     surface_ratio: float = 3.0           # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
+    tss_min_seen: int = 10               # training renders since last classification to count
     split_phi: float = 1.0               # eq. 13 scaling factor phi of typed splits
     merge_distance: float = 0.02         # metres: neighbourhood (voxel) size for merging
     merge_scale: float = 0.01            # metres: only Stable ones with dominant scale below merge
     max_merges: int = 2000               # bound on merges per densification step (CPU cost)
     dir_radius: float = 0.05             # metres: nearest 3D segment search radius (eq. 18)
-    atlanta_snap_deg: float = 20.0       # guide to an Atlanta direction only within this angle
+    atlanta_snap_deg: float = 10.0       # guide to an Atlanta direction only within this angle
     dir_stable_only: bool = True         # direction loss on Stable lines/surfaces only (typed)
     # --- density control (3DGS) ---
     densify_interval: int = 100          # iterations between clone/split/prune/merge
     densify_start: int = 50              # first iteration with density control
-    densify_grad_threshold: float = 0.0002  # mean view-space gradient (NDC units) to densify
+    # 3DGS uses 2e-4 at 800x800 for 30k its; at our 160x120 training images 2e-4 splits
+    # far more (4.5k vs 2.5k Gaussians) for no held-out gain, so 5e-4.
+    densify_grad_threshold: float = 0.0005  # mean view-space gradient (NDC units) to densify
     percent_dense: float = 0.01          # size threshold clone vs split, times scene extent
     prune_opacity: float = 0.005         # prune Gaussians with opacity below this
     prune_scale: float = 0.5             # prune Gaussians larger than this times scene extent
     max_gaussians: int = 200000          # hard cap on the number of Gaussians
     # --- optimiser learning rates (Adam) ---
-    lr_means: float = 0.00016            # times scene extent, as 3DGS
+    # 3DGS uses 1.6e-4 for 30k its; our few-hundred-iteration runs need larger steps
+    # (+0.5 dB held-out PSNR measured at 600 its).
+    lr_means: float = 0.0005             # means learning rate, times the scene extent
     lr_quats: float = 0.001              # rotation quaternions
     lr_scales: float = 0.005             # log-scales
     lr_opacity: float = 0.05             # opacity logits

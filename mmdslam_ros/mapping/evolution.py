@@ -49,7 +49,7 @@ def classify(scales: torch.Tensor, line_ratio: float, surface_ratio: float) -> t
 
 
 def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, tss_n: int,
-               point_ratio: float = float('inf')) -> int:
+               point_ratio: float = float('inf'), min_seen: int = 0) -> int:
     """Reclassify Weak Gaussians, update their TSS and promote those reaching `tss_n`.
 
     Args:
@@ -57,12 +57,17 @@ def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, ts
             "point" is the catch-all class, so a Gaussian with both ratios just under the
             line/surface thresholds (s_max / s_min up to their product) would otherwise be
             forced isotropic; such ones stay Weak (their TSS keeps counting).
+        min_seen: only Gaussians rendered in at least this many training iterations since
+            the last classification take part (our addition): a Gaussian seeded isotropic
+            and not optimised yet would otherwise "keep" its point type and be frozen
+            before it ever adapted. The others keep type and TSS. `seen` is reset after.
 
     Returns:
         The number of Gaussians promoted to Stable.
     """
     with torch.no_grad():
-        weak = torch.nonzero(model.states == WEAK)[:, 0]
+        weak = torch.nonzero((model.states == WEAK) & (model.seen >= min_seen))[:, 0]
+        model.seen.zero_()
         if weak.numel() == 0:
             return 0
         scales = model.effective_scales()[weak]
@@ -88,6 +93,7 @@ def _weak_children(rows: dict, means: torch.Tensor, scales: torch.Tensor,
     out['states'] = torch.full_like(rows['states'], WEAK)
     out['tss'] = torch.zeros_like(rows['tss'])
     out['ratio_n'] = torch.ones_like(rows['ratio_n'])
+    out['seen'] = torch.zeros_like(rows['seen'])
     return out
 
 
@@ -228,7 +234,8 @@ def merge_groups(model: GaussianModel, gtype: int, cell: float, max_scale: float
               'types': torch.full((k,), gtype, dtype=torch.int64, device=s.device),
               'states': torch.full((k,), STABLE, dtype=torch.int64, device=s.device),
               'tss': rows['tss'].reshape(k, size)[:, 0],
-              'ratio_n': n.clamp_min(1.0)}
+              'ratio_n': n.clamp_min(1.0),
+              'seen': torch.zeros(k, dtype=torch.int64, device=s.device)}
     return g, merged
 
 
@@ -255,7 +262,7 @@ class DefaultStrategy:
 
     densify_interval: int = 100          # iterations between density-control steps
     densify_start: int = 50              # first iteration with density control
-    grad_threshold: float = 0.0002       # mean view-space gradient (NDC units) to densify
+    grad_threshold: float = 0.0005       # mean view-space gradient (NDC units) to densify
     percent_dense: float = 0.01          # clone below / split above this times scene extent
     prune_opacity: float = 0.005         # prune below this opacity
     prune_scale: float = 0.5             # prune larger than this times scene extent
@@ -300,6 +307,7 @@ class DefaultStrategy:
         g[:, 1] *= h / 2.0
         vis = info.radii > 0 if info.radii is not None else torch.ones(n, dtype=torch.bool)
         vis = vis.reshape(n)
+        model.seen[vis] += 1
         state['grad2d'][vis] += g[vis].norm(dim=1)
         state['count'][vis] += 1
 
@@ -356,11 +364,12 @@ class DefaultStrategy:
 class MultiMetaStrategy(DefaultStrategy):
     """Multi-Meta evolution: DefaultStrategy plus TSS conversion, typed split and merge."""
 
-    conversion_interval: int = 200       # iterations between reclassifications
-    tss_n: int = 3                       # promote at TSS = n
+    conversion_interval: int = 100       # iterations between reclassifications
+    tss_n: int = 2                       # promote at TSS = n
     line_ratio: float = 3.0              # line when s_max / s_mid > this
     surface_ratio: float = 3.0           # surface when s_mid / s_min > this
     point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
+    tss_min_seen: int = 10               # renders since the last classification to take part
     split_phi: float = 1.0               # phi of eq. 13
     merge_distance: float = 0.02         # voxel size of the merge neighbourhood (metres)
     merge_scale: float = 0.01            # merge only Stable ones with dominant scale below
@@ -371,7 +380,7 @@ class MultiMetaStrategy(DefaultStrategy):
         super().step_post_backward(model, info, state, step)
         if step > 0 and step % self.conversion_interval == 0:
             state['n_promoted'] += update_tss(model, self.line_ratio, self.surface_ratio,
-                                              self.tss_n, self.point_ratio)
+                                              self.tss_n, self.point_ratio, self.tss_min_seen)
 
     def split_rows(self, model: GaussianModel, idx: torch.Tensor, state: dict) -> dict:
         """Stable lines split along u, Stable surfaces in plane, the rest as 3DGS."""
@@ -416,6 +425,6 @@ def strategy_from_config(cfg) -> DefaultStrategy:
         return DefaultStrategy(**common)
     return MultiMetaStrategy(conversion_interval=cfg.conversion_interval, tss_n=cfg.tss_n,
                              line_ratio=cfg.line_ratio, surface_ratio=cfg.surface_ratio,
-                             point_ratio=cfg.point_ratio,
+                             point_ratio=cfg.point_ratio, tss_min_seen=cfg.tss_min_seen,
                              split_phi=cfg.split_phi, merge_distance=cfg.merge_distance,
                              merge_scale=cfg.merge_scale, max_merges=cfg.max_merges, **common)

@@ -34,7 +34,7 @@ TYPE_NAMES = ('point', 'line', 'surface')
 STATE_NAMES = ('weak', 'stable')
 SH_C0 = 0.28209479177387814
 PARAM_NAMES = ('means', 'quats', 'log_scales', 'opacity_logits', 'sh_dc', 'sh_rest')
-BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n')
+BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n', 'seen')
 
 
 def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
@@ -102,6 +102,7 @@ class GaussianModel:
         states: [N] int64 (0 weak, 1 stable).
         tss: [N] int64 Type Stability Score.
         ratio_n: [N] float n of eqs. 11-12, fixed at promotion (1 for Weak and Points).
+        seen: [N] int64 training renders that saw it since the last classification.
     """
 
     def __init__(self, sh_degree: int = 0, device: str | torch.device = 'cpu'):
@@ -116,6 +117,7 @@ class GaussianModel:
         self.states = torch.zeros(0, dtype=torch.int64, device=self.device)
         self.tss = torch.zeros(0, dtype=torch.int64, device=self.device)
         self.ratio_n = torch.ones(0, device=self.device)
+        self.seen = torch.zeros(0, dtype=torch.int64, device=self.device)
         self.optimizer: torch.optim.Adam | None = None
         # Bumped by every edit that can reorder rows, so per-row caches know to refresh.
         self.version = 0
@@ -153,6 +155,7 @@ class GaussianModel:
             'states': torch.zeros(n, dtype=torch.int64, device=dev),
             'tss': torch.zeros(n, dtype=torch.int64, device=dev),
             'ratio_n': torch.ones(n, device=dev),
+            'seen': torch.zeros(n, dtype=torch.int64, device=dev),
         }
 
     def create_optimizer(self, lrs: dict[str, float]) -> torch.optim.Adam:

@@ -180,10 +180,10 @@ class Mapper:
         self.views[kf.id] = TrainView(
             kf.id, cam, T, torch.from_numpy(color_f).to(self.device),
             torch.from_numpy(depth_s).to(self.device))
-        self._add_lines(kf)
+        self._add_lines(kf, depth)
         self._update_extent()
 
-    def _add_lines(self, kf: Keyframe) -> None:
+    def _add_lines(self, kf: Keyframe, depth: np.ndarray) -> None:
         lines = np.asarray(kf.lines_w, dtype=np.float64).reshape(-1, 2, 3)
         ids = np.asarray(kf.line_ids).reshape(-1)
         ok = np.all(np.isfinite(lines.reshape(-1, 6)), axis=1)
@@ -196,7 +196,7 @@ class Mapper:
         frame = atlanta.estimate_from_lines(segs) if len(segs) else None
         if frame is None:
             frame = atlanta.estimate_from_normals(
-                atlanta.depth_normals(kf.depth, kf.camera, kf.T_wc, stride=8))
+                atlanta.depth_normals(depth, kf.camera, kf.T_wc, stride=8))
         if frame is not None:
             self.atlanta_frame = frame
         self._dir_cache = None

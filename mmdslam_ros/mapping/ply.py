@@ -155,6 +155,7 @@ def load_ply(path: str | Path, device: str | torch.device = 'cpu') -> GaussianMo
                 else torch.zeros(n, dtype=torch.int64)),
         'ratio_n': (torch.from_numpy(v['mm_n'].astype(np.float32)) if 'mm_n' in names
                     else torch.ones(n)),
+        'seen': torch.zeros(n, dtype=torch.int64),
     }
     bad = ~torch.isfinite(torch.cat([rows['means'], rows['log_scales'], rows['quats']], 1)).all(1)
     if bool(bad.any()):

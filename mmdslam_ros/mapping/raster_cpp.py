@@ -1,13 +1,17 @@
-"""C++/OpenMP CPU backend for the blending step of the rasteriser (paper eqs. 14-15).
+"""C++ CPU backend of the rasteriser (paper eqs. 14-15): the same steps as `raster_torch`.
 
-Projection, tiling and SH stay in torch (`raster_torch`), where autograd handles them; only
-the per-tile front-to-back blending and its hand-written backward (3DGS's back-to-front
-walk, extended to depth and alpha) run in `csrc/blend_tiles.cpp`. The kernel is a plain C
-ABI loaded with ctypes, compiled once with g++ (-O3, OpenMP) into a cache directory keyed by
-the source, flags and CPU, so it needs no ninja and no torch headers and builds in seconds.
+Three kernels in `csrc/`, each a plain C ABI over raw arrays loaded with ctypes:
+`project_gaussians.cpp` (EWA projection with its analytic backward), `build_tile_lists`
+(a counting sort into depth-ordered tile lists) and `blend_tiles.cpp` (front-to-back
+blending and 3DGS's back-to-front backward walk, extended to depth and alpha). Autograd
+Functions wrap them; SH colour stays in torch. They are compiled once with g++ (-O3,
+-march=native, threads from std::thread, no OpenMP runtime) into a cache directory keyed by
+the sources, flags and the CPU's model and flags, so no ninja and no torch headers are
+needed and the build takes seconds.
 
-Set MMDSLAM_RASTER_CPP=0 to switch the backend off; if g++ is missing or the build fails,
-`is_available()` is False, `why()` says why, and 'auto' falls back to torch with one warning.
+Set MMDSLAM_RASTER_CPP=0 to switch the backend off, MMDSLAM_CACHE_DIR to move the build
+cache; if g++ is missing or the build fails, `is_available()` is False, `why()` says why,
+and 'auto' falls back to torch with one warning.
 """
 from __future__ import annotations
 
@@ -26,22 +30,28 @@ import torch
 from torch import Tensor
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.mapping.raster_torch import Projected, TileLists
+from mmdslam_ros.mapping.raster_torch import Projected, TileLists, project_gaussians
+from mmdslam_ros.mapping.sh import sh_to_color
 
-SOURCE = Path(__file__).with_name('csrc') / 'blend_tiles.cpp'
+SOURCES = tuple(Path(__file__).with_name('csrc') / name
+                for name in ('blend_tiles.cpp', 'project_gaussians.cpp'))
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-fopenmp-simd', '-pthread', '-shared',
          '-fPIC', '-std=c++17')
 _status = {'why': ''}
 
 
 def _cpu_model() -> str:
+    # -march=native code must never load on a CPU lacking its instructions (virtual CPUs
+    # often share one model name), so the instruction-set flags are part of the key.
+    found = {}
     try:
         for line in Path('/proc/cpuinfo').read_text().splitlines():
-            if line.startswith('model name'):
-                return line
+            key = line.split(':', 1)[0].strip()
+            if key in ('model name', 'flags', 'Features') and key not in found:
+                found[key] = line
     except OSError:
         pass
-    return platform.processor()
+    return '\n'.join(found.values()) or platform.processor() + platform.machine()
 
 
 def _cache_dir() -> Path:
@@ -51,10 +61,10 @@ def _cache_dir() -> Path:
 
 
 def _build() -> Path:
-    """Compile the kernel if it is not cached yet; return the shared library path."""
-    src = SOURCE.read_bytes()
+    """Compile the kernels if they are not cached yet; return the shared library path."""
+    src = b''.join(path.read_bytes() for path in SOURCES)
     key = hashlib.sha256(src + ' '.join(FLAGS).encode() + _cpu_model().encode()).hexdigest()
-    lib = _cache_dir() / key[:16] / 'blend_tiles.so'
+    lib = _cache_dir() / key[:16] / 'mmdslam_raster.so'
     if lib.exists():
         return lib
     cxx = os.environ.get('CXX') or shutil.which('g++') or shutil.which('c++')
@@ -65,7 +75,7 @@ def _build() -> Path:
     fd, tmp = tempfile.mkstemp(suffix='.so', dir=lib.parent)
     os.close(fd)
     try:
-        res = subprocess.run([cxx, *FLAGS, str(SOURCE), '-o', tmp], capture_output=True,
+        res = subprocess.run([cxx, *FLAGS, *map(str, SOURCES), '-o', tmp], capture_output=True,
                              text=True, timeout=300)
         if res.returncode != 0:
             raise RuntimeError(f'{cxx} failed: {res.stderr.strip()[-2000:]}')
@@ -88,7 +98,7 @@ def _library():
     try:
         lib = ctypes.CDLL(str(_build()))
     except Exception as exc:  # compiler missing, build error, unloadable library
-        _status['why'] = f'building {SOURCE.name} failed: {exc}'
+        _status['why'] = f'building the C++ kernels failed: {exc}'
         warnings.warn(f'cpp rasteriser unavailable, using torch: {_status["why"]}',
                       RuntimeWarning, stacklevel=3)
         return None
@@ -102,6 +112,12 @@ def _library():
         bwd.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _P, _P,
                         _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
         getattr(lib, f'blend_tile_size_{suffix}').restype = ctypes.c_int
+        pf = getattr(lib, f'project_forward_{suffix}')
+        pf.restype = None
+        pf.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
+        pb = getattr(lib, f'project_backward_{suffix}')
+        pb.restype = None
+        pb.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
     lib.build_tile_lists.restype = ctypes.c_int64
     lib.build_tile_lists.argtypes = [_I, _P, _P, _I, _I, _P, _P, _I]
     _status['why'] = ''
@@ -109,12 +125,12 @@ def _library():
 
 
 def is_available() -> bool:
-    """Return True when the C++ kernel is built (compiling it on first call)."""
+    """Return True when the C++ kernels are built (compiling them on first call)."""
     return _library() is not None
 
 
 def why() -> str:
-    """Return why the C++ kernel is unavailable ('' when it is available)."""
+    """Return why the C++ kernels are unavailable ('' when they are available)."""
     _library()
     return _status['why']
 
@@ -187,6 +203,73 @@ class _BlendTiles(torch.autograd.Function):
         if ctx.needs_input_grad[5]:
             g_bg = (dl[0] * final_T.unsqueeze(-1)).sum(dim=(0, 1))
         return (*grads_out, g_bg, None, None, None, None, None, None)
+
+
+class _ProjectGaussians(torch.autograd.Function):
+    """EWA projection in C++; backward returns grads of means, quats and scales."""
+
+    @staticmethod
+    def forward(ctx, means, quats, scales, R_cw, t_cw, intrinsics, dims):
+        lib = _library()
+        sfx = _suffix(means.dtype)
+        ins = [t.detach().to(means.dtype).contiguous() for t in (means, quats, scales, R_cw,
+                                                                 t_cw)]
+        n = means.shape[0]
+        means2d = torch.empty(n, 2, dtype=means.dtype)
+        conics = torch.empty(n, 3, dtype=means.dtype)
+        depths = torch.empty(n, dtype=means.dtype)
+        radii = torch.empty(n, dtype=torch.int32)
+        rect = torch.empty(n, 4, dtype=torch.int64)
+        getattr(lib, f'project_forward_{sfx}')(
+            n, *(_ptr(t) for t in ins), _ptr(intrinsics), _ptr(dims), _ptr(means2d),
+            _ptr(conics), _ptr(depths), _ptr(radii), _ptr(rect), torch.get_num_threads())
+        ctx.save_for_backward(*ins, intrinsics, dims)
+        ctx.mark_non_differentiable(radii, rect)
+        return means2d, conics, depths, radii, rect
+
+    @staticmethod
+    def backward(ctx, dl_means2d, dl_conics, dl_depths, _dl_radii, _dl_rect):
+        lib = _library()
+        means, quats, scales, R_cw, t_cw, intrinsics, dims = ctx.saved_tensors
+        n, dtype = means.shape[0], means.dtype
+        dl = [_grad_or_zeros(dl_means2d, (n, 2), dtype), _grad_or_zeros(dl_conics, (n, 3), dtype),
+              _grad_or_zeros(dl_depths, (n,), dtype)]
+        grads = [torch.empty_like(t) for t in (means, quats, scales)]
+        getattr(lib, f'project_backward_{_suffix(dtype)}')(
+            n, *(_ptr(t) for t in (means, quats, scales, R_cw, t_cw)), _ptr(intrinsics),
+            _ptr(dims), *(_ptr(t) for t in dl), *(_ptr(t) for t in grads),
+            torch.get_num_threads())
+        return (*grads, None, None, None, None)
+
+
+def project_gaussians_cpp(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
+                          colors: Tensor, camera: Camera, T_wc: Tensor,
+                          sh_degree: int | None = None, near: float = 0.01, far: float = 100.0,
+                          tile_size: int = 16) -> Projected:
+    """Project like `raster_torch.project_gaussians`, with the EWA step in C++.
+
+    A pose that requires grad goes through the torch projection, which differentiates it.
+    """
+    if T_wc.requires_grad:
+        return project_gaussians(means, quats, scales, opacities, colors, camera, T_wc,
+                                 sh_degree=sh_degree, near=near, far=far, tile_size=tile_size)
+    dtype = means.dtype
+    R_wc, t_wc = T_wc[:3, :3], T_wc[:3, 3]
+    R_cw = R_wc.transpose(0, 1).contiguous()
+    t_cw = -(R_cw @ t_wc)
+    intrinsics = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy, near, far],
+                              dtype=torch.float64)
+    dims = torch.tensor([camera.width, camera.height, tile_size], dtype=torch.int64)
+    means2d, conics, depths, radii, rect = _ProjectGaussians.apply(
+        means, quats.to(dtype), scales.to(dtype), R_cw, t_cw, intrinsics, dims)
+    if sh_degree is None:
+        if colors.ndim != 2 or colors.shape[-1] != 3:
+            raise ValueError(f'colors must be [N, 3] RGB without sh_degree, '
+                             f'got {tuple(colors.shape)}')
+        rgb = colors
+    else:
+        rgb = sh_to_color(sh_degree, colors, means - t_wc)
+    return Projected(means2d, conics, depths, rgb, opacities, radii, rect)
 
 
 def intersect_tiles_cpp(proj: Projected, camera: Camera, tile_size: int) -> TileLists:

@@ -104,14 +104,17 @@ def project_gaussians(means: Tensor,      # [N, 3] world
     lim_y = GUARD_BAND * 0.5 * camera.height / fy
     tx = torch.clamp(x / zs, -lim_x, lim_x) * zs
     ty = torch.clamp(y / zs, -lim_y, lim_y) * zs
-    zero = torch.zeros_like(zs)
-    J = torch.stack([fx / zs, zero, -fx * tx / (zs * zs),
-                     zero, fy / zs, -fy * ty / (zs * zs)], dim=-1).reshape(-1, 2, 3)
-    JW = J @ R_cw
-    cov2d = JW @ covariance_3d(quats, scales) @ JW.transpose(-1, -2)
-    a = cov2d[:, 0, 0] + LOW_PASS
-    b = cov2d[:, 0, 1]
-    c = cov2d[:, 1, 1] + LOW_PASS
+    # Rows of J W (J the perspective Jacobian at the clamped mean, W = R_cw), then of
+    # J W R S, whose Gram matrix is the 2D covariance J W Sigma W^T J^T.
+    inv_z = 1.0 / zs
+    jw0 = (fx * inv_z)[:, None] * R_cw[0] - (fx * tx * inv_z * inv_z)[:, None] * R_cw[2]
+    jw1 = (fy * inv_z)[:, None] * R_cw[1] - (fy * ty * inv_z * inv_z)[:, None] * R_cw[2]
+    rs = quat_to_rotmat(quats) * scales.unsqueeze(-2)  # [N, 3, 3] R S
+    m0 = torch.einsum('ni,nij->nj', jw0, rs)
+    m1 = torch.einsum('ni,nij->nj', jw1, rs)
+    a = (m0 * m0).sum(-1) + LOW_PASS
+    b = (m0 * m1).sum(-1)
+    c = (m1 * m1).sum(-1) + LOW_PASS
     det = a * c - b * b
     ok = in_range & (det > 0)
     det_s = torch.where(ok, det, torch.ones_like(det))

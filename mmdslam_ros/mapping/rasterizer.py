@@ -130,8 +130,9 @@ def render(means: Tensor,      # [N, 3] world
         return RenderOutput(**raster_gsplat.render_gsplat(
             means, quats, scales, opacities, colors, camera, T_wc, sh_degree, background,
             near, far))
-    proj = project_gaussians(means, quats, scales, opacities, colors, camera, T_wc,
-                             sh_degree=sh_degree, near=near, far=far, tile_size=TILE_SIZE)
+    project = raster_cpp.project_gaussians_cpp if name == 'cpp' else project_gaussians
+    proj = project(means, quats, scales, opacities, colors, camera, T_wc, sh_degree=sh_degree,
+                   near=near, far=far, tile_size=TILE_SIZE)
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     if name == 'cpp':

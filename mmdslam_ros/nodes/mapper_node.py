@@ -62,6 +62,8 @@ class MapperNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, MapperNodeConfig)
         self.mapper_cfg = params.declare_config(self, MapperConfig)
+        params.check_config(self.node_cfg, RANGES)      # values given at start-up too
+        params.check_config(self.mapper_cfg, RANGES)
         params.add_validation(self, [MapperNodeConfig, MapperConfig], RANGES)
         cfg = self.node_cfg
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)

@@ -73,6 +73,14 @@ def declare_config(node, cls: Type[C], overrides: dict | None = None) -> C:
     return read_config(node, cls)
 
 
+def check_config(cfg, ranges: dict | None = None) -> None:
+    """Raise ValueError naming the first field of `cfg` that `check_value` refuses."""
+    for name, value in dataclasses.asdict(cfg).items():
+        reason = check_value(type(cfg), name, value, ranges)
+        if reason:
+            raise ValueError(f'parameter {reason}')
+
+
 def read_config(node, cls: Type[C]) -> C:
     """Build `cls` from the node's current parameter values."""
     values = {f.name: node.get_parameter(f.name).value for f in dataclasses.fields(cls)}

@@ -19,6 +19,7 @@ import argparse
 import collections
 import dataclasses
 import json
+import sys
 import threading
 import time
 import traceback
@@ -66,7 +67,7 @@ class TrackerNodeConfig:
     approx_sync: bool = True               # pair colour/depth within a slop (False: exact)
     approx_sync_max_interval: float = 0.02  # largest colour/depth stamp gap paired (s)
     queue_size: int = 10                   # per-topic queue of the synchroniser and QoS depth
-    sensor_qos: bool = True                # best-effort sensor QoS (False: reliable)
+    sensor_qos: bool = True                # best-effort sensor QoS (False: reliable, keep all)
     frame_id: str = 'map'                  # frame of poses, paths, lines and map points
     camera_frame_id: str = 'camera'        # child frame of ~/odom
     max_pending_frames: int = 2            # frames queued for the tracker; oldest dropped
@@ -80,7 +81,7 @@ class TrackerNodeConfig:
 LIVE_PARAMETERS = {'max_pending_frames', 'publish_map_every_n', 'warn_period_s', 'frame_id',
                    'camera_frame_id', 'output_dir'}
 RANGES = {'approx_sync_max_interval': (0.0, 1.0), 'queue_size': (1, 10000),
-          'max_pending_frames': (1, 10000), 'publish_map_every_n': (1, 100000),
+          'max_pending_frames': (1, 10_000_000), 'publish_map_every_n': (1, 100000),
           'bundle_qos_depth': (50, 100000)}
 
 
@@ -132,6 +133,8 @@ class TrackerNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, TrackerNodeConfig)
         self.tracker_cfg = params.declare_config(self, TrackerConfig)
+        params.check_config(self.node_cfg, RANGES)      # values given at start-up too
+        params.check_config(self.tracker_cfg, RANGES)
         params.add_validation(self, [TrackerNodeConfig, TrackerConfig], RANGES,
                               on_change=self._on_params)
         cfg = self.node_cfg
@@ -155,7 +158,11 @@ class TrackerNode(Node):
         self._prev_pose: tuple | None = None
         self._frames_since_map = 0
 
-        in_qos = sensor_qos(cfg.queue_size) if cfg.sensor_qos else reliable_qos(cfg.queue_size)
+        # Reliable inputs keep all samples: a writer then waits for this reader instead of
+        # overwriting what the callbacks have not taken yet (lossless bag replay).
+        in_qos = sensor_qos(cfg.queue_size) if cfg.sensor_qos else QoSProfile(
+            history=QoSHistoryPolicy.KEEP_ALL, reliability=QoSReliabilityPolicy.RELIABLE,
+            durability=QoSDurabilityPolicy.VOLATILE)
         # Reentrant: on a MultiThreadedExecutor several threads drain the inputs, so a
         # busy interpreter does not overflow the readers' histories.
         group = ReentrantCallbackGroup()
@@ -407,7 +414,8 @@ class TrackerNode(Node):
         return {'state': self.last_state, 'message': self._last_message,
                 'counts': dict(self.counts), 'warnings': self.warnings.snapshot(),
                 'sync': {'matched': sync.matched, 'dropped_color': sync.dropped_color,
-                         'dropped_depth': sync.dropped_depth, 'duplicate': sync.duplicate},
+                         'dropped_depth': sync.dropped_depth, 'duplicate': sync.duplicate,
+                         'pending': list(self.sync.pending())},
                 'tracker': {k: v for k, v in stats.items()
                             if isinstance(v, (int, float, str, bool))}}
 
@@ -500,11 +508,16 @@ def ros_argv(args: argparse.Namespace) -> list[str]:
 
 def spin_node(node_cls, argv: list[str] | None) -> int:
     """Run one node the Jazzy way until Ctrl-C or an external shutdown."""
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     rclpy.init(args=argv)
     node = None
     try:
-        node = node_cls()
+        try:
+            node = node_cls()
+        except (ValueError, ParameterException) as exc:
+            print(f'{node_cls.__name__}: bad parameter: {exc}', file=sys.stderr)
+            return 2
         executor = MultiThreadedExecutor(num_threads=2)
         executor.add_node(node)
         executor.spin()

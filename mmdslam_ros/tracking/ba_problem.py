@@ -162,8 +162,8 @@ def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=N
         return wrap(*factors.line_3d(poses[pi], P, Q, Bp, Bq, cfg.line_omega))
 
     li = None if lm_idx is None else np.asarray(lm_idx)
-    return [ResidualBlock(eval_2d, pi, np.ones(n), CHI2_95[2], lm_idx=li, group=1,
-                          name='line_2d'),
+    return [ResidualBlock(eval_2d, pi, np.full(n, 1.0 / cfg.line_2d_sigma ** 2), CHI2_95[2],
+                          lm_idx=li, group=1, name='line_2d'),
             ResidualBlock(eval_3d, pi, _line_info(Bp, Bq, cfg.line_3d_sigma), CHI2_95[2],
                           lm_idx=li, group=1, name='line_3d')]
 

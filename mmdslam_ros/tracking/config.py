@@ -28,6 +28,7 @@ class TrackerConfig:
     line_min_valid: float = 0.6         # fraction of the segment whose depth must fit the line
     line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
     line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
+    line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
     match_radius_coarse: float = 15.0   # projection search radius after a motion prediction
     match_radius_fine: float = 4.0      # projection search radius after the first pose fit
@@ -41,11 +42,11 @@ class TrackerConfig:
     min_features: int = 30              # fewer ORB features than this skips the frame
     min_valid_depth: float = 0.01       # fraction of valid depth pixels below which frame skips
     kf_ratio: float = 0.85              # new keyframe when tracked < ratio x reference's
-    kf_max_frames: int = 20             # new keyframe at least every this many frames
+    kf_max_frames: int = 10             # new keyframe at least every this many frames
     kf_min_frames: int = 2              # no new keyframe within this many frames of the last
     kf_line_ratio: float = 0.4          # new keyframe when tracked lines < ratio x reference's
-    local_window: int = 10              # keyframes optimised in local BA
-    ba_iterations: int = 10             # LM iterations of local BA
+    local_window: int = 10              # keyframes optimised in local BA (and most fixed)
+    ba_iterations: int = 5              # LM iterations of local BA
     pose_iterations: int = 5            # LM iterations per pose-only round
     pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames

@@ -149,9 +149,11 @@ class LocalMapper:
             window = self.map.covisible(kf.id, cfg.local_window)
             pt_ids = self.map.local_points(window)
             ln_ids = self.map.local_lines(window) if cfg.use_lines else np.zeros(0, np.int64)
-            others = [i for i in self.map.keyframes if i not in window]
-            seen_by = [i for i in others
-                       if np.isin(self.map.keyframes[i].point_lm, pt_ids).any()]
+            # Fixed keyframes anchor the window's landmarks; the ones sharing most suffice
+            # and keep the problem from growing with the map.
+            shared = [(np.count_nonzero(np.isin(k.point_lm, pt_ids)), i)
+                      for i, k in self.map.keyframes.items() if i not in window]
+            seen_by = [i for n, i in sorted(shared, reverse=True)[:cfg.local_window] if n > 0]
             kf_ids = window + seen_by
             fixed = np.array([i not in window or i == 0 for i in kf_ids])
             if fixed.all() or len(pt_ids) == 0:
