@@ -13,7 +13,6 @@ mapper:
     bundle_qos_depth: 100                 # history of the reliable keyframe topics
     stats_period_s: 1.0                   # ~/stats publication period (s)
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
-    frame_id: 'map'                       # frame of the rendered view's camera pose
     torch_threads: 0                      # torch intra-op threads (0 = torch's default)
     # --- mapper core (MapperConfig) ---
     use_multimeta: true                   # MMGE: typed Gaussians, TSS conversion, typed split/merge
@@ -41,7 +40,7 @@ mapper:
     prune_opacity: 0.005                  # prune Gaussians with opacity below this
     prune_scale: 0.5                      # prune Gaussians larger than this times scene extent
     max_gaussians: 200000                 # hard cap on the number of Gaussians
-    lr_means: 0.0005                      # times scene extent (3DGS: 1.6e-4 for 30k its;
+    lr_means: 0.0005                      # means learning rate, times the scene extent
     lr_quats: 0.001                       # rotation quaternions
     lr_scales: 0.005                      # log-scales
     lr_opacity: 0.05                      # opacity logits

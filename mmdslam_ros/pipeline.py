@@ -125,10 +125,13 @@ def _train(mapper, iterations: int, timing: dict) -> None:
 # --- through the ROS nodes -----------------------------------------------------------------
 def ensure_bag(src: str | Path, work_dir: Path, max_frames: int | None = None,
                progress: bool = True) -> Path:
-    """Return a bag of `src`: itself if it is one, else a new MCAP bag under `work_dir`."""
+    """Return a bag of `src`, converting it to MCAP under `work_dir` where needed.
+
+    A bag is used as it is unless `max_frames` asks for its first frames only.
+    """
     from mmdslam_ros.datasets.bag import write_bag
     from mmdslam_ros.datasets.sources import detect_kind, open_source
-    if detect_kind(src) == 'bag':
+    if detect_kind(src) == 'bag' and max_frames is None:
         return Path(src)
     bag = Path(work_dir) / 'input_bag'
     write_bag(open_source(src), bag, storage='mcap', max_frames=max_frames, progress=progress,

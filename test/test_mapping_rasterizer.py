@@ -12,7 +12,16 @@ from mmdslam_ros.mapping import raster_cpp
 from mmdslam_ros.mapping.rasterizer import available_backends, render
 from mmdslam_ros.mapping.sh import SH_C0, num_sh_bases, rgb_to_sh_dc
 
-torch.set_num_threads(1)
+
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Run these tiny renders on one torch thread (intra-op threads only slow them down)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 CAM = Camera(fx=20.0, fy=21.0, cx=11.5, cy=7.5, width=24, height=16)
 
 
@@ -194,10 +203,12 @@ def test_sh_degree3_view_dependent_and_gradcheck():
                    backend='torch')
     assert not torch.allclose(out.color, other.color)
 
-    def f(sh_):
-        return render(means, quats, scales, opacities, sh_, CAM, np.eye(4), sh_degree=3,
-                      backend='torch').color
-    assert torch.autograd.gradcheck(f, (sh,), eps=1e-6, atol=1e-6)
+    w = torch.rand(CAM.height, CAM.width, 3, generator=g, dtype=torch.float64)
+
+    def f(sh_):  # one weighted scalar keeps gradcheck to one backward pass
+        return (render(means, quats, scales, opacities, sh_, CAM, np.eye(4), sh_degree=3,
+                       backend='torch').color * w).sum()
+    assert torch.autograd.gradcheck(f, (sh,), eps=1e-6, atol=1e-6, fast_mode=True)
 
 
 def _finite_difference_check(backend, seed):
@@ -434,3 +445,48 @@ def test_cpp_projection_matches_torch_including_guard_band_and_culling():
                                    atol=1e-10, msg=name)
     for name, ga, gb in zip(('means', 'quats', 'scales'), *grads):
         torch.testing.assert_close(gb, ga, rtol=1e-9, atol=1e-9, msg=name)
+
+
+@needs_cpp
+def test_cpp_threads_agree():
+    from mmdslam_ros.evaluation.bench_raster import BASE_CAMERA, room_scene
+    cam = BASE_CAMERA.resized(96, 72)
+    scene = room_scene(3000, seed=1)
+    before = torch.get_num_threads()
+    results = []
+    try:
+        for threads in (1, 3):
+            torch.set_num_threads(threads)
+            params = {k: t.clone().requires_grad_(True) for k, t in scene.items()}
+            out = render(**params, camera=cam, T_wc=np.eye(4), backend='cpp')
+            (out.color.mean() + out.depth.mean()).backward()
+            results.append((out, {k: p.grad for k, p in params.items()}))
+    finally:
+        torch.set_num_threads(before)
+    (a, ga), (b, gb) = results
+    assert a.alpha.mean() > 0.3
+    assert torch.equal(a.color, b.color) and torch.equal(a.depth, b.depth)
+    for k in ga:  # only the order of the per-tile gradient sums differs
+        torch.testing.assert_close(gb[k], ga[k], rtol=1e-4, atol=1e-7, msg=k)
+
+
+@pytest.mark.parametrize('backend', ['torch', 'cpp'])
+def test_pose_tensor_gradient_matches_finite_differences(backend):
+    if backend not in available_backends():
+        pytest.skip('cpp backend unavailable')
+    scene = random_scene(8, 16)
+    T0 = torch.from_numpy(random_pose(16))
+
+    def loss(T):
+        out = render(*scene, CAM, T, backend=backend)
+        return out.color.sum() + 0.1 * out.depth.sum()
+
+    T = T0.clone().requires_grad_(True)
+    loss(T).backward()
+    eps = 1e-6
+    for k in range(3):  # translation; rotation entries are not free parameters of a pose
+        hi, lo = T0.clone(), T0.clone()
+        hi[k, 3] += eps
+        lo[k, 3] -= eps
+        num = (loss(hi) - loss(lo)) / (2 * eps)
+        assert T.grad[k, 3].item() == pytest.approx(num.item(), rel=1e-4, abs=1e-6)

@@ -119,7 +119,9 @@ def test_bad_inputs_are_counted_and_survived(system):
 
     # 1. Images before any camera_info: held (not lost) and warned about.
     _send(s, frames[0], info=False)
-    time.sleep(0.5)
+    end = time.monotonic() + 30.0
+    while time.monotonic() < end and _warn(s, 'missing_camera_info') == 0:
+        time.sleep(0.02)
     assert _warn(s, 'missing_camera_info') >= 1
     assert tracker.counts['frames_tracked'] == 0
     for f in frames[1:6]:

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.mapping import raster_cpp
 from mmdslam_ros.mapping.raster_torch import intersect_tiles, project_gaussians
 from mmdslam_ros.mapping.rasterizer import available_backends, render
 
@@ -118,7 +119,8 @@ def bench_rasterizer(resolutions=((320, 240), (640, 480)), counts=(20000, 100000
                        'fwd_bwd_its': 1.0 / t_fb, 'fwd_ms': 1e3 * t_f,
                        'fwd_bwd_cpu_ms': 1e3 * cpu_fb,
                        'mean_list': mean_list, 'max_list': max_list,
-                       'threads': torch.get_num_threads()}
+                       'threads': torch.get_num_threads(),
+                       'kernel_threads': raster_cpp._threads() if backend == 'cpp' else 0}
                 rows.append(row)
                 if verbose:
                     print(_format_row(row), flush=True)
@@ -131,13 +133,14 @@ def _sync(device: str) -> None:
 
 
 HEADER = (f"{'backend':8s} {'res':>9s} {'N':>7s} {'list mean/max':>14s} "
-          f"{'fwd+bwd it/s':>13s} {'fwd ms':>9s} {'f+b cpu ms':>11s} {'thr':>4s}")
+          f"{'fwd+bwd it/s':>13s} {'fwd ms':>9s} {'f+b cpu ms':>11s} {'thr':>4s} {'kthr':>4s}")
 
 
 def _format_row(r: dict) -> str:
     return (f"{r['backend']:8s} {r['width']:>4d}x{r['height']:<4d} {r['n']:>7d} "
             f"{r['mean_list']:>8.0f}/{r['max_list']:<5d} {r['fwd_bwd_its']:>13.2f} "
-            f"{r['fwd_ms']:>9.1f} {r['fwd_bwd_cpu_ms']:>11.1f} {r['threads']:>4d}")
+            f"{r['fwd_ms']:>9.1f} {r['fwd_bwd_cpu_ms']:>11.1f} {r['threads']:>4d} "
+            f"{r['kernel_threads']:>4d}")
 
 
 def print_table(rows: list[dict]) -> None:
@@ -164,7 +167,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--backends', nargs='+', default=None,
                         help='torch, cpp, gsplat (default: all available for the device)')
     parser.add_argument('--iters', type=int, default=2, help='timed iterations per case')
-    parser.add_argument('--threads', type=int, default=None, help='torch / OpenMP threads')
+    parser.add_argument('--threads', type=int, default=None,
+                        help='torch intra-op threads (the cpp kernels follow them unless '
+                             'MMDSLAM_RASTER_THREADS is set)')
     parser.add_argument('--device', default='cpu', help='cpu or cuda')
 
 

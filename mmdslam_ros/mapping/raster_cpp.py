@@ -135,6 +135,12 @@ def why() -> str:
     return _status['why']
 
 
+def _threads() -> int:
+    """Return the kernel thread count: MMDSLAM_RASTER_THREADS, else torch's intra-op count."""
+    value = os.environ.get('MMDSLAM_RASTER_THREADS', '')
+    return int(value) if value.isdigit() and int(value) > 0 else torch.get_num_threads()
+
+
 def _ptr(t: Tensor) -> int:
     return t.data_ptr()
 
@@ -176,7 +182,7 @@ class _BlendTiles(torch.autograd.Function):
         getattr(lib, f'blend_forward_{sfx}')(
             ranges.shape[0], _ptr(ranges), _ptr(gauss_ids), *(_ptr(t) for t in ins),
             width, height, tiles_x, _ptr(color), _ptr(depth), _ptr(alpha),
-            _ptr(final_T), _ptr(count), torch.get_num_threads())
+            _ptr(final_T), _ptr(count), _threads())
         ctx.save_for_backward(*ins, ranges, gauss_ids, final_T, count)
         ctx.dims = (width, height, tiles_x, tile_size)
         return color, depth, alpha
@@ -198,7 +204,7 @@ class _BlendTiles(torch.autograd.Function):
             ranges.shape[0], _ptr(ranges), _ptr(gauss_ids),
             *(_ptr(t) for t in (means2d, conics, colors, opacities, depths, background)),
             width, height, tiles_x, _ptr(final_T), _ptr(count),
-            *(_ptr(t) for t in dl), *(_ptr(t) for t in grads_out), torch.get_num_threads())
+            *(_ptr(t) for t in dl), *(_ptr(t) for t in grads_out), _threads())
         g_bg = None
         if ctx.needs_input_grad[5]:
             g_bg = (dl[0] * final_T.unsqueeze(-1)).sum(dim=(0, 1))
@@ -222,7 +228,7 @@ class _ProjectGaussians(torch.autograd.Function):
         rect = torch.empty(n, 4, dtype=torch.int64)
         getattr(lib, f'project_forward_{sfx}')(
             n, *(_ptr(t) for t in ins), _ptr(intrinsics), _ptr(dims), _ptr(means2d),
-            _ptr(conics), _ptr(depths), _ptr(radii), _ptr(rect), torch.get_num_threads())
+            _ptr(conics), _ptr(depths), _ptr(radii), _ptr(rect), _threads())
         ctx.save_for_backward(*ins, intrinsics, dims)
         ctx.mark_non_differentiable(radii, rect)
         return means2d, conics, depths, radii, rect
@@ -238,7 +244,7 @@ class _ProjectGaussians(torch.autograd.Function):
         getattr(lib, f'project_backward_{_suffix(dtype)}')(
             n, *(_ptr(t) for t in (means, quats, scales, R_cw, t_cw)), _ptr(intrinsics),
             _ptr(dims), *(_ptr(t) for t in dl), *(_ptr(t) for t in grads),
-            torch.get_num_threads())
+            _threads())
         return (*grads, None, None, None, None)
 
 

@@ -1,7 +1,7 @@
 """Pure-PyTorch Gaussian splatting: the reference every faster backend is held to (DESIGN §7).
 
 Implements the rendering of paper §III-B (eqs. 14-15) the way 3DGS does it, in three named
-steps that the C++ backend shares (it replaces only the last one):
+steps; the C++ backend (`raster_cpp`) reimplements each one and is tested against it:
 
 1. `project_gaussians`: world -> camera, 3D covariance R S S^T R^T, EWA projection
    J W Sigma W^T J^T with the projected mean clamped to a 1.3x guard band for the Jacobian,

@@ -3,8 +3,9 @@
 The mapper calls `render` and never knows which backend ran it:
 
 - 'torch': pure PyTorch (`raster_torch`), CPU or CUDA, the reference.
-- 'cpp': the same projection in torch, the per-tile blending in a C++/OpenMP kernel
-  compiled at first use (`raster_cpp`), CPU tensors only.
+- 'cpp': projection, tile lists and blending (forward and backward) in C++ kernels
+  compiled at first use (`raster_cpp`), SH in torch; CPU tensors only, ~20-50x the
+  torch reference.
 - 'gsplat': `gsplat.rasterization` on CUDA when gsplat is installed (`raster_gsplat`).
 - 'auto': gsplat for CUDA tensors if importable, else cpp for CPU tensors if it builds,
   else torch.

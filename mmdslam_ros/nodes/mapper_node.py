@@ -46,7 +46,6 @@ class MapperNodeConfig:
     bundle_qos_depth: int = 100        # history of the reliable keyframe topics
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
-    frame_id: str = 'map'              # frame of the rendered view's camera pose
     torch_threads: int = 0             # torch intra-op threads (0 = torch's default)
 
 
@@ -285,8 +284,8 @@ class MapperNode(Node):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add `mmdslam mapper` options: a parameter file and pass-through ROS arguments."""
     parser.add_argument('--params-file', help='ROS 2 parameter YAML (mapper: ros__parameters:)')
-    parser.add_argument('ros_args', nargs=argparse.REMAINDER,
-                        help='further ROS arguments, e.g. --ros-args -r __ns:=/robot')
+    parser.add_argument('--ros-args', dest='ros_args', nargs=argparse.REMAINDER, default=[],
+                        help='the rest goes to ROS, e.g. --ros-args -r __ns:=/robot -p k:=v')
 
 
 def run(args: argparse.Namespace) -> int:

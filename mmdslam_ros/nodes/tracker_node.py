@@ -32,7 +32,7 @@ import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
-from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import (
     QoSDurabilityPolicy,
@@ -163,15 +163,14 @@ class TrackerNode(Node):
         in_qos = sensor_qos(cfg.queue_size) if cfg.sensor_qos else QoSProfile(
             history=QoSHistoryPolicy.KEEP_ALL, reliability=QoSReliabilityPolicy.RELIABLE,
             durability=QoSDurabilityPolicy.VOLATILE)
-        # Reentrant: on a MultiThreadedExecutor several threads drain the inputs, so a
-        # busy interpreter does not overflow the readers' histories.
-        group = ReentrantCallbackGroup()
+        # One group per input: on a MultiThreadedExecutor the three topics are drained in
+        # parallel, while each topic's messages are still handled in arrival order.
         self.create_subscription(Image, cfg.color_topic, self._on_color, in_qos,
-                                 callback_group=group)
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(Image, cfg.depth_topic, self._on_depth, in_qos,
-                                 callback_group=group)
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(CameraInfo, cfg.camera_info_topic, self._on_info, in_qos,
-                                 callback_group=group)
+                                 callback_group=MutuallyExclusiveCallbackGroup())
 
         out = reliable_qos(10)
         self.pub_pose = self.create_publisher(PoseStamped, '~/pose', out)
@@ -490,18 +489,16 @@ def _count_invalid_depth(msg: Image) -> int:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add `mmdslam tracker` options: a parameter file and pass-through ROS arguments."""
     parser.add_argument('--params-file', help='ROS 2 parameter YAML (tracker: ros__parameters:)')
-    parser.add_argument('ros_args', nargs=argparse.REMAINDER,
-                        help='further ROS arguments, e.g. --ros-args -r __ns:=/robot')
+    parser.add_argument('--ros-args', dest='ros_args', nargs=argparse.REMAINDER, default=[],
+                        help='the rest goes to ROS, e.g. --ros-args -r __ns:=/robot -p k:=v')
 
 
 def ros_argv(args: argparse.Namespace) -> list[str]:
     """Return the rclpy argv of `--params-file` plus pass-through ROS arguments."""
-    extra = [a for a in (args.ros_args or []) if a != '--']
+    extra = ['--ros-args', *(a for a in (args.ros_args or []) if a != '--ros-args')]
     if args.params_file:
         if not Path(args.params_file).is_file():
             raise SystemExit(f'--params-file {args.params_file}: no such file')
-        if '--ros-args' not in extra:
-            extra = ['--ros-args', *extra]
         extra += ['--params-file', args.params_file]
     return ['mmdslam', *extra]
 
