@@ -26,6 +26,7 @@ mapper:
     surface_ratio: 3.0                    # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: 1.5                      # promote a point only if s_max / s_min is below this
     tss_min_seen: 10                      # training renders since last classification to count
+    pair_ratio: 1000.0                    # promote line/surface only if its other 2 scales' ratio <
     split_phi: 1.0                        # eq. 13 scaling factor phi of typed splits
     merge_distance: 0.02                  # metres: neighbourhood (voxel) size for merging
     merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
@@ -53,6 +54,8 @@ mapper:
     sh_degree: 0                          # spherical harmonics degree (0 on CPU)
     init_stride: 4                        # pixel stride of depth-densified initialisation
     init_alpha: 0.5                       # densify where the current map's alpha is below this
+    init_discs: true                      # MMGE only: seeds on planar depth start as flat discs
+    init_flatness: 0.1                    # normal / in-plane scale of those discs
     background: 0.0                       # background grey level in [0, 1]
     device: 'auto'                        # 'auto' | 'cpu' | 'cuda'
     backend: 'auto'                       # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'

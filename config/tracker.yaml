@@ -54,7 +54,7 @@ tracker:
     kf_line_ratio: 0.4                    # new keyframe when tracked lines < ratio x reference's
     local_window: 10                      # keyframes optimised in local BA (and most fixed)
     ba_iterations: 5                      # LM iterations of local BA
-    pose_iterations: 5                    # LM iterations per pose-only round
+    pose_iterations: 3                    # LM iterations per pose-only round
     pose_rounds: 3                        # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)

@@ -29,6 +29,7 @@ class MapperConfig:
     surface_ratio: float = 3.0           # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
     tss_min_seen: int = 10               # training renders since last classification to count
+    pair_ratio: float = 1000.0           # promote if line s_mid/s_min (surf. s_max/s_mid) < this
     split_phi: float = 1.0               # eq. 13 scaling factor phi of typed splits
     merge_distance: float = 0.02         # metres: neighbourhood (voxel) size for merging
     merge_scale: float = 0.01            # metres: only Stable ones with dominant scale below merge
@@ -63,6 +64,8 @@ class MapperConfig:
     sh_degree: int = 0                   # spherical harmonics degree (0 on CPU)
     init_stride: int = 4                 # pixel stride of depth-densified initialisation
     init_alpha: float = 0.5              # densify where the current map's alpha is below this
+    init_discs: bool = True              # MMGE only: seeds on planar depth start as flat discs
+    init_flatness: float = 0.1           # normal / in-plane scale of those discs
     background: float = 0.0              # background grey level in [0, 1]
     device: str = 'auto'                 # 'auto' | 'cpu' | 'cuda'
     backend: str = 'auto'                # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'

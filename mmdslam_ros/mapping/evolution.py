@@ -49,7 +49,8 @@ def classify(scales: torch.Tensor, line_ratio: float, surface_ratio: float) -> t
 
 
 def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, tss_n: int,
-               point_ratio: float = float('inf'), min_seen: int = 0) -> int:
+               point_ratio: float = float('inf'), min_seen: int = 0,
+               pair_ratio: float = float('inf')) -> int:
     """Reclassify Weak Gaussians, update their TSS and promote those reaching `tss_n`.
 
     Args:
@@ -61,6 +62,12 @@ def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, ts
             the last classification take part (our addition): a Gaussian seeded isotropic
             and not optimised yet would otherwise "keep" its point type and be frozen
             before it ever adapted. The others keep type and TSS. `seen` is reset after.
+        pair_ratio: a line is promoted only if s_mid / s_min, a surface only if
+            s_max / s_mid is below this: eqs. 11-12 give a Stable line a round cross-section
+            and a Stable surface equal in-plane scales ("the other two scales are close to
+            each other"), so a flat ribbon or an oval would change shape visibly when
+            promoted. Such ones stay Weak (TSS keeps counting) until they fit; with SSO
+            the shape loss moves them there.
 
     Returns:
         The number of Gaussians promoted to Stable.
@@ -76,7 +83,10 @@ def update_tss(model: GaussianModel, line_ratio: float, surface_ratio: float, ts
         model.tss[weak] = torch.where(same, model.tss[weak] + 1, torch.zeros_like(new_t))
         model.types[weak] = new_t
         ok = model.tss[weak] >= tss_n
-        ok &= (new_t != POINT) | (scales.max(1).values / scales.min(1).values < point_ratio)
+        srt = scales.sort(dim=1, descending=True).values
+        ok &= (new_t != POINT) | (srt[:, 0] / srt[:, 2] < point_ratio)
+        ok &= (new_t != LINE) | (srt[:, 1] / srt[:, 2] < pair_ratio)
+        ok &= (new_t != SURFACE) | (srt[:, 0] / srt[:, 1] < pair_ratio)
         ready = weak[ok]
         model.promote(ready)
         return int(ready.numel())
@@ -370,6 +380,7 @@ class MultiMetaStrategy(DefaultStrategy):
     surface_ratio: float = 3.0           # surface when s_mid / s_min > this
     point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
     tss_min_seen: int = 10               # renders since the last classification to take part
+    pair_ratio: float = float('inf')     # line / surface promoted only if its pair ratio < this
     split_phi: float = 1.0               # phi of eq. 13
     merge_distance: float = 0.02         # voxel size of the merge neighbourhood (metres)
     merge_scale: float = 0.01            # merge only Stable ones with dominant scale below
@@ -380,7 +391,8 @@ class MultiMetaStrategy(DefaultStrategy):
         super().step_post_backward(model, info, state, step)
         if step > 0 and step % self.conversion_interval == 0:
             state['n_promoted'] += update_tss(model, self.line_ratio, self.surface_ratio,
-                                              self.tss_n, self.point_ratio, self.tss_min_seen)
+                                              self.tss_n, self.point_ratio, self.tss_min_seen,
+                                              self.pair_ratio)
 
     def split_rows(self, model: GaussianModel, idx: torch.Tensor, state: dict) -> dict:
         """Stable lines split along u, Stable surfaces in plane, the rest as 3DGS."""
@@ -426,5 +438,6 @@ def strategy_from_config(cfg) -> DefaultStrategy:
     return MultiMetaStrategy(conversion_interval=cfg.conversion_interval, tss_n=cfg.tss_n,
                              line_ratio=cfg.line_ratio, surface_ratio=cfg.surface_ratio,
                              point_ratio=cfg.point_ratio, tss_min_seen=cfg.tss_min_seen,
+                             pair_ratio=cfg.pair_ratio,
                              split_phi=cfg.split_phi, merge_distance=cfg.merge_distance,
                              merge_scale=cfg.merge_scale, max_merges=cfg.max_merges, **common)

@@ -85,3 +85,91 @@ def point_seeds(points_w: np.ndarray, point_colors: np.ndarray, camera: Camera,
 def merge_seeds(*seeds: dict) -> dict:
     """Concatenate seed dicts."""
     return {k: np.concatenate([s[k] for s in seeds], 0) for k in ('means', 'scales', 'colors')}
+
+
+def depth_normal_map(depth: np.ndarray, camera: Camera, step: int = 2,
+                     planarity: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Return camera-frame unit normals [H, W, 3] of a depth image and where they are planar.
+
+    Normals come from central differences of the back-projected points `step` pixels
+    apart. A pixel counts as planar when all four neighbours are valid and the surface
+    does not bend between them (second difference of the points below `planarity` times
+    their spacing, about a 15 degree kink at 0.3), so depth edges and corners get no
+    normal: a disc there would bridge two surfaces. Normals face the camera.
+
+    Args:
+        depth: [H, W] metres, 0 = invalid.
+        camera: intrinsics of the image.
+        step: pixel distance of the differences.
+        planarity: bend tolerance relative to the neighbour spacing.
+
+    Returns:
+        (normals [H, W, 3] float64, planar [H, W] bool).
+    """
+    d = np.where(np.isfinite(depth), depth, 0).astype(np.float32)
+    P = camera.backproject_depth(d).astype(np.float64)
+    h, w = d.shape
+    normals = np.zeros((h, w, 3))
+    planar = np.zeros((h, w), bool)
+    k = int(step)
+    if h <= 2 * k or w <= 2 * k:
+        return normals, planar
+    c = P[k:-k, k:-k]
+    left, right = P[k:-k, :-2 * k], P[k:-k, 2 * k:]
+    up, down = P[:-2 * k, k:-k], P[2 * k:, k:-k]
+    z = c[..., 2]
+    ok = (z > 0) & (left[..., 2] > 0) & (right[..., 2] > 0) & (up[..., 2] > 0) & (down[..., 2] > 0)
+    bend = np.maximum(np.linalg.norm(left + right - 2 * c, axis=-1),
+                      np.linalg.norm(up + down - 2 * c, axis=-1))
+    spacing = 0.25 * (np.linalg.norm(right - left, axis=-1) + np.linalg.norm(down - up, axis=-1))
+    ok &= bend < planarity * spacing
+    n = np.cross(right - left, down - up)
+    norm = np.linalg.norm(n, axis=-1)
+    ok &= norm > 0
+    n = n / np.maximum(norm, 1e-12)[..., None]
+    # Normals point towards the camera (the centre is at the origin of this frame).
+    flip = (n * c).sum(-1) > 0
+    n[flip] *= -1
+    normals[k:-k, k:-k] = np.where(ok[..., None], n, 0)
+    planar[k:-k, k:-k] = ok
+    return normals, planar
+
+
+def seed_normals(means_w: np.ndarray, normals_c: np.ndarray, planar: np.ndarray,
+                 camera: Camera, T_wc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Look up world-frame depth normals [N, 3] of seeds means_w [N, 3] in their keyframe.
+
+    Args:
+        normals_c: [H, W, 3] camera-frame normals (`depth_normal_map`).
+        planar: [H, W] bool where they are valid.
+
+    Returns:
+        (normals_w [N, 3], valid [N] bool); invalid where the seed projects off the image,
+        behind the camera or on a non-planar pixel.
+    """
+    means_w = np.asarray(means_w, np.float64).reshape(-1, 3)
+    T_cw = np.linalg.inv(np.asarray(T_wc, np.float64))
+    pc = means_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+    valid = pc[:, 2] > 1e-6
+    uv = camera.project(np.where(valid[:, None], pc, 1.0))
+    u = np.round(uv[:, 0]).astype(int)
+    v = np.round(uv[:, 1]).astype(int)
+    h, w = planar.shape
+    valid &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    valid &= planar[vc, uc]
+    n_w = normals_c[vc, uc] @ np.asarray(T_wc, np.float64)[:3, :3].T
+    return np.where(valid[:, None], n_w, 0.0), valid
+
+
+def flat_disc_scales(scales: np.ndarray, valid: np.ndarray, flatness: float) -> np.ndarray:
+    """Return [N, 3] scales: [s * flatness, s, s] (local x = normal) where valid, else s.
+
+    Args:
+        scales: [N] in-plane radii (the pixel footprint).
+        valid: [N] bool, seeds with a depth normal.
+        flatness: normal-to-in-plane scale ratio of a disc.
+    """
+    s = np.repeat(np.asarray(scales, np.float64).reshape(-1, 1), 3, axis=1)
+    s[valid, 0] *= flatness
+    return s

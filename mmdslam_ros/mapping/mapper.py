@@ -25,7 +25,7 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping import atlanta, init, ply
 from mmdslam_ros.mapping.config import MapperConfig
-from mmdslam_ros.mapping.evolution import strategy_from_config
+from mmdslam_ros.mapping.evolution import align_axis_quats, classify, strategy_from_config
 from mmdslam_ros.mapping.gaussians import LINE, STABLE, SURFACE, GaussianModel
 from mmdslam_ros.mapping.losses import (
     direction_loss,
@@ -171,17 +171,39 @@ class Mapper:
             pick = self._rng.choice(n, max(room, 0), replace=False)
             seed = {k: v[pick] for k, v in seed.items()}
         if seed['means'].shape[0]:
-            dev = self.device
-            self.model.append(GaussianModel.new_rows(
-                torch.as_tensor(seed['means'], dtype=torch.float32, device=dev),
-                torch.as_tensor(seed['scales'], dtype=torch.float32, device=dev),
-                torch.as_tensor(seed['colors'], dtype=torch.float32, device=dev),
-                opacity=0.5, sh_degree=cfg.sh_degree))
+            self.model.append(self._seed_rows(seed, depth_s, cam, T))
         self.views[kf.id] = TrainView(
             kf.id, cam, T, torch.from_numpy(color_f).to(self.device),
             torch.from_numpy(depth_s).to(self.device))
         self._add_lines(kf, depth)
         self._update_extent()
+
+    def _seed_rows(self, seed: dict, depth: np.ndarray, cam: Camera, T_wc: np.ndarray) -> dict:
+        """Build Weak Gaussian rows from seeds; with MMGE, planar ones start as flat discs.
+
+        Plain 3DGS seeds isotropic spheres. With MMGE on (and `init_discs`), seeds on
+        planar depth get the depth normal as their thin axis, so surfaces start as
+        surfaces; they are still Weak, typed by `classify` of their initial scales like
+        any other Weak Gaussian, and must keep that type through the TSS classifications
+        to be promoted (§III-B2).
+        """
+        cfg, dev = self.config, self.device
+        scales = np.asarray(seed['scales'], np.float64)
+        quats = types = None
+        if cfg.use_multimeta and cfg.init_discs:
+            normals_c, planar = init.depth_normal_map(depth, cam, max(1, cfg.init_stride // 2))
+            normals, ok = init.seed_normals(seed['means'], normals_c, planar, cam, T_wc)
+            scales = init.flat_disc_scales(scales, ok, cfg.init_flatness)
+            n_t = torch.as_tensor(normals, dtype=torch.float32, device=dev)
+            n_t[~torch.as_tensor(ok, device=dev)] = torch.tensor([1.0, 0, 0], device=dev)
+            quats = align_axis_quats(n_t)
+            types = classify(torch.as_tensor(scales, dtype=torch.float32, device=dev),
+                             cfg.line_ratio, cfg.surface_ratio)
+        return GaussianModel.new_rows(
+            torch.as_tensor(seed['means'], dtype=torch.float32, device=dev),
+            torch.as_tensor(scales, dtype=torch.float32, device=dev),
+            torch.as_tensor(seed['colors'], dtype=torch.float32, device=dev),
+            opacity=0.5, quats=quats, sh_degree=cfg.sh_degree, types=types)
 
     def _add_lines(self, kf: Keyframe, depth: np.ndarray) -> None:
         lines = np.asarray(kf.lines_w, dtype=np.float64).reshape(-1, 2, 3)

@@ -47,7 +47,7 @@ class TrackerConfig:
     kf_line_ratio: float = 0.4          # new keyframe when tracked lines < ratio x reference's
     local_window: int = 10              # keyframes optimised in local BA (and most fixed)
     ba_iterations: int = 5              # LM iterations of local BA
-    pose_iterations: int = 5            # LM iterations per pose-only round
+    pose_iterations: int = 3            # LM iterations per pose-only round
     pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
     local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)

@@ -101,7 +101,6 @@ class Tracker:
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
         self._records: list[Keyframe] = []
-        self._frame_times: list[float] = []
         self.stats = {'frames': 0, 'keyframes': 0, 'lost': 0, 'relocalised': 0, 'skipped': 0,
                       'ba_runs': 0, 'mean_ba_ms': 0.0, 'lines_matched': 0,
                       'line_residuals': 0}
@@ -202,10 +201,9 @@ class Tracker:
         return TrackResult(frame.stamp, self._current_T_wc(), 'skipped', False, None, 0, 0,
                            self._elapsed(t0), message)
 
-    def _elapsed(self, t0: float) -> float:
-        ms = 1e3 * (time.perf_counter() - t0)
-        self._frame_times.append(ms)
-        return ms
+    @staticmethod
+    def _elapsed(t0: float) -> float:
+        return 1e3 * (time.perf_counter() - t0)
 
     def _current_T_wc(self) -> np.ndarray:
         if self._ref_kf is None or self._last_rel is None:

@@ -1,0 +1,84 @@
+"""Gaussian seeding from keyframe depth: depth normals and flat Weak discs (MMGE only)."""
+import numpy as np
+import torch
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping import init
+from mmdslam_ros.mapping.config import MapperConfig
+from mmdslam_ros.mapping.gaussians import SURFACE, WEAK
+from mmdslam_ros.mapping.mapper import Mapper
+
+CAM = Camera(60.0, 60.0, 31.5, 23.5, 64, 48)
+
+
+def plane_depth(normal_c: np.ndarray, offset: float) -> np.ndarray:
+    """Depth [48, 64] of the plane n . X = offset seen by CAM (camera frame)."""
+    us, vs = np.meshgrid(np.arange(64), np.arange(48))
+    rays = np.stack([(us - CAM.cx) / CAM.fx, (vs - CAM.cy) / CAM.fy, np.ones_like(us, float)],
+                    -1)
+    return (offset / (rays @ normal_c)).astype(np.float32)
+
+
+def test_depth_normals_of_a_tilted_plane_face_the_camera_and_skip_its_crease():
+    n_true = np.array([0.3, -0.2, -1.0])
+    n_true /= np.linalg.norm(n_true)
+    depth = plane_depth(n_true, -2.0)
+    normals, planar = init.depth_normal_map(depth, CAM, step=2)
+    assert planar[2:-2, 2:-2].all() and not planar[:2].any()    # border has no neighbours
+    assert np.allclose(normals[planar], n_true, atol=1e-4)
+    # A room corner (two walls meeting at 90 degrees at the image centre column), a depth
+    # step and a hole are not planar; the walls away from them are.
+    a, b = np.array([1.0, 0, -1]) / np.sqrt(2), np.array([-1.0, 0, -1]) / np.sqrt(2)
+    corner = np.maximum(plane_depth(a, -2.0), plane_depth(b, -2.0))
+    corner[:, 50:] *= 0.8
+    corner[10, 10] = 0
+    _, planar = init.depth_normal_map(corner, CAM, step=2)
+    assert not planar[:, 31:33].any() and not planar[:, 49:51].any()
+    assert not planar[10, 8:13:2].any() and not planar[8:13:2, 10].any()
+    assert planar[2:-2, 2:29].mean() > 0.95 and planar[2:-2, 35:47].all()
+
+
+def test_seed_normals_are_rotated_to_the_world_and_invalid_off_image():
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    T[:3, 3] = [1.0, 2.0, 0.5]
+    depth = plane_depth(np.array([0, 0, -1.0]), -2.0)
+    normals, planar = init.depth_normal_map(depth, CAM, step=2)
+    pc = CAM.backproject(np.array([[30.0, 20.0], [1000.0, 20.0]]), np.array([2.0, 2.0]))
+    pw = pc @ T[:3, :3].T + T[:3, 3]
+    n_w, ok = init.seed_normals(pw, normals, planar, CAM, T)
+    assert ok.tolist() == [True, False]
+    assert np.allclose(n_w[0], T[:3, :3] @ [0, 0, -1.0], atol=1e-5)
+    s = init.flat_disc_scales(np.array([0.1, 0.2]), ok, 0.1)
+    assert np.allclose(s, [[0.01, 0.1, 0.1], [0.2, 0.2, 0.2]])
+
+
+def test_mmge_seeds_planar_depth_as_weak_surface_discs_and_3dgs_as_spheres():
+    torch.set_num_threads(1)
+    seq = SyntheticSequence(SyntheticConfig(scene='atlanta_room', width=64, height=48,
+                                            n_frames=2, seed=0))
+    f = seq[0]
+    kf = Keyframe(0, f.stamp, f.color, f.depth, f.camera, f.gt_pose)
+    normals_c, planar = init.depth_normal_map(f.depth, f.camera, step=1)
+    for mmge in (True, False):
+        mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, use_multimeta=mmge),
+                        device='cpu')
+        mapper.add_keyframe(kf)
+        mapper.apply_pending()
+        m = mapper.model
+        s = m.effective_scales().detach()
+        ratio = s.max(1).values / s.min(1).values
+        assert bool((m.states == WEAK).all())
+        if not mmge:
+            assert torch.allclose(ratio, torch.ones_like(ratio))
+            continue
+        disc = m.types == SURFACE
+        n_w, ok = init.seed_normals(m.means.detach().numpy(), normals_c, planar, f.camera,
+                                    f.gt_pose)
+        # Every seed on a planar pixel is a disc, and only those.
+        assert disc.numpy().tolist() == ok.tolist() and ok.mean() > 0.7
+        assert torch.allclose(ratio[disc], torch.full_like(ratio[disc], 10.0), rtol=1e-4)
+        thin = m.dominant_axes().detach()[disc].numpy()
+        assert np.all(np.abs((thin * n_w[ok]).sum(1)) > 0.999)
