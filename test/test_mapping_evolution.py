@@ -204,3 +204,39 @@ def test_prune_removes_transparent_and_huge():
     state = strat.initialize_state(1.0)
     strat.prune(m, state)
     assert len(m) == 1 and adam_tag(m).tolist() == [1.0]
+
+
+def test_ribbons_and_ovals_stay_weak_until_they_fit_the_stable_shape():
+    # line with a flat (5:1) cross-section, oval surface (2.5:1 in plane), then their
+    # canonical forms: a needle and a round disc.
+    m = model_with(torch.zeros(4, 3), [[1.0, 0.1, 0.02], [0.01, 0.25, 0.1],
+                                      [1.0, 0.03, 0.025], [0.01, 0.2, 0.18]])
+    for _ in range(3):
+        update_tss(m, 3.0, 3.0, tss_n=2, pair_ratio=1.5)
+    assert m.types.tolist() == [LINE, SURFACE, LINE, SURFACE]
+    assert m.states.tolist() == [WEAK, WEAK, STABLE, STABLE]
+    assert m.tss.tolist()[:2] == [2, 2]                  # still counting
+    # The promoted ones render (nearly) as before: their shape already fitted eqs. 11-12.
+    s = m.effective_scales()
+    assert torch.allclose(s[2].sort().values, torch.tensor([0.0274, 0.0274, 1.0]), atol=1e-3)
+    assert torch.allclose(s[3].sort().values, torch.tensor([0.01, 0.1897, 0.1897]), atol=1e-3)
+
+
+def test_no_density_control_or_conversion_after_densify_until():
+    from types import SimpleNamespace
+    m = model_with(torch.zeros(2, 3), [[0.5, 0.02, 0.02], [0.01, 0.01, 0.01]])
+    strat = MultiMetaStrategy(densify_interval=10, densify_start=0, conversion_interval=10,
+                              tss_n=1, tss_min_seen=0, grad_threshold=1e-6, densify_until=10)
+    state = strat.initialize_state(1.0)
+
+    def info():
+        means2d = torch.zeros(len(m), 2, requires_grad=True)
+        means2d.grad = torch.ones(len(m), 2)          # every Gaussian wants densifying
+        return SimpleNamespace(means2d=means2d, alpha=torch.zeros(8, 8),
+                               radii=torch.ones(len(m)))
+
+    strat.step_post_backward(m, info(), state, 20)
+    assert len(m) == 2 and state['n_clone'] == state['n_split'] == state['n_promoted'] == 0
+    assert m.states.tolist() == [WEAK, WEAK]
+    strat.step_post_backward(m, info(), state, 10)     # the last iteration that may edit
+    assert state['n_clone'] + state['n_split'] == 2 and state['n_promoted'] > 0

@@ -144,3 +144,20 @@ def test_atlanta_from_depth_normals_of_a_corner():
     cands = frame.directions()
     for n, _ in planes[1:]:
         assert min(_angle(n, c) for c in cands) < 3.0
+
+
+def test_a_segment_across_the_axis_is_not_its_reference():
+    # A stripe Gaussian (along x) ends 2 cm from a vertical edge: near, but not parallel.
+    segs = torch.tensor([[[0.0, 0, 0], [0.0, 0, 1]]])
+    atl = torch.tensor([[0.0, 0, 1], [1.0, 0, 0]])
+    pts = torch.tensor([[0.02, 0, 0.5], [0.0, 0.02, 0.3]])
+    axes = torch.tensor([[1.0, 0, 0], [0.1, 0, 0.995]])
+    axes = axes / axes.norm(dim=1, keepdim=True)
+    t, ok = reference_directions(pts, axes, segs, atl, radius=0.05, snap_deg=10,
+                                 segment_deg=30)
+    assert ok.tolist() == [True, True]
+    assert torch.allclose(t[0], torch.tensor([1.0, 0, 0]))   # its own Atlanta direction
+    assert torch.allclose(t[1], torch.tensor([0.0, 0, 1]))   # parallel: the segment
+    t, ok = reference_directions(pts, axes, segs, None, radius=0.05, snap_deg=10,
+                                 segment_deg=30)
+    assert ok.tolist() == [False, True]

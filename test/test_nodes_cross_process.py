@@ -106,6 +106,8 @@ def test_tracker_and_mapper_processes_exchange_every_keyframe(tmp_path):
             executor.spin_once(timeout_sec=0.1)
         with lock:
             t, m = latest.get('tracker'), latest.get('mapper')
+        if not finished():
+            print('CROSS-PROCESS STATE', json.dumps({'tracker': t, 'mapper': m}))
         assert finished(), (t and t['counts'], m and m['counts'], m and m['bundles'],
                             (tmp_path / 'mapper.log').read_text()[-3000:])
         assert m['bundles']['timed_out'] == 0 and m['bundles']['malformed'] == 0

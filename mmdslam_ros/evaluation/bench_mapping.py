@@ -11,8 +11,9 @@ over the keyframes as they arrive (as in SLAM):
 
 Held-out views are every 5th frame with the keyframes excluded, rendered at the training
 resolution against the ground-truth image resized to it; PSNR masks pixels without valid
-depth (DESIGN §6), SSIM uses the whole image. Also printed: iterations/s, Gaussians by
-type and state, peak memory, and the rasteriser speed table (`bench_raster`).
+depth (DESIGN §6), SSIM uses the whole image. Every row is the mean over `--seeds`. Also
+printed: iterations/s, Gaussians by type and state, peak memory, and the rasteriser speed
+table (`bench_raster`).
 """
 from __future__ import annotations
 
@@ -125,25 +126,53 @@ def load_sequence(args, scene: str | None):
     return Path(args.tum).name, frames, np.zeros((0, 2, 3))
 
 
+def mean_over_seeds(runs: list[dict]) -> dict:
+    """Average the numbers of one row's per-seed results; keep each seed's PSNR / SSIM."""
+    out = dict(runs[-1])
+    for key in ('psnr', 'ssim', 'its_per_s', 'n_gaussians', 'param_mb'):
+        out[key] = float(np.mean([r[key] for r in runs]))
+    out['n_gaussians'] = int(round(out['n_gaussians']))
+    out['counts'] = {k: int(round(np.mean([r['counts'][k] for r in runs])))
+                     for k in runs[0]['counts']}
+    out['peak_rss_mb'] = max(r['peak_rss_mb'] for r in runs)
+    out['seeds'] = [r['seed'] for r in runs]
+    out['psnr_per_seed'] = [r['psnr'] for r in runs]
+    out['ssim_per_seed'] = [r['ssim'] for r in runs]
+    out['psnr_std'] = float(np.std(out['psnr_per_seed']))
+    return out
+
+
 def bench_sequence(args, name, frames, lines) -> list[dict]:
-    """Run every ablation row on one sequence; write its PLY and renders under --out."""
+    """Run every ablation row on one sequence; write its PLY and renders under --out.
+
+    Each row is trained once per mapper seed (`--seeds`: sampling of views, map points and
+    seeding grids; the scene itself is fixed by `--seed`) and reported as the mean, since
+    one run's held-out PSNR varies by several tenths of a dB with the seed alone.
+    """
     kf_idx, held_idx = split_frames(len(frames), args.kf_every)
     if not held_idx:
         raise ValueError(f'{name}: {len(frames)} frames leave no held-out view')
-    base = MapperConfig(train_scale=args.train_scale, seed=args.seed, device=args.device,
+    base = MapperConfig(train_scale=args.train_scale, device=args.device,
                         backend=args.backend)
+    seeds = list(args.seeds) if args.seeds else [args.seed]
     results, strips = [], []
     for row, mmge, sso in ROWS:
-        cfg = replace(base, use_multimeta=mmge, use_structural_losses=sso)
-        res, mapper = run_row(row, cfg, frames, kf_idx, held_idx, lines, args.iterations,
-                              args.points, args.device, args.seed)
+        runs = []
+        for seed in seeds:
+            cfg = replace(base, use_multimeta=mmge, use_structural_losses=sso, seed=seed)
+            res, mapper = run_row(row, cfg, frames, kf_idx, held_idx, lines, args.iterations,
+                                  args.points, args.device, seed)
+            res['seed'] = seed
+            runs.append(res)
+        res = mean_over_seeds(runs)
         res['sequence'] = name
         results.append(res)
         c = res['counts']
-        print(f"  {name:14s} {row:10s} PSNR {res['psnr']:6.2f}  SSIM {res['ssim']:.3f}  "
-              f"{res['its_per_s']:6.1f} it/s  N {res['n_gaussians']:6d}  stable "
-              f"P/L/S {c['stable_point']}/{c['stable_line']}/{c['stable_surface']}  "
-              f"weak P/L/S {c['weak_point']}/{c['weak_line']}/{c['weak_surface']}",
+        per_seed = ' '.join(f'{p:.2f}' for p in res['psnr_per_seed'])
+        print(f"  {name:14s} {row:10s} PSNR {res['psnr']:6.2f} ({per_seed})  "
+              f"SSIM {res['ssim']:.3f}  {res['its_per_s']:6.1f} it/s  N {res['n_gaussians']:6d}"
+              f"  stable P/L/S {c['stable_point']}/{c['stable_line']}/{c['stable_surface']}"
+              f"  weak P/L/S {c['weak_point']}/{c['weak_line']}/{c['weak_surface']}",
               flush=True)
         if args.out:
             out = Path(args.out) / name
@@ -179,7 +208,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--device', default='auto', help="'auto', 'cpu' or 'cuda'")
     parser.add_argument('--backend', default='auto', help='rasteriser backend')
     parser.add_argument('--threads', type=int, default=None, help='torch threads')
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scene')
+    parser.add_argument('--seeds', type=int, nargs='*', default=[0, 1],
+                        help='mapper seeds; each row is trained once per seed and averaged')
     parser.add_argument('--skip-raster', action='store_true',
                         help='do not run the rasteriser speed table')
     parser.add_argument('--out', default=None, help='write results.json, PLYs and PNGs here')
@@ -200,6 +231,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(f'mapping bench: {args.frames} frames, keyframe every {args.kf_every}, '
           f'{args.iterations} iterations per row, train scale {args.train_scale}, '
+          f'mapper seeds {args.seeds or [args.seed]} (mean reported), '
           f'torch threads {torch.get_num_threads()}', flush=True)
     results = []
     t0 = time.perf_counter()
@@ -210,7 +242,8 @@ def run(args: argparse.Namespace) -> int:
         except (ValueError, OSError) as exc:
             print(f'bench mapping: {exc}', file=sys.stderr)
             return 2
-    cols = ['sequence', 'row', 'psnr', 'ssim', 'its_per_s', 'n_gaussians', 'peak_rss_mb']
+    cols = ['sequence', 'row', 'psnr', 'psnr_std', 'ssim', 'its_per_s', 'n_gaussians',
+            'peak_rss_mb']
     print()
     print(format_table(results, cols))
     raster = []

@@ -37,9 +37,12 @@ class MapperConfig:
     dir_radius: float = 0.05             # metres: nearest 3D segment search radius (eq. 18)
     atlanta_snap_deg: float = 10.0       # guide to an Atlanta direction only within this angle
     dir_stable_only: bool = True         # direction loss on Stable lines/surfaces only (typed)
+    dir_segment_deg: float = 30.0        # take the nearest segment only within this angle of u
+    structural_visible_only: bool = True  # shape/direction losses over the view's Gaussians only
     # --- density control (3DGS) ---
     densify_interval: int = 100          # iterations between clone/split/prune/merge
     densify_start: int = 50              # first iteration with density control
+    densify_until: int = 0               # last iteration with density control/conversion (0: none)
     # 3DGS uses 2e-4 at 800x800 for 30k its; at our 160x120 training images 2e-4 splits
     # far more (4.5k vs 2.5k Gaussians) for no held-out gain, so 5e-4.
     densify_grad_threshold: float = 0.0005  # mean view-space gradient (NDC units) to densify

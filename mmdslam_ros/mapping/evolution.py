@@ -278,6 +278,7 @@ class DefaultStrategy:
     prune_scale: float = 0.5             # prune larger than this times scene extent
     max_gaussians: int = 200000          # never grow beyond this
     seed: int = 0                        # seed of the split sampling
+    densify_until: int = 0               # no density control after this iteration (0: never stop)
 
     def initialize_state(self, scene_extent: float = 1.0) -> dict:
         """Return the running state: gradient accumulators and the scene extent."""
@@ -295,8 +296,13 @@ class DefaultStrategy:
     def step_post_backward(self, model: GaussianModel, info, state: dict, step: int) -> None:
         """Accumulate gradient statistics and run density control at its interval."""
         self._accumulate(model, info, state)
-        if step >= self.densify_start and step % self.densify_interval == 0:
+        if (step >= self.densify_start and step % self.densify_interval == 0
+                and self.editing(step)):
             self.densify(model, state)
+
+    def editing(self, step: int) -> bool:
+        """Return whether density control (and conversion) may still edit the map at step."""
+        return self.densify_until <= 0 or step <= self.densify_until
 
     def _accumulate(self, model: GaussianModel, info, state: dict) -> None:
         n = len(model)
@@ -389,7 +395,7 @@ class MultiMetaStrategy(DefaultStrategy):
     def step_post_backward(self, model: GaussianModel, info, state: dict, step: int) -> None:
         """Accumulate, densify at its interval, reclassify at the conversion interval."""
         super().step_post_backward(model, info, state, step)
-        if step > 0 and step % self.conversion_interval == 0:
+        if step > 0 and step % self.conversion_interval == 0 and self.editing(step):
             state['n_promoted'] += update_tss(model, self.line_ratio, self.surface_ratio,
                                               self.tss_n, self.point_ratio, self.tss_min_seen,
                                               self.pair_ratio)
@@ -432,7 +438,8 @@ def strategy_from_config(cfg) -> DefaultStrategy:
     common = dict(densify_interval=cfg.densify_interval, densify_start=cfg.densify_start,
                   grad_threshold=cfg.densify_grad_threshold, percent_dense=cfg.percent_dense,
                   prune_opacity=cfg.prune_opacity, prune_scale=cfg.prune_scale,
-                  max_gaussians=cfg.max_gaussians, seed=cfg.seed)
+                  max_gaussians=cfg.max_gaussians, seed=cfg.seed,
+                  densify_until=cfg.densify_until)
     if not cfg.use_multimeta:
         return DefaultStrategy(**common)
     return MultiMetaStrategy(conversion_interval=cfg.conversion_interval, tss_n=cfg.tss_n,

@@ -8,11 +8,11 @@ sphere, which contradicts a surface; we implement its evident intent, flat
 F_S = s_min / s_mid + (s_max / s_mid - 1)^2.
 
 Direction loss. Each line Gaussian's dominant direction u is compared with the direction
-of the nearest 3D line segment within `radius` (point-to-segment distance); a line with no
-segment that near is guided to the nearest Atlanta dominant direction instead, if one is
-within `snap_deg`. Surface normals are guided the same way to the Atlanta directions
-(vertical for floors and ceilings, horizontal for walls) and their term is averaged into
-L_dir with the lines'.
+of the nearest 3D line segment within `radius` (point-to-segment distance) if that
+segment is also within `segment_deg` of u; a line with no such segment is guided to the
+nearest Atlanta dominant direction instead, if one is within `snap_deg`. Surface normals
+are guided the same way to the Atlanta directions (vertical for floors and ceilings,
+horizontal for walls) and their term is averaged into L_dir with the lines'.
 """
 from __future__ import annotations
 
@@ -68,8 +68,8 @@ def point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) ->
 
 @torch.no_grad()
 def reference_directions(points: torch.Tensor, axes: torch.Tensor, segments: torch.Tensor | None,
-                         atlanta: torch.Tensor | None, radius: float,
-                         snap_deg: float) -> tuple[torch.Tensor, torch.Tensor]:
+                         atlanta: torch.Tensor | None, radius: float, snap_deg: float,
+                         segment_deg: float = 90.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Pick the reference direction t_hat for each line Gaussian (eq. 18).
 
     Args:
@@ -79,6 +79,10 @@ def reference_directions(points: torch.Tensor, axes: torch.Tensor, segments: tor
         atlanta: [D, 3] unit dominant directions, or None.
         radius: segment search radius (metres).
         snap_deg: fall back to an Atlanta direction only within this angle.
+        segment_deg: take the nearest segment only if it is within this angle of the
+            axis. Proximity alone does not say that a Gaussian models that segment: a
+            texture stripe ending at a wall corner lies within the radius of the corner's
+            edge at any angle, and turning it onto the edge breaks the image.
 
     Returns:
         (t_hat [N, 3], valid [N] bool).
@@ -90,9 +94,12 @@ def reference_directions(points: torch.Tensor, axes: torch.Tensor, segments: tor
         a, b = segments[:, 0].to(points), segments[:, 1].to(points)
         d = point_segment_distance(points, a, b)
         dmin, j = d.min(dim=1)
-        near = dmin < radius
         dirs = b - a
         dirs = dirs / dirs.norm(dim=1, keepdim=True).clamp_min(1e-12)
+        near = dmin < radius
+        if segment_deg < 90.0:
+            near &= ((axes * dirs[j].to(axes)).sum(1).abs()
+                     >= math.cos(math.radians(segment_deg)))
         t_hat[near] = dirs[j[near]]
         valid |= near
     if atlanta is not None and atlanta.shape[0] > 0 and n > 0:

@@ -294,8 +294,14 @@ class Mapper:
         zero = out.color.sum() * 0
         l_shape, l_dir = zero, zero
         if cfg.use_structural_losses and cfg.use_multimeta:
-            l_shape = shape_loss(m.effective_scales(), m.types)
-            l_dir = self._direction_loss()
+            # Only the Gaussians this view sees, as for the photometric terms: one that is
+            # out of view would get the structural gradient alone, and Adam, which
+            # normalises each parameter's step, would reshape and turn it at the full
+            # learning rate with nothing holding it to the images.
+            vis = (out.radii.reshape(-1) > 0 if cfg.structural_visible_only
+                   else torch.ones(len(m), dtype=torch.bool, device=self.device))
+            l_shape = shape_loss(m.effective_scales()[vis], m.types[vis])
+            l_dir = self._direction_loss(vis)
         loss = total_loss(l_rgb, l_depth, l_shape, l_dir, cfg.lambda_depth, cfg.lambda_shape,
                           cfg.lambda_dir)
         loss.backward()
@@ -306,8 +312,12 @@ class Mapper:
             ('loss', loss), ('l_rgb', l_rgb), ('l_depth', l_depth), ('l_shape', l_shape),
             ('l_dir', l_dir))}
 
-    def _direction_loss(self) -> torch.Tensor:
-        """L_dir of eq. 18 over line axes, plus surface normals guided to Atlanta directions."""
+    def _direction_loss(self, visible: torch.Tensor) -> torch.Tensor:
+        """L_dir of eq. 18 over line axes, plus surface normals guided to Atlanta directions.
+
+        Args:
+            visible: [N] bool, the Gaussians the loss may act on this iteration.
+        """
         m = self.model
         axes = m.dominant_axes()
         key = (m.version, self.iteration // 25)
@@ -323,13 +333,15 @@ class Mapper:
             lines = torch.nonzero(guided & (m.types == LINE))[:, 0]
             surfs = torch.nonzero(guided & (m.types == SURFACE))[:, 0]
             t_l, ok_l = _chunked_reference(m.means.detach()[lines], axes.detach()[lines], seg_t,
-                                           atl, cfg.dir_radius, cfg.atlanta_snap_deg)
+                                           atl, cfg.dir_radius, cfg.atlanta_snap_deg,
+                                           cfg.dir_segment_deg)
             t_s, ok_s = reference_directions(m.means.detach()[surfs], axes.detach()[surfs],
                                              None, atl, cfg.dir_radius, cfg.atlanta_snap_deg)
             idx = torch.cat([lines[ok_l], surfs[ok_s]])
             self._dir_cache = (key, idx, torch.cat([t_l[ok_l], t_s[ok_s]]))
         _, idx, targets = self._dir_cache
-        return direction_loss(axes[idx], targets)
+        seen = visible[idx]
+        return direction_loss(axes[idx[seen]], targets[seen])
 
     # ----- output -------------------------------------------------------------------
     @torch.no_grad()
@@ -388,10 +400,12 @@ class Mapper:
         return mapper
 
 
-def _chunked_reference(points, axes, segments, atl, radius, snap_deg, chunk: int = 4096):
+def _chunked_reference(points, axes, segments, atl, radius, snap_deg, segment_deg,
+                       chunk: int = 4096):
     """reference_directions in chunks, so N x M distances never fill the memory."""
     if points.shape[0] <= chunk:
-        return reference_directions(points, axes, segments, atl, radius, snap_deg)
+        return reference_directions(points, axes, segments, atl, radius, snap_deg, segment_deg)
     parts = [reference_directions(points[i:i + chunk], axes[i:i + chunk], segments, atl,
-                                  radius, snap_deg) for i in range(0, points.shape[0], chunk)]
+                                  radius, snap_deg, segment_deg)
+             for i in range(0, points.shape[0], chunk)]
     return torch.cat([p[0] for p in parts]), torch.cat([p[1] for p in parts])

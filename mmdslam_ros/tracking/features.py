@@ -256,11 +256,15 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     A, B = X[rows, i], X[rows, j]                         # [M, H, 3]
     hyp_ok = valid[rows, i] & valid[rows, j] & (np.linalg.norm(B - A, axis=-1) > 1e-3)
     u = (B - A) / np.maximum(np.linalg.norm(B - A, axis=-1, keepdims=True), 1e-9)
-    diff = X[:, None, :, :] - A[:, :, None, :]            # [M, H, S, 3]
-    along = np.einsum('mhsk,mhk->mhs', diff, u)
-    dist = np.linalg.norm(diff - along[..., None] * u[:, :, None, :], axis=-1)
+    # Squared distance of every sample to every hypothesis line, from batched products
+    # (|X - A|^2 - ((X - A).u)^2) rather than an [M, H, S, 3] difference array.
+    Xt = X.transpose(0, 2, 1)                              # [M, 3, S]
+    along = u @ Xt - np.einsum('mhk,mhk->mh', A, u)[..., None]   # [M, H, S]
+    sq = (np.einsum('msk,msk->ms', X, X)[:, None, :] - 2.0 * (A @ Xt)
+          + np.einsum('mhk,mhk->mh', A, A)[..., None])
+    dist2 = sq - along * along
     thr = tol * np.maximum(z, 1e-3)[:, None, :]
-    inl = (dist < thr) & valid[:, None, :] & hyp_ok[..., None]
+    inl = (dist2 < thr * thr) & valid[:, None, :] & hyp_ok[..., None]
     count = inl.sum(-1)
     best = np.argmax(count, axis=1)
     inliers = inl[np.arange(M), best]                     # [M, S]

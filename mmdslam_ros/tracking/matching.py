@@ -67,8 +67,10 @@ def match_by_projection(uv_pred: np.ndarray, desc_map: np.ndarray, uv_feat: np.n
     d_px, idx = d_px.reshape(L, k), idx.reshape(L, k)
     inside = (idx < N) & (d_px <= radius[:, None])
     idx_safe = np.where(inside, idx, 0)
-    ham = hamming(desc_map[:, None, :], desc_feat[idx_safe])
-    ham = np.where(inside, ham, 1 << 20)
+    # Most of the k slots are empty at tracking radii: compare only real candidates.
+    rows_in, cols_in = np.nonzero(inside)
+    ham = np.full((L, k), 1 << 20, dtype=np.int64)
+    ham[rows_in, cols_in] = hamming(desc_map[rows_in], desc_feat[idx_safe[rows_in, cols_in]])
     order = np.argsort(ham, axis=1)
     rows = np.arange(L)
     best, second = ham[rows, order[:, 0]], (ham[rows, order[:, 1]] if k > 1

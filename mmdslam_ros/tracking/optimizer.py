@@ -34,6 +34,10 @@ Evaluate = Callable[[np.ndarray, 'np.ndarray | None'], tuple]
 _MAX_TRIES = 10  # damping increases tried per iteration before declaring convergence
 _STEP_TOL = 1e-10  # stop when the update's largest entry is below this (m or rad)
 _COST_TOL = 1e-12  # stop when an accepted step lowers the cost by less than this fraction
+# Pose-only fits stop earlier: a step of 10 um / 10 urad, or a relative cost
+# decrease of 1e-5, is far below the pose noise and another linearisation buys nothing.
+_POSE_STEP_TOL = 1e-5
+_POSE_COST_TOL = 1e-5
 
 
 @dataclass
@@ -230,9 +234,10 @@ def _lm_pose(T, lins, blocks, uses, robust, iterations):
     """Run LM on one pose from its linearisation lins with fixed observation sets.
 
     Returns:
-        (T, linearisations at T, iterations, cost).
+        (T, linearisations at T, iterations, cost, converged).
     """
     cost = _cost(blocks, lins, uses, robust)
+    converged = False
     H, g = _pose_system(blocks, lins, uses, robust)
     lam = None
     nu = 2.0
@@ -259,11 +264,14 @@ def _lm_pose(T, lins, blocks, uses, robust, iterations):
             lam *= nu
             nu *= 2.0
         if not accepted:
+            converged = True
+            break
+        if (np.abs(delta).max() < _POSE_STEP_TOL
+                or decrease <= _POSE_COST_TOL * max(cost, 1e-300)):
+            converged = True
             break
         H, g = _pose_system(blocks, lins, uses, robust)
-        if np.abs(delta).max() < _STEP_TOL or decrease <= _COST_TOL * max(cost, 1e-300):
-            break
-    return T, lins, its, cost
+    return T, lins, its, cost, converged
 
 
 def optimize_pose(T_cw0: np.ndarray, blocks: list, iterations: int = 10,
@@ -293,11 +301,17 @@ def optimize_pose(T_cw0: np.ndarray, blocks: list, iterations: int = 10,
     inliers = [b.active & np.isfinite(lin.chi2) for b, lin in zip(blocks, lins)]
     total_its = 0
     cost = 0.0
+    last = None  # (inlier sets, robust) of a round that converged
     for rnd in range(rounds):
         robust = rnd < rounds - 1 or rounds == 1
-        T, lins, its, cost = _lm_pose(T, lins, blocks, inliers, robust, iterations)
+        if last is not None and last[1] == robust and all(
+                np.array_equal(a, b) for a, b in zip(last[0], inliers)):
+            continue  # same problem from the same converged pose: nothing would move
+        T, lins, its, cost, converged = _lm_pose(T, lins, blocks, inliers, robust, iterations)
         total_its += its
+        used = inliers
         inliers = [b.active & (lin.chi2 <= b.chi2_threshold) for b, lin in zip(blocks, lins)]
+        last = (used, robust) if converged else None
     return PoseResult(T, inliers, [lin.chi2 for lin in lins], total_its, cost)
 
 
