@@ -10,7 +10,7 @@ mapper:
     save_on_shutdown: true                # write map.ply when the node shuts down
     train_when_idle: true                 # keep training between keyframes (False: fixed budget)
     train_chunk: 10                       # iterations per training step of the worker
-    bundle_qos_depth: 100                 # history of the reliable keyframe topics
+    bundle_qos_depth: 100                 # history of the keyframe topics (transient local)
     stats_period_s: 1.0                   # ~/stats publication period (s)
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
     torch_threads: 0                      # torch intra-op threads (0 = torch's default)
@@ -26,7 +26,7 @@ mapper:
     surface_ratio: 3.0                    # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: 1.5                      # promote a point only if s_max / s_min is below this
     tss_min_seen: 10                      # training renders since last classification to count
-    pair_ratio: 1000.0                    # promote line/surface only if its other 2 scales' ratio <
+    pair_ratio: 1000.0                    # promote if line s_mid/s_min (surf. s_max/s_mid) < this
     split_phi: 1.0                        # eq. 13 scaling factor phi of typed splits
     merge_distance: 0.02                  # metres: neighbourhood (voxel) size for merging
     merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
@@ -34,8 +34,12 @@ mapper:
     dir_radius: 0.05                      # metres: nearest 3D segment search radius (eq. 18)
     atlanta_snap_deg: 10.0                # guide to an Atlanta direction only within this angle
     dir_stable_only: true                 # direction loss on Stable lines/surfaces only (typed)
+    dir_segment_deg: 30.0                 # take the nearest segment only within this angle of u
+    structural_visible_only: true         # shape/direction losses over the view's Gaussians only
+    shape_thin_only: false                # shape loss may thin small axes but never grow large ones
     densify_interval: 100                 # iterations between clone/split/prune/merge
     densify_start: 50                     # first iteration with density control
+    densify_until: 0                      # last iteration with density control/conversion (0: none)
     densify_grad_threshold: 0.0005        # mean view-space gradient (NDC units) to densify
     percent_dense: 0.01                   # size threshold clone vs split, times scene extent
     prune_opacity: 0.005                  # prune Gaussians with opacity below this

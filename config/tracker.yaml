@@ -16,7 +16,7 @@ tracker:
     max_pending_frames: 2                 # frames queued for the tracker; oldest dropped
     publish_map_every_n: 5                # frames between ~/lines, ~/map_points, ~/path
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
-    bundle_qos_depth: 100                 # history of the reliable keyframe topics
+    bundle_qos_depth: 100                 # keyframes kept for late mappers (transient local)
     output_dir: 'results/tracker'         # where ~/save_map writes trajectory and lines
     # --- tracker core (TrackerConfig) ---
     use_lines: true                       # PLFC switch (Table III): line detection + residuals

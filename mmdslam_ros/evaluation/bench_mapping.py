@@ -9,6 +9,9 @@ over the keyframes as they arrive (as in SLAM):
 - +MMGE: Multi-Meta evolution on, structural losses off;
 - +MMGE+SSO: the full method.
 
+The last `--refine` iterations of every row run without density control or type
+conversion, so what is scored is an optimised map, not one edited a step before.
+
 Held-out views are every 5th frame with the keyframes excluded, rendered at the training
 resolution against the ground-truth image resized to it; PSNR masks pixels without valid
 depth (DESIGN §6), SSIM uses the whole image. Every row is the mean over `--seeds`. Also
@@ -152,8 +155,13 @@ def bench_sequence(args, name, frames, lines) -> list[dict]:
     kf_idx, held_idx = split_frames(len(frames), args.kf_every)
     if not held_idx:
         raise ValueError(f'{name}: {len(frames)} frames leave no held-out view')
+    # The map is scored right after training stops; a clone / split / conversion in the
+    # very last steps would be scored before the optimiser could settle it (3DGS, too,
+    # stops density control well before its end), so the last --refine iterations only
+    # optimise. Same for every row.
     base = MapperConfig(train_scale=args.train_scale, device=args.device,
-                        backend=args.backend)
+                        backend=args.backend,
+                        densify_until=max(0, args.iterations - args.refine))
     seeds = list(args.seeds) if args.seeds else [args.seed]
     results, strips = [], []
     for row, mmge, sso in ROWS:
@@ -202,6 +210,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='training / evaluation resolution as a fraction of the input')
     parser.add_argument('--iterations', type=int, default=600,
                         help='training iterations per ablation row (same for every row)')
+    parser.add_argument('--refine', type=int, default=100,
+                        help='last iterations without density control or conversion')
     parser.add_argument('--kf-every', type=int, default=4, help='keyframe every k frames')
     parser.add_argument('--points', type=int, default=500,
                         help='map points sampled from each keyframe depth')

@@ -39,6 +39,7 @@ class MapperConfig:
     dir_stable_only: bool = True         # direction loss on Stable lines/surfaces only (typed)
     dir_segment_deg: float = 30.0        # take the nearest segment only within this angle of u
     structural_visible_only: bool = True  # shape/direction losses over the view's Gaussians only
+    shape_thin_only: bool = False        # shape loss may thin small axes but never grow large ones
     # --- density control (3DGS) ---
     densify_interval: int = 100          # iterations between clone/split/prune/merge
     densify_start: int = 50              # first iteration with density control

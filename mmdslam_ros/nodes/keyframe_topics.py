@@ -17,6 +17,9 @@ is the bundle's key (integer nanoseconds):
 stamped with its keyframe's stamp) is not part of a bundle; the mapper matches its
 stamps to the keyframes it holds.
 
+All bundle topics and `keyframe/path` are reliable and transient-local with a deep
+history (`bundle_qos_depth`), so a mapper started late still receives every keyframe.
+
 `BundleAssembler` collects parts by stamp; a bundle missing a part after the timeout is
 dropped and counted, never half-used.
 """

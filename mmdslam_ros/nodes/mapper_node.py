@@ -30,7 +30,13 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper
 from mmdslam_ros.nodes import keyframe_topics, messages, params
-from mmdslam_ros.nodes.tracker_node import WarningCounters, reliable_qos, ros_argv, spin_node
+from mmdslam_ros.nodes.tracker_node import (
+    WarningCounters,
+    bundle_qos,
+    reliable_qos,
+    ros_argv,
+    spin_node,
+)
 
 
 @dataclass(frozen=True)
@@ -43,7 +49,7 @@ class MapperNodeConfig:
     save_on_shutdown: bool = True      # write map.ply when the node shuts down
     train_when_idle: bool = True       # keep training between keyframes (False: fixed budget)
     train_chunk: int = 10              # iterations per training step of the worker
-    bundle_qos_depth: int = 100        # history of the reliable keyframe topics
+    bundle_qos_depth: int = 100        # history of the keyframe topics (transient local)
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
     torch_threads: int = 0             # torch intra-op threads (0 = torch's default)
@@ -89,7 +95,7 @@ class MapperNode(Node):
         self._last_stats = 0.0
         self._latest_id: int | None = None
 
-        qos = reliable_qos(cfg.bundle_qos_depth)
+        qos = bundle_qos(cfg.bundle_qos_depth)
         types = {'color': Image, 'depth': Image, 'camera_info': CameraInfo,
                  'pose': PoseStamped, 'points': PointCloud2, 'lines': PointCloud2}
         for part, msg_type in types.items():

@@ -73,7 +73,7 @@ class TrackerNodeConfig:
     max_pending_frames: int = 2            # frames queued for the tracker; oldest dropped
     publish_map_every_n: int = 5           # frames between ~/lines, ~/map_points, ~/path
     warn_period_s: float = 5.0             # one warning per kind at most this often (s)
-    bundle_qos_depth: int = 100            # history of the reliable keyframe topics
+    bundle_qos_depth: int = 100            # keyframes kept for late mappers (transient local)
     output_dir: str = 'results/tracker'    # where ~/save_map writes trajectory and lines
 
 
@@ -90,6 +90,17 @@ def reliable_qos(depth: int) -> QoSProfile:
     return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
                       reliability=QoSReliabilityPolicy.RELIABLE,
                       durability=QoSDurabilityPolicy.VOLATILE)
+
+
+def bundle_qos(depth: int) -> QoSProfile:
+    """Return the keyframe bundle QoS: reliable, transient-local, keep-last `depth`.
+
+    Transient-local: a mapper that starts (or matches) after the tracker still gets the
+    last `depth` keyframes, so none is lost to discovery or a restart.
+    """
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=QoSReliabilityPolicy.RELIABLE,
+                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
 
 
 def sensor_qos(depth: int) -> QoSProfile:
@@ -179,7 +190,7 @@ class TrackerNode(Node):
         self.pub_lines = self.create_publisher(MarkerArray, '~/lines', out)
         self.pub_points = self.create_publisher(PointCloud2, '~/map_points', out)
         self.pub_state = self.create_publisher(String, '~/state', out)
-        kf_qos = reliable_qos(cfg.bundle_qos_depth)
+        kf_qos = bundle_qos(cfg.bundle_qos_depth)
         self.pub_bundle = {
             'color': self.create_publisher(Image, 'keyframe/color', kf_qos),
             'depth': self.create_publisher(Image, 'keyframe/depth', kf_qos),
