@@ -7,6 +7,9 @@
     <transport_descriptor>
       <transport_id>mmdslam_shm</transport_id>
       <type>SHM</type>
+      <!-- A 640x480 colour + float depth keyframe is ~2 MB: the default 512 KB segment
+           would push every image onto UDP loopback. -->
+      <segment_size>8388608</segment_size>
     </transport_descriptor>
     <transport_descriptor>
       <transport_id>mmdslam_udp_loopback</transport_id>
