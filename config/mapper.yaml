@@ -32,11 +32,10 @@ mapper:
     merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
     max_merges: 2000                      # bound on merges per densification step (CPU cost)
     dir_radius: 0.05                      # metres: nearest 3D segment search radius (eq. 18)
-    atlanta_snap_deg: 10.0                # guide to an Atlanta direction only within this angle
+    atlanta_snap_deg: 5.0                 # guide to an Atlanta direction only within this angle
     dir_stable_only: true                 # direction loss on Stable lines/surfaces only (typed)
-    dir_segment_deg: 30.0                 # take the nearest segment only within this angle of u
+    dir_segment_deg: 10.0                 # take the nearest segment only within this angle of u
     structural_visible_only: true         # shape/direction losses over the view's Gaussians only
-    shape_thin_only: false                # shape loss may thin small axes but never grow large ones
     densify_interval: 100                 # iterations between clone/split/prune/merge
     densify_start: 50                     # first iteration with density control
     densify_until: 0                      # last iteration with density control/conversion (0: none)

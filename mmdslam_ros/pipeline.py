@@ -193,12 +193,11 @@ class InProcessSlam:
 
     def replay(self, bag_path, rate: float = 1.0):
         """Start replaying `bag_path` from a new 'replay' node; return the BagReplayer."""
-        from mmdslam_ros.nodes.replay_node import BagReplayer
+        from mmdslam_ros.nodes.replay_node import BagReplayer, topics_with_subscribers
         replayer = BagReplayer(self.create_node('replay'), str(bag_path), rate=rate)
         # Volatile topics lose what is sent before a subscriber matched: wait for the
         # tracker's colour, depth and camera_info subscriptions first.
-        if not wait_until(lambda: sum(p.get_subscription_count() > 0
-                                      for p in replayer.publishers.values()) >= 3, 10.0):
+        if not wait_until(lambda: topics_with_subscribers(replayer) >= 3, 10.0):
             warnings.warn('replay: the tracker has not subscribed to colour, depth and '
                           'camera_info after 10 s; playing anyway', stacklevel=2)
         replayer.start()
@@ -368,6 +367,7 @@ def _wait_mapper(mapper_node, end: float, progress: bool) -> None:
 def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, mapper,
                   info: dict) -> dict:
     """Evaluate a run and write trajectory.txt, map.ply, results.json and the PNGs."""
+    from mmdslam_ros.datasets.sequence import sequence_name
     from mmdslam_ros.evaluation.report import plot_trajectory, write_results_json
     from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
 
@@ -376,7 +376,8 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
     stamps = np.asarray(stamps, dtype=np.float64)
     poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
     write_tum_trajectory(out / 'trajectory.txt', stamps, poses)
-    results = {'mode': info.get('mode'), 'frames': n_frames,
+    results = {'mode': info.get('mode'), 'sequence': sequence_name(sequence),
+               'frames': n_frames,
                'frames_tracked': int(len(stamps)), 'keyframes': int(len(kf_stamps)),
                'wall_s': info['wall_s'],
                'system_fps': n_frames / info['wall_s'] if info['wall_s'] > 0 else 0.0,
@@ -480,7 +481,8 @@ def _render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
 
     A_inv = np.linalg.inv(map_to_world(ate_pairs[0], ate_pairs[1]))
     stamps = np.asarray(sequence.stamps, dtype=np.float64)[:n_frames]
-    picks = [i for i in eval_frame_indices(stamps, kf_stamps) if i in set(gt_index.tolist())]
+    has_gt = set(gt_index.tolist())
+    picks = [i for i in eval_frame_indices(stamps, kf_stamps) if i in has_gt]
     psnrs, ssims, pairs, labels = [], [], [], []
     for i in picks:
         frame = sequence[i]

@@ -102,10 +102,18 @@ def camera_to_camera_info(camera: Camera, stamp: float | Time = 0.0,
 
 
 def pose_to_matrix(pose: Pose) -> np.ndarray:
-    """Convert a geometry_msgs/Pose to a 4x4 transform."""
+    """Convert a geometry_msgs/Pose to a 4x4 transform [4, 4] (quaternion normalised).
+
+    Raises:
+        ValueError: a zero or non-finite quaternion.
+    """
+    q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z,
+                  pose.orientation.w], dtype=np.float64)
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f'pose has an invalid quaternion {q.tolist()}')
     T = np.eye(4)
-    q = pose.orientation
-    T[:3, :3] = quat_to_rotation([q.x, q.y, q.z, q.w])
+    T[:3, :3] = quat_to_rotation(q / norm)
     T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
     return T
 

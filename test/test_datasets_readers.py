@@ -11,6 +11,7 @@ from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import read_color, read_depth_png
 from mmdslam_ros.datasets.replica import ReplicaSequence
 from mmdslam_ros.datasets.scannet import ScanNetSequence
+from mmdslam_ros.datasets.sequence import sequence_name
 from mmdslam_ros.datasets.sources import detect_kind, open_source
 from mmdslam_ros.datasets.tum import TUMSequence, associate
 from mmdslam_ros.geometry import pose_to_tum, se3_exp
@@ -303,3 +304,29 @@ def test_open_source_detects_layouts(tmp_path):
     with pytest.raises(DatasetError, match='does not exist'):
         open_source(tmp_path / 'nothing')
 
+
+
+def test_readers_share_indexing_bounds_and_unknown_pose(tmp_path):
+    folder, poses = make_replica(tmp_path, w=1200, h=680)
+    seq = ReplicaSequence(folder)
+    last = seq[-1]
+    assert last.index == 2 and last.stamp == pytest.approx(2 / 30)
+    np.testing.assert_allclose(last.gt_pose, poses[2], atol=1e-8)
+    for bad in (3, -4):
+        with pytest.raises(IndexError, match=rf'{folder.name}: frame {bad} out of range'):
+            seq[bad]
+    seq.gt_poses[1] = np.nan            # an unknown pose is None, not a NaN matrix
+    assert seq[1].gt_pose is None and seq.gt_pose(1) is None
+    frame = seq[0]
+    frame.gt_pose[0, 3] += 1.0          # frames get copies: the sequence is unchanged
+    np.testing.assert_allclose(seq.gt_poses[0], poses[0], atol=1e-8)
+    assert [f.index for f in seq] == [0, 1, 2]
+
+
+def test_sequence_name_of_readers_and_synthetic(tmp_path):
+    from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+    folder, _ = make_replica(tmp_path, w=1200, h=680)
+    assert sequence_name(ReplicaSequence(folder)) == folder.name
+    synthetic = SyntheticSequence(SyntheticConfig(scene='office_boxes', n_frames=2,
+                                                  width=64, height=48))
+    assert sequence_name(synthetic) == 'office_boxes'

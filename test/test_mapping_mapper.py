@@ -119,3 +119,26 @@ def test_bench_holds_out_non_keyframes_and_samples_points_on_depth(seq):
     pc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
     uv = np.round(f.camera.project(pc)).astype(int)
     assert np.allclose(pc[:, 2], f.depth[uv[:, 1], uv[:, 0]], rtol=1e-4)
+
+
+def test_structural_losses_leave_gaussians_out_of_view_alone(seq):
+    from mmdslam_ros.mapping.gaussians import LINE, GaussianModel
+    f = seq[0]
+    behind = torch.as_tensor(f.gt_pose[:3, 3] - 3.0 * f.gt_pose[:3, 2], dtype=torch.float32)
+    moved = {}
+    for visible_only in (True, False):
+        cfg = MapperConfig(train_scale=1.0, init_stride=4, densify_start=10_000,
+                           conversion_interval=10_000, structural_visible_only=visible_only)
+        mapper = Mapper(cfg, device='cpu')
+        mapper.add_keyframe(keyframe(seq, 0, lines=False))
+        mapper.apply_pending()
+        # A flat ribbon typed line (F_L > 0) behind the camera: no image sees it.
+        rows = GaussianModel.new_rows(behind[None], torch.tensor([[0.3, 0.05, 0.01]]),
+                                      torch.full((1, 3), 0.5), types=torch.tensor([LINE]))
+        mapper.model.append(rows)
+        before = mapper.model.params['log_scales'].detach()[-1].clone()
+        out = mapper.train(20)
+        assert out['l_shape'] > 0
+        moved[visible_only] = float((mapper.model.params['log_scales'].detach()[-1]
+                                     - before).abs().max())
+    assert moved[True] == 0.0 and moved[False] > 0.01, moved

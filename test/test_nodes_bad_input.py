@@ -31,7 +31,8 @@ def system():
     from sensor_msgs.msg import CameraInfo, Image, PointCloud2
     from std_msgs.msg import String
 
-    from mmdslam_ros.nodes.tracker_node import TrackerNode, reliable_qos
+    from mmdslam_ros.nodes.common import reliable_qos
+    from mmdslam_ros.nodes.tracker_node import TrackerNode
     seq = SyntheticSequence(noisy(SyntheticConfig(width=320, height=240, n_frames=N_GOOD,
                                                   fps=10.0)))
     context = rclpy.Context()

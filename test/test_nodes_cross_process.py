@@ -46,8 +46,8 @@ def test_tracker_and_mapper_processes_exchange_every_keyframe(tmp_path):
     from rclpy.executors import SingleThreadedExecutor
     from std_msgs.msg import String
 
+    from mmdslam_ros.nodes.common import reliable_qos
     from mmdslam_ros.nodes.replay_node import BagReplayer
-    from mmdslam_ros.nodes.tracker_node import reliable_qos
 
     seq = SyntheticSequence(noisy(SyntheticConfig(width=320, height=240, n_frames=N_FRAMES,
                                                   fps=10.0)))

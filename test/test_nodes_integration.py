@@ -19,8 +19,9 @@ pytest.importorskip('rclpy')
 from mmdslam_ros.datasets.bag import write_bag  # noqa: E402
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy  # noqa
 from mmdslam_ros.mapping.config import MapperConfig  # noqa: E402
-from mmdslam_ros.nodes import keyframe_topics, messages  # noqa: E402
+from mmdslam_ros.nodes import keyframe_topics  # noqa: E402
 from mmdslam_ros.pipeline import InProcessSlam, wait_for_pipeline, write_outputs  # noqa
+from mmdslam_ros.ros_conversions import pose_to_matrix, stamp_to_ns  # noqa: E402
 from mmdslam_ros.tracking.config import TrackerConfig  # noqa: E402
 
 N_FRAMES = 40
@@ -37,7 +38,7 @@ def run(tmp_path_factory):
     from std_srvs.srv import Trigger
     from visualization_msgs.msg import MarkerArray
 
-    from mmdslam_ros.nodes.tracker_node import reliable_qos
+    from mmdslam_ros.nodes.common import reliable_qos
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp('integration')
     # 10 Hz: 40 frames span 4 s of the hand-held path (~0.2 m RMS spread), enough motion
@@ -138,10 +139,10 @@ def test_pose_odometry_path_and_lines_are_well_formed(run):
     state = json.loads(seen['state'][-1].data)
     assert len(seen['pose']) >= N_FRAMES - 2, state
     assert all(m.header.frame_id == 'map' for m in seen['pose'])
-    stamps = [messages.stamp_ns(m.header.stamp) for m in seen['pose']]
+    stamps = [stamp_to_ns(m.header.stamp) for m in seen['pose']]
     assert stamps == sorted(stamps)
     for m in seen['pose'][:5]:
-        T = messages.pose_to_matrix(m.pose)
+        T = pose_to_matrix(m.pose)
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
     assert all(o.child_frame_id == 'camera' for o in seen['odom'])
     path = seen['path'][-1]
@@ -181,6 +182,7 @@ def test_save_map_services_write_the_ply_and_the_trajectory(run):
 
 def test_trajectory_and_renders_beat_trivial_baselines(run):
     seq, res = run['seq'], run['results']
+    assert res['sequence'] == seq.config.scene   # SyntheticSequence has no .name
     gt = seq.gt_poses[:N_FRAMES, :3, 3]
     # Standing still at the mean position: the ATE a tracker that learnt nothing would get.
     still = float(np.sqrt(np.mean(np.sum((gt - gt.mean(axis=0)) ** 2, axis=1))))

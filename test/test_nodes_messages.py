@@ -10,7 +10,7 @@ from mmdslam_ros.geometry import se3_exp
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.nodes import keyframe_topics as kt
 from mmdslam_ros.nodes import messages as m
-from mmdslam_ros.ros_conversions import image_to_msg
+from mmdslam_ros.ros_conversions import image_to_msg, pose_to_matrix, stamp_to_ns
 
 
 def _random_pose(rng):
@@ -30,7 +30,7 @@ def test_point_cloud_layout_and_round_trip():
     assert msg.point_step == 20 and msg.row_step == 20 * 57
     assert msg.width == 57 and msg.height == 1 and len(msg.data) == 20 * 57
     assert msg.header.frame_id == 'map'
-    assert m.stamp_ns(msg.header.stamp) == 1_500_000_000
+    assert stamp_to_ns(msg.header.stamp) == 1_500_000_000
     cols_back = m.parse_point_cloud(msg)
     np.testing.assert_array_equal(m.cloud_points(cols_back), pts.astype(np.float64))
     np.testing.assert_array_equal(m.unpack_rgb(cols_back['rgb']), cols)
@@ -107,7 +107,7 @@ def test_path_and_odometry_frames_and_poses():
     T1 = se3_exp(np.array([0.2, 0.0, 0.0, 0.0, 0.0, 0.1]))
     odom = m.odometry_msg(T1, 1.0, 'map', 'camera', prev=(0.5, T0))
     assert odom.header.frame_id == 'map' and odom.child_frame_id == 'camera'
-    np.testing.assert_allclose(m.pose_to_matrix(odom.pose.pose), T1, atol=1e-9)
+    np.testing.assert_allclose(pose_to_matrix(odom.pose.pose), T1, atol=1e-9)
     assert odom.twist.twist.angular.z == pytest.approx(0.2, rel=1e-6)
     assert odom.twist.twist.linear.x == pytest.approx(T1[0, 3] / 0.5, rel=1e-6)
 
@@ -116,7 +116,7 @@ def test_pose_to_matrix_rejects_zero_quaternion():
     msg = m.pose_stamped(np.eye(4), 0.0)
     msg.pose.orientation.w = 0.0
     with pytest.raises(ValueError, match='quaternion'):
-        m.pose_to_matrix(msg.pose)
+        pose_to_matrix(msg.pose)
 
 
 def _keyframe(rng, kf_id=7, stamp=12.345678901, h=24, w=32):
@@ -137,7 +137,7 @@ def test_keyframe_bundle_round_trip():
     kf = _keyframe(rng)
     parts = kt.keyframe_to_messages(kf)
     assert set(parts) == set(kt.PARTS)
-    assert len({m.stamp_ns(p.header.stamp) for p in parts.values()}) == 1
+    assert len({stamp_to_ns(p.header.stamp) for p in parts.values()}) == 1
     assert parts['color'].header.frame_id == 'keyframe_7'
     assert parts['pose'].header.frame_id == 'map'
     assert parts['color'].encoding == 'rgb8' and parts['depth'].encoding == '32FC1'

@@ -20,6 +20,7 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import decode_image, encode_image
+from mmdslam_ros.datasets.sequence import FrameSequence, sequence_name
 from mmdslam_ros.datasets.tum import associate, interpolate_poses
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat
@@ -110,7 +111,7 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
     """Write a sequence to a rosbag2 bag (a folder with metadata.yaml and one storage file).
 
     Args:
-        seq: any sequence of the protocol (len, [i] -> RGBDFrame, .camera, .name).
+        seq: any sequence of the protocol (len, [i] -> RGBDFrame, .camera).
         out_path: the bag folder to create.
         storage: 'mcap' or 'sqlite3'.
         depth_encoding: '16UC1' (millimetres, rounded) or '32FC1' (metres, exact).
@@ -149,7 +150,7 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
     frames = range(count)
     if progress:
         from tqdm import tqdm
-        frames = tqdm(frames, desc=f'{getattr(seq, "name", "sequence")} -> {out_path.name}',
+        frames = tqdm(frames, desc=f'{sequence_name(seq)} -> {out_path.name}',
                       unit='frame')
     try:
         with Writer(out_path, version=9, storage_plugin=plugin) as writer:
@@ -256,7 +257,7 @@ def header_stamp_ns(raw: bytes | memoryview) -> int:
     return sec * 1_000_000_000 + nsec
 
 
-class BagSequence:
+class BagSequence(FrameSequence):
     """A rosbag2 bag read back in the sequence protocol (colour paired with depth by stamp).
 
     Frames are read lazily: indexing fetches the two messages by their log time. Call
@@ -383,15 +384,9 @@ class BagSequence:
         except ValueError as exc:
             raise DatasetError(self.path, f'topic {topic!r}: {exc}') from None
 
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    def __getitem__(self, i: int) -> RGBDFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f'{self.name}: frame {i} out of range (0..{len(self) - 1})')
+    def _images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         if self._reader is None:
             raise DatasetError(self.path, 'bag is closed')
-        i %= len(self)
         color_conns, depth_conns = self._conns
         try:
             color_msg = self._fetch(color_conns, self._color_log[i], self._color_ns[i])
@@ -409,14 +404,7 @@ class BagSequence:
             if image.shape[:2] != size:
                 raise DatasetError(self.path, f'topic {topic!r} image is {image.shape[1]}x'
                                    f'{image.shape[0]}, camera_info says {size[1]}x{size[0]}')
-        gt = None
-        if self.gt_poses is not None and np.all(np.isfinite(self.gt_poses[i])):
-            gt = self.gt_poses[i].copy()
-        return RGBDFrame(float(self.stamps[i]), color, depth, self.camera, gt, i)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self[i]
+        return color, depth
 
     def close(self) -> None:
         """Release the bag file."""

@@ -13,8 +13,7 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
-from mmdslam_ros.datasets.images import check_frame_sizes, read_color, read_depth_png
-from mmdslam_ros.frame import RGBDFrame
+from mmdslam_ros.datasets.sequence import FrameSequence
 
 REPLICA_CAMERA = Camera(600.0, 600.0, 599.5, 339.5, 1200, 680)
 REPLICA_DEPTH_SCALE = 6553.5
@@ -62,7 +61,7 @@ def read_matrix_rows(path: Path) -> np.ndarray:
     return np.array(poses).reshape(-1, 4, 4)
 
 
-class ReplicaSequence:
+class ReplicaSequence(FrameSequence):
     """A NICE-SLAM Replica scene folder, read lazily in the sequence protocol."""
 
     def __init__(self, path: str | Path, fps: float = 30.0, camera: Camera | None = None,
@@ -92,20 +91,3 @@ class ReplicaSequence:
         self.camera = camera or REPLICA_CAMERA
         self.depth_scale = float(depth_scale)
         self.stamps = np.arange(counts[0], dtype=np.float64) / float(fps)
-
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    def __getitem__(self, i: int) -> RGBDFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f'{self.name}: frame {i} out of range (0..{len(self) - 1})')
-        i %= len(self)
-        color = read_color(self._color_files[i])
-        depth = read_depth_png(self._depth_files[i], self.depth_scale)
-        check_frame_sizes(self.camera, color, depth, self._color_files[i], self._depth_files[i])
-        gt = self.gt_poses[i].copy() if np.all(np.isfinite(self.gt_poses[i])) else None
-        return RGBDFrame(float(self.stamps[i]), color, depth, self.camera, gt, i)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self[i]

@@ -17,7 +17,7 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import check_frame_sizes, read_color, read_depth_png
 from mmdslam_ros.datasets.replica import numbered_files
-from mmdslam_ros.frame import RGBDFrame
+from mmdslam_ros.datasets.sequence import FrameSequence
 
 SCANNET_DEPTH_SCALE = 1000.0
 
@@ -40,7 +40,7 @@ def _depth_size(path: Path) -> tuple[int, int]:
     return depth.shape[1], depth.shape[0]
 
 
-class ScanNetSequence:
+class ScanNetSequence(FrameSequence):
     """An exported ScanNet scene folder, read lazily in the sequence protocol."""
 
     def __init__(self, path: str | Path, fps: float = 30.0,
@@ -81,22 +81,11 @@ class ScanNetSequence:
         self.depth_scale = float(depth_scale)
         self.stamps = np.arange(counts[0], dtype=np.float64) / float(fps)
 
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    def __getitem__(self, i: int) -> RGBDFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f'{self.name}: frame {i} out of range (0..{len(self) - 1})')
-        i %= len(self)
+    def _images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         color = read_color(self._color_files[i])
         depth = read_depth_png(self._depth_files[i], self.depth_scale)
         size = (self.camera.width, self.camera.height)
         if color.shape[:2] != size[::-1]:
             color = cv2.resize(color, size, interpolation=cv2.INTER_AREA)
         check_frame_sizes(self.camera, color, depth, self._color_files[i], self._depth_files[i])
-        gt = self.gt_poses[i].copy() if np.all(np.isfinite(self.gt_poses[i])) else None
-        return RGBDFrame(float(self.stamps[i]), color, depth, self.camera, gt, i)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self[i]
+        return color, depth

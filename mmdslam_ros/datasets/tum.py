@@ -16,13 +16,10 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import (
-    check_frame_sizes,
     read_camera_yaml,
-    read_color,
-    read_depth_png,
     shipped_camera,
 )
-from mmdslam_ros.frame import RGBDFrame
+from mmdslam_ros.datasets.sequence import FrameSequence
 from mmdslam_ros.geometry import pose_from_tum, quat_to_rotation, rotation_to_quat
 
 TUM_DEPTH_SCALE = 5000.0
@@ -189,7 +186,7 @@ def freiburg_camera(folder: Path) -> tuple[Camera, float | None]:
     return shipped_camera(f'tum_fr{match.group(1)}')
 
 
-class TUMSequence:
+class TUMSequence(FrameSequence):
     """A TUM RGB-D sequence folder, read lazily in the sequence protocol."""
 
     def __init__(self, path: str | Path, camera: Camera | None = None, max_dt: float = 0.02,
@@ -232,23 +229,3 @@ class TUMSequence:
                                   else freiburg_camera(self.path))
         self.camera = camera
         self.depth_scale = float(depth_scale or yaml_scale or TUM_DEPTH_SCALE)
-
-    def __len__(self) -> int:
-        return len(self.stamps)
-
-    def __getitem__(self, i: int) -> RGBDFrame:
-        if not -len(self) <= i < len(self):
-            raise IndexError(f'{self.name}: frame {i} out of range (0..{len(self) - 1})')
-        i %= len(self)
-        color = read_color(self._color_files[i])
-        depth = read_depth_png(self._depth_files[i], self.depth_scale)
-        check_frame_sizes(self.camera, color, depth, self._color_files[i], self._depth_files[i])
-        gt = None
-        if self.gt_poses is not None and np.all(np.isfinite(self.gt_poses[i])):
-            gt = self.gt_poses[i].copy()
-        return RGBDFrame(float(self.stamps[i]), color, depth, self.camera, gt, i)
-
-    def __iter__(self):
-        for i in range(len(self)):
-            yield self[i]
-

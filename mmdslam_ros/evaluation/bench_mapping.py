@@ -2,8 +2,8 @@
 
 Ground-truth poses stand in for the tracker: every k-th frame becomes a keyframe with its
 true pose, map points sampled from its depth and (synthetic scenes) the scene's true 3D
-edges as line segments. Each ablation row trains the same number of iterations, spread
-over the keyframes as they arrive (as in SLAM):
+edges, structural and painted, as line segments. Each ablation row trains the same number
+of iterations, spread over the keyframes as they arrive (as in SLAM):
 
 - 3DGS: MMGE off, SSO off (plain 3DGS density control, all Gaussians Weak);
 - +MMGE: Multi-Meta evolution on, structural losses off;
@@ -118,7 +118,10 @@ def load_sequence(args, scene: str | None):
         seq = SyntheticSequence(SyntheticConfig(scene=scene, width=args.width,
                                                 height=args.height, n_frames=args.frames,
                                                 seed=args.seed))
-        return scene, [seq[i] for i in range(len(seq))], seq.line_segments_world()
+        # Painted edges too: a line tracker (EDLines + LBD) maps door, window and poster
+        # outlines as well as room corners, so both are what the mapper would be given.
+        return (scene, [seq[i] for i in range(len(seq))],
+                seq.line_segments_world(include_painted=True))
     from mmdslam_ros.datasets.sources import open_source
     seq = open_source(args.tum)
     n = min(len(seq), args.frames)
@@ -208,7 +211,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--height', type=int, default=240, help='synthetic image height')
     parser.add_argument('--train-scale', type=float, default=0.5,
                         help='training / evaluation resolution as a fraction of the input')
-    parser.add_argument('--iterations', type=int, default=600,
+    # 800 iterations x 2 seeds x 3 rows x 2 scenes is about 4 minutes on 2 quiet cores.
+    parser.add_argument('--iterations', type=int, default=800,
                         help='training iterations per ablation row (same for every row)')
     parser.add_argument('--refine', type=int, default=100,
                         help='last iterations without density control or conversion')

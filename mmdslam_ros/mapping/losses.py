@@ -36,36 +36,25 @@ def l1_depth(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return (pred[valid] - gt[valid]).abs().mean()
 
 
-def shape_terms(scales: torch.Tensor, thin_only: bool = False
-                ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Return F_L [N] and F_S [N] (module docstring) of scales [N, 3].
-
-    Args:
-        thin_only: the elongation term 1/e of F_L and the flatness term s_min / s_mid of
-            F_S are minimised by thinning the small axis or by growing the large one;
-            with this on, their gradient reaches only the small axis (the values are
-            unchanged). Growing a Gaussian to make it look more line- or surface-like
-            blurs what it covers, and how large a Gaussian is is the images' business.
-    """
+def shape_terms(scales: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Return F_L [N] and F_S [N] (module docstring) of scales [N, 3]."""
     s = scales.sort(dim=1, descending=True).values
     s_max, s_mid, s_min = s[:, 0], s[:, 1], s[:, 2].clamp_min(1e-12)
-    big_max = s_max.detach() if thin_only else s_max
-    big_mid = s_mid.detach() if thin_only else s_mid
+    e = s_max / s_min
     f = s_mid / s_min
-    f_line = s_min / big_max + (f - 1.0) ** 2
-    f_surf = s_min / big_mid + (s_max / s_mid - 1.0) ** 2
+    f_line = 1.0 / e + (f - 1.0) ** 2
+    f_surf = s_min / s_mid + (s_max / s_mid - 1.0) ** 2
     return f_line, f_surf
 
 
-def shape_loss(scales: torch.Tensor, types: torch.Tensor, thin_only: bool = False
-               ) -> torch.Tensor:
+def shape_loss(scales: torch.Tensor, types: torch.Tensor) -> torch.Tensor:
     """L_shape (eq. 17): F_L over lines and F_S over surfaces, averaged over both."""
     is_line = types == LINE
     is_surf = types == SURFACE
     k = int(is_line.sum() + is_surf.sum())
     if k == 0:
         return scales.sum() * 0
-    f_line, f_surf = shape_terms(scales, thin_only)
+    f_line, f_surf = shape_terms(scales)
     return (f_line[is_line].sum() + f_surf[is_surf].sum()) / k
 
 

@@ -300,7 +300,7 @@ class Mapper:
             # learning rate with nothing holding it to the images.
             vis = (out.radii.reshape(-1) > 0 if cfg.structural_visible_only
                    else torch.ones(len(m), dtype=torch.bool, device=self.device))
-            l_shape = shape_loss(m.effective_scales()[vis], m.types[vis], cfg.shape_thin_only)
+            l_shape = shape_loss(m.effective_scales()[vis], m.types[vis])
             l_dir = self._direction_loss(vis)
         loss = total_loss(l_rgb, l_depth, l_shape, l_dir, cfg.lambda_depth, cfg.lambda_shape,
                           cfg.lambda_dir)

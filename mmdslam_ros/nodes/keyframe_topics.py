@@ -38,8 +38,6 @@ from mmdslam_ros.nodes.messages import (
     parse_point_cloud,
     point_cloud,
     pose_stamped,
-    pose_to_matrix,
-    stamp_ns,
     unpack_rgb,
 )
 from mmdslam_ros.ros_conversions import (
@@ -47,6 +45,8 @@ from mmdslam_ros.ros_conversions import (
     camera_to_camera_info,
     image_to_msg,
     msg_to_image,
+    pose_to_matrix,
+    stamp_to_ns,
 )
 
 PARTS = ('color', 'depth', 'camera_info', 'pose', 'points', 'lines')
@@ -119,7 +119,7 @@ def messages_to_keyframe(parts: dict) -> Keyframe:
     missing = [p for p in PARTS if p not in parts]
     if missing:
         raise ValueError(f'keyframe bundle lacks part(s) {missing}')
-    stamps = {p: stamp_ns(parts[p].header.stamp) for p in PARTS}
+    stamps = {p: stamp_to_ns(parts[p].header.stamp) for p in PARTS}
     if len(set(stamps.values())) != 1:
         raise ValueError(f'keyframe bundle parts have different stamps: {stamps}')
     kf_id = keyframe_id_from_frame(parts['color'].header.frame_id)
@@ -179,7 +179,7 @@ class BundleAssembler:
         """Add one part received at time `now` (s); return the Keyframe if now complete."""
         if part not in PARTS:
             raise ValueError(f'unknown keyframe bundle part {part!r}; parts: {PARTS}')
-        key = stamp_ns(msg.header.stamp)
+        key = stamp_to_ns(msg.header.stamp)
         if key in self._finished:
             self.counters.late_part += 1
             return None

@@ -30,8 +30,9 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper
 from mmdslam_ros.nodes import keyframe_topics, messages, params
-from mmdslam_ros.nodes.tracker_node import (
+from mmdslam_ros.nodes.common import (
     WarningCounters,
+    add_node_arguments,
     bundle_qos,
     reliable_qos,
     ros_argv,
@@ -89,7 +90,6 @@ class MapperNode(Node):
         self._budget = 0
         self._busy = False
         self._stop = False
-        self._saved = False
         self.train_time_s = 0.0
         self._last_render = 0.0
         self._last_stats = 0.0
@@ -174,19 +174,23 @@ class MapperNode(Node):
             if not self.keyframes:
                 return
             if self._budget > 0 or self.node_cfg.train_when_idle:
-                n = self.node_cfg.train_chunk
-                if self._budget > 0:
-                    n = min(n, self._budget)
-                # Spend the budget first: a failing step must not be retried forever.
-                self._budget = max(0, self._budget - n)
-                t0 = time.perf_counter()
-                self.mapper.train(n)
-                self.train_time_s += time.perf_counter() - t0
-                self.counts['iterations'] += n
+                self._train_chunk()
         if self.node_cfg.render_rate_hz > 0 and \
                 time.monotonic() - self._last_render >= 1.0 / self.node_cfg.render_rate_hz:
             self._last_render = time.monotonic()
             self.publish_render()
+
+    def _train_chunk(self) -> None:
+        # Caller holds `_train_lock`. The budget is spent before training: a step that
+        # fails must not be retried forever.
+        n = self.node_cfg.train_chunk
+        if self._budget > 0:
+            n = min(n, self._budget)
+        self._budget = max(0, self._budget - n)
+        t0 = time.perf_counter()
+        self.mapper.train(n)
+        self.train_time_s += time.perf_counter() - t0
+        self.counts['iterations'] += n
 
     def _apply_path(self, msg: PathMsg) -> None:
         stamps, poses = messages.path_to_arrays(msg)
@@ -252,7 +256,6 @@ class MapperNode(Node):
         path = out / 'map.ply'
         with self._train_lock:
             self.mapper.save_ply(path)
-        self._saved = True
         return path
 
     def _on_save_map(self, request, response):
@@ -289,9 +292,7 @@ class MapperNode(Node):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add `mmdslam mapper` options: a parameter file and pass-through ROS arguments."""
-    parser.add_argument('--params-file', help='ROS 2 parameter YAML (mapper: ros__parameters:)')
-    parser.add_argument('--ros-args', dest='ros_args', nargs=argparse.REMAINDER, default=[],
-                        help='the rest goes to ROS, e.g. --ros-args -r __ns:=/robot -p k:=v')
+    add_node_arguments(parser, 'mapper')
 
 
 def run(args: argparse.Namespace) -> int:

@@ -7,15 +7,19 @@ only, so every topic is introspectable with any ROS tool.
 from __future__ import annotations
 
 import numpy as np
-from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Point, Pose, PoseStamped
+from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Odometry, Path
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from mmdslam_ros.geometry import quat_to_rotation, so3_log
-from mmdslam_ros.ros_conversions import float_to_stamp, matrix_to_pose, stamp_to_ns
+from mmdslam_ros.geometry import so3_log
+from mmdslam_ros.ros_conversions import (
+    float_to_stamp,
+    matrix_to_pose,
+    pose_to_matrix,
+    stamp_to_ns,
+)
 
 # PointField datatype -> numpy dtype (little endian; big-endian clouds are byte-swapped).
 _DTYPES = {
@@ -37,28 +41,6 @@ def header(seconds: float, frame_id: str) -> Header:
     return Header(stamp=float_to_stamp(seconds), frame_id=frame_id)
 
 
-def stamp_ns(stamp: Time) -> int:
-    """Return a builtin_interfaces/Time as integer nanoseconds (the bundle key)."""
-    return stamp_to_ns(stamp)
-
-
-def pose_to_matrix(pose: Pose) -> np.ndarray:
-    """Return the 4x4 transform [4, 4] of a geometry_msgs/Pose (quaternion normalised).
-
-    Raises:
-        ValueError: a zero or non-finite quaternion.
-    """
-    q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z,
-                  pose.orientation.w], dtype=np.float64)
-    norm = np.linalg.norm(q)
-    if not np.isfinite(norm) or norm < 1e-9:
-        raise ValueError(f'pose has an invalid quaternion {q.tolist()}')
-    T = np.eye(4)
-    T[:3, :3] = quat_to_rotation(q / norm)
-    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
-    return T
-
-
 def pose_stamped(T_wc: np.ndarray, seconds: float, frame_id: str = 'map') -> PoseStamped:
     """Return a PoseStamped of a camera-to-world pose [4, 4]."""
     return PoseStamped(header=header(seconds, frame_id), pose=matrix_to_pose(T_wc))
@@ -74,7 +56,7 @@ def path_msg(stamps, poses, frame_id: str = 'map') -> Path:
 
 def path_to_arrays(msg: Path) -> tuple[np.ndarray, np.ndarray]:
     """Return the stamps [K] (integer ns) and poses [K, 4, 4] of a Path."""
-    stamps = np.array([stamp_ns(p.header.stamp) for p in msg.poses], dtype=np.int64)
+    stamps = np.array([stamp_to_ns(p.header.stamp) for p in msg.poses], dtype=np.int64)
     poses = np.array([pose_to_matrix(p.pose) for p in msg.poses]).reshape(-1, 4, 4)
     return stamps, poses
 

@@ -242,7 +242,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         'topics have a subscriber')
 
 
-def _topics_with_subscribers(replayer: BagReplayer) -> int:
+def topics_with_subscribers(replayer: BagReplayer) -> int:
+    """Return how many of the replayed topics have at least one subscriber."""
     return sum(p.get_subscription_count() > 0 for p in replayer.publishers.values())
 
 
@@ -271,11 +272,11 @@ def run(args: argparse.Namespace) -> int:
         delay_end = time.monotonic() + max(0.0, args.start_delay)
         wait_end = delay_end + WAIT_SUBSCRIBERS_S
         while rclpy.ok() and (time.monotonic() < delay_end or (
-                _topics_with_subscribers(replayer) < args.wait_subscribers
+                topics_with_subscribers(replayer) < args.wait_subscribers
                 and time.monotonic() < wait_end)):
             executor.spin_once(timeout_sec=0.05)
-        if _topics_with_subscribers(replayer) < args.wait_subscribers:
-            node.get_logger().warning(f'only {_topics_with_subscribers(replayer)} of '
+        if topics_with_subscribers(replayer) < args.wait_subscribers:
+            node.get_logger().warning(f'only {topics_with_subscribers(replayer)} of '
                                       f'{args.wait_subscribers} topics have subscribers; '
                                       'playing anyway')
         start = time.monotonic()

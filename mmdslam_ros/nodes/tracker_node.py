@@ -19,7 +19,6 @@ import argparse
 import collections
 import dataclasses
 import json
-import sys
 import threading
 import time
 import traceback
@@ -28,7 +27,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
@@ -39,7 +37,6 @@ from rclpy.qos import (
     QoSHistoryPolicy,
     QoSProfile,
     QoSReliabilityPolicy,
-    qos_profile_sensor_data,
 )
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_msgs.msg import String
@@ -48,8 +45,17 @@ from visualization_msgs.msg import MarkerArray
 
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.nodes import keyframe_topics, messages, params
+from mmdslam_ros.nodes.common import (
+    WarningCounters,
+    add_node_arguments,
+    bundle_qos,
+    reliable_qos,
+    ros_argv,
+    sensor_qos,
+    spin_node,
+)
 from mmdslam_ros.nodes.sync import StampSynchronizer
-from mmdslam_ros.ros_conversions import msg_to_image
+from mmdslam_ros.ros_conversions import msg_to_image, stamp_to_ns
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
@@ -85,58 +91,6 @@ RANGES = {'approx_sync_max_interval': (0.0, 1.0), 'queue_size': (1, 10000),
           'bundle_qos_depth': (50, 100000)}
 
 
-def reliable_qos(depth: int) -> QoSProfile:
-    """Return a reliable, volatile, keep-last QoS of `depth`."""
-    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
-                      reliability=QoSReliabilityPolicy.RELIABLE,
-                      durability=QoSDurabilityPolicy.VOLATILE)
-
-
-def bundle_qos(depth: int) -> QoSProfile:
-    """Return the keyframe bundle QoS: reliable, transient-local, keep-last `depth`.
-
-    Transient-local: a mapper that starts (or matches) after the tracker still gets the
-    last `depth` keyframes, so none is lost to discovery or a restart.
-    """
-    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
-                      reliability=QoSReliabilityPolicy.RELIABLE,
-                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def sensor_qos(depth: int) -> QoSProfile:
-    """Return qos_profile_sensor_data (best effort) with a history of `depth`."""
-    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
-                      reliability=qos_profile_sensor_data.reliability,
-                      durability=qos_profile_sensor_data.durability)
-
-
-class WarningCounters:
-    """Count problems by kind and log each kind at most once per period."""
-
-    def __init__(self, logger, period_s: float):
-        self.counts: dict[str, int] = collections.Counter()
-        self._logger = logger
-        self.period_s = period_s
-        self._last: dict[str, float] = {}
-        self._lock = threading.Lock()
-
-    def warn(self, kind: str, text: str) -> None:
-        """Count one `kind` problem; log `text` with the count unless logged recently."""
-        with self._lock:
-            self.counts[kind] += 1
-            n = self.counts[kind]
-            now = time.monotonic()
-            if now - self._last.get(kind, -1e9) < self.period_s:
-                return
-            self._last[kind] = now
-        self._logger.warning(f'{text} [{kind}: {n} so far]')
-
-    def snapshot(self) -> dict:
-        """Return a copy of the counters."""
-        with self._lock:
-            return dict(self.counts)
-
-
 class TrackerNode(Node):
     """ROS 2 node around the point-line Tracker core."""
 
@@ -165,7 +119,8 @@ class TrackerNode(Node):
         self._busy = False
         self._stop = False
         self._last_stamp_ns: int | None = None
-        self._kf_stamps: dict[int, float] = {}
+        self._sent_kf_ids: set[int] = set()    # keyframes whose bundle is published
+        self._kf_path_sent_for = 0             # keyframes_sent at the last keyframe/path
         self._prev_pose: tuple | None = None
         self._frames_since_map = 0
 
@@ -225,12 +180,12 @@ class TrackerNode(Node):
     def _on_color(self, msg: Image) -> None:
         with self._sync_lock:     # held while queueing too, so frames keep stamp order
             self.counts['color_in'] += 1
-            self._enqueue(self.sync.add_color(messages.stamp_ns(msg.header.stamp), msg))
+            self._enqueue(self.sync.add_color(stamp_to_ns(msg.header.stamp), msg))
 
     def _on_depth(self, msg: Image) -> None:
         with self._sync_lock:
             self.counts['depth_in'] += 1
-            self._enqueue(self.sync.add_depth(messages.stamp_ns(msg.header.stamp), msg))
+            self._enqueue(self.sync.add_depth(stamp_to_ns(msg.header.stamp), msg))
 
     def _enqueue(self, pairs) -> None:
         """Queue synchronised pairs for the worker (caller holds `_sync_lock`)."""
@@ -370,20 +325,20 @@ class TrackerNode(Node):
     # --- output --------------------------------------------------------------------------------
     def _publish_keyframes(self) -> None:
         for kf in self.tracker.pop_keyframes():
-            self._kf_stamps[kf.id] = kf.stamp
+            self._sent_kf_ids.add(kf.id)
             for part, msg in keyframe_topics.keyframe_to_messages(
                     kf, self.node_cfg.frame_id).items():
                 self.pub_bundle[part].publish(msg)
             self.counts['keyframes_sent'] += 1
         corrections = self.tracker.pop_pose_corrections()
-        if corrections or self.counts['keyframes_sent'] > self.counts['kf_path_sent_for']:
-            self.counts['kf_path_sent_for'] = self.counts['keyframes_sent']
+        if corrections or self.counts['keyframes_sent'] > self._kf_path_sent_for:
+            self._kf_path_sent_for = self.counts['keyframes_sent']
             self.publish_keyframe_path()
 
     def publish_keyframe_path(self) -> None:
         """Publish every keyframe pose (after BA) stamped with its keyframe's stamp."""
         poses = self.tracker.keyframe_poses()
-        ids = sorted(i for i in poses if i in self._kf_stamps)
+        ids = sorted(i for i in poses if i in self._sent_kf_ids)
         if not ids:
             return
         self.pub_kf_path.publish(messages.path_msg([poses[i][0] for i in ids],
@@ -443,6 +398,7 @@ class TrackerNode(Node):
             if self.tracker is not None:
                 self.tracker.close()
             self.tracker = None
+            self._sent_kf_ids.clear()       # the next tracker numbers keyframes from 0 again
             self.sync.clear()
             self._last_stamp_ns = None
             self._prev_pose = None
@@ -492,50 +448,15 @@ def _count_invalid_depth(msg: Image) -> int:
     if msg.encoding != '32FC1' or msg.step != 4 * msg.width:
         return 0
     dtype = '>f4' if msg.is_bigendian else '<f4'
-    d = np.frombuffer(bytes(msg.data), dtype=dtype, count=msg.width * msg.height)
+    # A view of the message buffer: the frame's own decode already made one copy.
+    d = np.frombuffer(msg.data, dtype=dtype, count=msg.width * msg.height)
     return int(np.count_nonzero(~np.isfinite(d) | (d < 0)))
 
 
 # --- entry points ---------------------------------------------------------------------
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add `mmdslam tracker` options: a parameter file and pass-through ROS arguments."""
-    parser.add_argument('--params-file', help='ROS 2 parameter YAML (tracker: ros__parameters:)')
-    parser.add_argument('--ros-args', dest='ros_args', nargs=argparse.REMAINDER, default=[],
-                        help='the rest goes to ROS, e.g. --ros-args -r __ns:=/robot -p k:=v')
-
-
-def ros_argv(args: argparse.Namespace) -> list[str]:
-    """Return the rclpy argv of `--params-file` plus pass-through ROS arguments."""
-    extra = ['--ros-args', *(a for a in (args.ros_args or []) if a != '--ros-args')]
-    if args.params_file:
-        if not Path(args.params_file).is_file():
-            raise SystemExit(f'--params-file {args.params_file}: no such file')
-        extra += ['--params-file', args.params_file]
-    return ['mmdslam', *extra]
-
-
-def spin_node(node_cls, argv: list[str] | None) -> int:
-    """Run one node the Jazzy way until Ctrl-C or an external shutdown."""
-    from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-    rclpy.init(args=argv)
-    node = None
-    try:
-        try:
-            node = node_cls()
-        except (ValueError, ParameterException) as exc:
-            print(f'{node_cls.__name__}: bad parameter: {exc}', file=sys.stderr)
-            return 2
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    add_node_arguments(parser, 'tracker')
 
 
 def run(args: argparse.Namespace) -> int:

@@ -140,12 +140,15 @@ class Map:
         """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first)."""
         with self.lock:
             ref = self.keyframes[kf_id].point_lm
-            ref = ref[ref >= 0]
+            # A lookup mask over point ids is cheaper than np.isin (a sort) per keyframe.
+            in_ref = np.zeros(len(self.points) + 1, bool)
+            in_ref[ref[ref >= 0]] = True
             scores = []
             for other_id, other in self.keyframes.items():
                 if other_id == kf_id:
                     continue
-                shared = np.count_nonzero(np.isin(other.point_lm, ref))
+                # Index -1 (no landmark) reads the last entry, which is never set.
+                shared = np.count_nonzero(in_ref[other.point_lm])
                 if shared > 0:
                     scores.append((shared, other_id))
             scores.sort(reverse=True)

@@ -54,6 +54,16 @@ def create_landmarks(map_: Map, kf: KeyFrame, cfg: TrackerConfig) -> None:
         kf.line_lm[new_l] = ids
 
 
+def _id_mask(ids: np.ndarray, n: int) -> np.ndarray:
+    """Return a lookup mask [n + 1] that is True at `ids`; index -1 (no landmark) is False.
+
+    Indexing it with a keyframe's landmark column replaces np.isin, which sorts every time.
+    """
+    mask = np.zeros(n + 1, bool)
+    mask[ids] = True
+    return mask
+
+
 class LocalMapper:
     """Consume keyframes: cull landmarks and run local BA, on a thread or inline."""
 
@@ -151,7 +161,8 @@ class LocalMapper:
             ln_ids = self.map.local_lines(window) if cfg.use_lines else np.zeros(0, np.int64)
             # Fixed keyframes anchor the window's landmarks; the ones sharing most suffice
             # and keep the problem from growing with the map.
-            shared = [(np.count_nonzero(np.isin(k.point_lm, pt_ids)), i)
+            in_local = _id_mask(pt_ids, len(self.map.points))
+            shared = [(np.count_nonzero(in_local[k.point_lm]), i)
                       for i, k in self.map.keyframes.items() if i not in window]
             seen_by = [i for n, i in sorted(shared, reverse=True)[:cfg.local_window] if n > 0]
             kf_ids = window + seen_by
@@ -183,10 +194,10 @@ class LocalMapper:
                 self.map.lines._cols['Q'][ln_ids[alive_l]] = new_lines[alive_l, 3:]
             # Outlier observations are erased, as ORB-SLAM does after local BA.
             pt_kf, pt_feat, ln_kf, ln_feat = refs
-            for pose_i, feat_i in zip(pt_kf[~p_in], pt_feat[~p_in]):
-                kfs[pose_i].point_lm[feat_i] = -1
-            for pose_i, feat_i in zip(ln_kf[~l_in], ln_feat[~l_in]):
-                kfs[pose_i].line_lm[feat_i] = -1
+            for pose_i in np.unique(pt_kf[~p_in]):
+                kfs[pose_i].point_lm[pt_feat[~p_in & (pt_kf == pose_i)]] = -1
+            for pose_i in np.unique(ln_kf[~l_in]):
+                kfs[pose_i].line_lm[ln_feat[~l_in & (ln_kf == pose_i)]] = -1
             snapshot = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
         with self._corr_lock:
             self._corrections = snapshot
@@ -196,8 +207,10 @@ class LocalMapper:
         # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows.
         cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
                                 'bq', 'lf')}
+        in_pts = _id_mask(pt_ids, len(self.map.points))
+        in_lns = _id_mask(ln_ids, len(self.map.lines))
         for k_i, kf in enumerate(kfs):
-            feat = np.flatnonzero(np.isin(kf.point_lm, pt_ids))
+            feat = np.flatnonzero(in_pts[kf.point_lm])
             pts = kf.features.points
             cols['pp'].append(np.full(len(feat), k_i))
             cols['pl'].append(np.searchsorted(pt_ids, kf.point_lm[feat]))
@@ -206,7 +219,7 @@ class LocalMapper:
             cols['s2'].append(pts.sigma2[feat])
             cols['pf'].append(feat)
             if len(ln_ids):
-                lf = np.flatnonzero(np.isin(kf.line_lm, ln_ids))
+                lf = np.flatnonzero(in_lns[kf.line_lm])
                 li = np.searchsorted(ln_ids, kf.line_lm[lf])
                 lns = kf.features.lines
                 seg, bp, bq = orient_observations(lines[li, :3], lines[li, 3:], lns.seg[lf],

@@ -121,8 +121,10 @@ def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray
     half_f = 0.5 * np.linalg.norm(seg_feat[:, 2:] - seg_feat[:, :2], axis=1)
     overlap = (along > -half_f[None, :]) & (along < length[:, None] + half_f[None, :])
     geo = (da < np.deg2rad(max_angle_deg)) & (perp < max_dist) & overlap
-    ham = hamming(desc_map[:, None, :], desc_feat[None, :, :])
-    ham = np.where(geo, ham, 1 << 20)
+    # Only the geometric candidates (a few per map line) need a descriptor distance.
+    rows_g, cols_g = np.nonzero(geo)
+    ham = np.full((L, M), 1 << 20, dtype=np.int64)
+    ham[rows_g, cols_g] = hamming(desc_map[rows_g], desc_feat[cols_g])
     order = np.argsort(ham, axis=1)
     rows = np.arange(L)
     best = ham[rows, order[:, 0]]

@@ -1,0 +1,116 @@
+"""Helpers every node shares (DESIGN §4): QoS profiles, throttled warnings, entry points.
+
+Kept apart from the nodes so the mapper process never loads the tracking core, and the
+tracker never loads the mapping core.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import sys
+import threading
+import time
+from pathlib import Path
+
+import rclpy
+from rclpy.qos import (
+    QoSDurabilityPolicy,
+    QoSHistoryPolicy,
+    QoSProfile,
+    QoSReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+
+def reliable_qos(depth: int) -> QoSProfile:
+    """Return a reliable, volatile, keep-last QoS of `depth`."""
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=QoSReliabilityPolicy.RELIABLE,
+                      durability=QoSDurabilityPolicy.VOLATILE)
+
+
+def bundle_qos(depth: int) -> QoSProfile:
+    """Return the keyframe bundle QoS: reliable, transient-local, keep-last `depth`.
+
+    Transient-local: a mapper that starts (or matches) after the tracker still gets the
+    last `depth` keyframes, so none is lost to discovery or a restart.
+    """
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=QoSReliabilityPolicy.RELIABLE,
+                      durability=QoSDurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def sensor_qos(depth: int) -> QoSProfile:
+    """Return qos_profile_sensor_data (best effort) with a history of `depth`."""
+    return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
+                      reliability=qos_profile_sensor_data.reliability,
+                      durability=qos_profile_sensor_data.durability)
+
+
+class WarningCounters:
+    """Count problems by kind and log each kind at most once per period."""
+
+    def __init__(self, logger, period_s: float):
+        self.counts: dict[str, int] = collections.Counter()
+        self._logger = logger
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+    def warn(self, kind: str, text: str) -> None:
+        """Count one `kind` problem; log `text` with the count unless logged recently."""
+        with self._lock:
+            self.counts[kind] += 1
+            n = self.counts[kind]
+            now = time.monotonic()
+            if now - self._last.get(kind, -1e9) < self.period_s:
+                return
+            self._last[kind] = now
+        self._logger.warning(f'{text} [{kind}: {n} so far]')
+
+    def snapshot(self) -> dict:
+        """Return a copy of the counters."""
+        with self._lock:
+            return dict(self.counts)
+
+
+def add_node_arguments(parser: argparse.ArgumentParser, node_name: str) -> None:
+    """Add a node command's options: a parameter file and pass-through ROS arguments."""
+    parser.add_argument('--params-file',
+                        help=f'ROS 2 parameter YAML ({node_name}: ros__parameters:)')
+    parser.add_argument('--ros-args', dest='ros_args', nargs=argparse.REMAINDER, default=[],
+                        help='the rest goes to ROS, e.g. --ros-args -r __ns:=/robot -p k:=v')
+
+
+def ros_argv(args: argparse.Namespace) -> list[str]:
+    """Return the rclpy argv of `--params-file` plus pass-through ROS arguments."""
+    extra = ['--ros-args', *(a for a in (args.ros_args or []) if a != '--ros-args')]
+    if args.params_file:
+        if not Path(args.params_file).is_file():
+            raise SystemExit(f'--params-file {args.params_file}: no such file')
+        extra += ['--params-file', args.params_file]
+    return ['mmdslam', *extra]
+
+
+def spin_node(node_cls, argv: list[str] | None) -> int:
+    """Run one node the Jazzy way until Ctrl-C or an external shutdown."""
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    rclpy.init(args=argv)
+    node = None
+    try:
+        try:
+            node = node_cls()
+        except (ValueError, ParameterException) as exc:
+            print(f'{node_cls.__name__}: bad parameter: {exc}', file=sys.stderr)
+            return 2
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
