@@ -30,7 +30,7 @@ tracker:
     depth_min: 0.1                        # nearest usable depth (m)
     depth_max: 8.0                        # farthest usable depth (m)
     min_line_length: 25.0                 # shortest kept line segment (px at 640 wide)
-    max_lines: 100                        # longest line segments kept per frame (caps LBD cost)
+    max_lines: 80                         # longest line segments kept per frame (caps LBD cost)
     line_samples: 16                      # depth samples along a segment for its 3D fit
     line_min_valid: 0.6                   # fraction of the segment whose depth must fit the line
     line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)

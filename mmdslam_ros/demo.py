@@ -1,8 +1,9 @@
 """`mmdslam demo`: synthetic Atlanta-world sequence -> bag -> real nodes -> results.
 
 Generates the embedded synthetic room with Kinect-like sensor noise, writes it as an
-MCAP bag with RealSense topic names, replays it through the tracker and mapper nodes in
-one process over loopback DDS (`pipeline.run_ros`) and writes results/demo/ like
+MCAP bag with RealSense topic names, replays it through the tracker node in this process
+and the mapper node in a child process over loopback DDS (`pipeline.run_ros`) and writes
+results/demo/ like
 `mmdslam run`. The default, 200 frames at 320x240 played at 10 Hz (20 s of hand-held
 motion), is sized to finish well within 10 minutes on 2 CPU cores.
 """

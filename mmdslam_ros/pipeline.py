@@ -3,8 +3,12 @@
 Two paths over the same cores (DESIGN §1): `run_slam` feeds a sequence straight to the
 Tracker and Mapper (no DDS; the mapper trains `iterations_per_keyframe` iterations after
 each keyframe, interleaved), and `run_ros` converts a folder to a bag, then runs the
-tracker and mapper nodes and a bag replayer in one process on a MultiThreadedExecutor
-over loopback DDS. Both end in `write_outputs`, which evaluates as DESIGN §6 says:
+tracker node and a bag replayer on a MultiThreadedExecutor here and the mapper node in
+its own process (`nodes.mapper_process`), all over loopback DDS; the mapper trains
+continuously and is topped up to `iterations_per_keyframe` x keyframes after the last
+frame, then saves its PLY, which is loaded here for the renders (`run_ros_in_process`
+keeps the older all-in-one-process variant). Both end in `write_outputs`, which
+evaluates as DESIGN §6 says:
 
 - ATE RMSE over every tracked frame, SE(3)-aligned without scale;
 - PSNR (pixels with valid ground-truth depth only) and plain SSIM of renders at the
@@ -13,7 +17,9 @@ over loopback DDS. Both end in `write_outputs`, which evaluates as DESIGN §6 sa
   it by the rigid transform that best maps estimated onto ground-truth poses
   (`map_to_world`);
 - tracker FPS (frames / tracking time), mapper its/s (iterations / training time) and
-  system FPS (frames / wall time of the whole run).
+  system FPS (frames / wall time of the whole run); the ROS path adds system_fps_live
+  (frames / tracking_wall_s, first frame published -> last tracked, mapping beside it)
+  and mapping_tail_s (last frame tracked -> mapper budget reached).
 
 Outputs in DIR: trajectory.txt (TUM, every tracked frame), map.ply, results.json,
 trajectory.png and renders.png (render | ground truth pairs).
@@ -149,8 +155,11 @@ class InProcessSlam:
     """
 
     def __init__(self, tracker_cfg, mapper_cfg, tracker_params: dict | None = None,
-                 mapper_params: dict | None = None, threads: int = 4):
+                 mapper_params: dict | None = None, threads: int = 4,
+                 with_mapper: bool = True):
         self._cfgs = (tracker_cfg, mapper_cfg)
+        self._with_mapper = with_mapper     # False: the mapper runs elsewhere
+        self.mapper_node = None
         self._params = (dict(tracker_params or {}), dict(mapper_params or {}))
         self._threads = threads
         self.nodes: list = []
@@ -170,9 +179,10 @@ class InProcessSlam:
             self.tracker_node = self.add_node(TrackerNode(
                 context=self.context,
                 parameter_overrides=node_parameters(self._cfgs[0], **self._params[0])))
-            self.mapper_node = self.add_node(MapperNode(
-                context=self.context,
-                parameter_overrides=node_parameters(self._cfgs[1], **self._params[1])))
+            if self._with_mapper:
+                self.mapper_node = self.add_node(MapperNode(
+                    context=self.context,
+                    parameter_overrides=node_parameters(self._cfgs[1], **self._params[1])))
         except BaseException:
             self.__exit__(None, None, None)
             raise
@@ -215,7 +225,185 @@ class InProcessSlam:
 
 
 def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=None,
-            rate: float = 1.0, timeout_s: float = 1800.0, progress: bool = True) -> dict:
+            rate: float = 1.0, timeout_s: float = 1800.0, progress: bool = True,
+            separate_mapper: bool = True) -> dict:
+    """Replay a bag through the tracker and mapper nodes; write and return the results.
+
+    With `separate_mapper` (the default, `run_ros_separate_mapper`) the mapper node runs
+    in its own process and trains continuously; otherwise everything runs in this
+    process with a fixed budget per keyframe (`run_ros_in_process`).
+    """
+    run = run_ros_separate_mapper if separate_mapper else run_ros_in_process
+    return run(bag_path, tracker_cfg, mapper_cfg, out_dir, sequence=sequence, rate=rate,
+               timeout_s=timeout_s, progress=progress)
+
+
+def _tracker_node_values(out_dir: Path) -> dict:
+    # Reliable inputs with room for every frame: the evaluation sees the whole sequence.
+    return {'sensor_qos': False, 'max_pending_frames': 100000, 'queue_size': 100,
+            'output_dir': str(out_dir)}
+
+
+def _torch_threads() -> int:
+    # The tracker (and its BA thread) keeps the other half of the cores.
+    return max(1, (os.cpu_count() or 2) // 2)
+
+
+def run_ros_separate_mapper(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
+                            sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
+                            progress: bool = True) -> dict:
+    """Replay a bag through the tracker here and the mapper node in a child process.
+
+    The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
+    last frame it tops up until its total reaches `iterations_per_keyframe` x keyframes,
+    then saves map.ply over `~/save_map`, which this process loads to render the
+    evaluation views. The child is always stopped (SIGINT, then kill) on the way out.
+
+    Timings in the results: `tracking_wall_s` (first frame published -> last frame
+    tracked) and `system_fps_live` = frames / tracking_wall_s, `mapping_tail_s` (last
+    frame tracked -> mapper budget reached), `system_fps` = frames / `wall_s` (replay
+    start -> map saved).
+    """
+    from mmdslam_ros.datasets.sources import open_source
+    from mmdslam_ros.mapping.mapper import Mapper
+    from mmdslam_ros.nodes.mapper_process import MapperProcess
+
+    if sequence is None:
+        sequence = open_source(bag_path)
+    n_frames = len(sequence)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_kf = int(mapper_cfg.iterations_per_keyframe)
+    end = time.monotonic() + timeout_s
+    with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
+                       with_mapper=False) as slam:
+        tn = slam.tracker_node
+        mp = MapperProcess(slam.create_node('pipeline_mapper_client'), mapper_cfg,
+                           {'output_dir': str(out_dir), 'train_when_idle': True,
+                            'save_on_shutdown': False, 'render_rate_hz': 0.0,
+                            'stats_period_s': 0.2, 'torch_threads': _torch_threads()},
+                           out_dir)
+        try:
+            mp.start()
+            mp.wait_ready(min(180.0, timeout_s))     # importing torch takes a while
+            t_start = time.perf_counter()
+            replayer = slam.replay(bag_path, rate)
+            t_last = _wait_tracked(tn, mp, replayer, n_frames, end, progress)
+            if tn.tracker is None:
+                raise RuntimeError('the tracker node received no frame (check the bag topics)')
+            tn.tracker.close()
+            tn.publish_keyframe_path()     # the last local BA can end after the last frame
+            n_kf = tn.counts['keyframes_sent']
+            n_paths = tn.counts['kf_paths_sent']
+            if not mp.wait_stats(lambda s: s['counts'].get('keyframes_added', 0) >= n_kf,
+                                 max(1.0, min(end - time.monotonic(), 30.0))):
+                got = (mp.stats() or {}).get('counts', {}).get('keyframes_added', 0)
+                warnings.warn(f'mapper added {got} of {n_kf} keyframe bundles', stacklevel=2)
+            _wait_budget(mp, per_kf * n_kf, n_paths, end, progress)
+            t_budget = time.perf_counter()
+            ply_path = mp.save_map()
+            t_done = time.perf_counter()
+            mstats = mp.next_stats() or {}
+        finally:
+            code = mp.stop()
+        if code not in (0, None):
+            warnings.warn(f'the mapper process exited with code {code}', stacklevel=2)
+        stamps, poses = tn.tracker.trajectory()
+        kf_stamps = [t for t, _ in tn.tracker.keyframe_poses().values()]
+        state = tn.state()
+        tracker_stats = dict(tn.tracker.stats)
+    mcounts = mstats.get('counts', {})
+    iterations = int(mcounts.get('iterations', 0))
+    tracking_wall = t_last - t_start
+    info = {'mode': 'ros-nodes-mapper-process', 'frames': n_frames, 'wall_s': t_done - t_start,
+            'tracking_wall_s': tracking_wall,
+            'system_fps_live': n_frames / tracking_wall if tracking_wall > 0 else None,
+            'mapping_tail_s': max(0.0, t_budget - t_last),
+            'mapper_budget_iterations': per_kf * n_kf,
+            'mapper_pid': mstats.get('pid'), 'pipeline_pid': os.getpid(),
+            'mapper_exit_code': code,
+            'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
+            'tracker_warnings': state['warnings'], 'mapper_warnings': mstats.get('warnings'),
+            'bundle_counters': mstats.get('bundles'), 'sync': state['sync'],
+            'tracker_counts': state['counts'], 'track_s': tn.track_time_s,
+            'train_s': mstats.get('train_s'), 'iterations': iterations,
+            'tracker_stats': tracker_stats}
+    mapper = Mapper.from_ply(ply_path, mapper_cfg)
+    return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps, mapper, info,
+                         map_ply=ply_path, mapper_stats=mstats.get('mapper'))
+
+
+def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
+                  progress: bool) -> float:
+    """Wait until the bag is replayed and tracked; return when the last frame was tracked.
+
+    Raises:
+        TimeoutError: tracking did not finish by `end` (monotonic).
+        RuntimeError: the mapper process died.
+    """
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_frames, desc='replay -> tracker (+ mapper process)', unit='frame')
+    last_n, t_last = 0, time.perf_counter()
+    idle_since = None
+    try:
+        while True:
+            n = tracker_node.counts['frames_tracked']
+            if n != last_n:
+                last_n, t_last = n, time.perf_counter()
+            if bar is not None:
+                c = (mp.stats() or {}).get('counts', {})
+                bar.n = n
+                bar.set_postfix(kf=tracker_node.counts['keyframes_sent'],
+                                mapped=c.get('keyframes_added', 0),
+                                its=c.get('iterations', 0), refresh=False)
+                bar.refresh()
+            if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
+                # Idle for a second after the last publish: nothing is left in flight.
+                idle_since = idle_since or time.monotonic()
+                if time.monotonic() - idle_since > 1.0:
+                    return t_last
+            else:
+                idle_since = None
+            if time.monotonic() > end:
+                raise TimeoutError(f'replay/tracking did not finish in time ({n} of '
+                                   f'{n_frames} frames tracked)')
+            mp.check_alive()
+            time.sleep(0.05)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> None:
+    """Wait until the mapper has `budget` iterations and has taken `n_paths` paths."""
+    def done(s):
+        c = s['counts']
+        return (c.get('iterations', 0) >= budget and c.get('paths_received', 0) >= n_paths
+                and not s.get('path_pending', False))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=budget, desc='mapper training (top-up)', unit='it')
+    try:
+        while not mp.wait_stats(done, 0.5):
+            if time.monotonic() > end:
+                its = (mp.stats() or {}).get('counts', {}).get('iterations', 0)
+                raise TimeoutError(f'the mapper did not reach {budget} iterations in time '
+                                   f'({its} done)')
+            if bar is not None:
+                bar.n = min(budget, (mp.stats() or {}).get('counts', {}).get('iterations', 0))
+                bar.refresh()
+    finally:
+        if bar is not None:
+            bar.n = min(budget, (mp.stats() or {}).get('counts', {}).get('iterations', 0))
+            bar.close()
+
+
+def run_ros_in_process(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=None,
+                       rate: float = 1.0, timeout_s: float = 1800.0,
+                       progress: bool = True) -> dict:
     """Replay a bag through the tracker and mapper nodes in this process; write results.
 
     DDS is confined to loopback first, so this never talks to other machines. Inputs
@@ -238,12 +426,10 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=Non
         sequence = open_source(bag_path)
     n_frames = len(sequence)
     out_dir = Path(out_dir)
-    with InProcessSlam(tracker_cfg, mapper_cfg,
-                       {'sensor_qos': False, 'max_pending_frames': 100000, 'queue_size': 100,
-                        'output_dir': str(out_dir)},
+    with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
                        {'output_dir': str(out_dir), 'train_when_idle': False,
                         'save_on_shutdown': False,
-                        'torch_threads': max(1, (os.cpu_count() or 2) // 2)}) as slam:
+                        'torch_threads': _torch_threads()}) as slam:
         tn, mn = slam.tracker_node, slam.mapper_node
         t_start = time.perf_counter()
         replayer = slam.replay(bag_path, rate)
@@ -365,8 +551,15 @@ def _wait_mapper(mapper_node, end: float, progress: bool) -> None:
 
 # --- evaluation and outputs -----------------------------------------------------------------
 def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, mapper,
-                  info: dict) -> dict:
-    """Evaluate a run and write trajectory.txt, map.ply, results.json and the PNGs."""
+                  info: dict, map_ply: Path | None = None,
+                  mapper_stats: dict | None = None) -> dict:
+    """Evaluate a run and write trajectory.txt, map.ply, results.json and the PNGs.
+
+    Args:
+        map_ply: the map's PLY when another process wrote it (`mapper` was loaded from
+            it); None to save `mapper` to DIR/map.ply here.
+        mapper_stats: the mapper's statistics when `mapper` is such a loaded copy.
+    """
     from mmdslam_ros.datasets.sequence import sequence_name
     from mmdslam_ros.evaluation.report import plot_trajectory, write_results_json
     from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
@@ -403,12 +596,14 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
     else:
         results['ate_error'] = 'no ground truth' if len(gt_stamps) < 3 else 'too few poses'
     if mapper is not None:
-        if hasattr(mapper, 'apply_pending'):
-            mapper.apply_pending()      # pose corrections queued after the last iteration
-        mapper.save_ply(out / 'map.ply')
-        results['map_ply'] = str(out / 'map.ply')
+        if map_ply is None:
+            if hasattr(mapper, 'apply_pending'):
+                mapper.apply_pending()      # pose corrections queued after the last iteration
+            map_ply = mapper.save_ply(out / 'map.ply')
+        results['map_ply'] = str(map_ply)
         try:
-            results['mapper'] = {k: v for k, v in mapper.stats().items()
+            core = mapper_stats if mapper_stats is not None else mapper.stats()
+            results['mapper'] = {k: v for k, v in core.items()
                                  if isinstance(v, (int, float, str, bool))}
         except Exception as exc:  # noqa: BLE001 - statistics are informative only
             results['mapper'] = {'error': repr(exc)}
@@ -564,5 +759,13 @@ def summary_text(res: dict, out_dir) -> str:
              f'  tracker {fmt(res.get("tracker_fps"), ".1f")} FPS, mapper '
              f'{fmt(res.get("mapper_its_per_s"), ".1f")} its/s, system '
              f'{fmt(res.get("system_fps"), ".2f")} FPS, wall {fmt(res.get("wall_s"), ".1f")} s']
+    if 'tracking_wall_s' in res:
+        lines += [f'  live (mapper process training beside tracking): '
+                  f'{fmt(res.get("system_fps_live"), ".2f")} FPS over '
+                  f'{fmt(res.get("tracking_wall_s"), ".1f")} s (first frame published -> last'
+                  f' tracked); mapping tail {fmt(res.get("mapping_tail_s"), ".1f")} s to '
+                  f'{res.get("mapper_budget_iterations")} iterations',
+                  '  system FPS above = frames / (replay start -> map saved); tracker FPS = '
+                  'frames / tracking compute; mapper its/s = iterations / training compute']
     return '\n'.join(lines)
 

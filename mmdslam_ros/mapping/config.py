@@ -70,6 +70,9 @@ class MapperConfig:
     sh_degree: int = 0                   # spherical harmonics degree (0 on CPU)
     init_stride: int = 4                 # pixel stride of depth-densified initialisation
     init_alpha: float = 0.5              # densify where the current map's alpha is below this
+    # Flat Weak discs on planar depth (MMGE only; plain 3DGS keeps its spheres). +MMGE at
+    # 1200 its, 2 seeds: +1.0 / +1.25 dB held-out PSNR (atlanta_room / office_boxes) scored
+    # right after the last density step, +0.3 dB (atlanta_room) after a 100-it refinement.
     init_discs: bool = True              # MMGE only: seeds on planar depth start as flat discs
     init_flatness: float = 0.1           # normal / in-plane scale of those discs
     background: float = 0.0              # background grey level in [0, 1]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import os
 import threading
 import time
 from dataclasses import dataclass
@@ -235,7 +236,10 @@ class MapperNode(Node):
                                'malformed': a.malformed, 'duplicate_part': a.duplicate_part,
                                'late_part': a.late_part, 'pending': self.assembler.pending()},
                    'its_per_s': (self.counts['iterations'] / self.train_time_s
-                                 if self.train_time_s > 0 else 0.0)}
+                                 if self.train_time_s > 0 else 0.0),
+                   'train_s': self.train_time_s,
+                   'budget_left': self._budget, 'path_pending': self._path is not None,
+                   'pid': os.getpid()}
         try:
             core = self.mapper.stats()
             out['mapper'] = {k: v for k, v in core.items()
@@ -254,7 +258,14 @@ class MapperNode(Node):
         out = Path(out_dir or self.node_cfg.output_dir)
         out.mkdir(parents=True, exist_ok=True)
         path = out / 'map.ply'
+        with self._lock:
+            # A keyframe/path the worker has not taken yet still belongs in the saved map.
+            pending_path, self._path = self._path, None
         with self._train_lock:
+            if pending_path is not None:
+                self._apply_path(pending_path)
+            if hasattr(self.mapper, 'apply_pending'):
+                self.mapper.apply_pending()
             self.mapper.save_ply(path)
         return path
 

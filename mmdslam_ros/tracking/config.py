@@ -23,7 +23,7 @@ class TrackerConfig:
     depth_min: float = 0.1              # nearest usable depth (m)
     depth_max: float = 8.0              # farthest usable depth (m)
     min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)
-    max_lines: int = 100                # longest line segments kept per frame (caps LBD cost)
+    max_lines: int = 80                 # longest line segments kept per frame (caps LBD cost)
     line_samples: int = 16              # depth samples along a segment for its 3D fit
     line_min_valid: float = 0.6         # fraction of the segment whose depth must fit the line
     line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
