@@ -72,3 +72,23 @@ def test_accuracy_and_timings_are_finite(result):
     assert res['mapping_tail_s'] >= 0
     assert res['system_fps_live'] == pytest.approx(N_FRAMES / res['tracking_wall_s'])
     assert res['system_fps'] == pytest.approx(N_FRAMES / res['wall_s'])
+
+
+def test_a_mapper_process_that_fails_is_reported_with_its_log(tmp_path):
+    import rclpy
+
+    from mmdslam_ros.nodes.mapper_process import MapperProcess
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('failing_mapper_probe', context=context)
+    mp = MapperProcess(node, MapperConfig(), {'train_chunk': 0,   # out of its range
+                                              'output_dir': str(tmp_path)}, tmp_path)
+    try:
+        mp.start()
+        with pytest.raises(RuntimeError, match='train_chunk'):
+            mp.wait_ready(120.0)
+    finally:
+        code = mp.stop(timeout_s=10.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+    assert code == 2
