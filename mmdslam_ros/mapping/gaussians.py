@@ -28,24 +28,18 @@ import math
 
 import torch
 
+from mmdslam_ros.mapping.raster_torch import quat_to_rotmat
+
 POINT, LINE, SURFACE = 0, 1, 2
 WEAK, STABLE = 0, 1
 TYPE_NAMES = ('point', 'line', 'surface')
 STATE_NAMES = ('weak', 'stable')
 SH_C0 = 0.28209479177387814
+# The rasteriser's conversion is the one source of truth for quaternion -> rotation.
+quat_to_matrix = quat_to_rotmat
+
 PARAM_NAMES = ('means', 'quats', 'log_scales', 'opacity_logits', 'sh_dc', 'sh_rest')
 BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n', 'seen')
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """Convert quaternions [N, 4] (w, x, y, z; any norm) to rotation matrices [N, 3, 3]."""
-    q = q / q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], dim=-1).reshape(q.shape[:-1] + (3, 3))
 
 
 def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:

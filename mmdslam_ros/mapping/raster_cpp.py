@@ -30,8 +30,12 @@ import torch
 from torch import Tensor
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.mapping.raster_torch import Projected, TileLists, project_gaussians
-from mmdslam_ros.mapping.sh import sh_to_color
+from mmdslam_ros.mapping.raster_torch import (
+    Projected,
+    TileLists,
+    gaussian_colors,
+    project_gaussians,
+)
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('blend_tiles.cpp', 'project_gaussians.cpp'))
@@ -268,13 +272,7 @@ def project_gaussians_cpp(means: Tensor, quats: Tensor, scales: Tensor, opacitie
     dims = torch.tensor([camera.width, camera.height, tile_size], dtype=torch.int64)
     means2d, conics, depths, radii, rect = _ProjectGaussians.apply(
         means, quats.to(dtype), scales.to(dtype), R_cw, t_cw, intrinsics, dims)
-    if sh_degree is None:
-        if colors.ndim != 2 or colors.shape[-1] != 3:
-            raise ValueError(f'colors must be [N, 3] RGB without sh_degree, '
-                             f'got {tuple(colors.shape)}')
-        rgb = colors
-    else:
-        rgb = sh_to_color(sh_degree, colors, means - t_wc)
+    rgb = gaussian_colors(colors, sh_degree, means, t_wc)
     return Projected(means2d, conics, depths, rgb, opacities, radii, rect)
 
 

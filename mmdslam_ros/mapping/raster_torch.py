@@ -137,15 +137,19 @@ def project_gaussians(means: Tensor,      # [N, 3] world
         radii = torch.where(touches, radii, torch.zeros_like(radii)).to(torch.int32)
         rect = torch.where(touches.unsqueeze(-1), rect, torch.zeros_like(rect))
 
+    rgb = gaussian_colors(colors, sh_degree, means, t_wc)
+    return Projected(means2d, conics, zs, rgb, opacities, radii, rect)
+
+
+def gaussian_colors(colors: Tensor, sh_degree: int | None, means: Tensor,
+                    cam_centre: Tensor) -> Tensor:
+    """Return RGB [N, 3]: `colors` as given, or SH [N, K, 3] evaluated from the camera centre."""
     if sh_degree is None:
         if colors.ndim != 2 or colors.shape[-1] != 3:
             raise ValueError(f'colors must be [N, 3] RGB without sh_degree, '
                              f'got {tuple(colors.shape)}')
-        rgb = colors
-    else:
-        cam_centre = t_wc
-        rgb = sh_to_color(sh_degree, colors, means - cam_centre)
-    return Projected(means2d, conics, zs, rgb, opacities, radii, rect)
+        return colors
+    return sh_to_color(sh_degree, colors, means - cam_centre)
 
 
 def intersect_tiles(proj: Projected, camera: Camera, tile_size: int = TILE_SIZE) -> TileLists:
