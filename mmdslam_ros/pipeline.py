@@ -6,8 +6,8 @@ each keyframe, interleaved), and `run_ros` converts a folder to a bag, then runs
 tracker node and a bag replayer on a MultiThreadedExecutor here and the mapper node in
 its own process (`nodes.mapper_process`), all over loopback DDS; the mapper trains
 continuously and is topped up to `iterations_per_keyframe` x keyframes after the last
-frame, then saves its PLY, which is loaded here for the renders (`run_ros_in_process`
-keeps the older all-in-one-process variant). Both end in `write_outputs`, which
+frame, then saves its PLY, which is loaded here for the renders (`InProcessSlam` runs
+both nodes on one executor, for the integration tests). Both end in `write_outputs`, which
 evaluates as DESIGN §6 says:
 
 - ATE RMSE over every tracked frame, SE(3)-aligned without scale;
@@ -224,20 +224,6 @@ class InProcessSlam:
             spin.join(timeout=5.0)
 
 
-def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=None,
-            rate: float = 1.0, timeout_s: float = 1800.0, progress: bool = True,
-            separate_mapper: bool = True) -> dict:
-    """Replay a bag through the tracker and mapper nodes; write and return the results.
-
-    With `separate_mapper` (the default, `run_ros_separate_mapper`) the mapper node runs
-    in its own process and trains continuously; otherwise everything runs in this
-    process with a fixed budget per keyframe (`run_ros_in_process`).
-    """
-    run = run_ros_separate_mapper if separate_mapper else run_ros_in_process
-    return run(bag_path, tracker_cfg, mapper_cfg, out_dir, sequence=sequence, rate=rate,
-               timeout_s=timeout_s, progress=progress)
-
-
 def _tracker_node_values(out_dir: Path) -> dict:
     # Reliable inputs with room for every frame: the evaluation sees the whole sequence.
     return {'sensor_qos': False, 'max_pending_frames': 100000, 'queue_size': 100,
@@ -249,9 +235,9 @@ def _torch_threads() -> int:
     return max(1, (os.cpu_count() or 2) // 2)
 
 
-def run_ros_separate_mapper(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
-                            sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
-                            progress: bool = True) -> dict:
+def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
+            sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
+            progress: bool = True) -> dict:
     """Replay a bag through the tracker here and the mapper node in a child process.
 
     The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
@@ -399,60 +385,6 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> N
         if bar is not None:
             bar.n = min(budget, (mp.stats() or {}).get('counts', {}).get('iterations', 0))
             bar.close()
-
-
-def run_ros_in_process(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir, sequence=None,
-                       rate: float = 1.0, timeout_s: float = 1800.0,
-                       progress: bool = True) -> dict:
-    """Replay a bag through the tracker and mapper nodes in this process; write results.
-
-    DDS is confined to loopback first, so this never talks to other machines. Inputs
-    are reliable and every frame is queued for the tracker (no latest-wins drops), so
-    the evaluation sees the whole sequence; the mapper trains its
-    `iterations_per_keyframe` per keyframe.
-
-    Args:
-        bag_path: rosbag2 folder or file with the RealSense topic names.
-        tracker_cfg, mapper_cfg: core configs, passed to the nodes as parameters.
-        out_dir: results folder.
-        sequence: the same frames as a reader (ground truth); opened from the bag if None.
-        rate: replay speed factor.
-        timeout_s: give up (and say which stage did not finish) after this long.
-        progress: show a tqdm bar.
-    """
-    from mmdslam_ros.datasets.sources import open_source
-
-    if sequence is None:
-        sequence = open_source(bag_path)
-    n_frames = len(sequence)
-    out_dir = Path(out_dir)
-    with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
-                       {'output_dir': str(out_dir), 'train_when_idle': False,
-                        'save_on_shutdown': False,
-                        'torch_threads': _torch_threads()}) as slam:
-        tn, mn = slam.tracker_node, slam.mapper_node
-        t_start = time.perf_counter()
-        replayer = slam.replay(bag_path, rate)
-        wait_for_pipeline(tn, mn, replayer, n_frames, timeout_s, progress)
-        wall = time.perf_counter() - t_start
-        if tn.tracker is None:
-            raise RuntimeError('the tracker node received no frame (check the bag topics)')
-        tn.tracker.close()
-        tn.publish_keyframe_path()     # the last local BA can end after the last frame
-        mn.wait_idle(60.0)
-        stamps, poses = tn.tracker.trajectory()
-        kf_stamps = [t for t, _ in tn.tracker.keyframe_poses().values()]
-        state, mstats = tn.state(), mn.stats()
-        info = {'mode': 'ros-nodes', 'frames': n_frames, 'wall_s': wall,
-                'keyframes_sent': tn.counts['keyframes_sent'],
-                'bundles_received': mn.counts['bundles_received'],
-                'tracker_warnings': state['warnings'], 'mapper_warnings': mstats['warnings'],
-                'bundle_counters': mstats['bundles'], 'sync': state['sync'],
-                'tracker_counts': state['counts'],
-                'track_s': tn.track_time_s, 'train_s': mn.train_time_s,
-                'iterations': mn.counts['iterations'], 'tracker_stats': dict(tn.tracker.stats)}
-        return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps,
-                             mn.mapper, info)
 
 
 def node_parameters(core_cfg, **node_values) -> list:

@@ -1,4 +1,4 @@
-"""`run_ros` with the mapper node in its own process (pipeline.run_ros_separate_mapper).
+"""`run_ros` with the mapper node in its own process.
 
 A 30-frame noisy synthetic sequence (160x120) is replayed through the tracker node in
 this process and a mapper node child process (conftest's loopback DDS environment

@@ -468,5 +468,6 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point `tracker` (accepts --ros-args ...)."""
     return spin_node(TrackerNode, argv)
 
+
 if __name__ == '__main__':
     raise SystemExit(main())
