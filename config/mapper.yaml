@@ -26,7 +26,7 @@ mapper:
     surface_ratio: 3.0                    # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: 1.5                      # promote a point only if s_max / s_min is below this
     tss_min_seen: 10                      # training renders since last classification to count
-    pair_ratio: 1000.0                    # promote if line s_mid/s_min (surf. s_max/s_mid) < this
+    pair_ratio: 1.5                       # promote if line s_mid/s_min (surf. s_max/s_mid) < this
     split_phi: 1.0                        # eq. 13 scaling factor phi of typed splits
     merge_distance: 0.02                  # metres: neighbourhood (voxel) size for merging
     merge_scale: 0.01                     # metres: only Stable ones with dominant scale below merge
@@ -59,6 +59,8 @@ mapper:
     init_alpha: 0.5                       # densify where the current map's alpha is below this
     init_discs: true                      # MMGE only: seeds on planar depth start as flat discs
     init_flatness: 0.1                    # normal / in-plane scale of those discs
+    init_lines: true                      # MMGE only: thin line seeds along the keyframe's 3D lines
+    init_line_thin: 0.5                   # their thin scales, times the pixel footprint
     background: 0.0                       # background grey level in [0, 1]
     device: 'auto'                        # 'auto' | 'cpu' | 'cuda'
     backend: 'auto'                       # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'

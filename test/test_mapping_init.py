@@ -82,3 +82,50 @@ def test_mmge_seeds_planar_depth_as_weak_surface_discs_and_3dgs_as_spheres():
         assert torch.allclose(ratio[disc], torch.full_like(ratio[disc], 10.0), rtol=1e-4)
         thin = m.dominant_axes().detach()[disc].numpy()
         assert np.all(np.abs((thin * n_w[ok]).sum(1)) > 0.999)
+
+
+def test_line_seeds_follow_visible_uncovered_segments_and_skip_occluded_parts():
+    # A fronto-parallel wall at z = 2 m; a horizontal segment on it, one behind it
+    # (occluded) and one behind the camera.
+    depth = plane_depth(np.array([0, 0, -1.0]), -2.0)
+    color = np.full((48, 64, 3), 0.25, np.float32)
+    color[20, :] = 0.9
+    y = (20 - CAM.cy) / CAM.fy * 2.0
+    on_wall = [[-0.5, y, 2.0], [0.5, y, 2.0]]
+    behind = [[-0.5, 0.3, 3.0], [0.5, 0.3, 3.0]]
+    back = [[-0.5, 0.0, -1.0], [0.5, 0.0, -1.0]]
+    segs = np.array([on_wall, behind, back])
+    seed = init.line_seeds(segs, color, depth, CAM, np.eye(4), stride=2)
+    n = seed['means'].shape[0]
+    assert n >= 14                                   # 1 m at 2 m is 30 px: every 2 px
+    assert np.allclose(seed['means'][:, 1], y) and np.allclose(seed['means'][:, 2], 2.0)
+    assert np.allclose(np.abs(seed['dirs'][:, 0]), 1.0)
+    assert np.allclose(seed['colors'], 0.9)          # coloured from the stripe's pixels
+    foot = 2.0 / 60.0
+    assert np.allclose(seed['scales'][:, 1:], 0.5 * foot)
+    assert np.all(seed['scales'][:, 0] > seed['scales'][:, 1])
+    # Where the map already covers the view (alpha high on the left half) nothing is added.
+    alpha = np.zeros((48, 64), np.float32)
+    alpha[:, :32] = 1.0
+    half = init.line_seeds(segs, color, depth, CAM, np.eye(4), stride=2, alpha=alpha)
+    assert 0 < half['means'].shape[0] < n and np.all(half['means'][:, 0] > -0.05)
+
+
+def test_mmge_seeds_line_gaussians_along_keyframe_lines_and_3dgs_does_not():
+    seq = SyntheticSequence(SyntheticConfig(scene='atlanta_room', width=64, height=48,
+                                            n_frames=2, seed=0))
+    f = seq[0]
+    lines = seq.line_segments_world(include_painted=True)
+    kf = Keyframe(0, f.stamp, f.color, f.depth, f.camera, f.gt_pose,
+                  line_ids=np.arange(len(lines)), lines_w=lines)
+    counts = {}
+    for mmge, with_lines in ((True, True), (True, False), (False, True)):
+        mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, use_multimeta=mmge,
+                                     init_lines=with_lines), device='cpu')
+        mapper.add_keyframe(kf)
+        mapper.apply_pending()
+        counts[(mmge, with_lines)] = (len(mapper.model), int((mapper.model.types == 1).sum()))
+    seeded = counts[(True, True)][0] - counts[(True, False)][0]
+    assert seeded > 20
+    assert counts[(True, True)][1] >= seeded            # every line seed is line-typed
+    assert counts[(False, True)][1] == 0               # plain 3DGS: no typed seeds

@@ -160,3 +160,23 @@ def test_bench_rows_are_the_mean_over_seeds():
     args = ap.parse_args([])
     assert args.seeds == [0, 1] and args.refine < args.iterations
     assert ap.parse_args(['--seeds', '3', '4', '5']).seeds == [3, 4, 5]
+
+
+def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(tmp_path):
+    import argparse
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from mmdslam_ros.evaluation.bench_mapping import add_arguments, bench_sequence
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    args = ap.parse_args(['--frames', '9', '--width', '64', '--height', '48',
+                          '--iterations', '24', '--refine', '4', '--seeds', '0', '1',
+                          '--threads', '1', '--points', '50'])
+    serial = bench_sequence(args, 'atlanta_room')
+    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context('spawn')) as pool:
+        pooled = bench_sequence(args, 'atlanta_room', pool)
+    assert [r['row'] for r in serial] == ['3DGS', '+MMGE', '+MMGE+SSO']
+    for a, b in zip(serial, pooled):
+        assert a['psnr_per_seed'] == b['psnr_per_seed'] and a['counts'] == b['counts']
+        assert a['iterations'] == b['iterations'] == 24

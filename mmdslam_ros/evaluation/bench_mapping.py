@@ -21,10 +21,10 @@ table (`bench_raster`).
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -148,33 +148,75 @@ def mean_over_seeds(runs: list[dict]) -> dict:
     return out
 
 
-def bench_sequence(args, name, frames, lines) -> list[dict]:
-    """Run every ablation row on one sequence; write its PLY and renders under --out.
+_SEQUENCES: dict = {}
 
-    Each row is trained once per mapper seed (`--seeds`: sampling of views, map points and
-    seeding grids; the scene itself is fixed by `--seed`) and reported as the mean, since
-    one run's held-out PSNR varies by several tenths of a dB with the seed alone.
+
+def _cached_sequence(args, scene: str | None):
+    """load_sequence, once per process (pool workers keep it between their tasks)."""
+    key = (scene, args.tum, args.frames, args.width, args.height, args.seed)
+    if key not in _SEQUENCES:
+        _SEQUENCES.clear()
+        _SEQUENCES[key] = load_sequence(args, scene)
+    return _SEQUENCES[key]
+
+
+def run_task(args, scene: str | None, row: str, mmge: bool, sso: bool, seed: int,
+             keep_outputs: bool) -> tuple[dict, list]:
+    """Train one (row, seed) of a sequence; with keep_outputs write its PLY under --out.
+
+    Returns:
+        (result dict, [(render, ground truth, label)] of the first held-out views, empty
+        unless keep_outputs).
     """
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    name, frames, lines = _cached_sequence(args, scene)
     kf_idx, held_idx = split_frames(len(frames), args.kf_every)
-    if not held_idx:
-        raise ValueError(f'{name}: {len(frames)} frames leave no held-out view')
     # The map is scored right after training stops; a clone / split / conversion in the
     # very last steps would be scored before the optimiser could settle it (3DGS, too,
     # stops density control well before its end), so the last --refine iterations only
     # optimise. Same for every row.
-    base = MapperConfig(train_scale=args.train_scale, device=args.device,
-                        backend=args.backend,
-                        densify_until=max(0, args.iterations - args.refine))
+    cfg = MapperConfig(train_scale=args.train_scale, device=args.device, backend=args.backend,
+                       densify_until=max(0, args.iterations - args.refine),
+                       use_multimeta=mmge, use_structural_losses=sso, seed=seed)
+    res, mapper = run_row(row, cfg, frames, kf_idx, held_idx, lines, args.iterations,
+                          args.points, args.device, seed)
+    res['seed'] = seed
+    strips = []
+    if keep_outputs and args.out:
+        out = Path(args.out) / name
+        for i in held_idx[:3]:
+            color, gt, p, _ = eval_view(mapper, frames[i], cfg.train_scale)
+            strips.append((color, gt, f'{row} frame {i}: {p:.2f} dB'))
+        mapper.save_ply(out / ('map.ply' if sso else
+                               f"map_{row.strip('+').replace('+', '_')}.ply"))
+    return res, strips
+
+
+def bench_sequence(args, scene: str | None, pool=None) -> list[dict]:
+    """Run every ablation row on one sequence; write its PLY and renders under --out.
+
+    Each row is trained once per mapper seed (`--seeds`: sampling of views, map points and
+    seeding grids; the scene itself is fixed by `--seed`) and reported as the mean, since
+    one run's held-out PSNR varies by several tenths of a dB with the seed alone. With a
+    process pool the (row, seed) runs go to its workers, one torch thread each; every
+    run is independent and seeded, so the numbers do not depend on the pool.
+    """
+    name, frames, _ = _cached_sequence(args, scene)
+    if not split_frames(len(frames), args.kf_every)[1]:
+        raise ValueError(f'{name}: {len(frames)} frames leave no held-out view')
     seeds = list(args.seeds) if args.seeds else [args.seed]
+    tasks = [(row, mmge, sso, seed, seed == seeds[0])
+             for row, mmge, sso in ROWS for seed in seeds]
+    if pool is None:
+        done = [run_task(args, scene, *t) for t in tasks]
+    else:
+        futures = [pool.submit(run_task, args, scene, *t) for t in tasks]
+        done = [f.result() for f in futures]
     results, strips = [], []
-    for row, mmge, sso in ROWS:
-        runs = []
-        for seed in seeds:
-            cfg = replace(base, use_multimeta=mmge, use_structural_losses=sso, seed=seed)
-            res, mapper = run_row(row, cfg, frames, kf_idx, held_idx, lines, args.iterations,
-                                  args.points, args.device, seed)
-            res['seed'] = seed
-            runs.append(res)
+    for row, _, _ in ROWS:
+        runs = [r for (r, _), t in zip(done, tasks) if t[0] == row]
+        strips += [s for (_, st), t in zip(done, tasks) if t[0] == row for s in st]
         res = mean_over_seeds(runs)
         res['sequence'] = name
         results.append(res)
@@ -185,19 +227,10 @@ def bench_sequence(args, name, frames, lines) -> list[dict]:
               f"  stable P/L/S {c['stable_point']}/{c['stable_line']}/{c['stable_surface']}"
               f"  weak P/L/S {c['weak_point']}/{c['weak_line']}/{c['weak_surface']}",
               flush=True)
-        if args.out:
-            out = Path(args.out) / name
-            for i in held_idx[:3]:
-                color, gt, p, _ = eval_view(mapper, frames[i], cfg.train_scale)
-                strips.append(((color, gt), f'{row} frame {i}: {p:.2f} dB'))
-            if sso:
-                mapper.save_ply(out / 'map.ply')
-            else:
-                mapper.save_ply(out / f"map_{row.strip('+').replace('+', '_')}.ply")
     if args.out and strips:
         from mmdslam_ros.evaluation.report import image_strip
-        image_strip([s[0] for s in strips], Path(args.out) / name / 'renders.png',
-                    labels=[s[1] for s in strips])
+        image_strip([s[:2] for s in strips], Path(args.out) / name / 'renders.png',
+                    labels=[s[2] for s in strips])
     return results
 
 
@@ -211,8 +244,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--height', type=int, default=240, help='synthetic image height')
     parser.add_argument('--train-scale', type=float, default=0.5,
                         help='training / evaluation resolution as a fraction of the input')
-    # 800 iterations x 2 seeds x 3 rows x 2 scenes is about 4 minutes on 2 quiet cores.
-    parser.add_argument('--iterations', type=int, default=800,
+    # Table III compares trained maps: at 800 its the held-out PSNR is still ~34 dB and
+    # rising fast (the newest keyframes are under-fitted), at 3000 it is ~39 dB. 3000 its x
+    # 2 seeds x 3 rows x 2 scenes is about 25 minutes on 2 quiet cores (--jobs 2).
+    parser.add_argument('--iterations', type=int, default=3000,
                         help='training iterations per ablation row (same for every row)')
     parser.add_argument('--refine', type=int, default=100,
                         help='last iterations without density control or conversion')
@@ -221,7 +256,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='map points sampled from each keyframe depth')
     parser.add_argument('--device', default='auto', help="'auto', 'cpu' or 'cuda'")
     parser.add_argument('--backend', default='auto', help='rasteriser backend')
-    parser.add_argument('--threads', type=int, default=None, help='torch threads')
+    parser.add_argument('--threads', type=int, default=None,
+                        help='torch threads per run (1 when --jobs > 1)')
+    parser.add_argument('--jobs', type=int, default=min(2, os.cpu_count() or 1),
+                        help='(row, seed) runs trained in parallel processes')
     parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scene')
     parser.add_argument('--seeds', type=int, nargs='*', default=[0, 1],
                         help='mapper seeds; each row is trained once per seed and averaged')
@@ -233,10 +271,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run the bench; print the ablation table; return 0, or 2 on bad input."""
     from mmdslam_ros.evaluation.report import format_table, write_results_json
+    if args.jobs > 1 and not args.threads:
+        args.threads = 1     # one torch thread per worker: the workers share the cores
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.iterations < 1 or args.frames < 2 or args.kf_every < 1:
-        print('bench mapping: --iterations, --frames and --kf-every must be positive',
+    if args.iterations < 1 or args.frames < 2 or args.kf_every < 1 or args.jobs < 1:
+        print('bench mapping: --iterations, --frames, --kf-every and --jobs must be positive',
               file=sys.stderr)
         return 2
     sources = [(s, None) for s in (args.scenes or [])] + ([(None, args.tum)] if args.tum else [])
@@ -246,16 +286,24 @@ def run(args: argparse.Namespace) -> int:
     print(f'mapping bench: {args.frames} frames, keyframe every {args.kf_every}, '
           f'{args.iterations} iterations per row, train scale {args.train_scale}, '
           f'mapper seeds {args.seeds or [args.seed]} (mean reported), '
-          f'torch threads {torch.get_num_threads()}', flush=True)
+          f'torch threads {torch.get_num_threads()} per run, {args.jobs} parallel runs',
+          flush=True)
     results = []
     t0 = time.perf_counter()
-    for scene, _ in sources:
-        try:
-            name, frames, lines = load_sequence(args, scene)
-            results += bench_sequence(args, name, frames, lines)
-        except (ValueError, OSError) as exc:
-            print(f'bench mapping: {exc}', file=sys.stderr)
-            return 2
+    pool = None
+    if args.jobs > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        pool = ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context('spawn'))
+    try:
+        for scene, _ in sources:
+            results += bench_sequence(args, scene, pool)
+    except (ValueError, OSError) as exc:
+        print(f'bench mapping: {exc}', file=sys.stderr)
+        return 2
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     cols = ['sequence', 'row', 'psnr', 'psnr_std', 'ssim', 'its_per_s', 'n_gaussians',
             'peak_rss_mb']
     print()

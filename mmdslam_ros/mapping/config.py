@@ -29,7 +29,11 @@ class MapperConfig:
     surface_ratio: float = 3.0           # surface when s_mid / s_min exceeds this (and not line)
     point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
     tss_min_seen: int = 10               # training renders since last classification to count
-    pair_ratio: float = 1000.0           # promote if line s_mid/s_min (surf. s_max/s_mid) < this
+    # Promote only what already has the Stable shape (eqs. 11-12: round line cross-section,
+    # round surface disc), so promotion does not visibly change it: +MMGE at 800 its, 4
+    # seeds, 34.83 / 33.46 dB held-out PSNR (atlanta_room / office_boxes) vs 34.76 / 33.06
+    # with no such test.
+    pair_ratio: float = 1.5              # promote if line s_mid/s_min (surf. s_max/s_mid) < this
     split_phi: float = 1.0               # eq. 13 scaling factor phi of typed splits
     merge_distance: float = 0.02         # metres: neighbourhood (voxel) size for merging
     merge_scale: float = 0.01            # metres: only Stable ones with dominant scale below merge
@@ -75,6 +79,11 @@ class MapperConfig:
     # right after the last density step, +0.3 dB (atlanta_room) after a 100-it refinement.
     init_discs: bool = True              # MMGE only: seeds on planar depth start as flat discs
     init_flatness: float = 0.1           # normal / in-plane scale of those discs
+    # Our addition to §III-B2's seeding at tracked 3D points: the tracker's 3D line segments
+    # seed thin Weak line Gaussians too. Full method at 3000 its, seeds 2-3: 38.92 / 38.89
+    # dB (atlanta_room / office_boxes) vs 39.05 / 38.38 without, 3DGS 39.01 / 37.90.
+    init_lines: bool = True              # MMGE only: thin line seeds along the keyframe's 3D lines
+    init_line_thin: float = 0.5          # their thin scales, times the pixel footprint
     background: float = 0.0              # background grey level in [0, 1]
     device: str = 'auto'                 # 'auto' | 'cpu' | 'cuda'
     backend: str = 'auto'                # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'

@@ -173,3 +173,62 @@ def flat_disc_scales(scales: np.ndarray, valid: np.ndarray, flatness: float) -> 
     s = np.repeat(np.asarray(scales, np.float64).reshape(-1, 1), 3, axis=1)
     s[valid, 0] *= flatness
     return s
+
+
+def line_seeds(segments_w: np.ndarray, color: np.ndarray, depth: np.ndarray, camera: Camera,
+               T_wc: np.ndarray, stride: int, alpha: np.ndarray | None = None,
+               alpha_threshold: float = 0.5, thin: float = 0.5,
+               depth_tol: float = 0.05) -> dict:
+    """Seed thin Weak line Gaussians along the visible parts of 3D segments [M, 2, 3].
+
+    Each segment is sampled every `stride` pixels of its projection; a sample is kept if
+    it is in front of the camera, inside the image, not occluded (the keyframe's depth
+    there agrees with it within `depth_tol` relative) and not yet covered by the map
+    (alpha below the threshold). A seed's long axis is the segment direction with a scale
+    of half the sample spacing, so neighbours overlap into a continuous stroke; its two
+    thin scales are `thin` times its pixel footprint. Colours come from the image.
+
+    Returns:
+        dict of means [N, 3], scales [N, 3] (local x = segment direction), dirs [N, 3],
+        colors [N, 3] (numpy).
+    """
+    segs = np.asarray(segments_w, np.float64).reshape(-1, 2, 3)
+    empty = {'means': np.zeros((0, 3)), 'scales': np.zeros((0, 3)), 'dirs': np.zeros((0, 3)),
+             'colors': np.zeros((0, 3), np.float32)}
+    segs = segs[np.all(np.isfinite(segs.reshape(-1, 6)), axis=1)]
+    if len(segs) == 0:
+        return empty
+    T_cw = np.linalg.inv(np.asarray(T_wc, np.float64))
+    a = segs[:, 0] @ T_cw[:3, :3].T + T_cw[:3, 3]
+    b = segs[:, 1] @ T_cw[:3, :3].T + T_cw[:3, 3]
+    h, w = depth.shape
+    f = 0.5 * (camera.fx + camera.fy)
+    # Samples per segment from its projected length (endpoints behind the camera: a bound
+    # from the 3D length at the nearer valid depth).
+    za, zb = np.maximum(a[:, 2], 0.05), np.maximum(b[:, 2], 0.05)
+    approx_px = np.linalg.norm(b - a, axis=1) * f / np.minimum(za, zb)
+    n_s = np.clip(np.ceil(approx_px / max(stride, 1)), 1, 2000).astype(int)
+    seg_id = np.repeat(np.arange(len(segs)), n_s)
+    t = (np.concatenate([np.arange(k) for k in n_s]) + 0.5) / np.repeat(n_s, n_s)
+    pc = a[seg_id] + t[:, None] * (b - a)[seg_id]
+    ok = pc[:, 2] > 1e-3
+    uv = camera.project(np.where(ok[:, None], pc, 1.0))
+    u, v = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+    ok &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    d = depth[vc, uc]
+    ok &= (d > 0) & (np.abs(d - pc[:, 2]) < depth_tol * pc[:, 2])
+    if alpha is not None:
+        ok &= alpha[vc, uc] < alpha_threshold
+    if not ok.any():
+        return empty
+    seg_id, pc, uc, vc = seg_id[ok], pc[ok], uc[ok], vc[ok]
+    vec_w = segs[:, 1] - segs[:, 0]
+    length = np.linalg.norm(vec_w, axis=1)
+    dirs = vec_w[seg_id] / np.maximum(length[seg_id], 1e-12)[:, None]
+    spacing = length[seg_id] / n_s[seg_id]
+    foot = pc[:, 2] / f
+    scales = np.stack([np.maximum(0.5 * spacing, foot), thin * foot, thin * foot], 1)
+    means = pc @ np.asarray(T_wc, np.float64)[:3, :3].T + np.asarray(T_wc, np.float64)[:3, 3]
+    return {'means': means, 'scales': scales, 'dirs': dirs,
+            'colors': color[vc, uc].astype(np.float32)}

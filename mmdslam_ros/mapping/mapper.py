@@ -165,6 +165,7 @@ class Mapper:
             seeds.append(init.point_seeds(kf.points_w, kf.point_colors, cam, T,
                                           cfg.init_stride, alpha, cfg.init_alpha))
         seed = init.merge_seeds(*seeds)
+        self._add_lines(kf, depth)
         room = cfg.max_gaussians - len(self.model)
         n = seed['means'].shape[0]
         if n > room:
@@ -172,10 +173,11 @@ class Mapper:
             seed = {k: v[pick] for k, v in seed.items()}
         if seed['means'].shape[0]:
             self.model.append(self._seed_rows(seed, depth_s, cam, T))
+        if cfg.use_multimeta and cfg.init_lines and len(kf.lines_w):
+            self._seed_lines(kf.lines_w, color_f, depth_s, cam, T, alpha)
         self.views[kf.id] = TrainView(
             kf.id, cam, T, torch.from_numpy(color_f).to(self.device),
             torch.from_numpy(depth_s).to(self.device))
-        self._add_lines(kf, depth)
         self._update_extent()
 
     def _seed_rows(self, seed: dict, depth: np.ndarray, cam: Camera, T_wc: np.ndarray) -> dict:
@@ -204,6 +206,23 @@ class Mapper:
             torch.as_tensor(scales, dtype=torch.float32, device=dev),
             torch.as_tensor(seed['colors'], dtype=torch.float32, device=dev),
             opacity=0.5, quats=quats, sh_degree=cfg.sh_degree, types=types)
+
+    def _seed_lines(self, lines_w, color_f, depth_s, cam, T, alpha) -> None:
+        """MMGE: thin Weak line Gaussians along the keyframe's visible, uncovered 3D lines."""
+        cfg, dev = self.config, self.device
+        seed = init.line_seeds(lines_w, color_f, depth_s, cam, T, cfg.init_stride, alpha,
+                               cfg.init_alpha, cfg.init_line_thin)
+        n = seed['means'].shape[0]
+        room = cfg.max_gaussians - len(self.model)
+        if n == 0 or room <= 0:
+            return
+        keep = slice(None) if n <= room else self._rng.choice(n, room, replace=False)
+        t = {k: torch.as_tensor(v[keep], dtype=torch.float32, device=dev)
+             for k, v in seed.items()}
+        types = torch.full((t['means'].shape[0],), LINE, dtype=torch.int64, device=dev)
+        self.model.append(GaussianModel.new_rows(
+            t['means'], t['scales'], t['colors'], opacity=0.5,
+            quats=align_axis_quats(t['dirs']), sh_degree=cfg.sh_degree, types=types))
 
     def _add_lines(self, kf: Keyframe, depth: np.ndarray) -> None:
         lines = np.asarray(kf.lines_w, dtype=np.float64).reshape(-1, 2, 3)
