@@ -180,3 +180,17 @@ def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(tmp_path):
     for a, b in zip(serial, pooled):
         assert a['psnr_per_seed'] == b['psnr_per_seed'] and a['counts'] == b['counts']
         assert a['iterations'] == b['iterations'] == 24
+
+
+def test_bench_set_overrides_the_mapper_config_and_rejects_unknown_keys(capsys):
+    import argparse
+
+    from mmdslam_ros.evaluation.bench_mapping import add_arguments, config_overrides, run
+    ap = argparse.ArgumentParser()
+    add_arguments(ap)
+    cfg = config_overrides(ap.parse_args(['--set', 'init_lines=false', '--set', 'tss_n=3']))
+    assert cfg.init_lines is False and cfg.tss_n == 3
+    assert run(ap.parse_args(['--set', 'no_such_field=1'])) == 2
+    assert 'no_such_field' in capsys.readouterr().err
+    assert run(ap.parse_args(['--set', 'tss_n'])) == 2
+    assert 'KEY=VALUE' in capsys.readouterr().err

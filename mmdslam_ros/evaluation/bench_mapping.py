@@ -25,6 +25,7 @@ import os
 import resource
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -151,6 +152,18 @@ def mean_over_seeds(runs: list[dict]) -> dict:
 _SEQUENCES: dict = {}
 
 
+def config_overrides(args) -> MapperConfig:
+    """Return MapperConfig with the --set KEY=VALUE overrides (ValueError naming a bad one)."""
+    from mmdslam_ros.config import config_from_dict
+    values = {}
+    for item in args.set or []:
+        key, sep, value = item.partition('=')
+        if not sep or not key:
+            raise ValueError(f'--set {item!r}: expected KEY=VALUE')
+        values[key.strip()] = value.strip()
+    return config_from_dict(MapperConfig, values)
+
+
 def _cached_sequence(args, scene: str | None):
     """load_sequence, once per process (pool workers keep it between their tasks)."""
     key = (scene, args.tum, args.frames, args.width, args.height, args.seed)
@@ -176,9 +189,9 @@ def run_task(args, scene: str | None, row: str, mmge: bool, sso: bool, seed: int
     # very last steps would be scored before the optimiser could settle it (3DGS, too,
     # stops density control well before its end), so the last --refine iterations only
     # optimise. Same for every row.
-    cfg = MapperConfig(train_scale=args.train_scale, device=args.device, backend=args.backend,
-                       densify_until=max(0, args.iterations - args.refine),
-                       use_multimeta=mmge, use_structural_losses=sso, seed=seed)
+    cfg = replace(config_overrides(args), train_scale=args.train_scale, device=args.device,
+                  backend=args.backend, densify_until=max(0, args.iterations - args.refine),
+                  use_multimeta=mmge, use_structural_losses=sso, seed=seed)
     res, mapper = run_row(row, cfg, frames, kf_idx, held_idx, lines, args.iterations,
                           args.points, args.device, seed)
     res['seed'] = seed
@@ -263,6 +276,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scene')
     parser.add_argument('--seeds', type=int, nargs='*', default=[0, 1],
                         help='mapper seeds; each row is trained once per seed and averaged')
+    parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                        help='override a MapperConfig field in every row (repeatable); the '
+                             "rows' MMGE / SSO switches and the schedule still apply")
     parser.add_argument('--skip-raster', action='store_true',
                         help='do not run the rasteriser speed table')
     parser.add_argument('--out', default=None, help='write results.json, PLYs and PNGs here')
@@ -279,6 +295,11 @@ def run(args: argparse.Namespace) -> int:
         print('bench mapping: --iterations, --frames, --kf-every and --jobs must be positive',
               file=sys.stderr)
         return 2
+    try:
+        config_overrides(args)
+    except ValueError as exc:
+        print(f'bench mapping: {exc}', file=sys.stderr)
+        return 2
     sources = [(s, None) for s in (args.scenes or [])] + ([(None, args.tum)] if args.tum else [])
     if not sources:
         print('bench mapping: nothing to run (no --scenes and no --tum)', file=sys.stderr)
@@ -286,7 +307,8 @@ def run(args: argparse.Namespace) -> int:
     print(f'mapping bench: {args.frames} frames, keyframe every {args.kf_every}, '
           f'{args.iterations} iterations per row, train scale {args.train_scale}, '
           f'mapper seeds {args.seeds or [args.seed]} (mean reported), '
-          f'torch threads {torch.get_num_threads()} per run, {args.jobs} parallel runs',
+          f'torch threads {torch.get_num_threads()} per run, {args.jobs} parallel runs'
+          + (f", overrides {' '.join(args.set)}" if args.set else ''),
           flush=True)
     results = []
     t0 = time.perf_counter()
