@@ -59,7 +59,7 @@ mapper:
     init_alpha: 0.5                       # densify where the current map's alpha is below this
     init_discs: true                      # MMGE only: seeds on planar depth start as flat discs
     init_flatness: 0.1                    # normal / in-plane scale of those discs
-    init_lines: true                      # MMGE only: thin line seeds along the keyframe's 3D lines
+    init_lines: false                     # MMGE only: thin line seeds along the keyframe's 3D lines
     init_line_thin: 0.5                   # their thin scales, times the pixel footprint
     background: 0.0                       # background grey level in [0, 1]
     device: 'auto'                        # 'auto' | 'cpu' | 'cuda'

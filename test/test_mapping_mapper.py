@@ -188,8 +188,8 @@ def test_bench_set_overrides_the_mapper_config_and_rejects_unknown_keys(capsys):
     from mmdslam_ros.evaluation.bench_mapping import add_arguments, config_overrides, run
     ap = argparse.ArgumentParser()
     add_arguments(ap)
-    cfg = config_overrides(ap.parse_args(['--set', 'init_lines=false', '--set', 'tss_n=3']))
-    assert cfg.init_lines is False and cfg.tss_n == 3
+    cfg = config_overrides(ap.parse_args(['--set', 'init_lines=true', '--set', 'tss_n=3']))
+    assert cfg.init_lines is True and cfg.tss_n == 3
     assert run(ap.parse_args(['--set', 'no_such_field=1'])) == 2
     assert 'no_such_field' in capsys.readouterr().err
     assert run(ap.parse_args(['--set', 'tss_n'])) == 2

@@ -79,10 +79,11 @@ class MapperConfig:
     # right after the last density step, +0.3 dB (atlanta_room) after a 100-it refinement.
     init_discs: bool = True              # MMGE only: seeds on planar depth start as flat discs
     init_flatness: float = 0.1           # normal / in-plane scale of those discs
-    # Our addition to §III-B2's seeding at tracked 3D points: the tracker's 3D line segments
-    # seed thin Weak line Gaussians too. Full method at 3000 its, seeds 2-3: 38.92 / 38.89
-    # dB (atlanta_room / office_boxes) vs 39.05 / 38.38 without, 3DGS 39.01 / 37.90.
-    init_lines: bool = True              # MMGE only: thin line seeds along the keyframe's 3D lines
+    # Our addition to §III-B2's seeding at tracked 3D points, off by default: the tracker's
+    # 3D line segments seed thin Weak line Gaussians too. `mmdslam bench mapping --seeds 0
+    # 1 2 3` (3000 its): it lifts +MMGE (39.10 / 38.94 dB atlanta_room / office_boxes vs
+    # 38.84 / 38.19) but lowers the full method (38.89 / 38.40 vs 39.03 / 38.76).
+    init_lines: bool = False             # MMGE only: thin line seeds along the keyframe's 3D lines
     init_line_thin: float = 0.5          # their thin scales, times the pixel footprint
     background: float = 0.0              # background grey level in [0, 1]
     device: str = 'auto'                 # 'auto' | 'cpu' | 'cuda'
