@@ -259,7 +259,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='training / evaluation resolution as a fraction of the input')
     # Table III compares trained maps: at 800 its the held-out PSNR is still ~34 dB and
     # rising fast (the newest keyframes are under-fitted), at 3000 it is ~39 dB. 3000 its x
-    # 2 seeds x 3 rows x 2 scenes is about 25 minutes on 2 quiet cores (--jobs 2).
+    # 2 seeds x 3 rows x 2 scenes is about 11 minutes on 2 quiet cores (--jobs 2; 4 seeds 21).
     parser.add_argument('--iterations', type=int, default=3000,
                         help='training iterations per ablation row (same for every row)')
     parser.add_argument('--refine', type=int, default=100,
