@@ -129,3 +129,16 @@ def test_edits_keep_adam_rows_with_their_gaussians():
             assert s['exp_avg'].shape == p.shape, name
     assert m.types.shape == (6,) and m.states.dtype == torch.int64
     assert int((m.states == WEAK).sum()) == 6
+
+
+def test_row_subsets_of_scales_and_axes_match_the_whole_model():
+    m = random_model(8, seed=5)
+    m.types[:] = torch.tensor([LINE, SURFACE, POINT, LINE, SURFACE, POINT, LINE, SURFACE])
+    m.promote(torch.tensor([0, 1, 2]))                 # Stable and Weak rows mixed
+    idx = torch.tensor([7, 0, 4, 1, 2])
+    assert torch.equal(m.effective_scales(idx), m.effective_scales()[idx])
+    axes = m.dominant_axes(idx)
+    assert torch.allclose(axes, m.dominant_axes()[idx])
+    axes.sum().backward()                                # still differentiable in quats
+    assert m.params['quats'].grad[idx].abs().sum() > 0
+    assert m.params['quats'].grad[[3, 5, 6]].abs().sum() == 0

@@ -149,11 +149,13 @@ def test_bench_rows_are_the_mean_over_seeds():
     counts = {'weak_point': 4, 'stable_line': 1}
     runs = [{'psnr': 30.0 + d, 'ssim': 0.9 + d / 100, 'its_per_s': 10.0 * (1 + d),
              'n_gaussians': 100 + d, 'param_mb': 1.0, 'peak_rss_mb': 200.0 + d,
-             'counts': counts, 'seed': d, 'row': '3DGS'} for d in (0, 1)]
+             'counts': counts, 'density': {'n_split': 10 + 2 * d}, 'seed': d,
+             'row': '3DGS'} for d in (0, 1)]
     res = mean_over_seeds(runs)
     assert res['psnr'] == 30.5 and res['psnr_per_seed'] == [30.0, 31.0]
     assert res['seeds'] == [0, 1] and res['psnr_std'] == 0.5 and res['peak_rss_mb'] == 201.0
     assert abs(res['ssim'] - 0.905) < 1e-12 and res['its_per_s'] == 15.0
+    assert res['density'] == {'n_split': 11}
     import argparse
     ap = argparse.ArgumentParser()
     add_arguments(ap)

@@ -139,8 +139,8 @@ def mean_over_seeds(runs: list[dict]) -> dict:
     for key in ('psnr', 'ssim', 'its_per_s', 'n_gaussians', 'param_mb'):
         out[key] = float(np.mean([r[key] for r in runs]))
     out['n_gaussians'] = int(round(out['n_gaussians']))
-    out['counts'] = {k: int(round(np.mean([r['counts'][k] for r in runs])))
-                     for k in runs[0]['counts']}
+    for key in ('counts', 'density'):
+        out[key] = {k: int(round(np.mean([r[key][k] for r in runs]))) for k in runs[0][key]}
     out['peak_rss_mb'] = max(r['peak_rss_mb'] for r in runs)
     out['seeds'] = [r['seed'] for r in runs]
     out['psnr_per_seed'] = [r['psnr'] for r in runs]

@@ -172,16 +172,18 @@ class GaussianModel:
         """Rotation matrices [N, 3, 3]; column i is local axis i in world."""
         return quat_to_matrix(self.params['quats'])
 
-    def effective_scales(self) -> torch.Tensor:
-        """Build the [N, 3] linear scales from the free parameters (eqs. 9-12)."""
-        s = torch.exp(self.params['log_scales'])
+    def effective_scales(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Build the linear scales [N, 3] (rows `idx` only, if given) from the free
+        parameters (eqs. 9-12)."""
+        rows = slice(None) if idx is None else idx
+        s = torch.exp(self.params['log_scales'][rows])
         s0 = s[:, :1]
-        n = self.ratio_n[:, None]
-        t = self.types[:, None]
+        n = self.ratio_n[rows][:, None]
+        t = self.types[rows][:, None]
         stable_s = torch.where(t == LINE, torch.cat([s0, s0 / n, s0 / n], 1),
                                torch.where(t == SURFACE, torch.cat([s0, s0 * n, s0 * n], 1),
                                            s0.expand(-1, 3)))
-        return torch.where(self.states[:, None] == STABLE, stable_s, s)
+        return torch.where(self.states[rows][:, None] == STABLE, stable_s, s)
 
     def opacities(self) -> torch.Tensor:
         """Opacities [N] in (0, 1)."""
@@ -193,17 +195,20 @@ class GaussianModel:
             return (SH_C0 * self.params['sh_dc'] + 0.5).clamp_min(0.0)
         return torch.cat([self.params['sh_dc'][:, None], self.params['sh_rest']], dim=1)
 
-    def dominant_axes(self) -> torch.Tensor:
-        """Return unit dominant directions [N, 3] (line: longest axis; surface: normal).
+    def dominant_axes(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """Return unit dominant directions [N, 3] (rows `idx` only, if given; line: longest
+        axis, surface: normal).
 
         Stable ones use local x (set at promotion); Weak ones the axis of their largest
         (line, point) or smallest (surface) current scale. Differentiable in the rotation.
         """
-        R = self.rotations()
+        rows = slice(None) if idx is None else idx
+        R = quat_to_matrix(self.params['quats'][rows])
         with torch.no_grad():
-            s = self.effective_scales()
-            axis = torch.where(self.types == SURFACE, s.argmin(1), s.argmax(1))
-            axis = torch.where(self.states == STABLE, torch.zeros_like(axis), axis)
+            s = self.effective_scales(idx)
+            types = self.types[rows]
+            axis = torch.where(types == SURFACE, s.argmin(1), s.argmax(1))
+            axis = torch.where(self.states[rows] == STABLE, torch.zeros_like(axis), axis)
         return R.gather(2, axis[:, None, None].expand(-1, 3, 1))[:, :, 0]
 
     def free_mask(self) -> torch.Tensor:

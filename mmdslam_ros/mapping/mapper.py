@@ -164,13 +164,7 @@ class Mapper:
         if len(kf.points_w):
             seeds.append(init.point_seeds(kf.points_w, kf.point_colors, cam, T,
                                           cfg.init_stride, alpha, cfg.init_alpha))
-        seed = init.merge_seeds(*seeds)
-        self._add_lines(kf, depth)
-        room = cfg.max_gaussians - len(self.model)
-        n = seed['means'].shape[0]
-        if n > room:
-            pick = self._rng.choice(n, max(room, 0), replace=False)
-            seed = {k: v[pick] for k, v in seed.items()}
+        seed = self._within_cap(init.merge_seeds(*seeds))
         if seed['means'].shape[0]:
             self.model.append(self._seed_rows(seed, depth_s, cam, T))
         if cfg.use_multimeta and cfg.init_lines and len(kf.lines_w):
@@ -178,7 +172,17 @@ class Mapper:
         self.views[kf.id] = TrainView(
             kf.id, cam, T, torch.from_numpy(color_f).to(self.device),
             torch.from_numpy(depth_s).to(self.device))
+        self._add_lines(kf, depth)
         self._update_extent()
+
+    def _within_cap(self, seed: dict) -> dict:
+        """Return the seeds, a random subset of them if they would exceed max_gaussians."""
+        room = max(self.config.max_gaussians - len(self.model), 0)
+        n = seed['means'].shape[0]
+        if n <= room:
+            return seed
+        pick = self._rng.choice(n, room, replace=False)
+        return {k: v[pick] for k, v in seed.items()}
 
     def _seed_rows(self, seed: dict, depth: np.ndarray, cam: Camera, T_wc: np.ndarray) -> dict:
         """Build Weak Gaussian rows from seeds; with MMGE, planar ones start as flat discs.
@@ -210,15 +214,12 @@ class Mapper:
     def _seed_lines(self, lines_w, color_f, depth_s, cam, T, alpha) -> None:
         """MMGE: thin Weak line Gaussians along the keyframe's visible, uncovered 3D lines."""
         cfg, dev = self.config, self.device
-        seed = init.line_seeds(lines_w, color_f, depth_s, cam, T, cfg.init_stride, alpha,
-                               cfg.init_alpha, cfg.init_line_thin)
-        n = seed['means'].shape[0]
-        room = cfg.max_gaussians - len(self.model)
-        if n == 0 or room <= 0:
+        seed = self._within_cap(init.line_seeds(lines_w, color_f, depth_s, cam, T,
+                                                cfg.init_stride, alpha, cfg.init_alpha,
+                                                cfg.init_line_thin))
+        if seed['means'].shape[0] == 0:
             return
-        keep = slice(None) if n <= room else self._rng.choice(n, room, replace=False)
-        t = {k: torch.as_tensor(v[keep], dtype=torch.float32, device=dev)
-             for k, v in seed.items()}
+        t = {k: torch.as_tensor(v, dtype=torch.float32, device=dev) for k, v in seed.items()}
         types = torch.full((t['means'].shape[0],), LINE, dtype=torch.int64, device=dev)
         self.model.append(GaussianModel.new_rows(
             t['means'], t['scales'], t['colors'], opacity=0.5,
@@ -268,10 +269,11 @@ class Mapper:
             'opacity_logits': c.lr_opacity, 'sh_dc': c.lr_sh_dc, 'sh_rest': c.lr_sh_rest})
 
     # ----- training -----------------------------------------------------------------
-    def _render(self, camera: Camera, T_wc: np.ndarray):
+    def _render(self, camera: Camera, T_wc: np.ndarray, scales: torch.Tensor | None = None):
         m = self.model
         bg = torch.full((3,), float(self.config.background), device=self.device)
-        return rasterize(m.means, m.params['quats'], m.effective_scales(), m.opacities(),
+        scales = m.effective_scales() if scales is None else scales
+        return rasterize(m.means, m.params['quats'], scales, m.opacities(),
                          m.render_colors(), camera, T_wc,
                          sh_degree=None if m.sh_degree == 0 else m.sh_degree,
                          background=bg, backend=self.config.backend)
@@ -319,7 +321,7 @@ class Mapper:
             # learning rate with nothing holding it to the images.
             vis = (out.radii.reshape(-1) > 0 if cfg.structural_visible_only
                    else torch.ones(len(m), dtype=torch.bool, device=self.device))
-            l_shape = shape_loss(m.effective_scales()[vis], m.types[vis])
+            l_shape = shape_loss(m.effective_scales(vis), m.types[vis])
             l_dir = self._direction_loss(vis)
         loss = total_loss(l_rgb, l_depth, l_shape, l_dir, cfg.lambda_depth, cfg.lambda_shape,
                           cfg.lambda_dir)
@@ -338,7 +340,6 @@ class Mapper:
             visible: [N] bool, the Gaussians the loss may act on this iteration.
         """
         m = self.model
-        axes = m.dominant_axes()
         key = (m.version, self.iteration // 25)
         if self._dir_cache is None or self._dir_cache[0] != key:
             segs = self.segments()
@@ -351,16 +352,20 @@ class Mapper:
                 m.types, dtype=torch.bool)
             lines = torch.nonzero(guided & (m.types == LINE))[:, 0]
             surfs = torch.nonzero(guided & (m.types == SURFACE))[:, 0]
-            t_l, ok_l = _chunked_reference(m.means.detach()[lines], axes.detach()[lines], seg_t,
-                                           atl, cfg.dir_radius, cfg.atlanta_snap_deg,
+            with torch.no_grad():
+                ax_l, ax_s = m.dominant_axes(lines), m.dominant_axes(surfs)
+            t_l, ok_l = _chunked_reference(m.means.detach()[lines], ax_l, seg_t, atl,
+                                           cfg.dir_radius, cfg.atlanta_snap_deg,
                                            cfg.dir_segment_deg)
-            t_s, ok_s = reference_directions(m.means.detach()[surfs], axes.detach()[surfs],
-                                             None, atl, cfg.dir_radius, cfg.atlanta_snap_deg)
+            t_s, ok_s = reference_directions(m.means.detach()[surfs], ax_s, None, atl,
+                                             cfg.dir_radius, cfg.atlanta_snap_deg)
             idx = torch.cat([lines[ok_l], surfs[ok_s]])
             self._dir_cache = (key, idx, torch.cat([t_l[ok_l], t_s[ok_s]]))
         _, idx, targets = self._dir_cache
         seen = visible[idx]
-        return direction_loss(axes[idx[seen]], targets[seen])
+        # Axes of the guided, visible rows only: the whole model's would cost several ms
+        # per iteration at 20k Gaussians.
+        return direction_loss(m.dominant_axes(idx[seen]), targets[seen])
 
     # ----- output -------------------------------------------------------------------
     @torch.no_grad()
