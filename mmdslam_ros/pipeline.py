@@ -283,8 +283,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             n_paths = tn.counts['kf_paths_sent']
             if not mp.wait_stats(lambda s: s['counts'].get('keyframes_added', 0) >= n_kf,
                                  max(1.0, min(end - time.monotonic(), 30.0))):
-                got = (mp.stats() or {}).get('counts', {}).get('keyframes_added', 0)
-                warnings.warn(f'mapper added {got} of {n_kf} keyframe bundles', stacklevel=2)
+                warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} keyframe '
+                              'bundles', stacklevel=2)
             _wait_budget(mp, per_kf * n_kf, n_paths, end, progress)
             t_budget = time.perf_counter()
             ply_path = mp.save_map()
@@ -306,7 +306,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             'system_fps_live': n_frames / tracking_wall if tracking_wall > 0 else None,
             'mapping_tail_s': max(0.0, t_budget - t_last),
             'mapper_budget_iterations': per_kf * n_kf,
-            'mapper_pid': mstats.get('pid'), 'pipeline_pid': os.getpid(),
+            'mapper_pid': mstats.get('pid'),
             'mapper_exit_code': code,
             'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
             'tracker_warnings': state['warnings'], 'mapper_warnings': mstats.get('warnings'),
@@ -339,11 +339,10 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
             if n != last_n:
                 last_n, t_last = n, time.perf_counter()
             if bar is not None:
-                c = (mp.stats() or {}).get('counts', {})
                 bar.n = n
                 bar.set_postfix(kf=tracker_node.counts['keyframes_sent'],
-                                mapped=c.get('keyframes_added', 0),
-                                its=c.get('iterations', 0), refresh=False)
+                                mapped=mp.count('keyframes_added'),
+                                its=mp.count('iterations'), refresh=False)
                 bar.refresh()
             if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
                 # Idle for a second after the last publish: nothing is left in flight.
@@ -375,15 +374,14 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> N
     try:
         while not mp.wait_stats(done, 0.5):
             if time.monotonic() > end:
-                its = (mp.stats() or {}).get('counts', {}).get('iterations', 0)
                 raise TimeoutError(f'the mapper did not reach {budget} iterations in time '
-                                   f'({its} done)')
+                                   f'({mp.count("iterations")} done)')
             if bar is not None:
-                bar.n = min(budget, (mp.stats() or {}).get('counts', {}).get('iterations', 0))
+                bar.n = min(budget, mp.count('iterations'))
                 bar.refresh()
     finally:
         if bar is not None:
-            bar.n = min(budget, (mp.stats() or {}).get('counts', {}).get('iterations', 0))
+            bar.n = min(budget, mp.count('iterations'))
             bar.close()
 
 
@@ -407,78 +405,42 @@ def wait_until(predicate, timeout_s: float, period_s: float = 0.05) -> bool:
     return bool(predicate())
 
 
-def wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames: int, timeout_s: float,
-                      progress: bool = True) -> None:
+def wait_for_pipeline(tracker_node, mapper_node, replayer, n_frames: int,
+                      timeout_s: float) -> None:
     """Wait until the bag is replayed, tracked, and every keyframe mapped.
 
     Raises:
         TimeoutError: naming the stage that did not finish within `timeout_s`.
     """
     end = time.monotonic() + timeout_s
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=n_frames, desc='replay -> tracker -> mapper', unit='frame')
-    try:
-        def tracked():
-            return tracker_node.counts['frames_tracked']
-        idle_since = None
-        while time.monotonic() < end:
-            if bar is not None:
-                bar.n = tracked()
-                bar.set_postfix(kf=tracker_node.counts['keyframes_sent'],
-                                mapped=mapper_node.counts['keyframes_added'],
-                                its=mapper_node.counts['iterations'], refresh=False)
-                bar.refresh()
-            if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
-                # Idle for a second after the last publish: nothing is left in flight.
-                idle_since = idle_since or time.monotonic()
-                if time.monotonic() - idle_since > 1.0:
-                    break
-            else:
-                idle_since = None
-            time.sleep(0.2)
+    idle_since = None
+    while time.monotonic() < end:
+        if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
+            # Idle for a second after the last publish: nothing is left in flight.
+            idle_since = idle_since or time.monotonic()
+            if time.monotonic() - idle_since > 1.0:
+                break
         else:
-            raise TimeoutError(f'replay/tracking did not finish in {timeout_s:.0f} s '
-                               f'({tracked()} of {n_frames} frames tracked)')
-        left = max(1.0, end - time.monotonic())
-        if not wait_until(lambda: mapper_node.counts['bundles_received']
-                          >= tracker_node.counts['keyframes_sent'], min(left, 30.0)):
-            warnings.warn(f'mapper received {mapper_node.counts["bundles_received"]} of '
-                          f'{tracker_node.counts["keyframes_sent"]} keyframe bundles',
-                          stacklevel=2)
-        if bar is not None:
-            bar.n = tracked()
-            bar.close()
-            bar = None
-        _wait_mapper(mapper_node, end, progress)
-    finally:
-        if bar is not None:
-            bar.n = tracked()
-            bar.close()
+            idle_since = None
+        time.sleep(0.2)
+    else:
+        raise TimeoutError(f'replay/tracking did not finish in {timeout_s:.0f} s '
+                           f'({tracker_node.counts["frames_tracked"]} of {n_frames} frames '
+                           'tracked)')
+    left = max(1.0, end - time.monotonic())
+    if not wait_until(lambda: mapper_node.counts['bundles_received']
+                      >= tracker_node.counts['keyframes_sent'], min(left, 30.0)):
+        warnings.warn(f'mapper received {mapper_node.counts["bundles_received"]} of '
+                      f'{tracker_node.counts["keyframes_sent"]} keyframe bundles',
+                      stacklevel=2)
+    _wait_mapper(mapper_node, end)
 
 
-def _wait_mapper(mapper_node, end: float, progress: bool) -> None:
-    per_kf = mapper_node.mapper_cfg.iterations_per_keyframe
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=mapper_node.counts['bundles_received'] * per_kf,
-                   initial=mapper_node.counts['iterations'], desc='mapper training',
-                   unit='it')
-    try:
-        while not mapper_node.wait_idle(0.5):
-            if time.monotonic() > end:
-                raise TimeoutError('the mapper did not finish training in time '
-                                   f'({mapper_node.counts["iterations"]} iterations done)')
-            if bar is not None:
-                bar.total = max(bar.total, mapper_node.counts['bundles_received'] * per_kf)
-                bar.n = mapper_node.counts['iterations']
-                bar.refresh()
-    finally:
-        if bar is not None:
-            bar.n = mapper_node.counts['iterations']
-            bar.close()
+def _wait_mapper(mapper_node, end: float) -> None:
+    while not mapper_node.wait_idle(0.5):
+        if time.monotonic() > end:
+            raise TimeoutError('the mapper did not finish training in time '
+                               f'({mapper_node.counts["iterations"]} iterations done)')
 
 
 # --- evaluation and outputs -----------------------------------------------------------------

@@ -421,7 +421,9 @@ def test_cpp_projection_matches_torch_including_guard_band_and_culling():
     means[:5, 2] *= -1  # behind the camera
     T_wc = torch.from_numpy(random_pose(15))
     lim = 1.3 * 0.5 * cam.width / cam.fx
-    assert ((means[:, 0] / means[:, 2]).abs() > lim).sum() > 5  # the guard band clamps
+    pc = (means - T_wc[:3, 3]) @ T_wc[:3, :3]  # camera frame
+    m = (pc[:, 2] > 0.01) & (pc[:, 2] < 100)  # in range, including off-image Gaussians
+    assert ((pc[:, 0] / pc[:, 2]).abs()[m] > lim).any()  # the guard band clamps x
     outs, grads = [], []
     g = torch.Generator().manual_seed(15)
     w = [torch.randn(60, 2, generator=g, dtype=torch.float64),
@@ -430,9 +432,8 @@ def test_cpp_projection_matches_torch_including_guard_band_and_culling():
     for project in (project_gaussians, raster_cpp.project_gaussians_cpp):
         params = [t.clone().requires_grad_(True) for t in (means, quats, scales)]
         p = project(*params, opacities, colors, cam, T_wc)
-        vis = p.radii > 0
-        loss = ((p.means2d * w[0])[vis].sum() + (p.conics * w[1])[vis].sum()
-                + (p.depths * w[2])[vis].sum())
+        loss = ((p.means2d * w[0])[m].sum() + (p.conics * w[1])[m].sum()
+                + (p.depths * w[2])[m].sum())
         loss.backward()
         outs.append(p)
         grads.append([q.grad for q in params])
@@ -441,28 +442,26 @@ def test_cpp_projection_matches_torch_including_guard_band_and_culling():
     vis = a.radii > 0
     assert 10 < vis.sum() < 55
     for name in ('means2d', 'conics', 'depths'):
-        torch.testing.assert_close(getattr(b, name)[vis], getattr(a, name)[vis], rtol=1e-10,
+        torch.testing.assert_close(getattr(b, name)[m], getattr(a, name)[m], rtol=1e-10,
                                    atol=1e-10, msg=name)
     for name, ga, gb in zip(('means', 'quats', 'scales'), *grads):
         torch.testing.assert_close(gb, ga, rtol=1e-9, atol=1e-9, msg=name)
 
 
 @needs_cpp
-def test_cpp_threads_agree():
+def test_cpp_threads_agree(monkeypatch):
     from mmdslam_ros.evaluation.bench_raster import BASE_CAMERA, room_scene
     cam = BASE_CAMERA.resized(96, 72)
     scene = room_scene(3000, seed=1)
-    before = torch.get_num_threads()
     results = []
-    try:
-        for threads in (1, 3):
-            torch.set_num_threads(threads)
-            params = {k: t.clone().requires_grad_(True) for k, t in scene.items()}
-            out = render(**params, camera=cam, T_wc=np.eye(4), backend='cpp')
-            (out.color.mean() + out.depth.mean()).backward()
-            results.append((out, {k: p.grad for k, p in params.items()}))
-    finally:
-        torch.set_num_threads(before)
+    for threads in (1, 3):
+        # The kernels read MMDSLAM_RASTER_THREADS on every call, ahead of torch's count.
+        monkeypatch.setenv('MMDSLAM_RASTER_THREADS', str(threads))
+        assert raster_cpp._threads() == threads
+        params = {k: t.clone().requires_grad_(True) for k, t in scene.items()}
+        out = render(**params, camera=cam, T_wc=np.eye(4), backend='cpp')
+        (out.color.mean() + out.depth.mean()).backward()
+        results.append((out, {k: p.grad for k, p in params.items()}))
     (a, ga), (b, gb) = results
     assert a.alpha.mean() > 0.3
     assert torch.equal(a.color, b.color) and torch.equal(a.depth, b.depth)

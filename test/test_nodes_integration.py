@@ -88,7 +88,7 @@ def run(tmp_path_factory):
             probe.create_subscription(cls, f'/keyframe/{name}', part(name), q)
         tn, mn = slam.tracker_node, slam.mapper_node
         replayer = slam.replay(bag, rate=0.0)
-        wait_for_pipeline(tn, mn, replayer, N_FRAMES, timeout_s=300.0, progress=False)
+        wait_for_pipeline(tn, mn, replayer, N_FRAMES, timeout_s=300.0)
         tn.tracker.close()
         tn.publish_keyframe_path()
         tn.publish_map()

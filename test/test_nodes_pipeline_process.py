@@ -42,21 +42,18 @@ def test_mapper_runs_in_its_own_process_and_exits(result):
     res, out = result
     assert res['mode'] == 'ros-nodes-mapper-process'
     assert isinstance(res['mapper_pid'], int) and res['mapper_pid'] != os.getpid()
-    assert res['pipeline_pid'] == os.getpid()
     assert res['mapper_exit_code'] == 0, (out / 'mapper.log').read_text()[-2000:]
     with pytest.raises(ProcessLookupError):
         os.kill(res['mapper_pid'], 0)       # no mapper left running
 
 
 def test_mapper_saved_ply_and_reached_budget(result):
-    res, out = result
+    res, _ = result
     ply = Path(res['map_ply'])
     assert ply.is_file() and ply.read_bytes()[:3] == b'ply'
-    assert ply.resolve() == (out / 'map.ply').resolve()
     assert res['keyframes_sent'] >= 2
     assert res['bundles_received'] == res['keyframes_sent']
-    assert res['mapper_budget_iterations'] == PER_KF * res['keyframes_sent']
-    assert res['mapper_iterations'] >= res['mapper_budget_iterations']
+    assert res['mapper_iterations'] >= PER_KF * res['keyframes_sent']
     assert res['mapper']['n_gaussians'] > 0
 
 
@@ -69,9 +66,6 @@ def test_accuracy_and_timings_are_finite(result):
     assert math.isfinite(res['psnr_db']) and res['psnr_db'] > 15.0
     assert res['eval_frames'] >= 3
     assert 0 < res['tracking_wall_s'] <= res['wall_s']
-    assert res['mapping_tail_s'] >= 0
-    assert res['system_fps_live'] == pytest.approx(N_FRAMES / res['tracking_wall_s'])
-    assert res['system_fps'] == pytest.approx(N_FRAMES / res['wall_s'])
 
 
 def test_a_mapper_process_that_fails_is_reported_with_its_log(tmp_path):

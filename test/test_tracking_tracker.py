@@ -193,7 +193,16 @@ def test_local_mapping_thread_matches_inline_mode(seq, frames):
     assert tracker.stats['ba_runs'] >= 1
     stamps, poses = tracker.trajectory()
     assert len(stamps) == 30 and poses.shape == (30, 4, 4)
-    assert _ate(seq, tracker).rmse < 0.015
+    inline, inline_results = _run(seq.camera, frames[:30])
+    inline.close()
+    assert inline._mapper._thread is None  # inline mode never started one
+    assert all(r.state in ('initialised', 'ok') for r in inline_results)
+    ate_thread, ate_inline = _ate(seq, tracker).rmse, _ate(seq, inline).rmse
+    assert ate_thread < 0.015 and ate_inline < 0.015
+    # On the thread, BA results land a few frames later and queued keyframes share one BA;
+    # the trajectories still agree to a fraction of a millimetre (measured: ~0.1 mm).
+    assert abs(ate_thread - ate_inline) < 0.005
+    assert abs(tracker.stats['keyframes'] - inline.stats['keyframes']) <= 1
     tracker.reset()
     assert len(tracker.keyframe_poses()) == 0 and len(tracker.trajectory()[0]) == 0
     tracker.close()

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mmdslam_ros.config import config_to_dict
+from mmdslam_ros.datasets.sequence import sequence_name
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
@@ -45,14 +46,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='write <out>/<sequence>[-nolines]/trajectory.txt and results.json')
 
 
-def _synthetic(scene: str, args) -> tuple:
+def _synthetic(scene: str, args):
     from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
     cfg = SyntheticConfig(scene=scene, width=args.width, height=args.height,
                           n_frames=args.frames, seed=args.seed)
     if not args.no_noise:
         cfg = noisy(cfg)
-    seq = SyntheticSequence(cfg)
-    return seq, scene
+    return SyntheticSequence(cfg)
 
 
 def _load_frames(seq, limit: int = 0) -> list:
@@ -71,24 +71,25 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool) -> tuple[dict
     from mmdslam_ros.evaluation.ate import ate_rmse
 
     tracker = Tracker(camera, TrackerConfig(use_lines=use_lines))
-    times, states = [], []
+    times = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         for frame in frames:
             t0 = time.perf_counter()
-            result = tracker.track(frame)
+            tracker.track(frame)
             times.append(time.perf_counter() - t0)
-            states.append(result.state)
         tracker.close()
     stamps, poses = tracker.trajectory()
+    # The tracker counts each result state once per frame (a fresh tracker, never reset).
+    stats = tracker.stats
     row = {'sequence': name, 'lines': 'on' if use_lines else 'off', 'frames': len(frames),
-           'tracked': len(stamps), 'lost': states.count('lost'),
-           'skipped': states.count('skipped'), 'relocalised': states.count('relocalised'),
+           'tracked': len(stamps), 'lost': stats['lost'], 'skipped': stats['skipped'],
+           'relocalised': stats['relocalised'],
            'fps': len(frames) / max(sum(times), 1e-9),
            'mean_ms': 1e3 * float(np.mean(times)) if times else 0.0,
            'p95_ms': 1e3 * float(np.percentile(times, 95)) if times else 0.0,
-           'keyframes': tracker.stats['keyframes'], 'ba_runs': tracker.stats['ba_runs'],
-           'ba_ms': tracker.stats['mean_ba_ms'], 'warnings': len(caught)}
+           'keyframes': stats['keyframes'], 'ba_runs': stats['ba_runs'],
+           'ba_ms': stats['mean_ba_ms'], 'warnings': len(caught)}
     gt = [(f.stamp, f.gt_pose) for f in frames
           if f.gt_pose is not None and np.all(np.isfinite(f.gt_pose))]
     if len(gt) >= 3 and len(stamps) >= 3:
@@ -115,7 +116,7 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for kind, what in sources:
         if kind == 'synthetic':
-            seq, name = _synthetic(what, args)
+            seq = _synthetic(what, args)
             frames = _load_frames(seq)
         else:
             from mmdslam_ros.datasets.sources import open_source
@@ -124,8 +125,8 @@ def run(args: argparse.Namespace) -> int:
             except (OSError, ValueError) as exc:
                 print(f'bench tracking: cannot open {what}: {exc}', file=sys.stderr)
                 return 2
-            name = Path(what).resolve().name
             frames = _load_frames(seq, args.max_frames)
+        name = sequence_name(seq)
         if not frames:
             print(f'bench tracking: {name}: no frames', file=sys.stderr)
             continue

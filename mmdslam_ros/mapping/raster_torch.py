@@ -69,12 +69,6 @@ def quat_to_rotmat(quats: Tensor) -> Tensor:
     ], dim=-1).reshape(-1, 3, 3)
 
 
-def covariance_3d(quats: Tensor, scales: Tensor) -> Tensor:
-    """Return world covariances R S S^T R^T [N, 3, 3] of quats [N, 4] and scales [N, 3]."""
-    m = quat_to_rotmat(quats) * scales.unsqueeze(-2)
-    return m @ m.transpose(-1, -2)
-
-
 def project_gaussians(means: Tensor,      # [N, 3] world
                       quats: Tensor,      # [N, 4] (w, x, y, z)
                       scales: Tensor,     # [N, 3]

@@ -90,8 +90,16 @@ def _check_inputs(means, quats, scales, opacities, colors, sh_degree) -> None:
     if sh_degree is not None and colors.ndim != 3:
         raise ValueError(f'sh_degree={sh_degree} needs SH colors [N, K, 3], '
                          f'got {tuple(colors.shape)}')
-    for name, t in (('means', means), ('quats', quats), ('scales', scales),
-                    ('opacities', opacities), ('colors', colors)):
+    named = (('means', means), ('quats', quats), ('scales', scales),
+             ('opacities', opacities), ('colors', colors))
+    # Fast path: a NaN or inf element makes its tensor's sum non-finite, so the five sums,
+    # stacked as float64, clear the common case with one device sync; only a non-finite sum
+    # (a bad element, or finite values whose sum overflows) runs the exact check below.
+    # Each sum is in its tensor's own dtype: sum(dtype=float64) of float32 is ~20x slower.
+    sums = torch.stack([t.detach().sum().to(means.device, torch.float64) for _, t in named])
+    if bool(torch.isfinite(sums).all()):
+        return
+    for name, t in named:
         bad = ~torch.isfinite(t.detach())
         if bad.any():
             rows = bad.reshape(n, -1).any(dim=1).nonzero().squeeze(-1)

@@ -69,8 +69,6 @@ class MapperNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, MapperNodeConfig)
         self.mapper_cfg = params.declare_config(self, MapperConfig)
-        params.check_config(self.node_cfg, RANGES)      # values given at start-up too
-        params.check_config(self.mapper_cfg, RANGES)
         params.add_validation(self, [MapperNodeConfig, MapperConfig], RANGES)
         cfg = self.node_cfg
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
@@ -259,13 +257,13 @@ class MapperNode(Node):
         out.mkdir(parents=True, exist_ok=True)
         path = out / 'map.ply'
         with self._lock:
-            # A keyframe/path the worker has not taken yet still belongs in the saved map.
+            # The path the worker has not taken yet still belongs in the saved map; keyframes
+            # it has not taken are not added here (destroy_node adds them first).
             pending_path, self._path = self._path, None
         with self._train_lock:
             if pending_path is not None:
                 self._apply_path(pending_path)
-            if hasattr(self.mapper, 'apply_pending'):
-                self.mapper.apply_pending()
+            self.mapper.apply_pending()      # keyframes and poses queued in the core
             self.mapper.save_ply(path)
         return path
 
@@ -291,8 +289,6 @@ class MapperNode(Node):
                 self.mapper.add_keyframe(kf)
                 self.keyframes[kf.id] = kf
                 self.counts['keyframes_added'] += 1
-            if hasattr(self.mapper, 'apply_pending'):
-                self.mapper.apply_pending()
             if self.node_cfg.save_on_shutdown and self.keyframes:
                 path = self.save_map()
                 self.get_logger().info(f'map saved to {path}')

@@ -85,6 +85,10 @@ class MapperProcess:
         with self._lock:
             return self._stats
 
+    def count(self, name: str, default=0):
+        """Return counter `name` of the latest ~/stats (`default` before it or without it)."""
+        return (self.stats() or {}).get('counts', {}).get(name, default)
+
     def stats_count(self) -> int:
         """Return how many ~/stats messages have arrived."""
         with self._lock:
@@ -109,15 +113,10 @@ class MapperProcess:
         Raises:
             RuntimeError: the process exited, or said nothing within `timeout_s`.
         """
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            self.check_alive()
-            stats = self.stats()
-            if stats is not None:
-                return stats
-            time.sleep(0.1)
-        raise RuntimeError(f'the mapper process published no ~/stats in {timeout_s:.0f} s: '
-                           f'{self.log_tail()}')
+        if not self.wait_stats(lambda stats: True, timeout_s):
+            raise RuntimeError(f'the mapper process published no ~/stats in '
+                               f'{timeout_s:.0f} s: {self.log_tail()}')
+        return self.stats()
 
     def wait_stats(self, predicate, timeout_s: float) -> bool:
         """Wait until `predicate(stats)` holds on a ~/stats message; False on timeout."""

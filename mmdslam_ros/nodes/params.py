@@ -123,14 +123,22 @@ def validate_change(cls: type, current, changes: dict, ranges: dict | None = Non
 
 def add_validation(node, classes: list[type], ranges: dict | None = None,
                    on_change: Callable[[dict], None] | None = None) -> None:
-    """Install an on-set-parameters callback checking changes against `classes`.
+    """Check the node's current values, then install a callback checking changes.
+
+    The values given at start-up (parameter overrides, a parameter file) are checked
+    first with `check_config`; later changes go through the on-set-parameters callback.
 
     Args:
         node: the rclpy Node whose parameters were declared with `declare_config`.
         classes: the config dataclasses the node's parameters came from.
         ranges: field name -> (low, high) inclusive bounds (None for open).
         on_change: called with the accepted {name: value} changes.
+
+    Raises:
+        ValueError: a start-up value is refused (the first field, in `classes` order).
     """
+    for cls in classes:
+        check_config(read_config(node, cls), ranges)
     owners = {f.name: cls for cls in classes for f in dataclasses.fields(cls)}
 
     def callback(params) -> SetParametersResult:

@@ -98,8 +98,6 @@ class TrackerNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, TrackerNodeConfig)
         self.tracker_cfg = params.declare_config(self, TrackerConfig)
-        params.check_config(self.node_cfg, RANGES)      # values given at start-up too
-        params.check_config(self.tracker_cfg, RANGES)
         params.add_validation(self, [TrackerNodeConfig, TrackerConfig], RANGES,
                               on_change=self._on_params)
         cfg = self.node_cfg

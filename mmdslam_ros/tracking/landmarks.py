@@ -18,6 +18,17 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.tracking.features import FrameFeatures
 
 
+def id_mask(ids: np.ndarray, n: int) -> np.ndarray:
+    """Return a lookup mask [n + 1] that is True at `ids` (in 0..n-1); index -1 is False.
+
+    Indexing it with a keyframe's landmark column (-1 = no landmark) replaces np.isin,
+    which sorts every time.
+    """
+    mask = np.zeros(n + 1, bool)
+    mask[ids] = True
+    return mask
+
+
 class _Table:
     """Growable column table; subclasses name the columns and their trailing shapes."""
 
@@ -140,9 +151,7 @@ class Map:
         """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first)."""
         with self.lock:
             ref = self.keyframes[kf_id].point_lm
-            # A lookup mask over point ids is cheaper than np.isin (a sort) per keyframe.
-            in_ref = np.zeros(len(self.points) + 1, bool)
-            in_ref[ref[ref >= 0]] = True
+            in_ref = id_mask(ref[ref >= 0], len(self.points))
             scores = []
             for other_id, other in self.keyframes.items():
                 if other_id == kf_id:
@@ -180,8 +189,9 @@ class Map:
             return
         with self.lock:
             self.points._cols['alive'][ids] = False
+            dead = id_mask(ids, len(self.points))
             for kf in self.keyframes.values():
-                kf.point_lm[np.isin(kf.point_lm, ids)] = -1
+                kf.point_lm[dead[kf.point_lm]] = -1
 
     def cull_lines(self, ids: np.ndarray) -> None:
         """Mark map lines dead and remove them from every keyframe's observations."""
@@ -189,5 +199,6 @@ class Map:
             return
         with self.lock:
             self.lines._cols['alive'][ids] = False
+            dead = id_mask(ids, len(self.lines))
             for kf in self.keyframes.values():
-                kf.line_lm[np.isin(kf.line_lm, ids)] = -1
+                kf.line_lm[dead[kf.line_lm]] = -1

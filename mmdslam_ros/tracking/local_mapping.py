@@ -25,7 +25,7 @@ from mmdslam_ros.tracking.ba_problem import (
     orient_observations,
 )
 from mmdslam_ros.tracking.config import TrackerConfig
-from mmdslam_ros.tracking.landmarks import KeyFrame, Map
+from mmdslam_ros.tracking.landmarks import KeyFrame, Map, id_mask
 
 
 def create_landmarks(map_: Map, kf: KeyFrame, cfg: TrackerConfig) -> None:
@@ -52,16 +52,6 @@ def create_landmarks(map_: Map, kf: KeyFrame, cfg: TrackerConfig) -> None:
                              desc=lines.desc[new_l], first_kf=np.full(len(new_l), kf.id),
                              found=np.ones(len(new_l)), visible=np.ones(len(new_l)))
         kf.line_lm[new_l] = ids
-
-
-def _id_mask(ids: np.ndarray, n: int) -> np.ndarray:
-    """Return a lookup mask [n + 1] that is True at `ids`; index -1 (no landmark) is False.
-
-    Indexing it with a keyframe's landmark column replaces np.isin, which sorts every time.
-    """
-    mask = np.zeros(n + 1, bool)
-    mask[ids] = True
-    return mask
 
 
 class LocalMapper:
@@ -161,7 +151,7 @@ class LocalMapper:
             ln_ids = self.map.local_lines(window) if cfg.use_lines else np.zeros(0, np.int64)
             # Fixed keyframes anchor the window's landmarks; the ones sharing most suffice
             # and keep the problem from growing with the map.
-            in_local = _id_mask(pt_ids, len(self.map.points))
+            in_local = id_mask(pt_ids, len(self.map.points))
             shared = [(np.count_nonzero(in_local[k.point_lm]), i)
                       for i, k in self.map.keyframes.items() if i not in window]
             seen_by = [i for n, i in sorted(shared, reverse=True)[:cfg.local_window] if n > 0]
@@ -175,7 +165,7 @@ class LocalMapper:
             poses_cw = np.array([se3_inverse(k.T_wc) for k in kfs])
             points = self.map.points.pos[pt_ids].copy()
             lines = np.hstack([self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]])
-            obs, refs = self._gather(kfs, pt_ids, ln_ids, poses_cw, lines)
+            obs, refs = self._gather(kfs, pt_ids, in_local, ln_ids, poses_cw, lines)
         new_poses, new_points, new_lines, p_in, l_in, _ = local_bundle_adjust(
             poses_cw, fixed, points, lines, obs, self.camera, cfg)
         if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()):
@@ -203,12 +193,12 @@ class LocalMapper:
             self._corrections = snapshot
         return True
 
-    def _gather(self, kfs, pt_ids, ln_ids, poses_cw, lines) -> tuple:
-        # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows.
+    def _gather(self, kfs, pt_ids, in_pts, ln_ids, poses_cw, lines) -> tuple:
+        # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
+        # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
         cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
                                 'bq', 'lf')}
-        in_pts = _id_mask(pt_ids, len(self.map.points))
-        in_lns = _id_mask(ln_ids, len(self.map.lines))
+        in_lns = id_mask(ln_ids, len(self.map.lines))
         for k_i, kf in enumerate(kfs):
             feat = np.flatnonzero(in_pts[kf.point_lm])
             pts = kf.features.points

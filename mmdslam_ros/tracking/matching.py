@@ -66,18 +66,18 @@ def match_by_projection(uv_pred: np.ndarray, desc_map: np.ndarray, uv_feat: np.n
     d_px, idx = tree.query(uv_pred, k=k, distance_upper_bound=float(radius.max()))
     d_px, idx = d_px.reshape(L, k), idx.reshape(L, k)
     inside = (idx < N) & (d_px <= radius[:, None])
-    idx_safe = np.where(inside, idx, 0)
     # Most of the k slots are empty at tracking radii: compare only real candidates.
     rows_in, cols_in = np.nonzero(inside)
     ham = np.full((L, k), 1 << 20, dtype=np.int64)
-    ham[rows_in, cols_in] = hamming(desc_map[rows_in], desc_feat[idx_safe[rows_in, cols_in]])
+    ham[rows_in, cols_in] = hamming(desc_map[rows_in], desc_feat[idx[rows_in, cols_in]])
     order = np.argsort(ham, axis=1)
     rows = np.arange(L)
     best, second = ham[rows, order[:, 0]], (ham[rows, order[:, 1]] if k > 1
                                             else np.full(L, 1 << 20))
     good = (best <= max_dist) & ((second >= 1 << 20) | (best < ratio * second))
     qi = np.flatnonzero(good)
-    ti = idx_safe[qi, order[qi, 0]]
+    # best <= max_dist < 1 << 20, so the best slot of every accepted match is inside.
+    ti = idx[qi, order[qi, 0]]
     dist = best[qi]
     keep = resolve_conflicts(qi, ti, dist)
     return qi[keep], ti[keep], dist[keep]

@@ -140,7 +140,11 @@ void backward(int64_t n, const S* means, const S* quats, const S* scales, const 
     project_one(means + 3 * g, quats + 4 * g, scales + 3 * g, Rcw, tcw, in, p);
     for (int k = 0; k < 3; ++k) g_means[3 * g + k] = g_scales[3 * g + k] = 0;
     for (int k = 0; k < 4; ++k) g_quats[4 * g + k] = 0;
-    if (!p.in_range) return;  // culled: torch's where() passes no gradient either
+    // Culled: zero gradients. Torch's where() only stops the gradient through z; its
+    // harmless-depth arithmetic still passes one through x and y (means2d = fx x + cx).
+    // The two agree because a culled Gaussian has radii = 0, is in no tile, and so never
+    // gets an upstream gradient from the rasteriser.
+    if (!p.in_range) return;
     const S fx = S(in.fx), fy = S(in.fy), iz = p.inv_z;
     S dpc[3] = {0, 0, 0};
     // means2d = (fx x / z + cx, fy y / z + cy); depth = z.
