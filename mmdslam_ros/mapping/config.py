@@ -30,9 +30,9 @@ class MapperConfig:
     point_ratio: float = 1.5             # promote a point only if s_max / s_min is below this
     tss_min_seen: int = 10               # training renders since last classification to count
     # Promote only what already has the Stable shape (eqs. 11-12: round line cross-section,
-    # round surface disc), so promotion does not visibly change it: +MMGE at 800 its, 4
-    # seeds, 34.83 / 33.46 dB held-out PSNR (atlanta_room / office_boxes) vs 34.76 / 33.06
-    # with no such test.
+    # round surface disc), so promotion does not visibly change it. `mmdslam bench mapping
+    # --iterations 800 --seeds 0 1 2 3`: +MMGE 34.83 / 33.46 dB held-out PSNR (atlanta_room
+    # / office_boxes) vs 34.76 / 33.06 with `--set pair_ratio=1000` (no such test).
     pair_ratio: float = 1.5              # promote if line s_mid/s_min (surf. s_max/s_mid) < this
     split_phi: float = 1.0               # eq. 13 scaling factor phi of typed splits
     merge_distance: float = 0.02         # metres: neighbourhood (voxel) size for merging
