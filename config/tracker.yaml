@@ -60,3 +60,15 @@ tracker:
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     reloc_keyframes: 8                    # candidate keyframes tried when relocalising
     reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation
+    use_loop_closing: true                # detect loops, correct them, then run global BA
+    loop_min_gap: 15                      # candidates are at least this many keyframes older
+    loop_min_score: 0.02                  # least bag-of-words similarity of a candidate
+    loop_candidates: 3                    # best-scoring places verified per keyframe
+    loop_consistency: 2                   # consecutive keyframes that must find the same place
+    loop_min_matches: 40                  # ORB matches a candidate needs before PnP
+    loop_min_inliers: 40                  # PnP + depth inliers that accept a loop
+    loop_fuse_radius: 4.0                 # search radius (px at 640 wide) when fusing landmarks
+    loop_global_ba: true                  # global BA after each corrected loop
+    global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
+    pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
+    pose_graph_iterations: 20             # LM iterations of the loop pose graph

@@ -215,12 +215,13 @@ class BAObservations:
 
 def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
                         lines: np.ndarray, obs: BAObservations, cam: Camera,
-                        cfg: TrackerConfig) -> tuple:
+                        cfg: TrackerConfig, iterations: int | None = None) -> tuple:
     """Jointly refine keyframe poses, points and lines (eq. 7) with LM + Schur.
 
     Args:
         poses_cw: [K, 4, 4] world-to-camera poses; fixed: [K] bool.
         points: [L, 3] world points; lines: [M, 6] world endpoints [P, Q].
+        iterations: LM iterations; None uses `cfg.ba_iterations` (local BA).
 
     Returns:
         (poses_cw [K, 4, 4], points [L, 3], lines [M, 6], point inliers [N] bool,
@@ -232,7 +233,8 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
                            lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]
     groups = [LandmarkGroup(points.reshape(-1, 3)), LandmarkGroup(lines.reshape(-1, 6))]
-    res = bundle_adjust(poses_cw, fixed, groups, blocks, iterations=cfg.ba_iterations)
+    res = bundle_adjust(poses_cw, fixed, groups, blocks,
+                        iterations=cfg.ba_iterations if iterations is None else iterations)
     inl = {b.name: m for b, m in zip(blocks, res.inliers)}
     has_d = obs.pt_depth > 0
     p_in = np.zeros(len(obs.pt_uv), bool)

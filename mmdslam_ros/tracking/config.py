@@ -53,3 +53,16 @@ class TrackerConfig:
     local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
     reloc_keyframes: int = 8            # candidate keyframes tried when relocalising
     reloc_min_inliers: int = 30         # PnP inliers needed to accept a relocalisation
+    # Loop closing and global BA (tracking/loop_closing.py, global_ba.py; LOOP owns this block)
+    use_loop_closing: bool = True       # detect loops, correct them, then run global BA
+    loop_min_gap: int = 15              # candidates are at least this many keyframes older
+    loop_min_score: float = 0.02        # least bag-of-words similarity of a candidate
+    loop_candidates: int = 3            # best-scoring places verified per keyframe
+    loop_consistency: int = 2           # consecutive keyframes that must find the same place
+    loop_min_matches: int = 40          # ORB matches a candidate needs before PnP
+    loop_min_inliers: int = 40          # PnP + depth inliers that accept a loop
+    loop_fuse_radius: float = 4.0       # search radius (px at 640 wide) when fusing landmarks
+    loop_global_ba: bool = True         # global BA after each corrected loop
+    global_ba_iterations: int = 10      # LM iterations of global BA (eq. 8)
+    pose_graph_backend: str = 'gtsam'   # 'gtsam' or 'lm' (own LM), see bench_graph
+    pose_graph_iterations: int = 20     # LM iterations of the loop pose graph

@@ -66,6 +66,10 @@ class LocalMapper:
         self.ba_ms_total = 0.0
         self._corrections: dict[int, np.ndarray] | None = None
         self._corr_lock = threading.Lock()
+        # Serialises the optimisations that write the map (local BA, loop correction,
+        # global BA); tracking never takes it, so it never waits for them.
+        self.ba_lock = threading.RLock()
+        self.on_processed = None   # callable(kf) after a keyframe was mapped (loop closing)
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
         if cfg.local_mapping_thread:
@@ -90,6 +94,13 @@ class LocalMapper:
             self._queue.put(None)
             self._thread.join()
             self._thread = None
+
+    def publish_corrections(self) -> None:
+        """Snapshot every keyframe pose as the corrections the next pop returns."""
+        with self.map.lock:
+            snapshot = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
+        with self._corr_lock:
+            self._corrections = snapshot
 
     def pop_corrections(self) -> dict[int, np.ndarray] | None:
         """Return {keyframe id: T_wc} after the BAs since the last call, or None."""
@@ -121,12 +132,15 @@ class LocalMapper:
 
     def process(self, kf: KeyFrame) -> None:
         """Cull landmarks around `kf` and run local BA over its covisible window."""
-        self._cull(kf)
-        t0 = time.perf_counter()
-        if self._local_ba(kf):
-            self.ba_runs += 1
-            self.ba_ms_total += 1e3 * (time.perf_counter() - t0)
+        with self.ba_lock:
+            self._cull(kf)
+            t0 = time.perf_counter()
+            if self._local_ba(kf):
+                self.ba_runs += 1
+                self.ba_ms_total += 1e3 * (time.perf_counter() - t0)
         kf.processed = True
+        if self.on_processed is not None:
+            self.on_processed(kf)
 
     def _cull(self, kf: KeyFrame) -> None:
         with self.map.lock:
@@ -165,7 +179,8 @@ class LocalMapper:
             poses_cw = np.array([se3_inverse(k.T_wc) for k in kfs])
             points = self.map.points.pos[pt_ids].copy()
             lines = np.hstack([self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]])
-            obs, refs = self._gather(kfs, pt_ids, in_local, ln_ids, poses_cw, lines)
+            obs, refs = gather_observations(self.map, kfs, pt_ids, in_local, ln_ids,
+                                            poses_cw, lines)
         new_poses, new_points, new_lines, p_in, l_in, _ = local_bundle_adjust(
             poses_cw, fixed, points, lines, obs, self.camera, cfg)
         if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()):
@@ -193,41 +208,55 @@ class LocalMapper:
             self._corrections = snapshot
         return True
 
-    def _gather(self, kfs, pt_ids, in_pts, ln_ids, poses_cw, lines) -> tuple:
-        # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
-        # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
-        cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
-                                'bq', 'lf')}
-        in_lns = id_mask(ln_ids, len(self.map.lines))
-        for k_i, kf in enumerate(kfs):
-            feat = np.flatnonzero(in_pts[kf.point_lm])
-            pts = kf.features.points
-            cols['pp'].append(np.full(len(feat), k_i))
-            cols['pl'].append(np.searchsorted(pt_ids, kf.point_lm[feat]))
-            cols['uv'].append(pts.uv[feat])
-            cols['d'].append(pts.depth[feat])
-            cols['s2'].append(pts.sigma2[feat])
-            cols['pf'].append(feat)
-            if len(ln_ids):
-                lf = np.flatnonzero(in_lns[kf.line_lm])
-                li = np.searchsorted(ln_ids, kf.line_lm[lf])
-                lns = kf.features.lines
-                seg, bp, bq = orient_observations(lines[li, :3], lines[li, 3:], lns.seg[lf],
-                                                  lns.P_c[lf], lns.Q_c[lf], poses_cw[k_i])
-                cols['lp'].append(np.full(len(lf), k_i))
-                cols['ll'].append(li)
-                cols['seg'].append(seg)
-                cols['bp'].append(bp)
-                cols['bq'].append(bq)
-                cols['lf'].append(lf)
 
-        def cat(name, shape):
-            return np.concatenate(cols[name]) if cols[name] else np.zeros(shape)
-        obs = BAObservations(cat('pp', 0).astype(np.int64), cat('pl', 0).astype(np.int64),
-                             cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
-                             cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
-                             cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)))
-        refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
-                cat('lf', 0).astype(np.int64))
-        return obs, refs
+def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.ndarray,
+                        ln_ids: np.ndarray, poses_cw: np.ndarray, lines: np.ndarray
+                        ) -> tuple:
+    """Collect the BA observations that keyframes `kfs` make of landmarks `pt_ids`/`ln_ids`.
+
+    Args:
+        map_: the map (the caller holds its lock).
+        kfs: keyframes in pose-index order; poses_cw: [K, 4, 4] their poses.
+        pt_ids, ln_ids: sorted landmark ids [L], [M]; in_pts: id_mask(pt_ids, ...).
+        lines: [M, 6] endpoints [P, Q] of ln_ids.
+
+    Returns:
+        (BAObservations, (point pose idx, keypoint idx, line pose idx, segment idx)).
+    """
+    # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
+    # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
+    cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
+                            'bq', 'lf')}
+    in_lns = id_mask(ln_ids, len(map_.lines))
+    for k_i, kf in enumerate(kfs):
+        feat = np.flatnonzero(in_pts[kf.point_lm])
+        pts = kf.features.points
+        cols['pp'].append(np.full(len(feat), k_i))
+        cols['pl'].append(np.searchsorted(pt_ids, kf.point_lm[feat]))
+        cols['uv'].append(pts.uv[feat])
+        cols['d'].append(pts.depth[feat])
+        cols['s2'].append(pts.sigma2[feat])
+        cols['pf'].append(feat)
+        if len(ln_ids):
+            lf = np.flatnonzero(in_lns[kf.line_lm])
+            li = np.searchsorted(ln_ids, kf.line_lm[lf])
+            lns = kf.features.lines
+            seg, bp, bq = orient_observations(lines[li, :3], lines[li, 3:], lns.seg[lf],
+                                              lns.P_c[lf], lns.Q_c[lf], poses_cw[k_i])
+            cols['lp'].append(np.full(len(lf), k_i))
+            cols['ll'].append(li)
+            cols['seg'].append(seg)
+            cols['bp'].append(bp)
+            cols['bq'].append(bq)
+            cols['lf'].append(lf)
+
+    def cat(name, shape):
+        return np.concatenate(cols[name]) if cols[name] else np.zeros(shape)
+    obs = BAObservations(cat('pp', 0).astype(np.int64), cat('pl', 0).astype(np.int64),
+                         cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
+                         cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
+                         cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)))
+    refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
+            cat('lf', 0).astype(np.int64))
+    return obs, refs
 

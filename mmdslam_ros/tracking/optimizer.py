@@ -38,6 +38,7 @@ _COST_TOL = 1e-12  # stop when an accepted step lowers the cost by less than thi
 # decrease of 1e-5, is far below the pose noise and another linearisation buys nothing.
 _POSE_STEP_TOL = 1e-5
 _POSE_COST_TOL = 1e-5
+_DENSE_W_MAX = 8_000_000  # entries of a dense pose-landmark block W (64 MB) before sparse
 
 
 @dataclass
@@ -397,7 +398,11 @@ class _BAProblem:
         gp = np.zeros((Kf, 6))
         Hll = [np.zeros((len(f), d, d)) for f, d in zip(self.free_lms, self.dims)]
         gl = [np.zeros((len(f), d)) for f, d in zip(self.free_lms, self.dims)]
-        W = [np.zeros((Kf, len(f), 6, d)) for f, d in zip(self.free_lms, self.dims)]
+        # Global BA (hundreds of keyframes, tens of thousands of landmarks) would need a
+        # dense W of gigabytes; above _DENSE_W_MAX entries W is assembled sparse instead.
+        sparse_w = [Kf * len(f) * 6 * d > _DENSE_W_MAX for f, d in zip(self.free_lms, self.dims)]
+        W = [([], [], []) if sp else np.zeros((Kf, len(f), 6, d))
+             for sp, f, d in zip(sparse_w, self.free_lms, self.dims)]
         for block, lin, use, ops in zip(self.blocks, lins, self.uses, self.ops):
             n = len(block)
             if n == 0:
@@ -419,14 +424,31 @@ class _BAProblem:
             Hll[gi] += (ops['lm'] @ blocks_n[:, 6:, 6:].reshape(n, d * d)).reshape(Lf, d, d)
             gl[gi] += ops['lm'] @ grad_n[:, 6:]
             sel_b, kp_b, kl_b, unique = ops['pair']
-            if unique:  # the usual case: a block sees each landmark once per keyframe
+            if sparse_w[gi]:
+                W[gi][0].append(kp_b)
+                W[gi][1].append(kl_b)
+                W[gi][2].append(blocks_n[sel_b, :6, 6:])
+            elif unique:  # the usual case: a block sees each landmark once per keyframe
                 W[gi][kp_b, kl_b] += blocks_n[sel_b, :6, 6:]
             else:
                 np.add.at(W[gi], (kp_b, kl_b), blocks_n[sel_b, :6, 6:])
         # [Kf, Lf, 6, d] -> one dense [6·Kf, d·Lf] matrix for the Schur products.
-        W = [w.transpose(0, 2, 1, 3).reshape(6 * Kf, len(f) * d)
-             for w, f, d in zip(W, self.free_lms, self.dims)]
+        W = [_sparse_w(w, Kf, len(f), d) if sp else
+             w.transpose(0, 2, 1, 3).reshape(6 * Kf, len(f) * d)
+             for sp, w, f, d in zip(sparse_w, W, self.free_lms, self.dims)]
         return NormalEquations(Hpp, gp, Hll, gl, W)
+
+
+def _sparse_w(parts, Kf: int, Lf: int, d: int) -> scipy.sparse.csr_matrix:
+    """Return the [6·Kf, d·Lf] pose-landmark block row from (kp, kl, [n, 6, d]) parts."""
+    if not parts[0]:
+        return scipy.sparse.csr_matrix((6 * Kf, d * Lf))
+    kp, kl, vals = (np.concatenate(p) for p in parts)
+    rows = (6 * kp[:, None, None] + np.arange(6)[None, :, None]).repeat(d, axis=2)
+    cols = (d * kl[:, None, None] + np.arange(d)[None, None, :]).repeat(6, axis=1)
+    # coo -> csr sums duplicated (pose, landmark) pairs, as np.add.at does densely.
+    return scipy.sparse.coo_matrix((vals.ravel(), (rows.ravel(), cols.ravel())),
+                                   shape=(6 * Kf, d * Lf)).tocsr()
 
 
 def build_normal_equations(poses_cw, fixed_poses, landmark_groups, blocks,
@@ -495,7 +517,8 @@ def solve_schur(eq: NormalEquations, lam: float):
             continue
         # Y = W·Hll⁻¹, computed as (Hll⁻¹·Wᵀ)ᵀ since the blocks are symmetric.
         Y = (_block_diagonal(Hinv) @ W.T).T
-        S -= Y @ W.T
+        YW = Y @ W.T
+        S -= YW.toarray() if scipy.sparse.issparse(YW) else YW
         b += Y @ gl.reshape(-1)
     if Kf:
         try:
@@ -511,7 +534,7 @@ def solve_schur(eq: NormalEquations, lam: float):
         if Lf == 0:
             dls.append(np.zeros((0, d)))
             continue
-        rhs = -gl - (dp.reshape(-1) @ W).reshape(Lf, d)
+        rhs = -gl - np.asarray(W.T @ dp.reshape(-1)).reshape(Lf, d)
         dls.append(np.matmul(Hinv, rhs[:, :, None])[:, :, 0])
     return dp, dls
 
@@ -525,6 +548,7 @@ def solve_dense(eq: NormalEquations, lam: float):
     H[:6 * Kf, :6 * Kf] = scipy.linalg.block_diag(*eq.Hpp) if Kf else 0.0
     g = np.concatenate([eq.gp.reshape(-1)] + [gl.reshape(-1) for gl in eq.gl])
     for i, (Hll, W) in enumerate(zip(eq.Hll, eq.W)):
+        W = W.toarray() if scipy.sparse.issparse(W) else W
         a, z = offsets[i + 1], offsets[i + 2]
         if z > a:
             H[a:z, a:z] = scipy.linalg.block_diag(*Hll)

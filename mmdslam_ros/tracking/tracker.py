@@ -27,6 +27,7 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.features import FeatureExtractor, FrameFeatures, clean_depth
+from mmdslam_ros.tracking.global_ba import global_bundle_adjust
 from mmdslam_ros.tracking.landmarks import KeyFrame, Map
 from mmdslam_ros.tracking.local_mapping import LocalMapper, create_landmarks
 from mmdslam_ros.tracking.matching import match_by_projection, match_lines
@@ -103,12 +104,31 @@ class Tracker:
         self._records: list[Keyframe] = []
         self.stats = {'frames': 0, 'keyframes': 0, 'lost': 0, 'relocalised': 0, 'skipped': 0,
                       'ba_runs': 0, 'mean_ba_ms': 0.0, 'lines_matched': 0,
-                      'line_residuals': 0}
+                      'line_residuals': 0, 'loops_detected': 0, 'loops_accepted': 0,
+                      'loops_rejected': 0, 'global_ba_count': 0, 'global_ba_ms': 0.0}
 
     def close(self) -> None:
         """Stop the local-mapping thread (after it finished the queued keyframes)."""
         if self._mapper is not None:
             self._mapper.close()
+
+    def optimize_global(self) -> dict:
+        """Run global BA over all keyframes, points and lines now (blocking; eq. 7).
+
+        Waits for a running local BA or loop correction, not for tracking. The new
+        keyframe poses reach the mapper through `pop_pose_corrections`.
+
+        Returns:
+            The report of `global_ba.global_bundle_adjust` (ok, keyframes, points, lines,
+            iterations, initial_cost, final_cost, time_ms, message).
+        """
+        with self._mapper.ba_lock:
+            report = global_bundle_adjust(self.map, self.camera, self.cfg)
+        if report['ok']:
+            self.stats['global_ba_count'] += 1
+            self.stats['global_ba_ms'] += report['time_ms']
+            self._mapper.publish_corrections()
+        return report
 
     # --- public queries --------------------------------------------------------------------
     def pop_keyframes(self) -> list[Keyframe]:

@@ -1,0 +1,121 @@
+"""Global bundle adjustment over the whole map (paper §III-A, eq. 7 solved by LM as eq. 8).
+
+The same four error terms and Huber kernels as local BA, but over every keyframe and
+every landmark, with only the first keyframe fixed (the gauge). The problem is gathered
+under the map lock, solved outside it (tracking goes on), and written back under the
+lock. Keyframes that tracking added meanwhile are moved with the correction of the
+nearest older optimised keyframe, and landmarks created meanwhile with the correction of
+the keyframe that created them, as ORB-SLAM propagates its global BA through the
+spanning tree.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.tracking.ba_problem import local_bundle_adjust
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.landmarks import Map, id_mask
+from mmdslam_ros.tracking.local_mapping import gather_observations
+
+
+def _empty_report(n_kf: int, reason: str) -> dict:
+    return {'ok': False, 'keyframes': n_kf, 'points': 0, 'lines': 0, 'iterations': 0,
+            'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': reason}
+
+
+def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
+                         iterations: int | None = None) -> dict:
+    """Refine all keyframe poses, map points and map lines jointly (eq. 7, LM of eq. 8).
+
+    The caller serialises this with the other map optimisations (LocalMapper.ba_lock);
+    tracking may keep adding keyframes and landmarks while it runs.
+
+    Args:
+        map_: the tracker's map.
+        camera: intrinsics of every keyframe.
+        cfg: tracker configuration (error-term weights, `global_ba_iterations`).
+        iterations: LM iterations; None uses `cfg.global_ba_iterations`.
+
+    Returns:
+        A report: ok, keyframes, points, lines, iterations, initial_cost, final_cost,
+        time_ms, message.
+    """
+    t0 = time.perf_counter()
+    iterations = cfg.global_ba_iterations if iterations is None else iterations
+    with map_.lock:
+        kf_ids = sorted(map_.keyframes)
+        if len(kf_ids) < 2:
+            return _empty_report(len(kf_ids), 'fewer than two keyframes: nothing to optimise')
+        kfs = [map_.keyframes[i] for i in kf_ids]
+        pt_ids = map_.local_points(kf_ids)
+        ln_ids = map_.local_lines(kf_ids) if cfg.use_lines else np.zeros(0, np.int64)
+        if len(pt_ids) == 0:
+            return _empty_report(len(kf_ids), 'the map has no points')
+        old_T_wc = {k.id: k.T_wc.copy() for k in kfs}
+        n_pts_before, n_lns_before = len(map_.points), len(map_.lines)
+        poses_cw = np.array([se3_inverse(k.T_wc) for k in kfs])
+        points = map_.points.pos[pt_ids].copy()
+        lines = np.hstack([map_.lines.P[ln_ids], map_.lines.Q[ln_ids]])
+        obs, refs = gather_observations(map_, kfs, pt_ids, id_mask(pt_ids, len(map_.points)),
+                                        ln_ids, poses_cw, lines)
+    fixed = np.zeros(len(kfs), bool)
+    fixed[0] = True  # the first keyframe is the world frame (gauge)
+    new_poses, new_points, new_lines, p_in, l_in, res = local_bundle_adjust(
+        poses_cw, fixed, points, lines, obs, camera, cfg, iterations=iterations)
+    if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()
+            and np.isfinite(new_lines).all()):
+        warnings.warn('global BA diverged; the map is left as it was', RuntimeWarning,
+                      stacklevel=2)
+        return _empty_report(len(kfs), 'diverged')
+    with map_.lock:
+        corr = {}
+        for k, T_cw in zip(kfs, new_poses):
+            k.T_wc = se3_inverse(T_cw)
+            corr[k.id] = k.T_wc @ se3_inverse(old_T_wc[k.id])
+        _propagate(map_, corr, kf_ids, n_pts_before, n_lns_before)
+        alive = map_.points.alive[pt_ids]
+        map_.points._cols['pos'][pt_ids[alive]] = new_points[alive]
+        if len(ln_ids):
+            alive_l = map_.lines.alive[ln_ids]
+            map_.lines._cols['P'][ln_ids[alive_l]] = new_lines[alive_l, :3]
+            map_.lines._cols['Q'][ln_ids[alive_l]] = new_lines[alive_l, 3:]
+        pt_kf, pt_feat, ln_kf, ln_feat = refs
+        for pose_i in np.unique(pt_kf[~p_in]):
+            kfs[pose_i].point_lm[pt_feat[~p_in & (pt_kf == pose_i)]] = -1
+        for pose_i in np.unique(ln_kf[~l_in]):
+            kfs[pose_i].line_lm[ln_feat[~l_in & (ln_kf == pose_i)]] = -1
+    return {'ok': True, 'keyframes': len(kfs), 'points': len(pt_ids), 'lines': len(ln_ids),
+            'iterations': res.n_iterations, 'initial_cost': float(res.cost_history[0]),
+            'final_cost': float(res.cost_history[-1]),
+            'time_ms': 1e3 * (time.perf_counter() - t0), 'message': ''}
+
+
+def _propagate(map_: Map, corr: dict, optimised: list[int], n_pts: int, n_lns: int) -> None:
+    """Move keyframes and landmarks added during an optimisation with their parent's fix.
+
+    Args:
+        corr: {optimised keyframe id: C = T_wc_new @ inv(T_wc_old)}, updated in place with
+            the corrections of the keyframes added since.
+        optimised: sorted ids of the optimised keyframes.
+        n_pts, n_lns: table sizes when the problem was gathered (newer ids were added).
+    """
+    opt = np.asarray(optimised)
+    for kf_id in sorted(map_.keyframes):
+        if kf_id in corr:
+            continue
+        parent = opt[max(0, np.searchsorted(opt, kf_id) - 1)]
+        corr[kf_id] = corr[int(parent)]
+        kf = map_.keyframes[kf_id]
+        kf.T_wc = corr[kf_id] @ kf.T_wc
+    for table, n, cols in ((map_.points, n_pts, ('pos',)), (map_.lines, n_lns, ('P', 'Q'))):
+        for lm in range(n, len(table)):
+            C = corr.get(int(table.first_kf[lm]))
+            if C is None:
+                continue
+            for c in cols:
+                table._cols[c][lm] = transform_points(C, table._cols[c][lm][None])[0]
