@@ -178,7 +178,7 @@ def test_tum_non_numeric_pose_names_line(tmp_path):
 def test_tum_missing_and_corrupt_files(tmp_path):
     folder, stamps, _ = make_tum(tmp_path, n=3)
     (folder / 'rgb' / f'{stamps[1]:.6f}.png').unlink()
-    seq = TUMSequence(folder)
+    seq = TUMSequence(folder, strict=True)
     with pytest.raises(DatasetError, match=rf'{stamps[1]:.6f}\.png: missing'):
         seq[1]
     depth_file = folder / (folder / 'depth.txt').read_text().splitlines()[3 + 2].split()[1]
@@ -249,7 +249,12 @@ def test_replica_mismatched_counts_and_bad_traj_line(tmp_path):
 def test_replica_camera_size_mismatch_names_file(tmp_path):
     folder, _ = make_replica(tmp_path)  # 64x48 images, the Replica camera is 1200x680
     with pytest.raises(DatasetError, match=r'frame000000\.jpg: colour is 64x48'):
-        ReplicaSequence(folder)[0]
+        ReplicaSequence(folder, strict=True)[0]
+    # Not strict: every frame fails the size check when opening, and the error says why.
+    with pytest.raises(DatasetError, match=r'none of the 3 .*depth000000\.png: depth image is '
+                       r'64x48, the camera is 1200x680'), warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        ReplicaSequence(folder)
 
 
 # --- ScanNet ------------------------------------------------------------------------------
@@ -297,7 +302,7 @@ def test_open_source_detects_layouts(tmp_path):
         assert isinstance(open_source(scannet), ScanNetSequence)
     assert (detect_kind(tum), detect_kind(replica)) == ('tum', 'replica')
     assert isinstance(open_source(tum), TUMSequence)
-    assert len(open_source(replica)) == 3
+    assert len(open_source(replica, strict=True)) == 3
     (tmp_path / 'empty').mkdir()
     with pytest.raises(DatasetError, match='unknown dataset layout'):
         open_source(tmp_path / 'empty')

@@ -20,7 +20,7 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import decode_image, encode_image
-from mmdslam_ros.datasets.sequence import FrameSequence, sequence_name
+from mmdslam_ros.datasets.sequence import FrameSequence, FrameSkipped, sequence_name
 from mmdslam_ros.datasets.tum import associate, interpolate_poses
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat
@@ -154,7 +154,8 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
                       unit='frame')
     try:
         with Writer(out_path, version=9, storage_plugin=plugin) as writer:
-            _write_frames(writer, store, make, seq, frames, depth_encoding, topics, out_path)
+            count = _write_frames(writer, store, make, seq, frames, depth_encoding, topics,
+                                  out_path)
     except BaseException:
         # A half-written bag would pass for a short recording: remove it.
         shutil.rmtree(out_path, ignore_errors=True)
@@ -165,7 +166,8 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
 
 
 def _write_frames(writer, store, make: _MessageFactory, seq, frames, depth_encoding: str,
-                  topics: TopicNames, out_path: Path) -> None:
+                  topics: TopicNames, out_path: Path) -> int:
+    """Write each frame's messages; return how many frames were written."""
     conns = {
         'color': writer.add_connection(topics.color, IMAGE_TYPE, typestore=store),
         'depth': writer.add_connection(topics.depth, IMAGE_TYPE, typestore=store),
@@ -173,8 +175,12 @@ def _write_frames(writer, store, make: _MessageFactory, seq, frames, depth_encod
         'gt': writer.add_connection(topics.groundtruth, POSE_TYPE, typestore=store),
     }
     last_ns = None
+    written = 0
     for i in frames:
-        frame: RGBDFrame = seq[i]
+        try:
+            frame: RGBDFrame = seq[i]
+        except FrameSkipped:
+            continue            # the reader warned and counted it
         cam = frame.camera
         if frame.color.shape != (cam.height, cam.width, 3) or frame.depth.shape != (
                 cam.height, cam.width):
@@ -195,6 +201,8 @@ def _write_frames(writer, store, make: _MessageFactory, seq, frames, depth_encod
             messages.append(('gt', make.pose(ns, frame.gt_pose), POSE_TYPE))
         for key, msg, msgtype in messages:
             writer.write(conns[key], ns, store.serialize_cdr(msg, msgtype))
+        written += 1
+    return written
 
 
 def resolve_bag_path(path: str | Path) -> Path:
@@ -265,7 +273,7 @@ class BagSequence(FrameSequence):
     """
 
     def __init__(self, path: str | Path, topics: TopicNames = TopicNames(),
-                 max_dt: float = 0.02, camera: Camera | None = None):
+                 max_dt: float = 0.02, camera: Camera | None = None, strict: bool = False):
         """Index the bag: stamps of colour and depth, the camera and the ground truth.
 
         Args:
@@ -273,6 +281,9 @@ class BagSequence(FrameSequence):
             topics: topic names to read.
             max_dt: largest colour/depth (and ground truth) stamp difference, seconds.
             camera: intrinsics, instead of the first camera_info.
+            strict: raise on a corrupt image message instead of skipping its frame with
+                a SkippedFrameWarning (`seq[i]` raises FrameSkipped, iteration steps over
+                it; see `FrameSequence`).
         """
         self.path = Path(path)
         self.topics = topics
@@ -281,6 +292,7 @@ class BagSequence(FrameSequence):
         self._reader = open_reader(self.path)
         try:
             self._index(max_dt, camera)
+            self._init_skipping(strict)
         except Exception:
             self.close()
             raise

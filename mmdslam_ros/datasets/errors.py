@@ -18,4 +18,5 @@ class DatasetError(ValueError):
         where = f'{path}:{line}' if line is not None else str(path)
         super().__init__(f'{where}: {problem}')
         self.path = str(path)
+        self.problem = problem
         self.line = line

@@ -81,6 +81,64 @@ def read_depth_png(path: str | Path, scale: float) -> np.ndarray:
     return depth.astype(np.float32) / np.float32(scale)
 
 
+_PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
+_PNG_IEND = b'IEND\xaeB`\x82'
+
+
+def image_file_problem(path: str | Path, kind: str, size: tuple[int, int] | None = None,
+                       depth: bool = False) -> str | None:
+    """Say what is wrong with an image file from its header and tail, without decoding it.
+
+    A cheap check of every frame at open time (a few dozen bytes per file) finds the usual
+    casualties of a long recording or copy: missing, empty and truncated files, and depth
+    images of the wrong size or bit depth. Damage inside the compressed data shows only
+    when the frame is decoded.
+
+    Args:
+        path: the image file.
+        kind: what it is ('colour image', 'depth image'), for the message.
+        size: expected (width, height), or None to accept any (PNG only).
+        depth: the file must be a 16-bit single-channel PNG.
+
+    Returns:
+        The problem in words, or None when the file looks whole.
+    """
+    path = Path(path)
+    try:
+        with open(path, 'rb') as f:
+            head = f.read(33)
+            f.seek(0, 2)
+            n_bytes = f.tell()
+            f.seek(max(0, n_bytes - 16))
+            tail = f.read()
+    except FileNotFoundError:
+        return f'missing {kind} file'
+    except OSError as exc:
+        return f'cannot read {kind} file: {exc}'
+    if n_bytes == 0:
+        return f'empty {kind} file (0 bytes)'
+    if head.startswith(_PNG_SIGNATURE):
+        if len(head) < 33 or head[12:16] != b'IHDR':
+            return f'{kind}: PNG header is cut short'
+        width, height = int.from_bytes(head[16:20], 'big'), int.from_bytes(head[20:24], 'big')
+        bits, colour_type = head[24], head[25]
+        if not tail.endswith(_PNG_IEND):
+            return f'truncated {kind}: the PNG has no end chunk ({n_bytes} bytes)'
+        if depth and (bits != 16 or colour_type != 0):
+            return (f'depth PNG must be 16-bit single channel, got {bits}-bit colour type '
+                    f'{colour_type}')
+        if size is not None and (width, height) != tuple(size):
+            return f'{kind} is {width}x{height}, the camera is {size[0]}x{size[1]}'
+        return None
+    if head.startswith(b'\xff\xd8'):
+        if depth:
+            return 'depth image is a JPEG, not a 16-bit PNG'
+        if b'\xff\xd9' not in tail:
+            return f'truncated {kind}: the JPEG has no end marker ({n_bytes} bytes)'
+        return None
+    return None    # another format OpenCV may read (TIFF, BMP...): decoding will tell
+
+
 def read_camera_yaml(path: str | Path) -> tuple[Camera, float | None]:
     """Read a camera file of `config/cameras` (fx fy cx cy width height [depth_scale]).
 

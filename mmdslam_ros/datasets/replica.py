@@ -21,13 +21,31 @@ REPLICA_DEPTH_SCALE = 6553.5
 
 def numbered_files(folder: Path, pattern: str) -> list[Path]:
     """List files whose name matches `pattern` (one integer group), in numeric order."""
+    return list(numbered_map(folder, pattern).values())
+
+
+def numbered_map(folder: Path, pattern: str) -> dict[int, Path]:
+    """Map the frame number of each file matching `pattern` to its path, in numeric order."""
     regex = re.compile(pattern)
     found = []
     for path in folder.iterdir() if folder.is_dir() else ():
         match = regex.fullmatch(path.name)
         if match:
             found.append((int(match.group(1)), path))
-    return [p for _, p in sorted(found)]
+    return dict(sorted(found))
+
+
+def fill_gaps(numbered: dict[int, Path], numbers, folder: Path,
+              missing_name: str) -> list[Path] | None:
+    """Return the files of the frames `numbers`, a missing one as the path it should have.
+
+    Returns None when a file's number is not among `numbers` (the listing cannot be
+    trusted, so pairing by number would be a guess).
+    """
+    numbers = list(numbers)
+    if not set(numbered) <= set(numbers):
+        return None
+    return [numbered.get(k, folder / missing_name.format(k)) for k in numbers]
 
 
 def read_matrix_rows(path: Path) -> np.ndarray:
@@ -65,7 +83,7 @@ class ReplicaSequence(FrameSequence):
     """A NICE-SLAM Replica scene folder, read lazily in the sequence protocol."""
 
     def __init__(self, path: str | Path, fps: float = 30.0, camera: Camera | None = None,
-                 depth_scale: float = REPLICA_DEPTH_SCALE):
+                 depth_scale: float = REPLICA_DEPTH_SCALE, strict: bool = False):
         """Index results/ and read traj.txt.
 
         Args:
@@ -73,17 +91,29 @@ class ReplicaSequence(FrameSequence):
             fps: frame rate used to invent stamps (i / fps).
             camera: intrinsics, if the render differs from the standard one.
             depth_scale: PNG value per metre.
+            strict: raise on the first unreadable image instead of skipping its frame
+                with a SkippedFrameWarning (see `FrameSequence`).
         """
         self.path = Path(path)
         results = self.path / 'results'
         if not results.is_dir():
             raise DatasetError(results, 'missing Replica results/ folder')
         self.name = self.path.resolve().name
-        self._color_files = numbered_files(results, r'frame(\d+)\.(?:jpg|png)')
-        self._depth_files = numbered_files(results, r'depth(\d+)\.png')
+        colors = numbered_map(results, r'frame(\d+)\.(?:jpg|png)')
+        depths = numbered_map(results, r'depth(\d+)\.png')
+        self._color_files, self._depth_files = list(colors.values()), list(depths.values())
         traj = self.path / 'traj.txt'
         self.gt_poses = read_matrix_rows(traj)
         counts = (len(self._color_files), len(self._depth_files), len(self.gt_poses))
+        if len(set(counts)) != 1 and not strict and counts[2] > 0:
+            # A frame whose image went missing: pair by number, skip that frame below.
+            suffix = self._color_files[0].suffix if self._color_files else '.jpg'
+            numbers = range(counts[2])
+            filled = (fill_gaps(colors, numbers, results, 'frame{:06d}' + suffix),
+                      fill_gaps(depths, numbers, results, 'depth{:06d}.png'))
+            if None not in filled:
+                self._color_files, self._depth_files = filled
+                counts = (counts[2],) * 3
         if len(set(counts)) != 1 or counts[0] == 0:
             raise DatasetError(self.path, f'mismatched Replica counts: {counts[0]} colour '
                                f'frame*.jpg, {counts[1]} depth*.png in results/, {counts[2]} '
@@ -91,3 +121,4 @@ class ReplicaSequence(FrameSequence):
         self.camera = camera or REPLICA_CAMERA
         self.depth_scale = float(depth_scale)
         self.stamps = np.arange(counts[0], dtype=np.float64) / float(fps)
+        self._skip_unreadable(strict)

@@ -36,15 +36,19 @@ def detect_kind(path: str | Path) -> str:
                        '(metadata.yaml, .mcap, .db3)')
 
 
-def open_source(path: str | Path, kind: str | None = None, **options):
+def open_source(path: str | Path, kind: str | None = None, strict: bool = False, **options):
     """Open a dataset folder or bag as a sequence (len, [i] -> RGBDFrame, .camera, ...).
 
     Args:
         path: dataset folder, rosbag2 folder or bare .mcap / .db3 file.
         kind: one of KINDS; detected from the layout when None.
+        strict: raise DatasetError on the first unreadable frame; by default such a frame
+            is skipped with a SkippedFrameWarning and recorded in `seq.skipped` (see
+            datasets/sequence.py).
         **options: passed to the reader (e.g. camera=, max_dt=, topics=).
     """
     kind = kind or detect_kind(path)
+    options['strict'] = strict
     if kind == 'tum':
         from mmdslam_ros.datasets.tum import TUMSequence
         return TUMSequence(path, **options)

@@ -190,7 +190,7 @@ class TUMSequence(FrameSequence):
     """A TUM RGB-D sequence folder, read lazily in the sequence protocol."""
 
     def __init__(self, path: str | Path, camera: Camera | None = None, max_dt: float = 0.02,
-                 depth_scale: float | None = None):
+                 depth_scale: float | None = None, strict: bool = False):
         """Index the folder: lists, association, ground truth and intrinsics.
 
         Args:
@@ -199,6 +199,8 @@ class TUMSequence(FrameSequence):
                 the folder name.
             max_dt: largest stamp difference (s) for association and ground truth.
             depth_scale: PNG value per metre; else camera.yaml's, else 5000.
+            strict: raise on the first unreadable image instead of skipping its frame
+                with a SkippedFrameWarning (see `FrameSequence`).
         """
         self.path = Path(path)
         if not self.path.is_dir():
@@ -229,3 +231,4 @@ class TUMSequence(FrameSequence):
                                   else freiburg_camera(self.path))
         self.camera = camera
         self.depth_scale = float(depth_scale or yaml_scale or TUM_DEPTH_SCALE)
+        self._skip_unreadable(strict)

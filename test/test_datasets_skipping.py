@@ -1,0 +1,144 @@
+"""Corrupt or missing frames: skipped with a named warning and counted, or raised if strict."""
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+from test_datasets_readers import _depth_raw, make_replica, make_scannet, make_tum
+
+from mmdslam_ros.datasets.bag import write_bag
+from mmdslam_ros.datasets.errors import DatasetError
+from mmdslam_ros.datasets.replica import ReplicaSequence
+from mmdslam_ros.datasets.scannet import ScanNetSequence
+from mmdslam_ros.datasets.sequence import FrameSkipped, SkippedFrameWarning
+from mmdslam_ros.datasets.sources import open_source
+from mmdslam_ros.datasets.tum import TUMSequence
+
+N = 8
+BAD = 5
+
+
+def _depth_file(folder, i):
+    return folder / (folder / 'depth.txt').read_text().splitlines()[3 + i].split()[1]
+
+
+def _color_file(folder, i):
+    return folder / (folder / 'rgb.txt').read_text().splitlines()[3 + i].split()[1]
+
+
+def _truncate(path):
+    data = path.read_bytes()
+    path.write_bytes(data[:len(data) // 2])
+
+
+def _wrong_size(path):
+    assert cv2.imwrite(str(path), _depth_raw(0, 32, 24))
+
+
+DAMAGE = {
+    'truncated': (_truncate, r'truncated depth image'),
+    'missing': (lambda p: p.unlink(), r'missing depth image file'),
+    'zero-byte': (lambda p: p.write_bytes(b''), r'empty depth image file \(0 bytes\)'),
+    'wrong-size': (_wrong_size, r'depth image is 32x24, the camera is 64x48'),
+}
+
+
+@pytest.mark.parametrize('damage', sorted(DAMAGE))
+def test_tum_damaged_depth_is_skipped_with_named_warning(tmp_path, damage):
+    folder, stamps, poses = make_tum(tmp_path, n=N, w=64, h=48)
+    (folder / 'camera.yaml').write_text('fx: 50\nfy: 50\ncx: 31.5\ncy: 23.5\nwidth: 64\n'
+                                        'height: 48\n')
+    bad_file = _depth_file(folder, BAD)
+    damage_fn, reason = DAMAGE[damage]
+    damage_fn(bad_file)
+    with pytest.warns(SkippedFrameWarning, match=rf'{bad_file.name}: skipping frame {BAD} of '
+                      rf'{N}: {reason}'):
+        seq = open_source(folder)
+    assert len(seq) == N - 1 and len(seq.skipped) == 1
+    entry = seq.skipped[0]
+    assert (entry.frame, entry.path) == (BAD, str(bad_file))
+    frames = list(seq)
+    assert [f.index for f in frames] == list(range(N - 1))
+    # The frames after the hole keep their own stamps, poses and images.
+    kept = [k for k in range(N) if k != BAD]
+    np.testing.assert_allclose([f.stamp for f in frames], np.array(stamps)[kept])
+    np.testing.assert_allclose(frames[BAD].gt_pose, poses[BAD + 1], atol=1e-6)
+    np.testing.assert_allclose(frames[BAD].depth, _depth_raw(BAD + 1, 64, 48) / 5000.0,
+                               rtol=1e-6)
+    assert [seq.source_index(i) for i in range(len(seq))] == kept
+    with pytest.raises(DatasetError, match=bad_file.name):
+        list(open_source(folder, strict=True))
+
+
+def test_damage_found_only_when_decoding_is_skipped_by_iteration(tmp_path):
+    folder, _, _ = make_tum(tmp_path, n=N, w=64, h=48)
+    (folder / 'camera.yaml').write_text('fx: 50\nfy: 50\ncx: 31.5\ncy: 23.5\nwidth: 64\n'
+                                        'height: 48\n')
+    bad_file = _color_file(folder, BAD)
+    data = bytearray(bad_file.read_bytes())
+    data[40:-20] = bytes(len(data) - 60)      # intact header and end chunk, garbage inside
+    bad_file.write_bytes(bytes(data))
+    seq = TUMSequence(folder)
+    assert len(seq) == N and not seq.skipped            # the header check passes it
+    with pytest.warns(SkippedFrameWarning, match=rf'{bad_file.name}: skipping frame {BAD}'):
+        frames = list(seq)
+    assert len(frames) == N - 1 and [s.frame for s in seq.skipped] == [BAD]
+    with pytest.raises(FrameSkipped, match=rf'frame {BAD} skipped'):
+        seq[BAD]
+    assert len(seq.skipped) == 1                        # counted once per frame
+    with pytest.raises(DatasetError, match=bad_file.name):
+        TUMSequence(folder, strict=True)[BAD]
+
+
+def test_replica_and_scannet_skip_missing_and_truncated(tmp_path):
+    folder, poses = make_replica(tmp_path, n=4, w=1200, h=680)
+    (folder / 'results' / 'depth000001.png').unlink()
+    _truncate(folder / 'results' / 'frame000002.jpg')
+    with pytest.warns(SkippedFrameWarning) as record:
+        seq = ReplicaSequence(folder)
+    assert len(record) == 2 and len(seq) == 2
+    assert [(s.frame, s.reason) for s in seq.skipped] == [
+        (1, 'missing depth image file'),
+        (2, f'truncated colour image: the JPEG has no end marker '
+            f'({(folder / "results" / "frame000002.jpg").stat().st_size} bytes)')]
+    np.testing.assert_allclose(seq[1].gt_pose, poses[3], atol=1e-8)
+    with pytest.raises(DatasetError, match='mismatched Replica counts'):
+        ReplicaSequence(folder, strict=True)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        scannet, _ = make_scannet(tmp_path, n=4, bad_pose_index=-1)
+    (scannet / 'depth' / '0.png').write_bytes(b'')
+    (scannet / 'color' / '3.jpg').unlink()
+    with pytest.warns(SkippedFrameWarning):
+        seq = ScanNetSequence(scannet)
+    assert [s.frame for s in seq.skipped] == [0, 3] and len(seq) == 2
+    assert seq.camera.width == 64 and len(list(seq)) == 2
+    with pytest.raises(DatasetError):
+        ScanNetSequence(scannet, strict=True)
+
+
+def test_bag_conversion_drops_skipped_frames(tmp_path):
+    folder, stamps, _ = make_tum(tmp_path, n=N, w=64, h=48)
+    (folder / 'camera.yaml').write_text('fx: 50\nfy: 50\ncx: 31.5\ncy: 23.5\nwidth: 64\n'
+                                        'height: 48\n')
+    _truncate(_depth_file(folder, BAD))
+    with pytest.warns(SkippedFrameWarning):
+        seq = open_source(folder)
+    stats = write_bag(seq, tmp_path / 'bag', progress=False)
+    assert stats.frames == N - 1
+    with open_source(tmp_path / 'bag') as bag:
+        assert len(bag) == N - 1 and not bag.skipped
+        np.testing.assert_allclose(bag.stamps, np.delete(stamps, BAD), atol=1e-6)
+
+
+def test_every_frame_unreadable_is_an_error(tmp_path):
+    folder, _, _ = make_tum(tmp_path, n=2, w=64, h=48)
+    (folder / 'camera.yaml').write_text('fx: 50\nfy: 50\ncx: 31.5\ncy: 23.5\nwidth: 64\n'
+                                        'height: 48\n')
+    for i in range(2):
+        _depth_file(folder, i).write_bytes(b'')
+    with pytest.raises(DatasetError, match='none of the 2 listed frames is readable'), \
+            warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        open_source(folder)
