@@ -13,7 +13,7 @@ import sys
 # name -> (module, one-line help)
 COMMANDS = {
     'demo': ('mmdslam_ros.demo', 'synthetic sequence -> bag -> tracker + mapper nodes -> results'),
-    'run': ('mmdslam_ros.pipeline', 'run SLAM on a TUM / Replica / ScanNet folder or a bag'),
+    'run': ('mmdslam_ros.pipeline.cli', 'run SLAM on a TUM / Replica / ScanNet folder or a bag'),
     'synth': ('mmdslam_ros.datasets.synthetic', 'write a synthetic Atlanta-world TUM folder'),
     'convert': ('mmdslam_ros.datasets.convert', 'convert a dataset folder to a rosbag2 bag'),
     'replay': ('mmdslam_ros.nodes.replay_node', 'play a bag onto ROS topics'),

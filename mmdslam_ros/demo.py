@@ -2,7 +2,7 @@
 
 Generates the embedded synthetic room with Kinect-like sensor noise, writes it as an
 MCAP bag with RealSense topic names, replays it through the tracker node in this process
-and the mapper node in a child process over loopback DDS (`pipeline.run_ros`) and writes
+and the mapper node in a child process over loopback DDS (`pipeline.ros.run_ros`) and writes
 results/demo/ like
 `mmdslam run`. The default, 200 frames at 320x240 played at 10 Hz (20 s of hand-held
 motion), is sized to finish well within 10 minutes on 2 CPU cores.
@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     from mmdslam_ros.datasets.bag import write_bag
     from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
     from mmdslam_ros.mapping.config import MapperConfig
-    from mmdslam_ros.pipeline import run_ros, summary_text
+    from mmdslam_ros.pipeline.outputs import summary_text
+    from mmdslam_ros.pipeline.ros import run_ros
     from mmdslam_ros.tracking.config import TrackerConfig
 
     out = Path(args.out)

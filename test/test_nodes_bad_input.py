@@ -16,7 +16,7 @@ pytest.importorskip('rclpy')
 
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy  # noqa
 from mmdslam_ros.nodes import keyframe_topics  # noqa: E402
-from mmdslam_ros.ros_conversions import camera_to_camera_info, image_to_msg  # noqa: E402
+from mmdslam_ros.nodes.messages import camera_to_camera_info, image_to_msg  # noqa: E402
 
 N_GOOD = 24
 

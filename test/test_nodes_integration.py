@@ -20,8 +20,9 @@ from mmdslam_ros.datasets.bag import write_bag  # noqa: E402
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy  # noqa
 from mmdslam_ros.mapping.config import MapperConfig  # noqa: E402
 from mmdslam_ros.nodes import keyframe_topics  # noqa: E402
-from mmdslam_ros.pipeline import InProcessSlam, wait_for_pipeline, write_outputs  # noqa
-from mmdslam_ros.ros_conversions import pose_to_matrix, stamp_to_ns  # noqa: E402
+from mmdslam_ros.nodes.messages import pose_to_matrix, stamp_to_ns  # noqa: E402
+from mmdslam_ros.pipeline.in_process import InProcessSlam, wait_for_pipeline  # noqa: E402
+from mmdslam_ros.pipeline.outputs import write_outputs  # noqa: E402
 from mmdslam_ros.tracking.config import TrackerConfig  # noqa: E402
 
 N_FRAMES = 40

@@ -10,7 +10,7 @@ from mmdslam_ros.geometry import se3_exp
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.nodes import keyframe_topics as kt
 from mmdslam_ros.nodes import messages as m
-from mmdslam_ros.ros_conversions import image_to_msg, pose_to_matrix, stamp_to_ns
+from mmdslam_ros.nodes.messages import image_to_msg, pose_to_matrix, stamp_to_ns
 
 
 def _random_pose(rng):
@@ -135,13 +135,13 @@ def _keyframe(rng, kf_id=7, stamp=12.345678901, h=24, w=32):
 def test_keyframe_bundle_round_trip():
     rng = np.random.default_rng(2)
     kf = _keyframe(rng)
-    parts = kt.keyframe_to_messages(kf)
-    assert set(parts) == set(kt.PARTS)
+    parts = m.keyframe_to_messages(kf)
+    assert set(parts) == set(m.PARTS)
     assert len({stamp_to_ns(p.header.stamp) for p in parts.values()}) == 1
     assert parts['color'].header.frame_id == 'keyframe_7'
     assert parts['pose'].header.frame_id == 'map'
     assert parts['color'].encoding == 'rgb8' and parts['depth'].encoding == '32FC1'
-    back = kt.messages_to_keyframe(parts)
+    back = m.messages_to_keyframe(parts)
     assert back.id == 7 and back.stamp == pytest.approx(kf.stamp, abs=1e-9)
     np.testing.assert_array_equal(back.color, kf.color)
     np.testing.assert_array_equal(back.depth, kf.depth)
@@ -156,21 +156,21 @@ def test_keyframe_bundle_round_trip():
 
 def test_bundle_with_mismatched_image_sizes_is_rejected():
     rng = np.random.default_rng(3)
-    parts = kt.keyframe_to_messages(_keyframe(rng))
+    parts = m.keyframe_to_messages(_keyframe(rng))
     parts['depth'] = image_to_msg(np.ones((10, 10), np.float32), '32FC1', 12.345678901,
                                   'keyframe_7')
     with pytest.raises(ValueError, match='disagree'):
-        kt.messages_to_keyframe(parts)
+        m.messages_to_keyframe(parts)
 
 
 def test_assembler_completes_in_any_order_and_drops_incomplete_after_timeout():
     rng = np.random.default_rng(4)
     warnings = []
     asm = kt.BundleAssembler(timeout_s=1.0, warn=warnings.append)
-    a = kt.keyframe_to_messages(_keyframe(rng, 1, 1.0))
-    b = kt.keyframe_to_messages(_keyframe(rng, 2, 2.0))
-    c = kt.keyframe_to_messages(_keyframe(rng, 3, 3.0))
-    order = list(kt.PARTS)
+    a = m.keyframe_to_messages(_keyframe(rng, 1, 1.0))
+    b = m.keyframe_to_messages(_keyframe(rng, 2, 2.0))
+    c = m.keyframe_to_messages(_keyframe(rng, 3, 3.0))
+    order = list(m.PARTS)
     out = []
     # Interleave a and b in reverse part order; c lacks its lines.
     for part in reversed(order):
@@ -192,8 +192,8 @@ def test_assembler_completes_in_any_order_and_drops_incomplete_after_timeout():
 def test_assembler_counts_malformed_bundle():
     rng = np.random.default_rng(5)
     asm = kt.BundleAssembler(timeout_s=1.0)
-    parts = kt.keyframe_to_messages(_keyframe(rng))
+    parts = m.keyframe_to_messages(_keyframe(rng))
     parts['color'].encoding = 'bgr16'
-    results = [asm.add(p, parts[p], now=0.0) for p in kt.PARTS]
+    results = [asm.add(p, parts[p], now=0.0) for p in m.PARTS]
     assert all(r is None for r in results)
     assert asm.counters.malformed == 1

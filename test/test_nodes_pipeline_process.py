@@ -18,7 +18,7 @@ pytest.importorskip('rclpy')
 from mmdslam_ros.datasets.bag import write_bag  # noqa: E402
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy  # noqa
 from mmdslam_ros.mapping.config import MapperConfig  # noqa: E402
-from mmdslam_ros.pipeline import run_ros  # noqa: E402
+from mmdslam_ros.pipeline.ros import run_ros  # noqa: E402
 from mmdslam_ros.tracking.config import TrackerConfig  # noqa: E402
 
 N_FRAMES = 30

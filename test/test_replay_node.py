@@ -12,10 +12,10 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from test_datasets_bag import CAMERA, make_sequence
 
-from mmdslam_ros import ros_conversions as rc
 from mmdslam_ros.datasets.bag import TopicNames, write_bag
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.geometry import se3_exp
+from mmdslam_ros.nodes import messages as rc
 from mmdslam_ros.nodes import replay_node
 from mmdslam_ros.nodes.replay_node import BagReplayer, parse_remaps
 

@@ -21,132 +21,15 @@ All bundle topics and `keyframe/path` are reliable and transient-local with a de
 history (`bundle_qos_depth`), so a mapper started late still receives every keyframe.
 
 `BundleAssembler` collects parts by stamp; a bundle missing a part after the timeout is
-dropped and counted, never half-used.
+dropped and counted, never half-used. The conversions themselves (`keyframe_to_messages`,
+`messages_to_keyframe`) live with every other message conversion in `nodes.messages`.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-from sensor_msgs.msg import CameraInfo, Image
-
-from mmdslam_ros.camera import Camera
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.nodes.messages import (
-    cloud_points,
-    pack_rgb,
-    parse_point_cloud,
-    point_cloud,
-    pose_stamped,
-    unpack_rgb,
-)
-from mmdslam_ros.ros_conversions import (
-    camera_info_to_camera,
-    camera_to_camera_info,
-    image_to_msg,
-    msg_to_image,
-    pose_to_matrix,
-    stamp_to_ns,
-)
-
-PARTS = ('color', 'depth', 'camera_info', 'pose', 'points', 'lines')
-FRAME_PREFIX = 'keyframe_'
-
-
-def _image_array(msg: Image, encoding: str) -> np.ndarray:
-    if msg.encoding != encoding:
-        raise ValueError(f'keyframe image has encoding {msg.encoding!r}, expected {encoding!r}')
-    return msg_to_image(msg)
-
-
-def camera_from_info(msg: CameraInfo) -> Camera:
-    """Return the pinhole intrinsics of a CameraInfo (ValueError when it is invalid)."""
-    if len(msg.k) != 9:
-        raise ValueError(f'camera_info K has {len(msg.k)} values, expected 9')
-    return camera_info_to_camera(msg)
-
-
-def color_image_msg(color: np.ndarray, seconds: float, frame_id: str) -> Image:
-    """Return an rgb8 Image of colour [H, W, 3] uint8."""
-    return image_to_msg(np.asarray(color, dtype=np.uint8), 'rgb8', seconds, frame_id)
-
-
-def keyframe_frame_id(kf_id: int) -> str:
-    """Return the header.frame_id that carries a keyframe's id."""
-    return f'{FRAME_PREFIX}{int(kf_id)}'
-
-
-def keyframe_id_from_frame(frame_id: str) -> int:
-    """Return the keyframe id in a `keyframe_<id>` frame id."""
-    if not frame_id.startswith(FRAME_PREFIX) or not frame_id[len(FRAME_PREFIX):].isdigit():
-        raise ValueError(f'keyframe frame_id {frame_id!r} is not "{FRAME_PREFIX}<id>"')
-    return int(frame_id[len(FRAME_PREFIX):])
-
-
-def keyframe_to_messages(kf: Keyframe, map_frame: str = 'map') -> dict:
-    """Return part name -> message of one keyframe (the keys of `PARTS`)."""
-    cam_frame = keyframe_frame_id(kf.id)
-    t = float(kf.stamp)
-    pts = np.asarray(kf.points_w, dtype=np.float32).reshape(-1, 3)
-    cols = np.asarray(kf.point_colors, dtype=np.uint8).reshape(-1, 3)
-    if len(cols) != len(pts):
-        cols = np.full((len(pts), 3), 128, np.uint8)
-    points = point_cloud({'x': pts[:, 0], 'y': pts[:, 1], 'z': pts[:, 2],
-                          'rgb': pack_rgb(cols),
-                          'id': np.asarray(kf.point_ids, dtype=np.int64).astype(np.uint32)},
-                         t, map_frame)
-    segs = np.asarray(kf.lines_w, dtype=np.float32).reshape(-1, 2, 3)
-    line_ids = np.repeat(np.asarray(kf.line_ids, dtype=np.int64), 2).astype(np.uint32)
-    ends = segs.reshape(-1, 3)
-    lines = point_cloud({'x': ends[:, 0], 'y': ends[:, 1], 'z': ends[:, 2], 'id': line_ids},
-                        t, map_frame)
-    return {
-        'color': color_image_msg(kf.color, t, cam_frame),
-        'depth': image_to_msg(np.asarray(kf.depth, dtype=np.float32), '32FC1', t, cam_frame),
-        'camera_info': camera_to_camera_info(kf.camera, t, cam_frame),
-        'pose': pose_stamped(kf.T_wc, t, map_frame),
-        'points': points,
-        'lines': lines,
-    }
-
-
-def messages_to_keyframe(parts: dict) -> Keyframe:
-    """Return the Keyframe of a complete bundle (part name -> message).
-
-    Raises:
-        ValueError: naming the part that is missing, inconsistent or malformed.
-    """
-    missing = [p for p in PARTS if p not in parts]
-    if missing:
-        raise ValueError(f'keyframe bundle lacks part(s) {missing}')
-    stamps = {p: stamp_to_ns(parts[p].header.stamp) for p in PARTS}
-    if len(set(stamps.values())) != 1:
-        raise ValueError(f'keyframe bundle parts have different stamps: {stamps}')
-    kf_id = keyframe_id_from_frame(parts['color'].header.frame_id)
-    color = _image_array(parts['color'], 'rgb8')
-    depth = _image_array(parts['depth'], '32FC1')
-    camera = camera_from_info(parts['camera_info'])
-    if color.shape[:2] != depth.shape or color.shape[:2] != (camera.height, camera.width):
-        raise ValueError(f'keyframe {kf_id}: colour {color.shape[:2]}, depth {depth.shape} '
-                         f'and camera_info {camera.height}x{camera.width} disagree')
-    pts = parse_point_cloud(parts['points'])
-    lines = parse_point_cloud(parts['lines'])
-    points_w = cloud_points(pts)
-    n_ends = len(lines.get('x', []))
-    if n_ends % 2:
-        raise ValueError(f'keyframe {kf_id}: keyframe/lines has an odd number of endpoints')
-    lines_w = cloud_points(lines).reshape(-1, 2, 3)
-    return Keyframe(
-        id=kf_id, stamp=stamps['pose'] * 1e-9, color=color, depth=depth, camera=camera,
-        T_wc=pose_to_matrix(parts['pose'].pose),
-        point_ids=pts['id'].astype(np.int64) if 'id' in pts else np.arange(len(points_w)),
-        points_w=points_w,
-        point_colors=(unpack_rgb(pts['rgb']) if 'rgb' in pts
-                      else np.full((len(points_w), 3), 128, np.uint8)),
-        line_ids=(lines['id'][::2].astype(np.int64) if 'id' in lines
-                  else np.arange(len(lines_w))),
-        lines_w=lines_w,
-    )
+from mmdslam_ros.nodes.messages import PARTS, messages_to_keyframe, stamp_to_ns
 
 
 @dataclass

@@ -16,7 +16,6 @@ import json
 import os
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -39,27 +38,10 @@ from mmdslam_ros.nodes.common import (
     ros_argv,
     spin_node,
 )
-
-
-@dataclass(frozen=True)
-class MapperNodeConfig:
-    """Parameters of the mapper node itself (the core's are in MapperConfig)."""
-
-    render_rate_hz: float = 1.0        # ~/render publication rate (0 = off)
-    bundle_timeout_s: float = 5.0      # a bundle still missing a part after this is dropped
-    output_dir: str = 'results/mapper'  # where ~/save_map and shutdown write map.ply
-    save_on_shutdown: bool = True      # write map.ply when the node shuts down
-    train_when_idle: bool = True       # keep training between keyframes (False: fixed budget)
-    train_chunk: int = 10              # iterations per training step of the worker
-    bundle_qos_depth: int = 100        # history of the keyframe topics (transient local)
-    stats_period_s: float = 1.0        # ~/stats publication period (s)
-    warn_period_s: float = 5.0         # one warning per kind at most this often (s)
-    torch_threads: int = 0             # torch intra-op threads (0 = torch's default)
-
-
-RANGES = {'render_rate_hz': (0.0, 100.0), 'bundle_timeout_s': (0.1, 3600.0),
-          'train_chunk': (1, 100000), 'bundle_qos_depth': (50, 100000),
-          'stats_period_s': (0.05, 3600.0), 'torch_threads': (0, 256)}
+from mmdslam_ros.nodes.node_configs import (
+    MAPPER_RANGES,
+    MapperNodeConfig,
+)
 
 
 class MapperNode(Node):
@@ -69,7 +51,7 @@ class MapperNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, MapperNodeConfig)
         self.mapper_cfg = params.declare_config(self, MapperConfig)
-        params.add_validation(self, [MapperNodeConfig, MapperConfig], RANGES)
+        params.add_validation(self, [MapperNodeConfig, MapperConfig], MAPPER_RANGES)
         cfg = self.node_cfg
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
         self.assembler = keyframe_topics.BundleAssembler(
@@ -220,8 +202,8 @@ class MapperNode(Node):
         kf = self.keyframes[self._latest_id]
         with self._train_lock:
             color, _, _ = self.mapper.render(kf.camera, kf.T_wc)
-        msg = keyframe_topics.color_image_msg(np.asarray(color), kf.stamp,
-                                              keyframe_topics.keyframe_frame_id(kf.id))
+        msg = messages.color_image_msg(np.asarray(color), kf.stamp,
+                                       messages.keyframe_frame_id(kf.id))
         self.pub_render.publish(msg)
         self.counts['renders'] += 1
 

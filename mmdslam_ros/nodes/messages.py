@@ -1,26 +1,149 @@
-"""Builders and parsers for the standard messages the nodes publish (DESIGN §4).
+"""Every conversion between ROS messages and the package's types (DESIGN §4).
 
-PointCloud2 (any float32 / uint32 fields, `rgb` packed as PCL does), one LINE_LIST
-MarkerArray of the 3D line map, nav_msgs Path and Odometry, PoseStamped. Standard types
-only, so every topic is introspectable with any ROS tool.
+The one place where arrays, cameras, poses and keyframes become standard messages and
+back (a small cv_bridge plus the rest):
+
+- stamps: float seconds / integer nanoseconds <-> builtin_interfaces/Time;
+- images: rgb8, bgr8, mono8 colour (returned as RGB uint8, mono8 as [H, W]), 16UC1
+  millimetres and 32FC1 metres depth (returned as float32 metres, invalid = 0), honouring
+  `step` and `is_bigendian`; the pixel work is `datasets.images.decode_image` /
+  `encode_image`, shared with the bag reader;
+- CameraInfo <-> Camera; Pose / PoseStamped / Path / Odometry <-> 4x4 poses;
+- PointCloud2 (any float32 / uint32 fields, `rgb` packed as PCL does) and one LINE_LIST
+  MarkerArray of the 3D line map;
+- a `Keyframe` <-> its six bundle messages (`keyframe_to_messages`,
+  `messages_to_keyframe`; the topic layout is described in `keyframe_topics`).
+
+Standard types only, so every topic is introspectable with any ROS tool. Only message
+packages are imported here, never rclpy itself.
 """
 from __future__ import annotations
 
 import numpy as np
-from geometry_msgs.msg import Point, PoseStamped
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
 from nav_msgs.msg import Odometry, Path
-from sensor_msgs.msg import PointCloud2, PointField
+from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from mmdslam_ros.geometry import so3_log
-from mmdslam_ros.ros_conversions import (
-    float_to_stamp,
-    matrix_to_pose,
-    pose_to_matrix,
-    stamp_to_ns,
-)
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.datasets.images import decode_image, encode_image
+from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat, so3_log
+from mmdslam_ros.keyframe import Keyframe
 
+
+# --- stamps, images, camera info, poses ------------------------------------------------
+def float_to_stamp(seconds: float) -> Time:
+    """Convert float seconds to builtin_interfaces/Time (rounded to the nanosecond)."""
+    ns = int(round(float(seconds) * 1e9))
+    return Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+
+
+def stamp_to_float(stamp: Time) -> float:
+    """Convert builtin_interfaces/Time to float seconds."""
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def stamp_to_ns(stamp: Time) -> int:
+    """Convert builtin_interfaces/Time to integer nanoseconds (exact)."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def image_to_msg(image: np.ndarray, encoding: str, stamp: float | Time = 0.0,
+                 frame_id: str = '') -> Image:
+    """Build a sensor_msgs/Image from an RGBDFrame-unit array.
+
+    Args:
+        image: [H, W, 3] uint8 RGB (rgb8, bgr8), [H, W] uint8 (mono8), [H, W] float
+            metres (16UC1 written as rounded millimetres, 32FC1 as is).
+        encoding: rgb8, bgr8, mono8, 16UC1 or 32FC1.
+        stamp: float seconds or a Time.
+        frame_id: header frame.
+
+    Raises:
+        ValueError: unknown encoding or an array of the wrong shape for it.
+    """
+    step, data = encode_image(image, encoding)
+    msg = Image()
+    msg.header = Header(stamp=stamp if isinstance(stamp, Time) else float_to_stamp(stamp),
+                        frame_id=frame_id)
+    msg.height, msg.width = int(image.shape[0]), int(image.shape[1])
+    msg.encoding, msg.is_bigendian, msg.step = encoding, 0, step
+    msg.data = data
+    return msg
+
+
+def msg_to_image(msg: Image) -> np.ndarray:
+    """Decode a sensor_msgs/Image: colour to RGB uint8, depth to float32 metres.
+
+    Raises:
+        ValueError: unknown encoding, or data / step that do not fit width x height.
+    """
+    return decode_image(msg.height, msg.width, msg.encoding, msg.step, bool(msg.is_bigendian),
+                        msg.data)
+
+
+def camera_info_to_camera(msg: CameraInfo) -> Camera:
+    """Read the pinhole intrinsics of a CameraInfo (K and the image size).
+
+    Raises:
+        ValueError: an empty or invalid CameraInfo (K not 9 values, zero focal length
+            or size).
+    """
+    if len(msg.k) != 9:
+        raise ValueError(f'camera_info K has {len(msg.k)} values, expected 9')
+    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or msg.width == 0 or msg.height == 0:
+        raise ValueError(f'camera_info is empty or invalid: K={K.reshape(-1).tolist()}, '
+                         f'size {msg.width}x{msg.height}')
+    return Camera(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+                  int(msg.width), int(msg.height))
+
+
+def camera_to_camera_info(camera: Camera, stamp: float | Time = 0.0,
+                          frame_id: str = '') -> CameraInfo:
+    """Build a CameraInfo of an undistorted pinhole camera (plumb_bob, zero distortion)."""
+    msg = CameraInfo()
+    msg.header = Header(stamp=stamp if isinstance(stamp, Time) else float_to_stamp(stamp),
+                        frame_id=frame_id)
+    msg.width, msg.height = int(camera.width), int(camera.height)
+    msg.distortion_model = 'plumb_bob'
+    msg.d = [0.0] * 5
+    K = camera.K
+    msg.k = K.reshape(-1).tolist()
+    msg.r = np.eye(3).reshape(-1).tolist()
+    P = np.zeros((3, 4))
+    P[:, :3] = K
+    msg.p = P.reshape(-1).tolist()
+    return msg
+
+
+def pose_to_matrix(pose: Pose) -> np.ndarray:
+    """Convert a geometry_msgs/Pose to a 4x4 transform [4, 4] (quaternion normalised).
+
+    Raises:
+        ValueError: a zero or non-finite quaternion.
+    """
+    q = np.array([pose.orientation.x, pose.orientation.y, pose.orientation.z,
+                  pose.orientation.w], dtype=np.float64)
+    norm = np.linalg.norm(q)
+    if not np.isfinite(norm) or norm < 1e-9:
+        raise ValueError(f'pose has an invalid quaternion {q.tolist()}')
+    T = np.eye(4)
+    T[:3, :3] = quat_to_rotation(q / norm)
+    T[:3, 3] = [pose.position.x, pose.position.y, pose.position.z]
+    return T
+
+
+def matrix_to_pose(T: np.ndarray) -> Pose:
+    """Convert a 4x4 rigid transform to a geometry_msgs/Pose."""
+    x, y, z, w = (float(v) for v in rotation_to_quat(T[:3, :3]))
+    return Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
+                orientation=Quaternion(x=x, y=y, z=z, w=w))
+
+
+# --- paths, odometry, point clouds, line markers --------------------------------------
 # PointField datatype -> numpy dtype (little endian; big-endian clouds are byte-swapped).
 _DTYPES = {
     PointField.INT8: np.int8, PointField.UINT8: np.uint8,
@@ -227,3 +350,97 @@ def markers_to_lines(msg: MarkerArray) -> np.ndarray:
     pts = [[p.x, p.y, p.z] for m in msg.markers if m.type == Marker.LINE_LIST
            for p in m.points]
     return np.array(pts, dtype=np.float64).reshape(-1, 2, 3)
+
+
+# --- keyframe bundle ------------------------------------------------------------------
+PARTS = ('color', 'depth', 'camera_info', 'pose', 'points', 'lines')
+FRAME_PREFIX = 'keyframe_'
+
+
+def _image_array(msg: Image, encoding: str) -> np.ndarray:
+    if msg.encoding != encoding:
+        raise ValueError(f'keyframe image has encoding {msg.encoding!r}, expected {encoding!r}')
+    return msg_to_image(msg)
+
+
+def color_image_msg(color: np.ndarray, seconds: float, frame_id: str) -> Image:
+    """Return an rgb8 Image of colour [H, W, 3] uint8."""
+    return image_to_msg(np.asarray(color, dtype=np.uint8), 'rgb8', seconds, frame_id)
+
+
+def keyframe_frame_id(kf_id: int) -> str:
+    """Return the header.frame_id that carries a keyframe's id."""
+    return f'{FRAME_PREFIX}{int(kf_id)}'
+
+
+def keyframe_id_from_frame(frame_id: str) -> int:
+    """Return the keyframe id in a `keyframe_<id>` frame id."""
+    if not frame_id.startswith(FRAME_PREFIX) or not frame_id[len(FRAME_PREFIX):].isdigit():
+        raise ValueError(f'keyframe frame_id {frame_id!r} is not "{FRAME_PREFIX}<id>"')
+    return int(frame_id[len(FRAME_PREFIX):])
+
+
+def keyframe_to_messages(kf: Keyframe, map_frame: str = 'map') -> dict:
+    """Return part name -> message of one keyframe (the keys of `PARTS`)."""
+    cam_frame = keyframe_frame_id(kf.id)
+    t = float(kf.stamp)
+    pts = np.asarray(kf.points_w, dtype=np.float32).reshape(-1, 3)
+    cols = np.asarray(kf.point_colors, dtype=np.uint8).reshape(-1, 3)
+    if len(cols) != len(pts):
+        cols = np.full((len(pts), 3), 128, np.uint8)
+    points = point_cloud({'x': pts[:, 0], 'y': pts[:, 1], 'z': pts[:, 2],
+                          'rgb': pack_rgb(cols),
+                          'id': np.asarray(kf.point_ids, dtype=np.int64).astype(np.uint32)},
+                         t, map_frame)
+    segs = np.asarray(kf.lines_w, dtype=np.float32).reshape(-1, 2, 3)
+    line_ids = np.repeat(np.asarray(kf.line_ids, dtype=np.int64), 2).astype(np.uint32)
+    ends = segs.reshape(-1, 3)
+    lines = point_cloud({'x': ends[:, 0], 'y': ends[:, 1], 'z': ends[:, 2], 'id': line_ids},
+                        t, map_frame)
+    return {
+        'color': color_image_msg(kf.color, t, cam_frame),
+        'depth': image_to_msg(np.asarray(kf.depth, dtype=np.float32), '32FC1', t, cam_frame),
+        'camera_info': camera_to_camera_info(kf.camera, t, cam_frame),
+        'pose': pose_stamped(kf.T_wc, t, map_frame),
+        'points': points,
+        'lines': lines,
+    }
+
+
+def messages_to_keyframe(parts: dict) -> Keyframe:
+    """Return the Keyframe of a complete bundle (part name -> message).
+
+    Raises:
+        ValueError: naming the part that is missing, inconsistent or malformed.
+    """
+    missing = [p for p in PARTS if p not in parts]
+    if missing:
+        raise ValueError(f'keyframe bundle lacks part(s) {missing}')
+    stamps = {p: stamp_to_ns(parts[p].header.stamp) for p in PARTS}
+    if len(set(stamps.values())) != 1:
+        raise ValueError(f'keyframe bundle parts have different stamps: {stamps}')
+    kf_id = keyframe_id_from_frame(parts['color'].header.frame_id)
+    color = _image_array(parts['color'], 'rgb8')
+    depth = _image_array(parts['depth'], '32FC1')
+    camera = camera_info_to_camera(parts['camera_info'])
+    if color.shape[:2] != depth.shape or color.shape[:2] != (camera.height, camera.width):
+        raise ValueError(f'keyframe {kf_id}: colour {color.shape[:2]}, depth {depth.shape} '
+                         f'and camera_info {camera.height}x{camera.width} disagree')
+    pts = parse_point_cloud(parts['points'])
+    lines = parse_point_cloud(parts['lines'])
+    points_w = cloud_points(pts)
+    n_ends = len(lines.get('x', []))
+    if n_ends % 2:
+        raise ValueError(f'keyframe {kf_id}: keyframe/lines has an odd number of endpoints')
+    lines_w = cloud_points(lines).reshape(-1, 2, 3)
+    return Keyframe(
+        id=kf_id, stamp=stamps['pose'] * 1e-9, color=color, depth=depth, camera=camera,
+        T_wc=pose_to_matrix(parts['pose'].pose),
+        point_ids=pts['id'].astype(np.int64) if 'id' in pts else np.arange(len(points_w)),
+        points_w=points_w,
+        point_colors=(unpack_rgb(pts['rgb']) if 'rgb' in pts
+                      else np.full((len(points_w), 3), 128, np.uint8)),
+        line_ids=(lines['id'][::2].astype(np.int64) if 'id' in lines
+                  else np.arange(len(lines_w))),
+        lines_w=lines_w,
+    )

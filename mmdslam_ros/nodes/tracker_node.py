@@ -23,7 +23,6 @@ import threading
 import time
 import traceback
 import warnings
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,7 +43,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mmdslam_ros.frame import RGBDFrame
-from mmdslam_ros.nodes import keyframe_topics, messages, params
+from mmdslam_ros.nodes import messages, params
 from mmdslam_ros.nodes.common import (
     WarningCounters,
     add_node_arguments,
@@ -54,41 +53,18 @@ from mmdslam_ros.nodes.common import (
     sensor_qos,
     spin_node,
 )
+from mmdslam_ros.nodes.messages import msg_to_image, stamp_to_ns
+from mmdslam_ros.nodes.node_configs import (
+    LIVE_PARAMETERS,
+    TRACKER_RANGES,
+    TrackerNodeConfig,
+)
 from mmdslam_ros.nodes.sync import StampSynchronizer
-from mmdslam_ros.ros_conversions import msg_to_image, stamp_to_ns
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
 COLOR_ENCODINGS = ('rgb8', 'bgr8', 'mono8')
 DEPTH_ENCODINGS = ('16UC1', 'mono16', '32FC1')
-
-
-@dataclass(frozen=True)
-class TrackerNodeConfig:
-    """Parameters of the tracker node itself (the core's are in TrackerConfig)."""
-
-    color_topic: str = '/camera/color/image_raw'  # colour image (rgb8 / bgr8 / mono8)
-    depth_topic: str = '/camera/aligned_depth_to_color/image_raw'  # 16UC1 mm or 32FC1 m
-    camera_info_topic: str = '/camera/color/camera_info'  # intrinsics of the colour image
-    approx_sync: bool = True               # pair colour/depth within a slop (False: exact)
-    approx_sync_max_interval: float = 0.02  # largest colour/depth stamp gap paired (s)
-    queue_size: int = 10                   # per-topic queue of the synchroniser and QoS depth
-    sensor_qos: bool = True                # best-effort sensor QoS (False: reliable, keep all)
-    frame_id: str = 'map'                  # frame of poses, paths, lines and map points
-    camera_frame_id: str = 'camera'        # child frame of ~/odom
-    max_pending_frames: int = 2            # frames queued for the tracker; oldest dropped
-    publish_map_every_n: int = 5           # frames between ~/lines, ~/map_points, ~/path
-    warn_period_s: float = 5.0             # one warning per kind at most this often (s)
-    bundle_qos_depth: int = 100            # keyframes kept for late mappers (transient local)
-    output_dir: str = 'results/tracker'    # where ~/save_map writes trajectory and lines
-
-
-# Node parameters applied as soon as they are set; the rest take effect at ~/reset.
-LIVE_PARAMETERS = {'max_pending_frames', 'publish_map_every_n', 'warn_period_s', 'frame_id',
-                   'camera_frame_id', 'output_dir'}
-RANGES = {'approx_sync_max_interval': (0.0, 1.0), 'queue_size': (1, 10000),
-          'max_pending_frames': (1, 10_000_000), 'publish_map_every_n': (1, 100000),
-          'bundle_qos_depth': (50, 100000)}
 
 
 class TrackerNode(Node):
@@ -98,7 +74,7 @@ class TrackerNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, TrackerNodeConfig)
         self.tracker_cfg = params.declare_config(self, TrackerConfig)
-        params.add_validation(self, [TrackerNodeConfig, TrackerConfig], RANGES,
+        params.add_validation(self, [TrackerNodeConfig, TrackerConfig], TRACKER_RANGES,
                               on_change=self._on_params)
         cfg = self.node_cfg
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
@@ -299,7 +275,7 @@ class TrackerNode(Node):
                                f'not one of {DEPTH_ENCODINGS}; frame dropped')
             return None
         try:
-            camera = keyframe_topics.camera_from_info(info)
+            camera = messages.camera_info_to_camera(info)
             color = msg_to_image(color_msg)
             depth = msg_to_image(depth_msg)
         except ValueError as exc:
@@ -324,7 +300,7 @@ class TrackerNode(Node):
     def _publish_keyframes(self) -> None:
         for kf in self.tracker.pop_keyframes():
             self._sent_kf_ids.add(kf.id)
-            for part, msg in keyframe_topics.keyframe_to_messages(
+            for part, msg in messages.keyframe_to_messages(
                     kf, self.node_cfg.frame_id).items():
                 self.pub_bundle[part].publish(msg)
             self.counts['keyframes_sent'] += 1

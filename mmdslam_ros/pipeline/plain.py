@@ -1,0 +1,81 @@
+"""The plain-Python pipeline of `mmdslam run --no-ros` (DESIGN §1).
+
+Feeds a sequence straight to the Tracker and Mapper cores, no DDS: the mapper trains
+`iterations_per_keyframe` iterations after each keyframe, interleaved with tracking,
+then `outputs.write_outputs` evaluates the run.
+"""
+from __future__ import annotations
+
+import time
+import warnings
+
+from mmdslam_ros.pipeline.outputs import write_outputs
+
+
+def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
+             use_mapper: bool = True, progress: bool = True, device=None) -> dict:
+    """Run tracker and mapper on `sequence` without ROS; write and return the results.
+
+    Args:
+        sequence: len, [i] -> RGBDFrame, .camera (any dataset reader).
+        tracker_cfg: TrackerConfig.
+        mapper_cfg: MapperConfig.
+        out_dir: results folder.
+        max_frames: use the first N frames only.
+        use_mapper: False to track only (no map.ply, no render metrics).
+        progress: show a tqdm bar.
+        device: torch device of the mapper (None: its config decides).
+    """
+    from mmdslam_ros.tracking.tracker import Tracker
+
+    n = len(sequence) if max_frames is None else min(len(sequence), int(max_frames))
+    tracker = Tracker(sequence.camera, tracker_cfg)
+    mapper = _make_mapper(mapper_cfg, device) if use_mapper else None
+    timing = {'track_s': 0.0, 'train_s': 0.0, 'iterations': 0}
+    kf_stamps: list[float] = []
+    states: dict[str, int] = {}
+    frames = range(n)
+    if progress:
+        from tqdm import tqdm
+        frames = tqdm(frames, desc='tracking + mapping', unit='frame')
+    t_start = time.perf_counter()
+    for i in frames:
+        frame = sequence[i]
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            result = tracker.track(frame)
+        timing['track_s'] += time.perf_counter() - t0
+        states[result.state] = states.get(result.state, 0) + 1
+        for kf in tracker.pop_keyframes():
+            kf_stamps.append(kf.stamp)
+            if mapper is not None:
+                mapper.add_keyframe(kf)
+                _train(mapper, mapper_cfg.iterations_per_keyframe, timing)
+        corrections = tracker.pop_pose_corrections()
+        if corrections and mapper is not None:
+            mapper.update_poses(corrections)
+    tracker.close()
+    if mapper is not None:
+        final = tracker.keyframe_poses()
+        if final:
+            mapper.update_poses({i: T for i, (_, T) in final.items()})
+    wall = time.perf_counter() - t_start
+    stamps, poses = tracker.trajectory()
+    return write_outputs(out_dir, sequence, n, stamps, poses, kf_stamps, mapper,
+                         {'mode': 'plain-python', 'frames': n, 'wall_s': wall,
+                          'states': states, 'tracker_stats': dict(tracker.stats), **timing})
+
+
+def _make_mapper(mapper_cfg, device):
+    from mmdslam_ros.mapping.mapper import Mapper
+    return Mapper(mapper_cfg, device=device)
+
+
+def _train(mapper, iterations: int, timing: dict) -> None:
+    if iterations <= 0:
+        return
+    t0 = time.perf_counter()
+    mapper.train(iterations)
+    timing['train_s'] += time.perf_counter() - t0
+    timing['iterations'] += iterations

@@ -1,0 +1,195 @@
+"""The node pipeline of `mmdslam run` and `mmdslam demo` (DESIGN §1, §4).
+
+`run_ros` replays a bag through the tracker node on a MultiThreadedExecutor in this
+process and the mapper node in its own process (`nodes.mapper_process`), all over
+loopback DDS; the mapper trains continuously and is topped up to
+`iterations_per_keyframe` x keyframes after the last frame, then saves its PLY, which is
+loaded here for the renders of `outputs.write_outputs`. `ensure_bag` converts a dataset
+folder to a bag first.
+"""
+from __future__ import annotations
+
+import os
+import time
+import warnings
+from pathlib import Path
+
+from mmdslam_ros.pipeline.in_process import InProcessSlam
+from mmdslam_ros.pipeline.outputs import write_outputs
+
+
+def ensure_bag(src: str | Path, work_dir: Path, max_frames: int | None = None,
+               progress: bool = True) -> Path:
+    """Return a bag of `src`, converting it to MCAP under `work_dir` where needed.
+
+    A bag is used as it is unless `max_frames` asks for its first frames only.
+    """
+    from mmdslam_ros.datasets.bag import write_bag
+    from mmdslam_ros.datasets.sources import detect_kind, open_source
+    if detect_kind(src) == 'bag' and max_frames is None:
+        return Path(src)
+    bag = Path(work_dir) / 'input_bag'
+    write_bag(open_source(src), bag, storage='mcap', max_frames=max_frames, progress=progress,
+              overwrite=True)
+    return bag
+
+
+def _tracker_node_values(out_dir: Path) -> dict:
+    # Reliable inputs with room for every frame: the evaluation sees the whole sequence.
+    return {'sensor_qos': False, 'max_pending_frames': 100000, 'queue_size': 100,
+            'output_dir': str(out_dir)}
+
+
+def _torch_threads() -> int:
+    # The tracker (and its BA thread) keeps the other half of the cores.
+    return max(1, (os.cpu_count() or 2) // 2)
+
+
+def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
+            sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
+            progress: bool = True) -> dict:
+    """Replay a bag through the tracker here and the mapper node in a child process.
+
+    The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
+    last frame it tops up until its total reaches `iterations_per_keyframe` x keyframes,
+    then saves map.ply over `~/save_map`, which this process loads to render the
+    evaluation views. The child is always stopped (SIGINT, then kill) on the way out.
+
+    Timings in the results: `tracking_wall_s` (first frame published -> last frame
+    tracked) and `system_fps_live` = frames / tracking_wall_s, `mapping_tail_s` (last
+    frame tracked -> mapper budget reached), `system_fps` = frames / `wall_s` (replay
+    start -> map saved).
+    """
+    from mmdslam_ros.datasets.sources import open_source
+    from mmdslam_ros.mapping.mapper import Mapper
+    from mmdslam_ros.nodes.mapper_process import MapperProcess
+
+    if sequence is None:
+        sequence = open_source(bag_path)
+    n_frames = len(sequence)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_kf = int(mapper_cfg.iterations_per_keyframe)
+    end = time.monotonic() + timeout_s
+    with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
+                       with_mapper=False) as slam:
+        tn = slam.tracker_node
+        mp = MapperProcess(slam.create_node('pipeline_mapper_client'), mapper_cfg,
+                           {'output_dir': str(out_dir), 'train_when_idle': True,
+                            'save_on_shutdown': False, 'render_rate_hz': 0.0,
+                            'stats_period_s': 0.2, 'torch_threads': _torch_threads()},
+                           out_dir)
+        try:
+            mp.start()
+            mp.wait_ready(min(180.0, timeout_s))     # importing torch takes a while
+            t_start = time.perf_counter()
+            replayer = slam.replay(bag_path, rate)
+            t_last = _wait_tracked(tn, mp, replayer, n_frames, end, progress)
+            if tn.tracker is None:
+                raise RuntimeError('the tracker node received no frame (check the bag topics)')
+            tn.tracker.close()
+            tn.publish_keyframe_path()     # the last local BA can end after the last frame
+            n_kf = tn.counts['keyframes_sent']
+            n_paths = tn.counts['kf_paths_sent']
+            if not mp.wait_stats(lambda s: s['counts'].get('keyframes_added', 0) >= n_kf,
+                                 max(1.0, min(end - time.monotonic(), 30.0))):
+                warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} keyframe '
+                              'bundles', stacklevel=2)
+            _wait_budget(mp, per_kf * n_kf, n_paths, end, progress)
+            t_budget = time.perf_counter()
+            ply_path = mp.save_map()
+            t_done = time.perf_counter()
+            mstats = mp.next_stats() or {}
+        finally:
+            code = mp.stop()
+        if code not in (0, None):
+            warnings.warn(f'the mapper process exited with code {code}', stacklevel=2)
+        stamps, poses = tn.tracker.trajectory()
+        kf_stamps = [t for t, _ in tn.tracker.keyframe_poses().values()]
+        state = tn.state()
+        tracker_stats = dict(tn.tracker.stats)
+    mcounts = mstats.get('counts', {})
+    iterations = int(mcounts.get('iterations', 0))
+    tracking_wall = t_last - t_start
+    info = {'mode': 'ros-nodes-mapper-process', 'frames': n_frames, 'wall_s': t_done - t_start,
+            'tracking_wall_s': tracking_wall,
+            'system_fps_live': n_frames / tracking_wall if tracking_wall > 0 else None,
+            'mapping_tail_s': max(0.0, t_budget - t_last),
+            'mapper_budget_iterations': per_kf * n_kf,
+            'mapper_pid': mstats.get('pid'),
+            'mapper_exit_code': code,
+            'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
+            'tracker_warnings': state['warnings'], 'mapper_warnings': mstats.get('warnings'),
+            'bundle_counters': mstats.get('bundles'), 'sync': state['sync'],
+            'tracker_counts': state['counts'], 'track_s': tn.track_time_s,
+            'train_s': mstats.get('train_s'), 'iterations': iterations,
+            'tracker_stats': tracker_stats}
+    mapper = Mapper.from_ply(ply_path, mapper_cfg)
+    return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps, mapper, info,
+                         map_ply=ply_path, mapper_stats=mstats.get('mapper'))
+
+
+def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
+                  progress: bool) -> float:
+    """Wait until the bag is replayed and tracked; return when the last frame was tracked.
+
+    Raises:
+        TimeoutError: tracking did not finish by `end` (monotonic).
+        RuntimeError: the mapper process died.
+    """
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=n_frames, desc='replay -> tracker (+ mapper process)', unit='frame')
+    last_n, t_last = 0, time.perf_counter()
+    idle_since = None
+    try:
+        while True:
+            n = tracker_node.counts['frames_tracked']
+            if n != last_n:
+                last_n, t_last = n, time.perf_counter()
+            if bar is not None:
+                bar.n = n
+                bar.set_postfix(kf=tracker_node.counts['keyframes_sent'],
+                                mapped=mp.count('keyframes_added'),
+                                its=mp.count('iterations'), refresh=False)
+                bar.refresh()
+            if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
+                # Idle for a second after the last publish: nothing is left in flight.
+                idle_since = idle_since or time.monotonic()
+                if time.monotonic() - idle_since > 1.0:
+                    return t_last
+            else:
+                idle_since = None
+            if time.monotonic() > end:
+                raise TimeoutError(f'replay/tracking did not finish in time ({n} of '
+                                   f'{n_frames} frames tracked)')
+            mp.check_alive()
+            time.sleep(0.05)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> None:
+    """Wait until the mapper has `budget` iterations and has taken `n_paths` paths."""
+    def done(s):
+        c = s['counts']
+        return (c.get('iterations', 0) >= budget and c.get('paths_received', 0) >= n_paths
+                and not s.get('path_pending', False))
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=budget, desc='mapper training (top-up)', unit='it')
+    try:
+        while not mp.wait_stats(done, 0.5):
+            if time.monotonic() > end:
+                raise TimeoutError(f'the mapper did not reach {budget} iterations in time '
+                                   f'({mp.count("iterations")} done)')
+            if bar is not None:
+                bar.n = min(budget, mp.count('iterations'))
+                bar.refresh()
+    finally:
+        if bar is not None:
+            bar.n = min(budget, mp.count('iterations'))
+            bar.close()
