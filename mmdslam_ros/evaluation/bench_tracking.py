@@ -1,14 +1,25 @@
 """`mmdslam bench tracking`: accuracy and speed of the point-line tracker (§III-A, Table III).
 
-Runs the tracker core (no ROS) on the noisy synthetic scenes and on any TUM-format folder,
-with lines on and off (the PLFC ablation), and prints per run: ATE RMSE (cm, all tracked
-frames, SE(3)-aligned), frames lost / skipped, tracker FPS (frames / time spent in
-`track`, local mapping on its own thread), p95 frame time, BA runs and mean local-BA time.
+Runs the tracker core (no ROS) on the noisy synthetic scenes, the realistic-sensor loop
+scene when the package has it, the shared 7-Scenes piece when it is present, and any
+TUM-format folder, with lines on and off (the PLFC ablation). Per run it prints: ATE RMSE
+(cm, over every tracked frame, SE(3)-aligned; "(N lost)" next to it when N frames have no
+pose), RPE over 1 s (translation cm, rotation deg, RMSE over all pairs), frames lost /
+skipped, tracker FPS (frames / time spent in `track`), p95 frame time, keyframes, local
+BA runs and mean time, loops detected / accepted / rejected, global BA count and total
+time ('-' where the tracker does not report them).
+
+Results vary from run to run when local mapping runs on its own thread (what a BA
+optimises depends on timing): `--runs N` repeats every run and prints the median and the
+spread (min-max) of each metric; `--deterministic` runs local mapping (and any other
+tracker thread) inline with fixed seeds, so that a run is repeatable.
 Frames are loaded before timing, so rendering or decoding is not counted.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import random
 import sys
 import time
 import warnings
@@ -16,40 +27,130 @@ from pathlib import Path
 
 import numpy as np
 
-from mmdslam_ros.config import config_to_dict
+from mmdslam_ros.config import config_from_dict, config_to_dict
 from mmdslam_ros.datasets.sequence import sequence_name
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
 SCENES = ('atlanta_room', 'office_boxes', 'lowtex_lines')
+LOOP_SCENE = 'loop_room'          # realistic-sensor sequence with loops (datasets/synthetic)
+SHARED_7SCENES = '7scenes_redkitchen_0000_0299'
+RPE_DELTA_S = 1.0
+STAT_KEYS = ('loops_detected', 'loops_accepted', 'loops_rejected', 'global_ba_count',
+             'global_ba_ms')
 COLUMNS = [('sequence', 'sequence'), ('lines', 'lines'), ('ate_cm', 'ATE cm'),
+           ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'),
            ('frames', 'frames'), ('tracked', 'tracked'), ('lost', 'lost'),
            ('skipped', 'skipped'), ('fps', 'FPS'), ('p95_ms', 'p95 ms'),
-           ('keyframes', 'KFs'), ('ba_runs', 'BA runs'), ('ba_ms', 'BA ms')]
+           ('keyframes', 'KFs'), ('ba_runs', 'BA runs'), ('ba_ms', 'BA ms'),
+           ('loops_detected', 'loops'), ('loops_accepted', 'acc'), ('loops_rejected', 'rej'),
+           ('global_ba_count', 'GBA'), ('global_ba_ms', 'GBA ms')]
+NUMBER_FORMAT = '.3g'
+
+
+def synthetic_scenes() -> tuple:
+    """Return every synthetic scene the package can render."""
+    from mmdslam_ros.datasets.synthetic import SCENES as ALL
+    return tuple(ALL)
+
+
+def default_scenes() -> list:
+    """Return the scenes run by default: the three noisy rooms and the loop scene if any."""
+    return list(SCENES) + ([LOOP_SCENE] if LOOP_SCENE in synthetic_scenes() else [])
+
+
+def shared_data_dirs() -> list[Path]:
+    """Return the places where the shared real-data folder may be (`../shared/data`)."""
+    here = Path(__file__).resolve()
+    return [here.parents[3] / 'shared' / 'data', Path.cwd().parent / 'shared' / 'data',
+            Path.cwd() / 'shared' / 'data']
+
+
+def default_tum() -> list[str]:
+    """Return the shared 7-Scenes piece as the default TUM folder, when it is present."""
+    for root in shared_data_dirs():
+        folder = root / SHARED_7SCENES
+        if (folder / 'rgb.txt').is_file():
+            return [str(folder)]
+    return []
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the benchmark's options."""
-    parser.add_argument('--scenes', nargs='*', default=list(SCENES), choices=SCENES,
-                        help='synthetic scenes to run (none with --scenes and no names)')
-    parser.add_argument('--frames', type=int, default=300, help='frames per synthetic scene')
+    parser.add_argument('--scenes', nargs='*', default=None, choices=synthetic_scenes(),
+                        help='synthetic scenes to run (default: '
+                             f'{" ".join(default_scenes())}; none with --scenes alone)')
+    parser.add_argument('--frames', type=int, default=0,
+                        help='frames per synthetic scene (0 = the scene\'s own length: 300, '
+                             'or the loop scene\'s full loop)')
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=480)
-    parser.add_argument('--seed', type=int, default=0)
+    parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scenes')
     parser.add_argument('--no-noise', action='store_true', help='exact synthetic sensor data')
-    parser.add_argument('--tum', nargs='*', default=[], metavar='PATH',
-                        help='TUM-format folders (rgb.txt, depth.txt, groundtruth.txt)')
+    parser.add_argument('--tum', nargs='*', default=None, metavar='PATH',
+                        help='TUM-format folders (rgb.txt, depth.txt, groundtruth.txt); '
+                             'default: the shared 7-Scenes piece when present; none with '
+                             '--tum alone')
     parser.add_argument('--max-frames', type=int, default=0,
                         help='use only the first N frames of each TUM folder (0 = all)')
     parser.add_argument('--lines', choices=('both', 'on', 'off'), default='both')
+    parser.add_argument('--runs', type=int, default=1,
+                        help='repeat every run N times; print median and spread (min-max)')
+    parser.add_argument('--deterministic', action='store_true',
+                        help='local mapping (and every tracker thread) inline, fixed seeds: '
+                             'a repeatable run')
+    parser.add_argument('--final-ba', action='store_true',
+                        help='run the tracker\'s global BA after the last frame (as '
+                             '`mmdslam run` does) before measuring; not counted in FPS')
+    parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
+                        help='override a TrackerConfig field in every run (repeatable), '
+                             'e.g. --set use_loop_closing=false')
     parser.add_argument('--out', type=Path, default=None,
-                        help='write <out>/<sequence>[-nolines]/trajectory.txt and results.json')
+                        help='write <out>/<sequence>[-nolines]/trajectory.txt (last run) and '
+                             'results.json')
+
+
+def tracker_config(overrides: list[str], use_lines: bool,
+                   deterministic: bool) -> TrackerConfig:
+    """Return the TrackerConfig of one run: defaults, `KEY=VALUE` overrides, mode switches.
+
+    Raises:
+        ValueError: a malformed or unknown override (the message names it).
+    """
+    values = {}
+    for item in overrides:
+        key, sep, value = item.partition('=')
+        if not sep or not key.strip():
+            raise ValueError(f'--set {item!r}: expected KEY=VALUE')
+        if key.strip() == 'use_lines':
+            raise ValueError('--set use_lines: choose lines with --lines on|off|both')
+        values[key.strip()] = value.strip()
+    values['use_lines'] = use_lines
+    cfg = config_from_dict(TrackerConfig, values)
+    if deterministic:
+        # Every '*_thread' switch: local mapping today, and any thread added beside it.
+        inline = {f.name: False for f in dataclasses.fields(cfg)
+                  if f.name.endswith('_thread') and isinstance(getattr(cfg, f.name), bool)}
+        cfg = dataclasses.replace(cfg, **inline)
+    return cfg
+
+
+def seed_everything(seed: int) -> None:
+    """Fix the random generators a tracker run may draw from (NumPy, Python, OpenCV)."""
+    import cv2
+    np.random.seed(seed)
+    random.seed(seed)
+    cv2.setRNGSeed(seed)
 
 
 def _synthetic(scene: str, args):
     from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
-    cfg = SyntheticConfig(scene=scene, width=args.width, height=args.height,
-                          n_frames=args.frames, seed=args.seed)
+    kwargs = dict(scene=scene, width=args.width, height=args.height, seed=args.seed)
+    if args.frames > 0:
+        kwargs['n_frames'] = args.frames
+    elif scene != LOOP_SCENE:
+        kwargs['n_frames'] = 300
+    cfg = SyntheticConfig(**kwargs)
     if not args.no_noise:
         cfg = noisy(cfg)
     return SyntheticSequence(cfg)
@@ -58,19 +159,43 @@ def _synthetic(scene: str, args):
 def _load_frames(seq, limit: int = 0) -> list:
     n = len(seq) if limit <= 0 else min(limit, len(seq))
     frames = []
-    for i in range(n):
-        try:
-            frames.append(seq[i])
-        except (OSError, ValueError) as exc:
-            print(f'bench tracking: skipping frame {i}: {exc}', file=sys.stderr)
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')  # readers warn per skipped frame; we print one line
+        for i in range(n):
+            try:
+                frames.append(seq[i])
+            except (OSError, ValueError) as exc:
+                print(f'bench tracking: skipping frame {i}: {exc}', file=sys.stderr)
     return frames
 
 
-def run_sequence(name: str, camera, frames: list, use_lines: bool) -> tuple[dict, tuple]:
-    """Track `frames` once and return (result row, (stamps [N], poses [N, 4, 4]))."""
-    from mmdslam_ros.evaluation.ate import ate_rmse
+def _ground_truth(frames: list) -> tuple[np.ndarray, np.ndarray]:
+    gt = [(f.stamp, f.gt_pose) for f in frames
+          if f.gt_pose is not None and np.all(np.isfinite(f.gt_pose))]
+    return (np.array([s for s, _ in gt]), np.array([T for _, T in gt]).reshape(-1, 4, 4))
 
-    tracker = Tracker(camera, TrackerConfig(use_lines=use_lines))
+
+def run_sequence(name: str, camera, frames: list, use_lines: bool,
+                 config: TrackerConfig | None = None, seed: int | None = None,
+                 final_ba: bool = False) -> tuple[dict, tuple]:
+    """Track `frames` once and return (result row, (stamps [N], poses [N, 4, 4])).
+
+    Args:
+        name: sequence name for the row.
+        camera: the frames' camera.
+        frames: RGBDFrames, loaded beforehand.
+        use_lines: the PLFC switch (ignored when `config` is given).
+        config: the tracker configuration (default: TrackerConfig(use_lines=use_lines)).
+        seed: fix the random generators first (deterministic runs).
+        final_ba: call `Tracker.optimize_global()` after the last frame, when it exists.
+    """
+    from mmdslam_ros.evaluation.ate import ate_rmse
+    from mmdslam_ros.evaluation.rpe import rpe
+
+    cfg = config if config is not None else TrackerConfig(use_lines=use_lines)
+    if seed is not None:
+        seed_everything(seed)
+    tracker = Tracker(camera, cfg)
     times = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
@@ -78,70 +203,191 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool) -> tuple[dict
             t0 = time.perf_counter()
             tracker.track(frame)
             times.append(time.perf_counter() - t0)
+        if final_ba and hasattr(tracker, 'optimize_global'):
+            tracker.optimize_global()
         tracker.close()
     stamps, poses = tracker.trajectory()
     # The tracker counts each result state once per frame (a fresh tracker, never reset).
     stats = tracker.stats
-    row = {'sequence': name, 'lines': 'on' if use_lines else 'off', 'frames': len(frames),
-           'tracked': len(stamps), 'lost': stats['lost'], 'skipped': stats['skipped'],
-           'relocalised': stats['relocalised'],
+    row = {'sequence': name, 'lines': 'on' if cfg.use_lines else 'off',
+           'frames': len(frames), 'tracked': len(stamps), 'lost': stats['lost'],
+           'skipped': stats['skipped'], 'relocalised': stats['relocalised'],
            'fps': len(frames) / max(sum(times), 1e-9),
            'mean_ms': 1e3 * float(np.mean(times)) if times else 0.0,
            'p95_ms': 1e3 * float(np.percentile(times, 95)) if times else 0.0,
            'keyframes': stats['keyframes'], 'ba_runs': stats['ba_runs'],
            'ba_ms': stats['mean_ba_ms'], 'warnings': len(caught)}
-    gt = [(f.stamp, f.gt_pose) for f in frames
-          if f.gt_pose is not None and np.all(np.isfinite(f.gt_pose))]
-    if len(gt) >= 3 and len(stamps) >= 3:
+    row.update({k: stats[k] for k in STAT_KEYS if k in stats})
+    gt_stamps, gt_poses = _ground_truth(frames)
+    if len(gt_stamps) >= 3 and len(stamps) >= 3:
         try:
-            ate = ate_rmse(np.array([s for s, _ in gt]), np.array([T for _, T in gt]),
-                           stamps, poses)
+            ate = ate_rmse(gt_stamps, gt_poses, stamps, poses)
             row['ate_cm'] = 100.0 * ate.rmse
             row['ate_matched'] = ate.n_matched
         except ValueError as exc:
             print(f'bench tracking: {name}: no ATE: {exc}', file=sys.stderr)
+        try:
+            rel = rpe(gt_stamps, gt_poses, stamps, poses, delta_s=RPE_DELTA_S)
+            row['rpe_t_cm'] = 100.0 * rel.trans_rmse
+            row['rpe_r_deg'] = rel.rot_rmse_deg
+            row['rpe_pairs'] = rel.n_pairs
+        except ValueError as exc:
+            print(f'bench tracking: {name}: no RPE: {exc}', file=sys.stderr)
+    # Frames without a pose (lost or skipped) are not in the ATE: say how many.
+    row['untracked'] = len(frames) - len(stamps)
     return row, (stamps, poses)
+
+
+def summarise_runs(rows: list[dict]) -> dict:
+    """Return one row per metric over repeated runs: median, with '<key>_min' / '<key>_max'.
+
+    Non-numeric values (names) are taken from the first run; a metric that some runs lack
+    is summarised over the runs that have it.
+    """
+    out = {'runs': len(rows)}
+    for key in dict.fromkeys(k for r in rows for k in r):
+        values = [r[key] for r in rows if r.get(key) is not None]
+        numeric = [v for v in values if isinstance(v, (int, float, np.integer, np.floating))
+                   and not isinstance(v, bool)]
+        if values and len(numeric) == len(values):
+            arr = np.asarray(numeric, dtype=np.float64)
+            med = float(np.median(arr))
+            out[key] = int(med) if all(isinstance(v, (int, np.integer)) for v in numeric) \
+                and med.is_integer() else med
+            out[key + '_min'], out[key + '_max'] = float(arr.min()), float(arr.max())
+        elif values:
+            out[key] = values[0]
+    return out
+
+
+def _fmt(v) -> str:
+    if isinstance(v, (int, np.integer)) or (isinstance(v, float) and v.is_integer()
+                                            and abs(v) >= 100):
+        return str(int(v))
+    return format(float(v), NUMBER_FORMAT)
+
+
+def display_row(row: dict) -> dict:
+    """Return the printed cells of a result row (single run or `summarise_runs` output).
+
+    A metric that varied over runs prints as 'median (min-max)'; the ATE cell carries
+    '(N lost)' when N frames have no pose.
+    """
+    cells = {}
+    for key, _ in COLUMNS:
+        v = row.get(key)
+        if v is None or isinstance(v, str):
+            cells[key] = v
+            continue
+        lo, hi = row.get(key + '_min'), row.get(key + '_max')
+        text = _fmt(v)
+        if lo is not None and hi is not None and lo != hi:
+            text += f' ({_fmt(lo)}-{_fmt(hi)})'
+        cells[key] = text
+    untracked = row.get('untracked', 0) or 0
+    if untracked > 0:
+        lost = f'{_fmt(untracked)} lost'
+        cells['ate_cm'] = f'{cells["ate_cm"] or "-"} ({lost})'
+    return cells
+
+
+def format_rows(rows: list[dict]) -> str:
+    """Format result rows as the benchmark's text table."""
+    from mmdslam_ros.evaluation.report import format_table
+    return format_table([display_row(r) for r in rows], COLUMNS)
+
+
+def _sources(args) -> list[tuple[str, str]]:
+    scenes = default_scenes() if args.scenes is None else args.scenes
+    tum = default_tum() if args.tum is None else args.tum
+    return [('synthetic', s) for s in scenes] + [('tum', p) for p in tum]
+
+
+def _check_args(args) -> str:
+    if args.runs < 1:
+        return f'--runs must be >= 1, got {args.runs}'
+    if args.frames < 0 or args.max_frames < 0:
+        return '--frames and --max-frames must be >= 0'
+    if args.width < 8 or args.height < 8:
+        return f'image size {args.width}x{args.height} too small (min 8x8)'
+    return ''
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the benchmark and print one table row per (sequence, lines) run."""
-    from mmdslam_ros.evaluation.report import format_table, write_results_json
+    from mmdslam_ros.evaluation.report import write_results_json
     from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
 
+    problem = _check_args(args)
+    if problem:
+        print(f'bench tracking: {problem}', file=sys.stderr)
+        return 2
     line_modes = {'both': (True, False), 'on': (True,), 'off': (False,)}[args.lines]
-    sources = [('synthetic', s) for s in args.scenes] + [('tum', p) for p in args.tum]
+    try:
+        configs = {lines: tracker_config(args.set, lines, args.deterministic)
+                   for lines in line_modes}
+    except ValueError as exc:
+        print(f'bench tracking: {exc}', file=sys.stderr)
+        return 2
+    sources = _sources(args)
     if not sources:
         print('bench tracking: nothing to run (no --scenes, no --tum)', file=sys.stderr)
         return 2
-    rows = []
+    mode = ('deterministic (inline local mapping, fixed seeds)' if args.deterministic
+            else 'local mapping on its own thread')
+    print(f'bench tracking: {mode}; {args.runs} run(s) per row'
+          + (f'; overrides {" ".join(args.set)}' if args.set else ''), flush=True)
+    # Open the folders first: a wrong path fails at once, not after the synthetic scenes.
+    opened = []
+    for kind, what in sources:
+        if kind == 'tum':
+            from mmdslam_ros.datasets.sources import open_source
+            try:
+                opened.append(open_source(what))
+            except (OSError, ValueError) as exc:
+                print(f'bench tracking: cannot open {what}: {exc}', file=sys.stderr)
+                return 2
+    rows, summaries = [], []
     for kind, what in sources:
         if kind == 'synthetic':
             seq = _synthetic(what, args)
             frames = _load_frames(seq)
         else:
-            from mmdslam_ros.datasets.sources import open_source
-            try:
-                seq = open_source(what)
-            except (OSError, ValueError) as exc:
-                print(f'bench tracking: cannot open {what}: {exc}', file=sys.stderr)
-                return 2
+            seq = opened.pop(0)
             frames = _load_frames(seq, args.max_frames)
         name = sequence_name(seq)
         if not frames:
             print(f'bench tracking: {name}: no frames', file=sys.stderr)
             continue
         for use_lines in line_modes:
-            row, (stamps, poses) = run_sequence(name, seq.camera, frames, use_lines)
-            rows.append(row)
-            print(format_table([row], COLUMNS, '.3g'), flush=True)
+            runs = []
+            for k in range(args.runs):
+                row, (stamps, poses) = run_sequence(
+                    name, seq.camera, frames, use_lines, configs[use_lines],
+                    seed=args.seed if args.deterministic else None, final_ba=args.final_ba)
+                row['run'] = k
+                runs.append(row)
+            rows.extend(runs)
+            summary = summarise_runs(runs) if args.runs > 1 else runs[0]
+            summaries.append(summary)
+            print(format_rows([summary]), flush=True)
             if args.out is not None and len(stamps):
                 folder = args.out / (name if use_lines else f'{name}-nolines')
                 write_tum_trajectory(folder / 'trajectory.txt', stamps, poses)
         del frames
-    print('\n' + format_table(rows, COLUMNS, '.3g'))
+    print()
+    if args.runs > 1:
+        print(f'median over {args.runs} runs, (min-max) where the runs differ')
+    print(format_rows(summaries))
+    if any(r.get('untracked', 0) for r in summaries):
+        print('(N lost): N frames have no pose (lost or skipped); the ATE is the RMSE over '
+              'the others')
+    print(f'RPE: RMSE over frame pairs {RPE_DELTA_S:g} s apart; GBA ms: total global BA time')
     if args.out is not None:
         write_results_json(args.out / 'results.json', {
             'benchmark': 'tracking', 'width': args.width, 'height': args.height,
-            'noise': not args.no_noise, 'tracker': config_to_dict(TrackerConfig()),
-            'runs': rows})
+            'noise': not args.no_noise, 'deterministic': args.deterministic,
+            'runs_per_row': args.runs, 'overrides': list(args.set),
+            'tracker': {('on' if k else 'off'): config_to_dict(c) for k, c in configs.items()},
+            'runs': rows, 'summary': summaries})
     return 0
