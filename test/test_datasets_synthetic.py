@@ -263,7 +263,7 @@ def test_bad_config_and_index_give_clear_errors():
     seq = SyntheticSequence(replace(SMALL, n_frames=3))
     with pytest.raises(IndexError, match='out of range'):
         seq[3]
-    assert set(SCENES) == {'atlanta_room', 'office_boxes', 'lowtex_lines'}
+    assert set(SCENES) == {'atlanta_room', 'office_boxes', 'lowtex_lines', 'loop_room'}
 
 
 def test_frames_are_painted_where_the_scene_says():

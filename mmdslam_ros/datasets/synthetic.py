@@ -6,6 +6,20 @@ at any resolution, with optional Kinect-like sensor noise. Frames are rendered l
 and deterministically: frame i depends only on (config, i), so random access and
 iteration give the same images.
 
+The realistic-sensor mode (`realistic=True`, on by default in the `loop_room` scene)
+adds a consumer RGB-D camera's defects, each its own config field (0 switches it off;
+models in sensor_model.py): depth rendered from an IR camera `ir_baseline` beside the
+colour camera and registered into colour with a slightly wrong extrinsic (shadow holes,
+misregistration), flying pixels at depth edges, disparity quantisation, motion blur
+from the camera's own motion during the exposure, auto-exposure gain drift and steps,
+dropped frames and stamp jitter. `loop_room` also walks a looped trajectory that
+circles the room every 15 s (LOOP_ROOM_FRAMES = 1800 frames: four laps).
+
+Cost per 640x480 frame (one core; `mmdslam synth` prints the rate it reaches,
+measured on a loaded 2-core machine): about 0.14 s for an exact render;
+the realistic mode adds a second ray cast from the IR camera (depth only), the
+z-buffered registration and a remap per blur sample, about 0.1 s more.
+
 Conventions: world frame z-up (metres); camera frame x right, y down, z forward; poses
 are T_wc. The camera is `synthetic_camera`: fx = fy = 0.8 * width, principal point at
 the image centre ((width - 1) / 2, (height - 1) / 2).
@@ -23,6 +37,7 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.datasets import sensor_model
 from mmdslam_ros.datasets.synthetic_scene import SCENE_NAMES, Scene, build_scene
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import pose_to_tum
@@ -30,22 +45,52 @@ from mmdslam_ros.geometry import pose_to_tum
 SCENES = SCENE_NAMES
 TUM_DEPTH_SCALE = 5000.0           # TUM RGB-D: depth PNG value / 5000 = metres
 _STAMP0 = 1.0                      # first stamp (s); nonzero so ROS never reads it as unset
+LOOP_ROOM_FRAMES = 1800            # loop_room's natural length: four laps of 15 s at 30 Hz
+LOOP_PERIOD_S = 15.0               # one lap of the loop trajectory (s, at speed 1)
+# Scenes whose realistic-sensor mode is on unless the config says otherwise.
+REALISTIC_SCENES = ('loop_room',)
 
 
 @dataclass(frozen=True)
 class SyntheticConfig:
-    """What to render: scene, resolution, length, seed and sensor noise."""
+    """What to render: scene, resolution, length, seed, sensor noise and sensor defects.
 
-    scene: str = 'atlanta_room'   # 'atlanta_room' | 'office_boxes' | 'lowtex_lines'
+    The realistic-sensor fields (ir_baseline .. depth_range) hold Kinect-v1-like values
+    and act only when the realistic mode is on (`realistic`, or None for the scene's
+    default: on for loop_room, off elsewhere); set one to 0 to switch that part off.
+    """
+
+    scene: str = 'atlanta_room'   # 'atlanta_room' | 'office_boxes' | 'lowtex_lines' | 'loop_room'
     width: int = 640              # image width (px)
     height: int = 480             # image height (px)
-    n_frames: int = 300           # number of frames
+    n_frames: int = 300           # number of frames delivered (dropped ones not counted)
     fps: float = 30.0             # frame rate (Hz); stamps are i / fps after the first
     seed: int = 0                 # seeds textures, box layout, trajectory and noise
     depth_noise: float = 0.0      # depth sigma (m) at 1 m; grows with z^2
     depth_dropout: float = 0.0    # fraction of depth pixels set to 0 (invalid), in blobs/specks
     color_noise: float = 0.0      # colour noise sigma in 0..255 units
     speed: float = 1.0            # trajectory speed multiplier
+    realistic: bool | None = None       # realistic-sensor mode; None = the scene's default
+    ir_baseline: float = 0.025          # IR camera centre on the colour x axis (m); 0 = none
+    registration_error: float = 0.002   # error (m) of the IR->colour offset used to register
+    flying_pixels: float = 0.5          # share of depth-edge pixels reporting a mixed depth
+    disparity_step: float = 0.125       # disparity resolution (px); 0 = exact depth
+    projector_baseline: float = 0.075   # projector-IR baseline (m) of the disparity
+    exposure: float = 0.5               # exposure time / frame period (motion blur); 0 = sharp
+    gain_sigma: float = 0.06            # auto-exposure drift: std of the log gain
+    gain_steps: float = 0.05            # auto-exposure steps per second
+    drop_rate: float = 0.01             # share of sensor frames the driver drops
+    stamp_jitter: float = 0.003         # bound (s) of the reported stamp's error
+    depth_range: tuple = (0.4, 4.5)     # depth the sensor measures (m); outside -> 0
+
+    def realistic_on(self) -> bool:
+        """Return whether the realistic-sensor mode applies (explicit, else by scene)."""
+        return self.scene in REALISTIC_SCENES if self.realistic is None else bool(self.realistic)
+
+
+def scene_frames(scene: str) -> int:
+    """Return a scene's natural length: LOOP_ROOM_FRAMES for loop_room, else 300."""
+    return LOOP_ROOM_FRAMES if scene == 'loop_room' else SyntheticConfig.n_frames
 
 
 def synthetic_camera(width: int, height: int) -> Camera:
@@ -76,6 +121,24 @@ def _validate(config: SyntheticConfig) -> None:
             raise ValueError(f'{name} must be >= 0 and finite, got {value}')
     if not 0.0 <= config.depth_dropout < 1.0:
         raise ValueError(f'depth_dropout must be in [0, 1), got {config.depth_dropout}')
+    for name, hi in (('registration_error', 0.1), ('flying_pixels', 1.0),
+                     ('disparity_step', 4.0), ('exposure', 1.0), ('gain_sigma', 1.0),
+                     ('gain_steps', 10.0), ('drop_rate', 0.5)):
+        value = getattr(config, name)
+        if not 0.0 <= value <= hi:
+            raise ValueError(f'{name} must be in [0, {hi}], got {value}')
+    if not (np.isfinite(config.ir_baseline) and abs(config.ir_baseline) <= 0.5):
+        raise ValueError(f'ir_baseline must be within +-0.5 m, got {config.ir_baseline}')
+    if not config.projector_baseline > 0:
+        raise ValueError(f'projector_baseline must be > 0, got {config.projector_baseline}')
+    if not 0.0 <= config.stamp_jitter < 0.5 / config.fps:
+        raise ValueError(f'stamp_jitter must be in [0, half a frame period = '
+                         f'{0.5 / config.fps:.4f} s) so stamps stay in order, got '
+                         f'{config.stamp_jitter}')
+    lo, hi = config.depth_range
+    if not 0.0 <= lo < hi:
+        raise ValueError(f'depth_range must be (near, far) with 0 <= near < far, got '
+                         f'{config.depth_range}')
 
 
 # --- Trajectory ----------------------------------------------------------------------
@@ -119,8 +182,15 @@ def hand_held_trajectory(n_frames: int, fps: float, seed: int, speed: float = 1.
     Slow sinusoids give a look-around (yaw +-40 deg, pitch +-8 deg) and ~0.3 m sways;
     2-4 Hz terms of a few mm / tenths of a degree imitate hand jitter.
     """
+    return hand_held_poses(np.arange(n_frames) / fps, seed, speed, yaw0)
+
+
+def hand_held_poses(times: np.ndarray, seed: int, speed: float = 1.0,
+                    yaw0: float = 0.0) -> np.ndarray:
+    """Return the hand-held trajectory's poses T_wc [N, 4, 4] at `times` (s)."""
     rng = np.random.default_rng([seed, 2024])
-    t = np.arange(n_frames) / fps * speed
+    t = np.asarray(times, dtype=np.float64) * speed
+    n_frames = len(t)
     x = _Sinusoids(rng, [0.3, 0.1, 0.002], [0.09, 0.23, 3.1])
     y = _Sinusoids(rng, [0.3, 0.1, 0.002], [0.07, 0.19, 2.7])
     z = _Sinusoids(rng, [0.08, 0.03, 0.0015], [0.11, 0.3, 3.7])
@@ -135,6 +205,31 @@ def hand_held_trajectory(n_frames: int, fps: float, seed: int, speed: float = 1.
     for i in range(n_frames):
         poses[i, :3, :3] = camera_rotation(yaw_t[i], pitch_t[i], roll_t[i])
         poses[i, :3, 3] = pos[i]
+    return poses
+
+
+def loop_poses(times: np.ndarray, seed: int, speed: float = 1.0) -> np.ndarray:
+    """Return poses T_wc [N, 4, 4] at `times` (s) of a walk that circles the room.
+
+    The camera goes round a circle of 0.35..0.55 m radius about the room centre once
+    every LOOP_PERIOD_S, looking outward (+-20 deg of wobble), so every lap sees every
+    wall again from a slightly different place and angle: each lap closes a loop.
+    Height, pitch and the radius drift between laps; 2-4 Hz terms imitate hand jitter.
+    """
+    rng = np.random.default_rng([seed, 4711])
+    t = np.asarray(times, dtype=np.float64) * speed
+    phi = 2 * np.pi * t / LOOP_PERIOD_S + rng.uniform(0, 2 * np.pi)
+    radius = 0.45 + _Sinusoids(rng, [0.07, 0.02], [0.029, 0.11])(t)
+    z = 1.4 + _Sinusoids(rng, [0.07, 0.03, 0.0015], [0.05, 0.23, 3.7])(t)
+    wobble = _Sinusoids(rng, [0.25, 0.1, 0.003], [0.083, 0.21, 2.9])(t)
+    pitch = -0.08 + _Sinusoids(rng, [0.08, 0.03, 0.003], [0.061, 0.19, 3.3])(t)
+    roll = _Sinusoids(rng, [0.03, 0.015, 0.002], [0.07, 0.23, 2.3])(t)
+    sway = _Sinusoids(rng, [0.002], [3.1])(t)
+    poses = np.tile(np.eye(4), (len(t), 1, 1))
+    for i in range(len(t)):
+        poses[i, :3, :3] = camera_rotation(phi[i] + wobble[i], pitch[i], roll[i])
+        poses[i, :3, 3] = [radius[i] * np.cos(phi[i]) + sway[i],
+                           radius[i] * np.sin(phi[i]) - sway[i], z[i]]
     return poses
 
 
@@ -188,6 +283,14 @@ def render_view(scene: Scene, camera: Camera, T_wc: np.ndarray) -> tuple:
     color = np.clip(rgb * 255.0 + 0.5, 0, 255).astype(np.uint8).reshape(h, w, 3)
     depth = np.where(hit, z, 0.0).astype(np.float32).reshape(h, w)
     return color, depth
+
+
+def render_depth(scene: Scene, camera: Camera, T_wc: np.ndarray) -> np.ndarray:
+    """Ray-cast only the z-depth [H, W] float32 (m, 0 where no hit) from pose T_wc."""
+    d_w = _camera_rays(camera) @ T_wc[:3, :3].T
+    z, _ = scene.cast(T_wc[:3, 3], d_w, _box_rays(scene, camera, T_wc))
+    return np.where(np.isfinite(z), z, 0.0).astype(np.float32).reshape(camera.height,
+                                                                       camera.width)
 
 
 def _box_rays(scene: Scene, camera: Camera, T_wc: np.ndarray) -> list:
@@ -267,10 +370,33 @@ class SyntheticSequence:
         self.config = config
         self.camera = synthetic_camera(config.width, config.height)
         self.scene = build_scene(config.scene, config.seed)
-        self.gt_poses = hand_held_trajectory(config.n_frames, config.fps, config.seed,
-                                             config.speed)
-        self.stamps = _STAMP0 + np.arange(config.n_frames) / config.fps
+        self.realistic = config.realistic_on()
+        c = config
+        if self.realistic:
+            # Frame i was captured at tick ticks[i] (ticks the driver dropped are gone).
+            self.ticks = sensor_model.kept_ticks(c.n_frames, c.drop_rate, c.seed)
+            self.stamps = sensor_model.jittered_stamps(self.ticks, c.fps, c.stamp_jitter,
+                                                       _STAMP0, c.seed)
+            self.gains = sensor_model.gain_curve(int(self.ticks[-1]) + 1, c.fps, c.gain_sigma,
+                                                 c.gain_steps, c.seed)[self.ticks]
+            error = np.random.default_rng([c.seed, 555]).standard_normal(3)
+            self.ir_offset = np.array([c.ir_baseline, 0.0, 0.0])
+            # The offset the registration believes in: the calibration is a little off.
+            self.ir_offset_registered = (self.ir_offset + c.registration_error * error
+                                         / np.linalg.norm(error))
+        else:
+            self.ticks = np.arange(c.n_frames)
+            self.stamps = _STAMP0 + np.arange(c.n_frames) / c.fps
+            self.gains = np.ones(c.n_frames)
+        self.gt_poses = self.poses_at(self.ticks / c.fps)
         self.dominant_directions = self.scene.dominant_directions.copy()
+
+    def poses_at(self, times) -> np.ndarray:
+        """Return the true poses T_wc [N, 4, 4] at capture times (s after the first tick)."""
+        c = self.config
+        if c.scene == 'loop_room':
+            return loop_poses(np.asarray(times, dtype=np.float64), c.seed, c.speed)
+        return hand_held_poses(np.asarray(times, dtype=np.float64), c.seed, c.speed)
 
     def __len__(self) -> int:
         return self.config.n_frames
@@ -286,6 +412,8 @@ class SyntheticSequence:
             raise IndexError(f'frame {i} out of range for a sequence of {n} frames')
         i = int(i)
         color, depth = render_view(self.scene, self.camera, self.gt_poses[i])
+        if self.realistic:
+            color, depth = self._sensor_defects(i, color, depth)
         color, depth = add_sensor_noise(color, depth, self.config, i)
         return RGBDFrame(float(self.stamps[i]), color, depth, self.camera,
                          self.gt_poses[i].copy(), i)
@@ -293,6 +421,35 @@ class SyntheticSequence:
     def __iter__(self):
         for i in range(len(self)):
             yield self[i]
+
+    def _sensor_defects(self, i: int, color: np.ndarray, depth: np.ndarray) -> tuple:
+        """Turn frame i's exact render into what the realistic sensor delivers."""
+        c, cam, T = self.config, self.camera, self.gt_poses[i]
+        rng = np.random.default_rng([c.seed, i, 7])
+        measured = depth
+        if c.ir_baseline != 0:
+            T_ir = T.copy()
+            T_ir[:3, 3] = T[:3, 3] + T[:3, :3] @ self.ir_offset
+            measured = render_depth(self.scene, cam, T_ir)
+        if c.disparity_step > 0:
+            measured = sensor_model.quantise_disparity(measured, cam.fx, c.projector_baseline,
+                                                       c.disparity_step)
+        if c.flying_pixels > 0:
+            measured = sensor_model.add_flying_pixels(measured, c.flying_pixels, rng)
+        if c.ir_baseline != 0:
+            measured = sensor_model.register_depth(measured, cam, self.ir_offset_registered)
+        near, far = c.depth_range
+        measured = np.where((measured >= near) & (measured <= far), measured,
+                            0.0).astype(np.float32)
+        image = color.astype(np.float32)
+        if c.exposure > 0:
+            t = self.ticks[i] / c.fps
+            half = 0.5 * c.exposure / c.fps
+            T_open, T_close = self.poses_at([t - half, t + half])
+            image = sensor_model.motion_blur(color, depth, cam, T, T_open, T_close)
+        if self.gains[i] != 1.0:
+            image = image * np.float32(self.gains[i])
+        return np.clip(image + 0.5, 0, 255).astype(np.uint8), measured
 
     def line_segments_world(self, include_painted: bool = False) -> np.ndarray:
         """Return ground-truth 3D edges [M, 2, 3] (world, metres).
@@ -312,12 +469,20 @@ def _tum_header(kind: str, name: str, columns: str) -> str:
     return f'# {kind}\n# file: \'{name}\'\n# {columns}\n'
 
 
-def write_tum_folder(seq: SyntheticSequence, out_dir, progress: bool = True) -> Path:
+def write_tum_folder(seq: SyntheticSequence, out_dir, progress: bool = True,
+                     jobs: int = 1) -> Path:
     """Write `seq` in the TUM RGB-D layout and return the folder.
 
     Layout: rgb/<stamp>.png, depth/<stamp>.png (uint16, metres x 5000, 0 = invalid),
     rgb.txt, depth.txt, groundtruth.txt (TUM '# ' headers), and camera.yaml with
     fx fy cx cy width height.
+
+    Args:
+        seq: the sequence.
+        out_dir: the folder to write.
+        progress: show a tqdm bar.
+        jobs: render in this many worker processes (frames are independent; each
+            worker rebuilds the sequence from its config, so the files are the same).
     """
     out = Path(out_dir)
     (out / 'rgb').mkdir(parents=True, exist_ok=True)
@@ -326,30 +491,35 @@ def write_tum_folder(seq: SyntheticSequence, out_dir, progress: bool = True) -> 
     rgb_lines = [_tum_header('color images', name, 'timestamp filename')]
     depth_lines = [_tum_header('depth maps', name, 'timestamp filename')]
     gt_lines = [_tum_header('ground truth trajectory', name, 'timestamp tx ty tz qx qy qz qw')]
-    frames = iter(seq)
+    bar = None
     if progress:
         try:
             from tqdm import tqdm
-            frames = tqdm(frames, total=len(seq), desc='synth', unit='frame')
+            bar = tqdm(total=len(seq), desc='synth', unit='frame')
         except ImportError:
             pass
-    max_depth = 65535 / TUM_DEPTH_SCALE
-    for frame in frames:
-        stamp = f'{frame.stamp:.6f}'
-        bgr = cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR)
-        depth = frame.depth
-        too_far = depth > max_depth
-        if too_far.any():
-            print(f'synth: frame {frame.index}: {int(too_far.sum())} depth pixels beyond '
-                  f'{max_depth:.2f} m set to 0 (16-bit TUM limit)', file=sys.stderr)
-        d16 = np.where(too_far, 0, np.round(depth * TUM_DEPTH_SCALE)).astype(np.uint16)
-        if not cv2.imwrite(str(out / 'rgb' / f'{stamp}.png'), bgr) or not cv2.imwrite(
-                str(out / 'depth' / f'{stamp}.png'), d16):
-            raise OSError(f'cannot write frame {frame.index} images under {out}')
-        rgb_lines.append(f'{stamp} rgb/{stamp}.png\n')
-        depth_lines.append(f'{stamp} depth/{stamp}.png\n')
-        tum = pose_to_tum(frame.gt_pose)
-        gt_lines.append(stamp + ' ' + ' '.join(f'{x:.9f}' for x in tum) + '\n')
+    chunks = [range(a, min(a + 8, len(seq))) for a in range(0, len(seq), 8)]
+    if jobs <= 1:
+        results = (_write_frames(seq, out, chunk) for chunk in chunks)
+        pool = None
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+        pool = ProcessPoolExecutor(int(jobs), mp_context=multiprocessing.get_context('spawn'))
+        results = pool.map(_write_frames_worker, [(seq.config, str(out), c) for c in chunks])
+    try:
+        for lines in results:
+            for rgb, depth, gt in lines:
+                rgb_lines.append(rgb)
+                depth_lines.append(depth)
+                gt_lines.append(gt)
+            if bar is not None:
+                bar.update(len(lines))
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+        if bar is not None:
+            bar.close()
     (out / 'rgb.txt').write_text(''.join(rgb_lines))
     (out / 'depth.txt').write_text(''.join(depth_lines))
     (out / 'groundtruth.txt').write_text(''.join(gt_lines))
@@ -361,6 +531,41 @@ def write_tum_folder(seq: SyntheticSequence, out_dir, progress: bool = True) -> 
     return out
 
 
+_WORKER_SEQUENCES: dict = {}
+
+
+def _write_frames_worker(job) -> list:
+    """Render and write one chunk of frames in a worker process (see write_tum_folder)."""
+    config, out, indices = job
+    if config not in _WORKER_SEQUENCES:
+        _WORKER_SEQUENCES.clear()
+        _WORKER_SEQUENCES[config] = SyntheticSequence(config)
+    return _write_frames(_WORKER_SEQUENCES[config], Path(out), indices)
+
+
+def _write_frames(seq: SyntheticSequence, out: Path, indices) -> list:
+    """Write frames `indices` as PNGs under `out`; return their (rgb, depth, gt) lines."""
+    max_depth = 65535 / TUM_DEPTH_SCALE
+    lines = []
+    for i in indices:
+        frame = seq[i]
+        stamp = f'{frame.stamp:.6f}'
+        bgr = cv2.cvtColor(frame.color, cv2.COLOR_RGB2BGR)
+        depth = frame.depth
+        too_far = depth > max_depth
+        if too_far.any():
+            print(f'synth: frame {frame.index}: {int(too_far.sum())} depth pixels beyond '
+                  f'{max_depth:.2f} m set to 0 (16-bit TUM limit)', file=sys.stderr)
+        d16 = np.where(too_far, 0, np.round(depth * TUM_DEPTH_SCALE)).astype(np.uint16)
+        if not cv2.imwrite(str(out / 'rgb' / f'{stamp}.png'), bgr) or not cv2.imwrite(
+                str(out / 'depth' / f'{stamp}.png'), d16):
+            raise OSError(f'cannot write frame {frame.index} images under {out}')
+        tum = pose_to_tum(frame.gt_pose)
+        lines.append((f'{stamp} rgb/{stamp}.png\n', f'{stamp} depth/{stamp}.png\n',
+                      stamp + ' ' + ' '.join(f'{x:.9f}' for x in tum) + '\n'))
+    return lines
+
+
 # --- `mmdslam synth` -----------------------------------------------------------------
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -368,22 +573,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = SyntheticConfig()
     parser.add_argument('out_dir', help='output folder (TUM RGB-D layout)')
     parser.add_argument('--scene', default=d.scene, choices=SCENES, help='scene to render')
-    parser.add_argument('--frames', type=int, default=d.n_frames, help='number of frames')
+    parser.add_argument('--frames', type=int, default=None,
+                        help=f'number of frames (default {d.n_frames}; loop_room '
+                        f'{LOOP_ROOM_FRAMES}, four laps)')
     parser.add_argument('--width', type=int, default=d.width, help='image width (px)')
     parser.add_argument('--height', type=int, default=d.height, help='image height (px)')
     parser.add_argument('--fps', type=float, default=d.fps, help='frame rate (Hz)')
     parser.add_argument('--speed', type=float, default=d.speed, help='trajectory speed factor')
     parser.add_argument('--noise', action='store_true',
                         help='Kinect-like sensor noise (depth z^2 noise, dropout, colour)')
+    parser.add_argument('--realistic', action=argparse.BooleanOptionalAction, default=None,
+                        help='realistic-sensor mode (offset IR depth, flying pixels, disparity '
+                        'steps, motion blur, auto-exposure, dropped frames, stamp jitter); '
+                        'default: on for loop_room only')
     parser.add_argument('--seed', type=int, default=d.seed, help='random seed')
+    parser.add_argument('--jobs', type=int, default=1,
+                        help='render in N worker processes (same files, N times faster on '
+                        'N free cores)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
 def run(args: argparse.Namespace) -> int:
     """Write the synthetic sequence and print the generation rate."""
+    frames = scene_frames(args.scene) if args.frames is None else args.frames
     config = SyntheticConfig(scene=args.scene, width=args.width, height=args.height,
-                             n_frames=args.frames, fps=args.fps, seed=args.seed,
-                             speed=args.speed)
+                             n_frames=frames, fps=args.fps, seed=args.seed,
+                             speed=args.speed, realistic=args.realistic)
     if args.noise:
         config = noisy(config)
     try:
@@ -393,11 +608,14 @@ def run(args: argparse.Namespace) -> int:
         return 2
     start = time.perf_counter()
     try:
-        out = write_tum_folder(seq, args.out_dir, progress=not args.no_progress)
+        out = write_tum_folder(seq, args.out_dir, progress=not args.no_progress,
+                               jobs=args.jobs)
     except OSError as exc:
         print(f'mmdslam synth: {exc}', file=sys.stderr)
         return 1
     elapsed = time.perf_counter() - start
-    print(f'wrote {len(seq)} frames ({config.width}x{config.height}, scene {config.scene}) '
-          f'to {out} in {elapsed:.1f} s: {len(seq) / elapsed:.2f} frames/s')
+    dropped = int(seq.ticks[-1]) + 1 - len(seq)
+    mode = f'realistic sensor, {dropped} frames dropped' if seq.realistic else 'exact sensor'
+    print(f'wrote {len(seq)} frames ({config.width}x{config.height}, scene {config.scene}, '
+          f'{mode}) to {out} in {elapsed:.1f} s: {len(seq) / elapsed:.2f} frames/s')
     return 0

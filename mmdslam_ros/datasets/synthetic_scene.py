@@ -313,7 +313,8 @@ def _cast_box(box: Box, origin: np.ndarray, dirs: np.ndarray) -> tuple:
 _WALL_NORMALS_DEG = np.array([0.0, 30.0, 90.0, 120.0, 180.0, 270.0, 300.0])
 _WALL_OFFSETS = np.array([3.0, 3.1, 2.8, 3.2, 3.1, 2.9, 3.2])
 _ROOM_HEIGHT = 2.8
-SCENE_NAMES = ('atlanta_room', 'office_boxes', 'lowtex_lines')
+# New scenes go at the end: a scene's index seeds its textures and layout.
+SCENE_NAMES = ('atlanta_room', 'office_boxes', 'lowtex_lines', 'loop_room')
 
 
 def atlanta_directions() -> np.ndarray:
@@ -335,7 +336,7 @@ def build_scene(name: str, seed: int = 0) -> Scene:
     room = Room(np.deg2rad(_WALL_NORMALS_DEG), _WALL_OFFSETS.copy(), _ROOM_HEIGHT)
     lengths = room.wall_lengths()
     recipe = {'atlanta_room': _atlanta_room, 'office_boxes': _office_boxes,
-              'lowtex_lines': _lowtex_lines}[name]
+              'lowtex_lines': _lowtex_lines, 'loop_room': _loop_room}[name]
     walls, floor, ceiling, n_boxes, box_tex, stack = recipe(rng, lengths, room.height)
     boxes = _place_boxes(rng, room, n_boxes, box_tex, stack)
     return Scene(name, room, walls, floor, ceiling, boxes, atlanta_directions())
@@ -498,6 +499,16 @@ def _lowtex_lines(rng, lengths, height):
         return [Texture([Fill(c), Band(0.0, 0.03, (0.15, 0.15, 0.15))]) for _ in range(5)]
 
     return walls, floor, ceiling, 3, plain_box, False
+
+
+def _loop_room(rng, lengths, height):
+    """Return the atlanta_room look with more boxes, some stacked: more depth edges.
+
+    The boxes in front of the walls are where a real sensor's registration shadows and
+    flying pixels show, and what the looped walk sees again on every lap.
+    """
+    walls, floor, ceiling, _, box_tex, _ = _atlanta_room(rng, lengths, height)
+    return walls, floor, ceiling, 9, box_tex, True
 
 
 def _busy_box(rng) -> list:
