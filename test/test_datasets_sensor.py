@@ -240,8 +240,9 @@ def test_loop_room_revisits_the_room_on_every_lap():
     laps = np.unique(np.floor(t[close] / LOOP_PERIOD_S + 0.5)).astype(int)
     assert len(laps) >= 3
     assert min(np.linalg.norm(pos[k] - pos[0]) for k in close) > 0.005
-    for box in seq.scene.boxes:
-        assert np.min(np.linalg.norm(pos[:, :2] - box.center, axis=1)) > 0.6
+    for box in seq.scene.boxes:                     # every box surface stays 0.8 m away
+        clearance = np.linalg.norm(pos[:, :2] - box.center, axis=1) - np.hypot(*box.half)
+        assert np.min(clearance) > 0.8
     frame = SyntheticSequence(noisy(replace(cfg, width=64, height=48)))[400]
     assert frame.depth.shape == (48, 64) and 0.5 < np.mean(frame.depth > 0) <= 1.0
 

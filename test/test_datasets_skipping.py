@@ -142,3 +142,47 @@ def test_every_frame_unreadable_is_an_error(tmp_path):
             warnings.catch_warnings():
         warnings.simplefilter('ignore')
         open_source(folder)
+
+
+def _bag_with_short_depth_message(path, bad=1, n=3):
+    """Write n frames (colour + 32FC1 depth) whose frame `bad` depth data is cut short."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from mmdslam_ros.datasets.bag import IMAGE_TYPE, typestore
+    store = typestore()
+    t = store.types
+    Header, Time, Image = (t['std_msgs/msg/Header'], t['builtin_interfaces/msg/Time'],
+                           t['sensor_msgs/msg/Image'])
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        color_c = writer.add_connection('/color', IMAGE_TYPE, typestore=store)
+        depth_c = writer.add_connection('/depth', IMAGE_TYPE, typestore=store)
+        for k in range(n):
+            header = Header(stamp=Time(sec=100, nanosec=k * 33_000_000), frame_id='cam')
+            rgb = np.full((48, 64, 3), 50 + k, np.uint8)
+            depth = np.full((48, 64), 1.0 + k, '<f4')
+            for conn, image, enc in ((color_c, rgb, 'rgb8'), (depth_c, depth, '32FC1')):
+                data = np.frombuffer(image.tobytes(), np.uint8)
+                if conn is depth_c and k == bad:
+                    data = data[:100]
+                msg = Image(header=header, height=48, width=64, encoding=enc, is_bigendian=0,
+                            step=image.nbytes // 48, data=data)
+                writer.write(conn, 1_000_000_000 + k * 33_000_000 + (conn is depth_c),
+                             store.serialize_cdr(msg, IMAGE_TYPE))
+
+
+def test_bag_corrupt_message_is_skipped_by_iteration(tmp_path):
+    from mmdslam_ros.camera import Camera
+    from mmdslam_ros.datasets.bag import BagSequence, TopicNames
+    _bag_with_short_depth_message(tmp_path / 'b.bag')
+    topics = TopicNames(color='/color', depth='/depth')
+    camera = Camera(50.0, 50.0, 31.5, 23.5, 64, 48)
+    with BagSequence(tmp_path / 'b.bag', topics=topics, camera=camera) as seq:
+        assert len(seq) == 3
+        with pytest.warns(SkippedFrameWarning, match=r"skipping frame 1 of 3: topic '/depth'"):
+            frames = list(seq)
+        assert [f.depth[0, 0] for f in frames] == [1.0, 3.0] and len(seq.skipped) == 1
+        with pytest.raises(FrameSkipped, match='frame 1 skipped'):
+            seq[1]
+    with BagSequence(tmp_path / 'b.bag', topics=topics, camera=camera, strict=True) as seq:
+        with pytest.raises(DatasetError, match="topic '/depth'"):
+            seq[1]
