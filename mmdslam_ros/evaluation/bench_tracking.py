@@ -82,11 +82,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f'{" ".join(default_scenes())}; none with --scenes alone)')
     parser.add_argument('--frames', type=int, default=0,
                         help='frames per synthetic scene (0 = the scene\'s own length: 300, '
-                             'or the loop scene\'s full loop)')
+                             f'{LOOP_SCENE} all its laps)')
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=480)
     parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scenes')
-    parser.add_argument('--no-noise', action='store_true', help='exact synthetic sensor data')
+    parser.add_argument('--no-noise', action='store_true',
+                        help='exact synthetic sensor data (no noise, no realistic sensor)')
+    parser.add_argument('--realistic', action=argparse.BooleanOptionalAction, default=None,
+                        help='realistic-sensor mode of the synthetic scenes (default: on for '
+                             f'{LOOP_SCENE} only)')
     parser.add_argument('--tum', nargs='*', default=None, metavar='PATH',
                         help='TUM-format folders (rgb.txt, depth.txt, groundtruth.txt); '
                              'default: the shared 7-Scenes piece when present; none with '
@@ -144,16 +148,14 @@ def seed_everything(seed: int) -> None:
 
 
 def _synthetic(scene: str, args):
-    from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
-    kwargs = dict(scene=scene, width=args.width, height=args.height, seed=args.seed)
-    if args.frames > 0:
-        kwargs['n_frames'] = args.frames
-    elif scene != LOOP_SCENE:
-        kwargs['n_frames'] = 300
-    cfg = SyntheticConfig(**kwargs)
+    from mmdslam_ros.datasets import synthetic
+    n_frames = args.frames if args.frames > 0 else synthetic.scene_frames(scene)
+    realistic = False if args.no_noise and args.realistic is None else args.realistic
+    cfg = synthetic.SyntheticConfig(scene=scene, width=args.width, height=args.height,
+                                    n_frames=n_frames, seed=args.seed, realistic=realistic)
     if not args.no_noise:
-        cfg = noisy(cfg)
-    return SyntheticSequence(cfg)
+        cfg = synthetic.noisy(cfg)
+    return synthetic.SyntheticSequence(cfg)
 
 
 def _load_frames(seq, limit: int = 0) -> list:
