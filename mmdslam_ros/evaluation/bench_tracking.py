@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import random
 import sys
 import time
@@ -60,10 +61,15 @@ def default_scenes() -> list:
 
 
 def shared_data_dirs() -> list[Path]:
-    """Return the places where the shared real-data folder may be (`../shared/data`)."""
+    """Return where the shared real-data folder may be: $MMDSLAM_SHARED_DATA, ../shared/data.
+
+    `../shared/data` is looked for beside the source checkout and beside the current folder.
+    """
     here = Path(__file__).resolve()
-    return [here.parents[3] / 'shared' / 'data', Path.cwd().parent / 'shared' / 'data',
-            Path.cwd() / 'shared' / 'data']
+    env = os.environ.get('MMDSLAM_SHARED_DATA')
+    return ([Path(env)] if env else []) + [here.parents[3] / 'shared' / 'data',
+                                           Path.cwd().parent / 'shared' / 'data',
+                                           Path.cwd() / 'shared' / 'data']
 
 
 def default_tum() -> list[str]:
