@@ -186,3 +186,23 @@ def test_bag_corrupt_message_is_skipped_by_iteration(tmp_path):
     with BagSequence(tmp_path / 'b.bag', topics=topics, camera=camera, strict=True) as seq:
         with pytest.raises(DatasetError, match="topic '/depth'"):
             seq[1]
+
+
+def test_convert_skips_or_stops_at_a_truncated_frame(tmp_path, capsys):
+    import argparse
+
+    from mmdslam_ros.datasets import convert
+    folder, _, _ = make_tum(tmp_path, n=N, w=64, h=48)
+    (folder / 'camera.yaml').write_text('fx: 50\nfy: 50\ncx: 31.5\ncy: 23.5\nwidth: 64\n'
+                                        'height: 48\n')
+    _truncate(_depth_file(folder, BAD))
+    parser = argparse.ArgumentParser()
+    convert.add_arguments(parser)
+    with pytest.warns(SkippedFrameWarning):
+        assert convert.run(parser.parse_args(['tum', str(folder), str(tmp_path / 'a.bag'),
+                                              '--no-progress'])) == 0
+    assert f'wrote {N - 1} frames' in capsys.readouterr().out
+    assert convert.run(parser.parse_args(['tum', str(folder), str(tmp_path / 'b.bag'),
+                                          '--no-progress', '--strict'])) == 2
+    assert 'not a readable depth PNG' in capsys.readouterr().err
+    assert not (tmp_path / 'b.bag').exists()

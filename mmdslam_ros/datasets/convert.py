@@ -24,16 +24,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='16UC1 millimetres (as RealSense) or 32FC1 metres')
     parser.add_argument('--max-frames', type=int, default=None, help='write at most N frames')
     parser.add_argument('--overwrite', action='store_true', help='replace an existing OUT')
+    parser.add_argument('--strict', action='store_true',
+                        help='stop at the first unreadable frame (default: skip it with a '
+                        'warning)')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
-def open_input(kind: str, src: str):
-    """Open the conversion input as a sequence."""
+def open_input(kind: str, src: str, strict: bool = False):
+    """Open the conversion input as a sequence (a synthetic scene at its own length)."""
     if kind == 'synthetic':
-        from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
-        return SyntheticSequence(SyntheticConfig(scene=src))
+        from mmdslam_ros.datasets.synthetic import (
+            SyntheticConfig,
+            SyntheticSequence,
+            scene_frames,
+        )
+        return SyntheticSequence(SyntheticConfig(scene=src, n_frames=scene_frames(src)))
     from mmdslam_ros.datasets.sources import open_source
-    return open_source(src, None if kind == 'auto' else kind)
+    return open_source(src, None if kind == 'auto' else kind, strict=strict)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -43,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         print('mmdslam convert: --max-frames must be at least 1', file=sys.stderr)
         return 2
     try:
-        seq = open_input(args.kind, args.src)
+        seq = open_input(args.kind, args.src, args.strict)
         stats = write_bag(seq, args.out, storage=args.storage,
                           depth_encoding=args.depth_encoding, progress=not args.no_progress,
                           max_frames=args.max_frames, overwrite=args.overwrite)
