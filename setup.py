@@ -15,7 +15,7 @@ setup(
         ('share/' + PACKAGE + '/config', glob('config/*.yaml') + glob('config/*.xml')),
         ('share/' + PACKAGE + '/config/cameras', glob('config/cameras/*.yaml')),
     ],
-    package_data={PACKAGE + '.mapping': ['csrc/*.cpp']},
+    package_data={PACKAGE + '.mapping': ['csrc/*.cpp'], PACKAGE + '.tracking': ['data/*.npz']},
     install_requires=['setuptools', 'numpy', 'pyyaml'],
     zip_safe=False,
     maintainer='mmdslam_ros maintainers',

@@ -32,8 +32,8 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
                          iterations: int | None = None) -> dict:
     """Refine all keyframe poses, map points and map lines jointly (eq. 7, LM of eq. 8).
 
-    The caller serialises this with the other map optimisations (LocalMapper.ba_lock);
-    tracking may keep adding keyframes and landmarks while it runs.
+    Only one global BA may run at a time (LocalMapper.global_lock); local BA and tracking
+    go on beside it, and a local BA that overlaps its write drops its own result.
 
     Args:
         map_: the tracker's map.
@@ -73,11 +73,12 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
                       stacklevel=2)
         return _empty_report(len(kfs), 'diverged')
     with map_.lock:
+        map_.epoch += 1  # local BAs gathered before this write drop their results
         corr = {}
         for k, T_cw in zip(kfs, new_poses):
             k.T_wc = se3_inverse(T_cw)
             corr[k.id] = k.T_wc @ se3_inverse(old_T_wc[k.id])
-        _propagate(map_, corr, kf_ids, n_pts_before, n_lns_before)
+        propagate_corrections(map_, corr, kf_ids, n_pts_before, n_lns_before)
         alive = map_.points.alive[pt_ids]
         map_.points._cols['pos'][pt_ids[alive]] = new_points[alive]
         if len(ln_ids):
@@ -95,7 +96,8 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
             'time_ms': 1e3 * (time.perf_counter() - t0), 'message': ''}
 
 
-def _propagate(map_: Map, corr: dict, optimised: list[int], n_pts: int, n_lns: int) -> None:
+def propagate_corrections(map_: Map, corr: dict, optimised: list[int], n_pts: int,
+                          n_lns: int) -> None:
     """Move keyframes and landmarks added during an optimisation with their parent's fix.
 
     Args:

@@ -123,6 +123,7 @@ class Map:
 
     def __init__(self):
         self.lock = threading.RLock()
+        self.epoch = 0  # bumped when loop closing or global BA move the whole map
         self.keyframes: dict[int, KeyFrame] = {}
         self.points = MapPoints()
         self.lines = MapLines()

@@ -69,6 +69,8 @@ class LocalMapper:
         # Serialises the optimisations that write the map (local BA, loop correction,
         # global BA); tracking never takes it, so it never waits for them.
         self.ba_lock = threading.RLock()
+        # Serialises global BAs (after a loop, on request); they run beside local BA.
+        self.global_lock = threading.Lock()
         self.on_processed = None   # callable(kf) after a keyframe was mapped (loop closing)
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
@@ -176,6 +178,7 @@ class LocalMapper:
             if not fixed.any():
                 fixed[np.argmin(kf_ids)] = True  # the gauge needs one fixed pose
             kfs = [self.map.keyframes[i] for i in kf_ids]
+            epoch = self.map.epoch
             poses_cw = np.array([se3_inverse(k.T_wc) for k in kfs])
             points = self.map.points.pos[pt_ids].copy()
             lines = np.hstack([self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]])
@@ -188,6 +191,8 @@ class LocalMapper:
                           RuntimeWarning, stacklevel=2)
             return False
         with self.map.lock:
+            if self.map.epoch != epoch:
+                return False  # a global BA moved the map meanwhile: this result is stale
             for k, is_fixed, T_cw in zip(kfs, fixed, new_poses):
                 if not is_fixed:
                     k.T_wc = se3_inverse(T_cw)

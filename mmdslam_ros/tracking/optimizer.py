@@ -38,7 +38,7 @@ _COST_TOL = 1e-12  # stop when an accepted step lowers the cost by less than thi
 # decrease of 1e-5, is far below the pose noise and another linearisation buys nothing.
 _POSE_STEP_TOL = 1e-5
 _POSE_COST_TOL = 1e-5
-_DENSE_W_MAX = 8_000_000  # entries of a dense pose-landmark block W (64 MB) before sparse
+_DENSE_W_MAX = 3_000_000  # entries of W above which the sparse form is faster (measured)
 
 
 @dataclass
@@ -399,7 +399,8 @@ class _BAProblem:
         Hll = [np.zeros((len(f), d, d)) for f, d in zip(self.free_lms, self.dims)]
         gl = [np.zeros((len(f), d)) for f, d in zip(self.free_lms, self.dims)]
         # Global BA (hundreds of keyframes, tens of thousands of landmarks) would need a
-        # dense W of gigabytes; above _DENSE_W_MAX entries W is assembled sparse instead.
+        # dense W of gigabytes (and is slower to build and multiply from a few million entries
+        # on); above _DENSE_W_MAX entries W is assembled sparse instead.
         sparse_w = [Kf * len(f) * 6 * d > _DENSE_W_MAX for f, d in zip(self.free_lms, self.dims)]
         W = [([], [], []) if sp else np.zeros((Kf, len(f), 6, d))
              for sp, f, d in zip(sparse_w, self.free_lms, self.dims)]

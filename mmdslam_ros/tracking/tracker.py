@@ -30,6 +30,7 @@ from mmdslam_ros.tracking.features import FeatureExtractor, FrameFeatures, clean
 from mmdslam_ros.tracking.global_ba import global_bundle_adjust
 from mmdslam_ros.tracking.landmarks import KeyFrame, Map
 from mmdslam_ros.tracking.local_mapping import LocalMapper, create_landmarks
+from mmdslam_ros.tracking.loop_closing import LoopCloser
 from mmdslam_ros.tracking.matching import match_by_projection, match_lines
 from mmdslam_ros.tracking.relocalisation import relocalise
 
@@ -84,15 +85,18 @@ class Tracker:
         self.px = camera.width / 640.0
         self.extractor = FeatureExtractor(camera, config)
         self._mapper: LocalMapper | None = None
+        self._loop: LoopCloser | None = None
         self.reset()
 
     # --- lifecycle -----------------------------------------------------------------------
     def reset(self) -> None:
         """Drop the map and trajectory; the next frame initialises a new map."""
-        if self._mapper is not None:
-            self._mapper.close()
+        self.close()
         self.map = Map()
         self._mapper = LocalMapper(self.map, self.camera, self.cfg)
+        self._loop = self._make_loop_closer()
+        self._own_gba = [0, 0.0]                    # optimize_global calls: count, ms
+        self._pred_ref = (0, None, np.eye(4))       # (map epoch, ref id, T_wc) at prediction
         self._initialised = False
         self._lost = False
         self._ref_kf: int | None = None
@@ -108,26 +112,44 @@ class Tracker:
                       'loops_rejected': 0, 'global_ba_count': 0, 'global_ba_ms': 0.0}
 
     def close(self) -> None:
-        """Stop the local-mapping thread (after it finished the queued keyframes)."""
+        """Stop the local-mapping and loop-closing threads (after their queued keyframes)."""
         if self._mapper is not None:
             self._mapper.close()
+        if self._loop is not None:
+            self._loop.close()
+        if self._mapper is not None:
+            self._after_mapping()
+
+    def _make_loop_closer(self) -> LoopCloser | None:
+        if not self.cfg.use_loop_closing:
+            return None
+        try:
+            loop = LoopCloser(self.map, self.camera, self.cfg, self._mapper.ba_lock,
+                              self._mapper.global_lock,
+                              publish=self._mapper.publish_corrections)
+        except (OSError, ValueError) as exc:
+            warnings.warn(f'loop closing disabled: {exc}', RuntimeWarning, stacklevel=3)
+            return None
+        self._mapper.on_processed = loop.submit
+        return loop
 
     def optimize_global(self) -> dict:
         """Run global BA over all keyframes, points and lines now (blocking; eq. 7).
 
-        Waits for a running local BA or loop correction, not for tracking. The new
-        keyframe poses reach the mapper through `pop_pose_corrections`.
+        Waits for a global BA already running (after a loop), not for tracking or local
+        BA. The new keyframe poses reach the mapper through `pop_pose_corrections`.
 
         Returns:
             The report of `global_ba.global_bundle_adjust` (ok, keyframes, points, lines,
             iterations, initial_cost, final_cost, time_ms, message).
         """
-        with self._mapper.ba_lock:
+        with self._mapper.global_lock:
             report = global_bundle_adjust(self.map, self.camera, self.cfg)
         if report['ok']:
-            self.stats['global_ba_count'] += 1
-            self.stats['global_ba_ms'] += report['time_ms']
+            self._own_gba[0] += 1
+            self._own_gba[1] += report['time_ms']
             self._mapper.publish_corrections()
+        self._after_mapping()
         return report
 
     # --- public queries --------------------------------------------------------------------
@@ -232,6 +254,9 @@ class Tracker:
             return self.map.keyframes[self._ref_kf].T_wc @ self._last_rel
 
     def _predict(self) -> np.ndarray:
+        with self.map.lock:
+            self._pred_ref = (self.map.epoch, self._ref_kf,
+                              self.map.keyframes[self._ref_kf].T_wc.copy())
         return self._velocity @ se3_inverse(self._current_T_wc())
 
     # --- initialisation and keyframes ---------------------------------------------------
@@ -295,7 +320,8 @@ class Tracker:
 
     def _accept(self, frame, feats, depth, state: _FrameState, label: str, t0) -> TrackResult:
         state.T_cw = orthonormalise(state.T_cw)
-        T_wc = se3_inverse(state.T_cw)
+        T_wc = self._after_map_move(se3_inverse(state.T_cw), label)
+        state.T_cw = se3_inverse(T_wc)
         last_T_wc = self._current_T_wc()
         self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
                           else np.eye(4))
@@ -314,9 +340,24 @@ class Tracker:
         return TrackResult(frame.stamp, T_wc, label, kf_id is not None, kf_id, state.n_points,
                            state.n_lines, self._elapsed(t0))
 
+    def _after_map_move(self, T_wc: np.ndarray, label: str) -> np.ndarray:
+        # A loop correction or global BA during this frame's fit moved the map under it:
+        # carry the pose along with its reference keyframe.
+        epoch, ref, T_ref_then = self._pred_ref
+        with self.map.lock:
+            if label != 'ok' or epoch == self.map.epoch or ref != self._ref_kf:
+                return T_wc
+            T_ref_now = self.map.keyframes[ref].T_wc
+        return orthonormalise(T_ref_now @ se3_inverse(T_ref_then) @ T_wc)
+
     def _after_mapping(self) -> None:
         self.stats['ba_runs'] = self._mapper.ba_runs
         self.stats['mean_ba_ms'] = self._mapper.mean_ba_ms
+        loop = self._loop.counts if self._loop is not None else {}
+        for key in ('loops_detected', 'loops_accepted', 'loops_rejected'):
+            self.stats[key] = loop.get(key, 0)
+        self.stats['global_ba_count'] = self._own_gba[0] + loop.get('global_ba_count', 0)
+        self.stats['global_ba_ms'] = self._own_gba[1] + loop.get('global_ba_ms', 0.0)
 
     # --- matching and pose fit ------------------------------------------------------------------
     def _track_local_map(self, feats: FrameFeatures, T_cw_pred: np.ndarray,

@@ -1,0 +1,359 @@
+"""Loop closing: detect a revisited place, correct the drift, fuse the map (paper §III-A).
+
+For every keyframe local mapping has finished, on a thread of its own (or inline in the
+deterministic mode), as ORB-SLAM does:
+
+1. Detection: the keyframe's ORB bag of words queries the keyframe database
+   (`place_recognition`). Its covisible neighbours and the last `loop_min_gap`
+   keyframes are excluded; a candidate must score at least as high as the keyframe's
+   least similar close neighbour, and be found again by `loop_consistency` consecutive
+   keyframes (the same place: the candidate or one of its covisible neighbours).
+2. Verification: ORB matches between the keyframe and the map points around the
+   candidate, PnP RANSAC (cv2.solvePnPRansac), then the pose-only fit with the RGB-D
+   rows of eq. 2 (depth) on the inliers; at least `loop_min_inliers` must survive. The
+   result is the keyframe's pose in the old map: an SE(3) loop constraint.
+3. Correction: a pose graph over all keyframes (consecutive and covisibility edges from
+   the current estimates plus the loop edge; `pose_graph`) spreads the error; every
+   landmark moves with the keyframe that created it.
+4. Fusion: map points and lines around the candidate are projected into the keyframes
+   around the loop; where they match a feature that already has a landmark, that
+   duplicate is replaced by the old landmark everywhere.
+5. Global BA (eq. 7, `global_ba`) over everything, then new keyframe poses are
+   published as corrections for the mapper.
+
+Steps 3-4 hold `LocalMapper.ba_lock` (local BA waits for them, a fraction of a second);
+global BA runs beside local BA. Tracking never waits for either: it only takes the map
+lock for short reads and writes, and carries a frame fitted while the map moved along
+with its reference keyframe.
+"""
+from __future__ import annotations
+
+import queue
+import threading
+import time
+import warnings
+
+import cv2
+import numpy as np
+import scipy.sparse
+
+from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.global_ba import global_bundle_adjust, propagate_corrections
+from mmdslam_ros.tracking.landmarks import KeyFrame, Map
+from mmdslam_ros.tracking.matching import match_brute_force, match_by_projection, match_lines
+from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary, bow_score
+from mmdslam_ros.tracking.pose_graph import PoseGraph, isotropic_info, optimize_pose_graph
+
+_COVIS_EDGE_MIN = 100     # shared points that make a covisibility edge (ORB-SLAM's value)
+_FUSE_MAX_HAMMING = 50    # ORB distance accepted when fusing duplicated points
+_FUSE_DEPTH_TOL = 0.05    # relative depth agreement of a fused point with its keypoint
+
+
+class LoopCloser:
+    """Detect and close loops over the keyframes that local mapping has processed."""
+
+    def __init__(self, map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock, global_lock,
+                 vocabulary: Vocabulary | None = None, publish=None):
+        """Create the database; start the thread when `cfg.local_mapping_thread`.
+
+        Args:
+            map_: the tracker's map; camera: its intrinsics; cfg: tracker configuration.
+            ba_lock: serialises the local map optimisations (LocalMapper.ba_lock).
+            global_lock: serialises global BAs (LocalMapper.global_lock).
+            vocabulary: ORB vocabulary (default: the shipped one).
+            publish: callable() that publishes the corrected keyframe poses.
+        """
+        self.map = map_
+        self.camera = camera
+        self.cfg = cfg
+        self.ba_lock = ba_lock
+        self.global_lock = global_lock
+        self.vocab = vocabulary if vocabulary is not None else Vocabulary.load()
+        self.db = KeyframeDatabase()
+        self.publish = publish
+        self.counts = {'loops_detected': 0, 'loops_accepted': 0, 'loops_rejected': 0,
+                       'global_ba_count': 0, 'global_ba_ms': 0.0}
+        self.loops: list[dict] = []   # one record per corrected loop
+        self._groups: list[tuple[set, int]] = []   # consistent places of the last keyframe
+        self._last_loop_kf = -(1 << 30)
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = None
+        if cfg.local_mapping_thread:
+            self._thread = threading.Thread(target=self._run, name='loop_closing', daemon=True)
+            self._thread.start()
+
+    def submit(self, kf: KeyFrame) -> None:
+        """Queue a processed keyframe (or handle it now when running inline)."""
+        if self._thread is None:
+            self._process_safely(kf)
+        else:
+            self._queue.put(kf)
+
+    def close(self) -> None:
+        """Finish the queued keyframes and stop the thread."""
+        if self._thread is not None:
+            self._queue.put(None)
+            self._thread.join()
+            self._thread = None
+
+    def _run(self) -> None:
+        while True:
+            kf = self._queue.get()
+            if kf is None:
+                return
+            self._process_safely(kf)
+
+    def _process_safely(self, kf: KeyFrame) -> None:
+        try:
+            self.process(kf)
+        except Exception as exc:  # noqa: BLE001 - the thread must survive a failed loop
+            warnings.warn(f'loop closing at keyframe {kf.id} failed: {exc!r}', RuntimeWarning,
+                          stacklevel=2)
+
+    # --- the pipeline ----------------------------------------------------------------------
+    def process(self, kf: KeyFrame) -> bool:
+        """Add `kf` to the database; detect, verify and close a loop. True if closed."""
+        bow = self.vocab.bow(kf.features.points.desc)
+        try:
+            candidates = self.detect(kf, bow)
+        finally:
+            self.db.add(kf.id, bow)
+        for cand in candidates:
+            self.counts['loops_detected'] += 1
+            found = self.verify(kf, cand)
+            if found is None:
+                self.counts['loops_rejected'] += 1
+                continue
+            self.correct(kf, cand, *found)
+            self.counts['loops_accepted'] += 1
+            return True
+        return False
+
+    def detect(self, kf: KeyFrame, bow: dict) -> list[int]:
+        """Return candidate keyframe ids that are consistent over recent keyframes."""
+        cfg = self.cfg
+        if kf.id - self._last_loop_kf < cfg.loop_min_gap:
+            return []
+        with self.map.lock:
+            neighbours = self.map.covisible(kf.id, 30)
+        exclude = set(neighbours) | {i for i in self.db.vectors if i > kf.id - cfg.loop_min_gap}
+        close = [bow_score(bow, self.db.vectors[n]) for n in neighbours[1:11]
+                 if n in self.db.vectors]
+        min_score = max(cfg.loop_min_score, min(close) if close else 0.0)
+        found = self.db.query(bow, cfg.loop_candidates, exclude, min_score)
+        groups, consistent = [], []
+        for cand, _ in found:
+            with self.map.lock:
+                group = set(self.map.covisible(cand, 10))
+            count = 1 + max((c for g, c in self._groups if g & group), default=0)
+            groups.append((group, count))
+            if count >= cfg.loop_consistency:
+                consistent.append(cand)
+        self._groups = groups
+        return consistent
+
+    def verify(self, kf: KeyFrame, cand: int) -> tuple | None:
+        """Return (T_cw of `kf` in the candidate's map, inliers) or None if unconfirmed."""
+        cfg, cam = self.cfg, self.camera
+        with self.map.lock:
+            area = self.map.covisible(cand, 5)
+            pt_ids = self.map.local_points(area)
+            P_w = self.map.points.pos[pt_ids].copy()
+            desc = self.map.points.desc[pt_ids].copy()
+        pts = kf.features.points
+        qa, tb = match_brute_force(pts.desc, desc, cfg.match_max_hamming, 0.8)
+        if len(qa) < cfg.loop_min_matches:
+            return None
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(
+            P_w[tb].astype(np.float64), pts.uv[qa].astype(np.float64), cam.K, None,
+            iterationsCount=300, reprojectionError=4.0 * cam.width / 640.0,
+            confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
+        if not ok or inl is None or len(inl) < cfg.loop_min_inliers:
+            return None
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(rvec)[0]
+        T[:3, 3] = np.ravel(tvec)
+        inl = np.ravel(inl)
+        # The depth rows (eq. 2) confirm the PnP pose metrically, not only in the image.
+        obs = PoseObservations.from_points(P_w[tb[inl]], pts, qa[inl])
+        T_cw, p_in, _ = refine_pose(T, obs, cam, cfg)
+        if int(np.count_nonzero(p_in)) < cfg.loop_min_inliers or not np.isfinite(T_cw).all():
+            return None
+        return T_cw, int(np.count_nonzero(p_in))
+
+    def correct(self, kf: KeyFrame, cand: int, T_cw_loop: np.ndarray, n_inliers: int) -> None:
+        """Close the loop kf -> cand: pose graph, landmark transfer, fusion, global BA."""
+        t0 = time.perf_counter()
+        cfg = self.cfg
+        with self.ba_lock:
+            with self.map.lock:
+                graph, ids, n_pts, n_lns = self._pose_graph(kf, cand, T_cw_loop, n_inliers)
+                T_old = graph.T_wc.copy()
+            T_new, report = optimize_pose_graph(graph, cfg.pose_graph_backend,
+                                                cfg.pose_graph_iterations)
+            with self.map.lock:
+                corr = {i: T_new[n] @ se3_inverse(T_old[n]) for n, i in enumerate(ids)}
+                for n, i in enumerate(ids):
+                    self.map.keyframes[i].T_wc = T_new[n]
+                self._move_landmarks(corr, n_pts, n_lns)
+                propagate_corrections(self.map, corr, ids, n_pts, n_lns)
+                fused_p, fused_l = self._fuse(kf, cand)
+                self.map.epoch += 1
+        if self.publish is not None:
+            self.publish()
+        gba = None
+        if cfg.loop_global_ba:
+            with self.global_lock:
+                gba = global_bundle_adjust(self.map, self.camera, cfg)
+            if gba['ok']:
+                self.counts['global_ba_count'] += 1
+                self.counts['global_ba_ms'] += gba['time_ms']
+        self._last_loop_kf = kf.id
+        self._groups = []
+        C = corr[kf.id]
+        self.loops.append({
+            'keyframe': kf.id, 'candidate': cand, 'inliers': n_inliers,
+            'correction_m': float(np.linalg.norm(C[:3, 3])),
+            'correction_deg': float(np.degrees(np.arccos(np.clip(
+                (np.trace(C[:3, :3]) - 1) / 2, -1, 1)))),
+            'pose_graph': report, 'fused_points': fused_p, 'fused_lines': fused_l,
+            'global_ba': gba, 'time_ms': 1e3 * (time.perf_counter() - t0)})
+        if self.publish is not None:
+            self.publish()
+
+    # --- correction helpers (the caller holds the map lock) --------------------------------------
+    def _pose_graph(self, kf: KeyFrame, cand: int, T_cw_loop: np.ndarray, n_inliers: int
+                    ) -> tuple:
+        ids = sorted(self.map.keyframes)
+        index = {i: n for n, i in enumerate(ids)}
+        T = np.array([self.map.keyframes[i].T_wc for i in ids])
+        ei = list(range(len(ids) - 1))
+        ej = list(range(1, len(ids)))
+        # Covisibility edges: shared point counts of all pairs at once (M Mᵀ).
+        rows, cols = [], []
+        for n, i in enumerate(ids):
+            lm = self.map.keyframes[i].point_lm
+            lm = np.unique(lm[lm >= 0])
+            rows.append(np.full(len(lm), n))
+            cols.append(lm)
+        M = scipy.sparse.csr_matrix((np.ones(sum(len(r) for r in rows)),
+                                     (np.concatenate(rows), np.concatenate(cols))),
+                                    shape=(len(ids), len(self.map.points)))
+        covis = (M @ M.T).tocsr()
+        shared = scipy.sparse.triu(covis, k=2).tocoo()
+        strong = shared.data >= _COVIS_EDGE_MIN
+        ei += shared.row[strong].tolist()
+        ej += shared.col[strong].tolist()
+        Z = [se3_inverse(T[i]) @ T[j] for i, j in zip(ei, ej)]
+        # An edge is as certain as the observations behind it: information grows with the
+        # shared points, so the correction lands where the map is weakly tied (there the
+        # drift was made), not spread evenly over the loop.
+        weight = [float(covis[i, j]) for i, j in zip(ei, ej)]
+        # The loop edge: the keyframe's pose measured in the candidate's (old) map.
+        ei.append(index[cand])
+        ej.append(index[kf.id])
+        Z.append(se3_inverse(T[index[cand]]) @ se3_inverse(T_cw_loop))
+        weight.append(float(n_inliers))
+        weight = np.clip(np.array(weight) / _COVIS_EDGE_MIN, 1e-2, 10.0)
+        fixed = np.zeros(len(ids), bool)
+        fixed[0] = True
+        fixed[index[cand]] = True
+        graph = PoseGraph(T, ei, ej, np.array(Z), isotropic_info(len(ei), weight=weight),
+                          fixed)
+        return graph, ids, len(self.map.points), len(self.map.lines)
+
+    def _move_landmarks(self, corr: dict, n_pts: int, n_lns: int) -> None:
+        C = np.tile(np.eye(4), (max(corr) + 1, 1, 1))
+        for i, c in corr.items():
+            C[i] = c
+        for table, n, cols in ((self.map.points, n_pts, ('pos',)),
+                               (self.map.lines, n_lns, ('P', 'Q'))):
+            first = table.first_kf[:n]
+            ok = np.flatnonzero(table.alive[:n] & (first <= max(corr)))
+            Ck = C[first[ok]]
+            for c in cols:
+                X = table._cols[c][ok]
+                table._cols[c][ok] = np.einsum('nij,nj->ni', Ck[:, :3, :3], X) + Ck[:, :3, 3]
+
+    def _fuse(self, kf: KeyFrame, cand: int) -> tuple[int, int]:
+        """Replace the landmarks duplicated around the loop by the old ones; return counts."""
+        cfg, cam = self.cfg, self.camera
+        px = cam.width / 640.0
+        cur_area = self.map.covisible(kf.id, 10)
+        old_area = [k for k in self.map.covisible(cand, 10) if k not in cur_area]
+        pts, lns = self.map.points, self.map.lines
+        old_pts = np.setdiff1d(self.map.local_points(old_area), self.map.local_points(cur_area))
+        old_lns = (np.setdiff1d(self.map.local_lines(old_area), self.map.local_lines(cur_area))
+                   if cfg.use_lines else np.zeros(0, np.int64))
+        remap_p = np.arange(len(pts))
+        remap_l = np.arange(len(lns))
+        n_p = n_l = 0
+        for k in cur_area:
+            other = self.map.keyframes[k]
+            T_cw = se3_inverse(other.T_wc)
+            n_p += self._fuse_points(other, T_cw, old_pts, remap_p, px)
+            if len(old_lns) and len(other.features.lines):
+                n_l += self._fuse_lines(other, T_cw, old_lns, remap_l, px)
+        for table, remap in ((pts, remap_p), (lns, remap_l)):
+            dup = np.flatnonzero(remap != np.arange(len(remap)))
+            if len(dup):
+                np.add.at(table._cols['found'], remap[dup], table.found[dup])
+                np.add.at(table._cols['visible'], remap[dup], table.visible[dup])
+                table._cols['alive'][dup] = False
+        for kf_ in self.map.keyframes.values():
+            for lm, remap in ((kf_.point_lm, remap_p), (kf_.line_lm, remap_l)):
+                has = lm >= 0
+                lm[has] = remap[lm[has]]
+        # Observation counts from scratch: fusion moved observations between landmarks.
+        pts._cols['n_obs'][:len(pts)] = 0
+        lns._cols['n_obs'][:len(lns)] = 0
+        for kf_ in self.map.keyframes.values():
+            np.add.at(pts._cols['n_obs'], kf_.point_lm[kf_.point_lm >= 0], 1)
+            np.add.at(lns._cols['n_obs'], kf_.line_lm[kf_.line_lm >= 0], 1)
+        return n_p, n_l
+
+    def _fuse_points(self, kf: KeyFrame, T_cw, old_pts, remap, px) -> int:
+        cam = self.camera
+        if len(old_pts) == 0:
+            return 0
+        X = transform_points(T_cw, self.map.points.pos[old_pts])
+        front = np.flatnonzero(X[:, 2] > self.cfg.depth_min)
+        uv = cam.project(X[front])
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
+            (uv[:, 1] < cam.height)
+        sel, uv = front[inside], uv[inside]
+        feats = kf.features.points
+        qi, ti, _ = match_by_projection(uv, self.map.points.desc[old_pts[sel]], feats.uv,
+                                        feats.desc, self.cfg.loop_fuse_radius * px,
+                                        _FUSE_MAX_HAMMING, 0.9)
+        z, d = X[sel[qi], 2], feats.depth[ti]
+        good = (d <= 0) | (np.abs(d - z) < _FUSE_DEPTH_TOL * z)
+        qi, ti = qi[good], ti[good]
+        old = old_pts[sel[qi]]
+        existing = kf.point_lm[ti]
+        kf.point_lm[ti[existing < 0]] = old[existing < 0]
+        dup = (existing >= 0) & (existing != old)
+        remap[existing[dup]] = old[dup]
+        return int(np.count_nonzero(dup))
+
+    def _fuse_lines(self, kf: KeyFrame, T_cw, old_lns, remap, px) -> int:
+        cfg, cam = self.cfg, self.camera
+        lns = self.map.lines
+        Pc, Qc = transform_points(T_cw, lns.P[old_lns]), transform_points(T_cw, lns.Q[old_lns])
+        front = np.flatnonzero((Pc[:, 2] > cfg.depth_min) & (Qc[:, 2] > cfg.depth_min))
+        if len(front) == 0:
+            return 0
+        seg = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
+        feats = kf.features.lines
+        qi, ti, _ = match_lines(seg, lns.desc[old_lns[front]], feats.seg, feats.desc,
+                                cfg.line_max_angle_deg, cfg.loop_fuse_radius * px,
+                                cfg.line_max_hamming, cfg.line_ratio)
+        old = old_lns[front[qi]]
+        existing = kf.line_lm[ti]
+        kf.line_lm[ti[existing < 0]] = old[existing < 0]
+        dup = (existing >= 0) & (existing != old)
+        remap[existing[dup]] = old[dup]
+        return int(np.count_nonzero(dup))
