@@ -15,10 +15,11 @@ from the camera's own motion during the exposure, auto-exposure gain drift and s
 dropped frames and stamp jitter. `loop_room` also walks a looped trajectory that
 circles the room every 15 s (LOOP_ROOM_FRAMES = 1800 frames: four laps).
 
-Cost per 640x480 frame (one core; `mmdslam synth` prints the rate it reaches,
-measured on a loaded 2-core machine): about 0.14 s for an exact render;
-the realistic mode adds a second ray cast from the IR camera (depth only), the
-z-buffered registration and a remap per blur sample, about 0.1 s more.
+Cost per 640x480 frame on one core (`mmdslam synth` prints the rate it reaches): an
+exact atlanta_room render took 0.14 s on a lightly loaded core; loop_room (more boxes)
+costs ~1.2x that and its realistic mode ~1.45x the exact loop_room (a second, depth-only
+ray cast from the IR camera, the z-buffered registration, one remap per blur sample),
+so 1800 frames take roughly 8 minutes; `--jobs N` renders in N processes.
 
 Conventions: world frame z-up (metres); camera frame x right, y down, z forward; poses
 are T_wc. The camera is `synthetic_camera`: fx = fy = 0.8 * width, principal point at
