@@ -269,9 +269,10 @@ def summarise_runs(rows: list[dict]) -> dict:
 
 
 def _fmt(v) -> str:
-    if isinstance(v, (int, np.integer)) or (isinstance(v, float) and v.is_integer()
-                                            and abs(v) >= 100):
+    if isinstance(v, (int, np.integer)):
         return str(int(v))
+    if abs(v) >= 1000:  # no exponent for big numbers (ms): '1049', not '1.05e+03'
+        return f'{v:.0f}'
     return format(float(v), NUMBER_FORMAT)
 
 
