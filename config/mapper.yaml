@@ -14,6 +14,8 @@ mapper:
     stats_period_s: 1.0                   # ~/stats publication period (s)
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
     torch_threads: 0                      # torch intra-op threads (0 = torch's default)
+    map_file: ''                          # PLY ~/load_map reads ('' = output_dir/map.ply)
+    diagnostics_period_s: 1.0             # /diagnostics period (s, node clock; 0 = off)
     # --- mapper core (MapperConfig) ---
     use_multimeta: true                   # MMGE: typed Gaussians, TSS conversion, typed split/merge
     use_structural_losses: true           # SSO: shape (eqs. 16-17) and direction (eq. 18) losses

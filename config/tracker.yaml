@@ -11,13 +11,25 @@ tracker:
     approx_sync_max_interval: 0.02        # largest colour/depth stamp gap paired (s)
     queue_size: 10                        # per-topic queue of the synchroniser and QoS depth
     sensor_qos: true                      # best-effort sensor QoS (False: reliable, keep all)
-    frame_id: 'map'                       # frame of poses, paths, lines and map points
-    camera_frame_id: 'camera'             # child frame of ~/odom
+    map_frame: 'map'                      # REP 105 map: poses, paths, lines, map points
+    odom_frame: 'odom'                    # REP 105 odom (continuous; parent of base_frame)
+    base_frame: 'base_link'               # robot body frame (x forward, z up)
+    camera_optical_frame: 'camera_color_optical_frame'  # colour optical frame (~/odom child)
+    world_frame: 'slam_world'             # tracker's own frame (1st camera): bundles, map.ply
+    publish_tf: true                      # broadcast TF (needs tf2_ros, i.e. a ROS install)
+    publish_camera_tf: true               # static base->camera from base_to_camera_* (False: TF)
+    base_to_camera_x: 0.0                 # camera optical frame in base_frame: x (m)
+    base_to_camera_y: 0.0                 # ... y (m)
+    base_to_camera_z: 0.0                 # ... z (m)
+    base_to_camera_roll: -1.5707963267948966  # ... roll (rad; -pi/2: optical axes)
+    base_to_camera_pitch: 0.0             # ... pitch (rad)
+    base_to_camera_yaw: -1.5707963267948966  # ... yaw (rad; -pi/2: optical axes)
     max_pending_frames: 2                 # frames queued for the tracker; oldest dropped
     publish_map_every_n: 5                # frames between ~/lines, ~/map_points, ~/path
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
     bundle_qos_depth: 100                 # keyframes kept for late mappers (transient local)
     output_dir: 'results/tracker'         # where ~/save_map writes trajectory and lines
+    diagnostics_period_s: 1.0             # /diagnostics period (s, node clock; 0 = off)
     # --- tracker core (TrackerConfig) ---
     use_lines: true                       # PLFC switch (Table III): line detection + residuals
     n_features: 1000                      # ORB features kept per frame

@@ -145,7 +145,7 @@ def test_pose_odometry_path_and_lines_are_well_formed(run):
     for m in seen['pose'][:5]:
         T = pose_to_matrix(m.pose)
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-6)
-    assert all(o.child_frame_id == 'camera' for o in seen['odom'])
+    assert all(o.child_frame_id == 'camera_color_optical_frame' for o in seen['odom'])
     path = seen['path'][-1]
     assert path.header.frame_id == 'map' and len(path.poses) == len(run['stamps'])
     markers = seen['lines'][-1].markers

@@ -7,6 +7,10 @@ keyframes after the tracker's bundle adjustment. A worker thread adds keyframes,
 pose corrections and trains: `iterations_per_keyframe` iterations per new keyframe, and
 on when idle if `train_when_idle`. It renders the latest keyframe's view to `~/render`
 at `render_rate_hz`. `~/save_map` writes the PLY; so does shutdown (Ctrl-C loses nothing).
+`~/load_map` replaces the Gaussians by a PLY that `~/save_map` wrote (`map_file`) to go on
+training; a file that is not one is refused with the reason and the map is left as it was.
+Bundle timeouts, the render rate and the stats / `/diagnostics` periods follow the node's
+clock, so they honour `use_sim_time`.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
@@ -29,7 +34,7 @@ from std_srvs.srv import Trigger
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper
-from mmdslam_ros.nodes import keyframe_topics, messages, params
+from mmdslam_ros.nodes import diagnostics, keyframe_topics, messages, params
 from mmdslam_ros.nodes.common import (
     WarningCounters,
     add_node_arguments,
@@ -75,6 +80,7 @@ class MapperNode(Node):
         self._last_render = 0.0
         self._last_stats = 0.0
         self._latest_id: int | None = None
+        self._diag_prev: tuple | None = None   # (node clock s, stats) at the last report
 
         qos = bundle_qos(cfg.bundle_qos_depth)
         types = {'color': Image, 'depth': Image, 'camera_info': CameraInfo,
@@ -85,16 +91,24 @@ class MapperNode(Node):
         self.create_subscription(PathMsg, 'keyframe/path', self._on_path, qos)
         self.pub_render = self.create_publisher(Image, '~/render', reliable_qos(2))
         self.pub_stats = self.create_publisher(String, '~/stats', reliable_qos(10))
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable_qos(10))
         self.create_service(Trigger, '~/save_map', self._on_save_map)
+        self.create_service(Trigger, '~/load_map', self._on_load_map)
         self.create_timer(0.5, self._on_timer)
+        if cfg.diagnostics_period_s > 0:
+            self.create_timer(cfg.diagnostics_period_s, self.publish_diagnostics)
         self._worker = threading.Thread(target=self._work, name='mapper-worker', daemon=True)
         self._worker.start()
         self.get_logger().info('mapper waiting for keyframe bundles on keyframe/*')
 
     # --- callbacks (never block on training) ---------------------------------------------------
+    def _now(self) -> float:
+        """Return the node's clock in seconds (sim time when use_sim_time is set)."""
+        return self.get_clock().now().nanoseconds * 1e-9
+
     def _on_part(self, part: str, msg) -> None:
         with self._lock:
-            kf = self.assembler.add(part, msg, time.monotonic())
+            kf = self.assembler.add(part, msg, self._now())
             if kf is not None:
                 self._new_kfs.append(kf)
                 self.counts['bundles_received'] += 1
@@ -107,9 +121,10 @@ class MapperNode(Node):
             self._lock.notify()
 
     def _on_timer(self) -> None:
+        now = self._now()
         with self._lock:
-            self.assembler.expire(time.monotonic())
-        if time.monotonic() - self._last_stats >= self.node_cfg.stats_period_s:
+            self.assembler.expire(now)
+        if now - self._last_stats >= self.node_cfg.stats_period_s or now < self._last_stats:
             self.publish_stats()
 
     # --- worker --------------------------------------------------------------------------------
@@ -156,9 +171,11 @@ class MapperNode(Node):
                 return
             if self._budget > 0 or self.node_cfg.train_when_idle:
                 self._train_chunk()
-        if self.node_cfg.render_rate_hz > 0 and \
-                time.monotonic() - self._last_render >= 1.0 / self.node_cfg.render_rate_hz:
-            self._last_render = time.monotonic()
+        now = self._now()
+        if self.node_cfg.render_rate_hz > 0 and (
+                now - self._last_render >= 1.0 / self.node_cfg.render_rate_hz
+                or now < self._last_render):       # a replayed clock restarted
+            self._last_render = now
             self.publish_render()
 
     def _train_chunk(self) -> None:
@@ -230,7 +247,7 @@ class MapperNode(Node):
 
     def publish_stats(self) -> None:
         """Publish ~/stats (std_msgs/String JSON)."""
-        self._last_stats = time.monotonic()
+        self._last_stats = self._now()
         self.pub_stats.publish(String(data=json.dumps(self.stats())))
 
     def save_map(self, out_dir: str | Path | None = None) -> Path:
@@ -258,6 +275,48 @@ class MapperNode(Node):
         response.success, response.message = True, str(path)
         return response
 
+    def load_map(self, path: str | Path | None = None) -> Path:
+        """Replace the Gaussians by those of a PLY written by ~/save_map; return its path.
+
+        Keyframes stay, so training goes on over the loaded map.
+
+        Raises:
+            ValueError: the file is missing, not a PLY, or not a Multi-Meta map this
+                mapper can continue (the current map is then left untouched).
+        """
+        # The parameters as set now (`ros2 param set /mapper map_file ...` then the call).
+        path = Path(path or self.get_parameter('map_file').value
+                    or Path(self.get_parameter('output_dir').value) / 'map.ply')
+        check_map_file(path, self.mapper_cfg.sh_degree)
+        with self._train_lock:
+            self.mapper.load_ply(path)
+        self.counts['maps_loaded'] += 1
+        return path
+
+    def _on_load_map(self, request, response):
+        try:
+            path = self.load_map()
+        except (OSError, ValueError) as exc:
+            self.get_logger().error(f'load_map failed: {exc}')
+            response.success, response.message = False, f'load_map failed: {exc}'
+            return response
+        n = len(self.mapper.model)
+        self.get_logger().info(f'loaded {n} Gaussians from {path}')
+        response.success, response.message = True, f'{path}: {n} Gaussians'
+        return response
+
+    def publish_diagnostics(self) -> None:
+        """Publish the mapper's status on /diagnostics (levels: diagnostics module)."""
+        now = self.get_clock().now()
+        t = now.nanoseconds * 1e-9
+        stats = self.stats()
+        prev_t, prev_stats = self._diag_prev or (None, None)
+        elapsed = t - prev_t if prev_t is not None else self.node_cfg.diagnostics_period_s
+        status = diagnostics.mapper_status(stats, prev_stats, elapsed,
+                                           self.get_fully_qualified_name())
+        self._diag_prev = (t, stats)
+        self.pub_diag.publish(messages.diagnostic_array(now.to_msg(), [status]))
+
     def destroy_node(self):
         """Add keyframes still queued, stop the worker and save the map if configured."""
         with self._lock:
@@ -277,6 +336,28 @@ class MapperNode(Node):
         except Exception as exc:  # noqa: BLE001 - report, then finish shutting down
             self.get_logger().error(f'saving the map on shutdown failed: {exc!r}')
         return super().destroy_node()
+
+
+def check_map_file(path: Path, sh_degree: int) -> None:
+    """Raise ValueError naming why `path` is not a map this mapper can load.
+
+    Reads the header and vertices only; nothing is changed.
+    """
+    from mmdslam_ros.mapping.ply import EXTRA, property_names, read_ply_vertices
+    if not path.is_file():
+        raise ValueError(f'{path}: no such file')
+    names = set(read_ply_vertices(path).dtype.names or ())
+    missing = [n for n in EXTRA if n not in names]
+    if missing:
+        raise ValueError(f'{path}: not a map written by ~/save_map (no Multi-Meta fields '
+                         f'{missing}; a plain 3DGS or point-cloud PLY cannot continue a '
+                         'session)')
+    expected = set(property_names(sh_degree))
+    if names != expected:
+        have = sum(1 for n in names if n.startswith('f_rest_'))
+        raise ValueError(f'{path}: its properties do not match sh_degree {sh_degree} '
+                         f'({have} f_rest values, expected {3 * ((sh_degree + 1) ** 2 - 1)}'
+                         f'; differing: {sorted(names ^ expected)[:6]})')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

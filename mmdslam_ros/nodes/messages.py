@@ -11,6 +11,7 @@ back (a small cv_bridge plus the rest):
 - CameraInfo <-> Camera; Pose / PoseStamped / Path / Odometry <-> 4x4 poses;
 - PointCloud2 (any float32 / uint32 fields, `rgb` packed as PCL does) and one LINE_LIST
   MarkerArray of the 3D line map;
+- TransformStamped (TF), rosgraph_msgs/Clock, diagnostic_msgs/DiagnosticArray;
 - a `Keyframe` <-> its six bundle messages (`keyframe_to_messages`,
   `messages_to_keyframe`; the topic layout is described in `keyframe_topics`).
 
@@ -21,8 +22,10 @@ from __future__ import annotations
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, TransformStamped
 from nav_msgs.msg import Odometry, Path
+from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
@@ -141,6 +144,65 @@ def matrix_to_pose(T: np.ndarray) -> Pose:
     x, y, z, w = (float(v) for v in rotation_to_quat(T[:3, :3]))
     return Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
                 orientation=Quaternion(x=x, y=y, z=z, w=w))
+
+
+def transform_stamped(T: np.ndarray, seconds: float | Time, parent: str,
+                      child: str) -> TransformStamped:
+    """Return the TransformStamped of `child`'s pose T [4, 4] in `parent` (a TF edge)."""
+    msg = TransformStamped()
+    msg.header = Header(stamp=seconds if isinstance(seconds, Time) else float_to_stamp(seconds),
+                        frame_id=parent)
+    msg.child_frame_id = child
+    pose = matrix_to_pose(T)
+    msg.transform.translation.x = pose.position.x
+    msg.transform.translation.y = pose.position.y
+    msg.transform.translation.z = pose.position.z
+    msg.transform.rotation = pose.orientation
+    return msg
+
+
+def transform_to_matrix(msg: TransformStamped) -> np.ndarray:
+    """Return the 4x4 transform [4, 4] of a TransformStamped."""
+    t, q = msg.transform.translation, msg.transform.rotation
+    return pose_to_matrix(Pose(position=Point(x=t.x, y=t.y, z=t.z), orientation=q))
+
+
+def clock_msg(ns: int) -> Clock:
+    """Return a rosgraph_msgs/Clock of integer nanoseconds."""
+    return Clock(clock=Time(sec=int(ns) // 1_000_000_000, nanosec=int(ns) % 1_000_000_000))
+
+
+DIAGNOSTIC_LEVELS = {'OK': DiagnosticStatus.OK, 'WARN': DiagnosticStatus.WARN,
+                     'ERROR': DiagnosticStatus.ERROR, 'STALE': DiagnosticStatus.STALE}
+
+
+def diagnostic_array(stamp: Time, statuses: list[dict]) -> DiagnosticArray:
+    """Return a DiagnosticArray of statuses.
+
+    Args:
+        stamp: header stamp (the node's clock: sim time when use_sim_time).
+        statuses: dicts with name, hardware_id, level ('OK', 'WARN', 'ERROR', 'STALE'),
+            message and values (name -> value; written with str(), floats with 4
+            significant digits).
+    """
+    out = DiagnosticArray(header=Header(stamp=stamp))
+    for st in statuses:
+        values = [KeyValue(key=str(k), value=(f'{v:.4g}' if isinstance(v, float) else str(v)))
+                  for k, v in st.get('values', {}).items()]
+        out.status.append(DiagnosticStatus(level=DIAGNOSTIC_LEVELS[st['level']],
+                                           name=st['name'], message=st['message'],
+                                           hardware_id=st.get('hardware_id', ''),
+                                           values=values))
+    return out
+
+
+def diagnostic_level_name(level: bytes | int) -> str:
+    """Return 'OK', 'WARN', 'ERROR' or 'STALE' of a DiagnosticStatus level."""
+    value = level[0] if isinstance(level, (bytes, bytearray)) else int(level)
+    for name, code in DIAGNOSTIC_LEVELS.items():
+        if code[0] == value:
+            return name
+    raise ValueError(f'unknown diagnostic level {level!r}')
 
 
 # --- paths, odometry, point clouds, line markers --------------------------------------

@@ -20,21 +20,34 @@ class TrackerNodeConfig:
     approx_sync_max_interval: float = 0.02  # largest colour/depth stamp gap paired (s)
     queue_size: int = 10                   # per-topic queue of the synchroniser and QoS depth
     sensor_qos: bool = True                # best-effort sensor QoS (False: reliable, keep all)
-    frame_id: str = 'map'                  # frame of poses, paths, lines and map points
-    camera_frame_id: str = 'camera'        # child frame of ~/odom
+    map_frame: str = 'map'                 # REP 105 map: poses, paths, lines, map points
+    odom_frame: str = 'odom'               # REP 105 odom (continuous; parent of base_frame)
+    base_frame: str = 'base_link'          # robot body frame (x forward, z up)
+    camera_optical_frame: str = 'camera_color_optical_frame'  # colour optical frame (~/odom child)
+    world_frame: str = 'slam_world'        # tracker's own frame (1st camera): bundles, map.ply
+    publish_tf: bool = True                # broadcast TF (needs tf2_ros, i.e. a ROS install)
+    publish_camera_tf: bool = True         # static base->camera from base_to_camera_* (False: TF)
+    base_to_camera_x: float = 0.0          # camera optical frame in base_frame: x (m)
+    base_to_camera_y: float = 0.0          # ... y (m)
+    base_to_camera_z: float = 0.0          # ... z (m)
+    base_to_camera_roll: float = -1.5707963267948966  # ... roll (rad; -pi/2: optical axes)
+    base_to_camera_pitch: float = 0.0      # ... pitch (rad)
+    base_to_camera_yaw: float = -1.5707963267948966  # ... yaw (rad; -pi/2: optical axes)
     max_pending_frames: int = 2            # frames queued for the tracker; oldest dropped
     publish_map_every_n: int = 5           # frames between ~/lines, ~/map_points, ~/path
     warn_period_s: float = 5.0             # one warning per kind at most this often (s)
     bundle_qos_depth: int = 100            # keyframes kept for late mappers (transient local)
     output_dir: str = 'results/tracker'    # where ~/save_map writes trajectory and lines
+    diagnostics_period_s: float = 1.0      # /diagnostics period (s, node clock; 0 = off)
 
 
 # Node parameters applied as soon as they are set; the rest take effect at ~/reset.
-LIVE_PARAMETERS = {'max_pending_frames', 'publish_map_every_n', 'warn_period_s', 'frame_id',
-                   'camera_frame_id', 'output_dir'}
+LIVE_PARAMETERS = {'max_pending_frames', 'publish_map_every_n', 'warn_period_s', 'output_dir'}
 TRACKER_RANGES = {'approx_sync_max_interval': (0.0, 1.0), 'queue_size': (1, 10000),
                   'max_pending_frames': (1, 10_000_000), 'publish_map_every_n': (1, 100000),
-                  'bundle_qos_depth': (50, 100000)}
+                  'bundle_qos_depth': (50, 100000), 'diagnostics_period_s': (0.0, 3600.0),
+                  **{f'base_to_camera_{a}': (-1000.0, 1000.0) for a in 'xyz'},
+                  **{f'base_to_camera_{a}': (-7.0, 7.0) for a in ('roll', 'pitch', 'yaw')}}
 
 
 @dataclass(frozen=True)
@@ -51,8 +64,11 @@ class MapperNodeConfig:
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
     torch_threads: int = 0             # torch intra-op threads (0 = torch's default)
+    map_file: str = ''                 # PLY ~/load_map reads ('' = output_dir/map.ply)
+    diagnostics_period_s: float = 1.0  # /diagnostics period (s, node clock; 0 = off)
 
 
 MAPPER_RANGES = {'render_rate_hz': (0.0, 100.0), 'bundle_timeout_s': (0.1, 3600.0),
                  'train_chunk': (1, 100000), 'bundle_qos_depth': (50, 100000),
-                 'stats_period_s': (0.05, 3600.0), 'torch_threads': (0, 256)}
+                 'stats_period_s': (0.05, 3600.0), 'torch_threads': (0, 256),
+                 'diagnostics_period_s': (0.0, 3600.0)}

@@ -5,6 +5,11 @@
 topic remapping so a realsense-ros recording (`/camera/camera/...`) plays onto the names
 the tracker expects. The bag's serialized CDR bytes are published as they are (rclpy's
 `Publisher.publish` takes bytes), so nothing is decoded on the way.
+
+With `clock`, `/clock` (rosgraph_msgs/Clock) carries the bag's time as `ros2 bag play
+--clock` does: each message's recorded time just before it is published, and in between
+the recorded time interpolated at `clock_hz` (rate > 0), so nodes run with
+`use_sim_time:=true` see the recording's time.
 """
 from __future__ import annotations
 
@@ -16,9 +21,11 @@ import time
 from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
 
 from mmdslam_ros.datasets.bag import open_reader
 from mmdslam_ros.datasets.errors import DatasetError
+from mmdslam_ros.nodes.messages import clock_msg
 
 TIMER_PERIOD_S = 0.002      # scheduling granularity at rate > 0
 ACK_TIMEOUT_S = 2.0         # rate 0: longest wait for subscribers to take a burst
@@ -58,7 +65,8 @@ class BagReplayer:
 
     def __init__(self, node: Node, bag_path, rate: float = 1.0, remap: dict | None = None,
                  topics=None, loop: bool = False, qos_depth: int = 100,
-                 sensor_qos: bool = False, burst: int = 10, gate=None):
+                 sensor_qos: bool = False, burst: int = 10, gate=None, clock: bool = False,
+                 clock_hz: float = 100.0):
         """Open the bag and create one publisher per playable topic.
 
         Args:
@@ -74,6 +82,8 @@ class BagReplayer:
             gate: optional callable; while it returns False nothing is published (flow
                 control: DDS acknowledges on receipt, so a slow consumer with a short
                 history still loses samples at rate 0 unless it holds the replay back).
+            clock: also publish the bag's time on /clock (for use_sim_time).
+            clock_hz: /clock updates per second between messages (rate > 0).
 
         Raises:
             DatasetError: missing or corrupt bag, or a requested topic not in it.
@@ -120,6 +130,13 @@ class BagReplayer:
             self.close()
             raise DatasetError(bag_path, 'no topic of the bag can be replayed')
         self.published = {topic: 0 for topic in self.publishers}
+        # Reliable, depth 1: matches rclpy's best-effort /clock subscription too.
+        self.clock_publisher = node.create_publisher(
+            Clock, '/clock', QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE)
+        ) if clock else None
+        self.clock_period_s = 1.0 / max(float(clock_hz), 1e-3)
+        self.clock_ns: int | None = None       # the last time published on /clock
+        self._clock_wall = 0.0
         self.loops = 0
         self.done = False
         self._timer = None
@@ -131,6 +148,7 @@ class BagReplayer:
         self._bag_t0 = self._pending[1] if self._pending else 0
         self._wall_t0 = None
         self._paused_at = None
+        self.clock_ns = None                   # a new pass (loop) starts the clock again
         if self._pending is None:
             self.done = True
 
@@ -182,11 +200,16 @@ class BagReplayer:
                     break
             elif count >= self.burst:
                 break
+            self._publish_clock(log_ns)
             self.publishers[conn.topic].publish(raw if isinstance(raw, bytes) else bytes(raw))
             self.published[conn.topic] += 1
             used.add(conn.topic)
             count += 1
             self._pending = self._next()
+        if self.rate > 0 and self._pending is not None and \
+                now - self._clock_wall >= self.clock_period_s:
+            bag_now = self._bag_t0 + int((now - self._wall_t0) * self.rate * 1e9)
+            self._publish_clock(min(bag_now, self._pending[1]))
         if self.rate == 0:
             # Reliable writers acknowledge once readers hold the samples: waiting here keeps
             # a fast replay from overrunning the history of a slow subscriber.
@@ -199,6 +222,13 @@ class BagReplayer:
             else:
                 self.done = True
         return count
+
+    def _publish_clock(self, ns: int) -> None:
+        if self.clock_publisher is None or (self.clock_ns is not None and ns <= self.clock_ns):
+            return
+        self.clock_publisher.publish(clock_msg(ns))
+        self.clock_ns = int(ns)
+        self._clock_wall = time.monotonic()
 
     def publish_all(self) -> int:
         """Publish the rest of the bag now, ignoring its timing and the gate."""
@@ -235,6 +265,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--sensor-qos', action='store_true',
                         help='best-effort sensor-data QoS instead of reliable')
     parser.add_argument('--qos-depth', type=int, default=100, help='reliable history depth')
+    parser.add_argument('--clock', action='store_true',
+                        help="publish the bag's time on /clock (nodes with use_sim_time:=true)")
     parser.add_argument('--start-delay', type=float, default=0.5,
                         help='seconds to wait for subscribers to discover us before playing')
     parser.add_argument('--wait-subscribers', type=int, default=0, metavar='N',
@@ -263,7 +295,8 @@ def run(args: argparse.Namespace) -> int:
         try:
             replayer = BagReplayer(node, args.bag, rate=args.rate, remap=remap,
                                    topics=args.topics, loop=args.loop,
-                                   qos_depth=args.qos_depth, sensor_qos=args.sensor_qos)
+                                   qos_depth=args.qos_depth, sensor_qos=args.sensor_qos,
+                                   clock=args.clock)
         except (DatasetError, ValueError) as exc:
             print(f'replay: {exc}', file=sys.stderr)
             return 2

@@ -5,7 +5,15 @@ pair; a worker thread converts the messages, runs the `Tracker` core (paper §II
 publishes. The frame queue is bounded (latest wins when the tracker falls behind); every
 problem with the input (wrong encoding, size mismatch, missing camera_info, NaN or
 negative depth, stamps going backwards, dropped frames) is counted, warned about at most
-once per `warn_period_s`, and visible on `~/state`.
+once per `warn_period_s`, visible on `~/state` and summed up on `/diagnostics` (OK / WARN /
+ERROR, `diagnostics.tracker_status`) every `diagnostics_period_s` of the node's clock.
+
+Poses, paths, lines and map points are published in the REP 105 `map_frame` (the base
+frame at the first frame, `tf_tree`); TF carries map -> odom -> base and the static
+base -> camera optical and map -> world frames where tf2_ros exists. Keyframe bundles
+stay in the tracker's own `world_frame`, the frame the mapper trains in. Stamps are the
+images' stamps; timers follow the node's clock, so `use_sim_time` with a replayed
+`/clock` works. `~/optimize` runs global bundle adjustment now.
 
 Keyframes are never dropped: the bundle topics are reliable with a deep history, and a
 keyframe is published as soon as the tracker makes it (see `keyframe_topics`).
@@ -26,6 +34,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
@@ -43,7 +52,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mmdslam_ros.frame import RGBDFrame
-from mmdslam_ros.nodes import messages, params
+from mmdslam_ros.nodes import diagnostics, messages, params
 from mmdslam_ros.nodes.common import (
     WarningCounters,
     add_node_arguments,
@@ -60,6 +69,8 @@ from mmdslam_ros.nodes.node_configs import (
     TrackerNodeConfig,
 )
 from mmdslam_ros.nodes.sync import StampSynchronizer
+from mmdslam_ros.nodes.tf_broadcast import TfBroadcaster
+from mmdslam_ros.tf_tree import Rep105Frames, transform_from_xyz_rpy
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
@@ -95,8 +106,12 @@ class TrackerNode(Node):
         self._last_stamp_ns: int | None = None
         self._sent_kf_ids: set[int] = set()    # keyframes whose bundle is published
         self._kf_path_sent_for = 0             # keyframes_sent at the last keyframe/path
-        self._prev_pose: tuple | None = None
+        self._prev_pose: tuple | None = None   # (stamp, T_wc) last published
         self._frames_since_map = 0
+        self._publish_lock = threading.RLock()  # keyframe publishing: worker and ~/optimize
+        self._latency = [0.0, 0]               # arrival -> pose published: sum (s), frames
+        self._diag_prev: tuple | None = None   # (node clock s, state) at the last report
+        self.frames = Rep105Frames(camera_extrinsic(cfg))
 
         # Reliable inputs keep all samples: a writer then waits for this reader instead of
         # overwriting what the callbacks have not taken yet (lossless bag replay).
@@ -119,6 +134,13 @@ class TrackerNode(Node):
         self.pub_lines = self.create_publisher(MarkerArray, '~/lines', out)
         self.pub_points = self.create_publisher(PointCloud2, '~/map_points', out)
         self.pub_state = self.create_publisher(String, '~/state', out)
+        self.pub_diag = self.create_publisher(DiagnosticArray, '/diagnostics', reliable_qos(10))
+        self.tf = TfBroadcaster(self, cfg.publish_tf)
+        # Without publish_camera_tf the extrinsic comes from TF (a robot description).
+        self._extrinsic_from_tf = self.tf.enabled and not cfg.publish_camera_tf
+        self._send_static_tf()
+        if self._extrinsic_from_tf:
+            self.tf.lookup(cfg.base_frame, cfg.camera_optical_frame)  # starts the listener
         kf_qos = bundle_qos(cfg.bundle_qos_depth)
         self.pub_bundle = {
             'color': self.create_publisher(Image, 'keyframe/color', kf_qos),
@@ -131,7 +153,12 @@ class TrackerNode(Node):
         self.pub_kf_path = self.create_publisher(PathMsg, 'keyframe/path', kf_qos)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_service(Trigger, '~/save_map', self._on_save_map)
+        # Global BA takes seconds: its own group keeps the other callbacks running.
+        self.create_service(Trigger, '~/optimize', self._on_optimize,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(1.0, self._check_inputs)
+        if cfg.diagnostics_period_s > 0:
+            self.create_timer(cfg.diagnostics_period_s, self.publish_diagnostics)
         self._worker = threading.Thread(target=self._work, name='tracker-worker', daemon=True)
         self._worker.start()
         self.get_logger().info(
@@ -189,7 +216,7 @@ class TrackerNode(Node):
                     self.warnings.warn('frames_dropped_behind',
                                        'tracker falls behind the camera; dropping the '
                                        'oldest queued frame (latest wins)')
-                self._queue.append((ns, color, depth, info))
+                self._queue.append((ns, color, depth, info, time.monotonic()))
                 self._lock.notify()
 
     def _check_inputs(self) -> None:
@@ -235,7 +262,8 @@ class TrackerNode(Node):
                 self._lock.wait(min(left, 0.1))
         return True
 
-    def _process(self, ns: int, color_msg: Image, depth_msg: Image, info: CameraInfo) -> None:
+    def _process(self, ns: int, color_msg: Image, depth_msg: Image, info: CameraInfo,
+                 t_in: float | None = None) -> None:
         frame = self._to_frame(ns, color_msg, depth_msg, info)
         if frame is None:
             return
@@ -259,6 +287,9 @@ class TrackerNode(Node):
             self.warnings.warn('tracking_lost', f'tracking lost: {result.message}')
         self._publish_keyframes()
         self._publish_frame(frame.stamp, result)
+        if t_in is not None:
+            self._latency[0] += time.monotonic() - t_in
+            self._latency[1] += 1
 
     def _poll_corrections(self) -> None:
         # Local BA runs on the tracker's own thread and may finish after the last frame.
@@ -298,16 +329,19 @@ class TrackerNode(Node):
 
     # --- output --------------------------------------------------------------------------------
     def _publish_keyframes(self) -> None:
-        for kf in self.tracker.pop_keyframes():
-            self._sent_kf_ids.add(kf.id)
-            for part, msg in messages.keyframe_to_messages(
-                    kf, self.node_cfg.frame_id).items():
-                self.pub_bundle[part].publish(msg)
-            self.counts['keyframes_sent'] += 1
-        corrections = self.tracker.pop_pose_corrections()
-        if corrections or self.counts['keyframes_sent'] > self._kf_path_sent_for:
-            self._kf_path_sent_for = self.counts['keyframes_sent']
-            self.publish_keyframe_path()
+        with self._publish_lock:
+            for kf in self.tracker.pop_keyframes():
+                self._sent_kf_ids.add(kf.id)
+                for part, msg in messages.keyframe_to_messages(
+                        kf, self.node_cfg.world_frame).items():
+                    self.pub_bundle[part].publish(msg)
+                self.counts['keyframes_sent'] += 1
+            corrections = self.tracker.pop_pose_corrections()
+            if corrections:
+                self._correct_odom()
+            if corrections or self.counts['keyframes_sent'] > self._kf_path_sent_for:
+                self._kf_path_sent_for = self.counts['keyframes_sent']
+                self.publish_keyframe_path()
 
     def publish_keyframe_path(self) -> None:
         """Publish every keyframe pose (after BA) stamped with its keyframe's stamp."""
@@ -317,34 +351,120 @@ class TrackerNode(Node):
             return
         self.pub_kf_path.publish(messages.path_msg([poses[i][0] for i in ids],
                                                    [poses[i][1] for i in ids],
-                                                   self.node_cfg.frame_id))
+                                                   self.node_cfg.world_frame))
         self.counts['kf_paths_sent'] += 1
+
+    def _correct_odom(self) -> None:
+        # BA moved the latest frame: that jump goes into map -> odom (REP 105), odom -> base
+        # stays continuous.
+        if self._prev_pose is None:
+            return
+        stamps, poses = self.tracker.trajectory()
+        if not len(stamps) or abs(stamps[-1] - self._prev_pose[0]) > 1e-6:
+            return
+        before = self._prev_pose[1]
+        self.frames.correct(before, poses[-1])
+        self._prev_pose = (self._prev_pose[0], poses[-1])
+        cfg = self.node_cfg
+        self.tf.send([messages.transform_stamped(self.frames.T_map_odom, self._prev_pose[0],
+                                                 cfg.map_frame, cfg.odom_frame)])
 
     def _publish_frame(self, stamp: float, result) -> None:
         cfg = self.node_cfg
         if result.state != 'skipped':
-            self.pub_pose.publish(messages.pose_stamped(result.T_wc, stamp, cfg.frame_id))
-            self.pub_odom.publish(messages.odometry_msg(result.T_wc, stamp, cfg.frame_id,
-                                                        cfg.camera_frame_id, self._prev_pose))
+            self._update_extrinsic()
+            T_map_cam = self.frames.camera_in_map(result.T_wc)
+            prev = None
+            if self._prev_pose is not None:
+                prev = (self._prev_pose[0], self.frames.camera_in_map(self._prev_pose[1]))
+            self.pub_pose.publish(messages.pose_stamped(T_map_cam, stamp, cfg.map_frame))
+            self.pub_odom.publish(messages.odometry_msg(T_map_cam, stamp, cfg.map_frame,
+                                                        cfg.camera_optical_frame, prev))
             self._prev_pose = (stamp, result.T_wc)
+            T_map_odom, T_odom_base = self.frames.track(result.T_wc)
+            if self.tf.enabled:
+                self.tf.send([
+                    messages.transform_stamped(T_map_odom, stamp, cfg.map_frame, cfg.odom_frame),
+                    messages.transform_stamped(T_odom_base, stamp, cfg.odom_frame,
+                                               cfg.base_frame)])
         self._frames_since_map += 1
         if self._frames_since_map >= cfg.publish_map_every_n:
             self.publish_map(stamp)
         self._publish_state()
 
+    def _send_static_tf(self) -> None:
+        cfg = self.node_cfg
+        now = self.get_clock().now().to_msg()
+        static = [messages.transform_stamped(self.frames.world_in_map, now, cfg.map_frame,
+                                             cfg.world_frame)]
+        if cfg.publish_camera_tf:
+            static.append(messages.transform_stamped(self.frames.T_base_cam, now,
+                                                     cfg.base_frame, cfg.camera_optical_frame))
+        self.tf.send_static(static)
+
+    def _update_extrinsic(self) -> None:
+        # publish_camera_tf false: a robot description publishes base -> camera. Read it
+        # at the first frame (the map frame is fixed from then on); without it, warn once
+        # and keep the base_to_camera_* parameters.
+        if not self._extrinsic_from_tf:
+            return
+        self._extrinsic_from_tf = False
+        cfg = self.node_cfg
+        T = self.tf.lookup(cfg.base_frame, cfg.camera_optical_frame)
+        if T is None:
+            self.get_logger().warning(
+                f'no TF {cfg.base_frame} -> {cfg.camera_optical_frame} at the first frame '
+                '(publish_camera_tf is false); using the base_to_camera_* parameters')
+            return
+        self.frames = Rep105Frames(T)
+        self._send_static_tf()
+
     def publish_map(self, stamp: float | None = None) -> None:
-        """Publish ~/path, ~/lines and ~/map_points of the current map."""
+        """Publish ~/path, ~/lines and ~/map_points of the current map (in map_frame)."""
         if self.tracker is None:
             return
         self._frames_since_map = 0
         stamps, poses = self.tracker.trajectory()
         if stamp is None:
             stamp = float(stamps[-1]) if len(stamps) else 0.0
-        fid = self.node_cfg.frame_id
+        fid = self.node_cfg.map_frame
         if len(stamps):
-            self.pub_path.publish(messages.path_msg(stamps, poses, fid))
-        self.pub_lines.publish(messages.line_markers(self.tracker.line_map(), stamp, fid))
-        self.pub_points.publish(messages.xyz_cloud(self.tracker.map_points(), stamp, fid))
+            self.pub_path.publish(messages.path_msg(
+                stamps, [self.frames.camera_in_map(T) for T in poses], fid))
+        self.pub_lines.publish(messages.line_markers(
+            self.frames.points_in_map(self.tracker.line_map()), stamp, fid))
+        self.pub_points.publish(messages.xyz_cloud(
+            self.frames.points_in_map(self.tracker.map_points()), stamp, fid))
+
+    def optimize(self) -> dict:
+        """Run the tracker's global BA now, then publish the moved keyframes and path.
+
+        Raises:
+            ValueError: nothing tracked yet.
+        """
+        if self.tracker is None:
+            raise ValueError('nothing tracked yet')
+        report = self.tracker.optimize_global()
+        self._publish_keyframes()      # the corrections: keyframe/path, map -> odom
+        self.publish_map()
+        return report
+
+    def publish_diagnostics(self) -> None:
+        """Publish the tracker's status on /diagnostics (levels: diagnostics module)."""
+        now = self.get_clock().now()
+        t = now.nanoseconds * 1e-9
+        state = self.state()
+        lat_sum, lat_n = self._latency
+        self._latency = [0.0, 0]
+        prev_t, prev_state = self._diag_prev or (None, None)
+        elapsed = t - prev_t if prev_t is not None else self.node_cfg.diagnostics_period_s
+        cfg = self.node_cfg
+        status = diagnostics.tracker_status(
+            state, prev_state, elapsed, self.get_fully_qualified_name(),
+            (cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic),
+            latency_ms=1e3 * lat_sum / lat_n if lat_n else None)
+        self._diag_prev = (t, state)
+        self.pub_diag.publish(messages.diagnostic_array(now.to_msg(), [status]))
 
     def state(self) -> dict:
         """Return what ~/state publishes: tracking state, counters and warning counts."""
@@ -376,6 +496,8 @@ class TrackerNode(Node):
             self.sync.clear()
             self._last_stamp_ns = None
             self._prev_pose = None
+            self.frames = Rep105Frames(camera_extrinsic(self.node_cfg))
+            self._extrinsic_from_tf = self.tf.enabled and not self.node_cfg.publish_camera_tf
             self.last_state = 'waiting'
             self.counts['resets'] += 1
         response.success = True
@@ -390,6 +512,16 @@ class TrackerNode(Node):
             return response
         response.success = True
         response.message = ' '.join(str(p) for p in paths)
+        return response
+
+    def _on_optimize(self, request, response):
+        try:
+            report = self.optimize()
+        except (ValueError, RuntimeError) as exc:
+            response.success, response.message = False, f'optimize failed: {exc}'
+            return response
+        response.success = bool(report.get('ok', False))
+        response.message = json.dumps(report, default=str)
         return response
 
     def save_map(self, out_dir: str | Path) -> list[Path]:
@@ -416,6 +548,13 @@ class TrackerNode(Node):
         if self.tracker is not None:
             self.tracker.close()
         return super().destroy_node()
+
+
+def camera_extrinsic(cfg: TrackerNodeConfig) -> np.ndarray:
+    """Return T_base_cam [4, 4] of the base_to_camera_* parameters."""
+    return transform_from_xyz_rpy(cfg.base_to_camera_x, cfg.base_to_camera_y,
+                                  cfg.base_to_camera_z, cfg.base_to_camera_roll,
+                                  cfg.base_to_camera_pitch, cfg.base_to_camera_yaw)
 
 
 def _count_invalid_depth(msg: Image) -> int:

@@ -46,7 +46,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--tracker-params', help='tracker YAML (tracker: ros__parameters:)')
     parser.add_argument('--mapper-params', help='mapper YAML (mapper: ros__parameters:)')
     parser.add_argument('--rate', type=float, default=1.0, help='replay speed factor (ROS)')
-    parser.add_argument('--no-progress', action='store_true', help='no progress bars')
+    parser.add_argument('--no-progress', action='store_true',
+                        help='no progress reports (bars on a terminal, else a line every 5 s)')
+    parser.add_argument('--strict', action='store_true',
+                        help='stop at the first unreadable frame (default: skip it, warn, count)')
+    parser.add_argument('--no-final-ba', action='store_true',
+                        help='skip the global bundle adjustment after the last frame')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,18 +60,21 @@ def run(args: argparse.Namespace) -> int:
     try:
         tracker_cfg, mapper_cfg = _load_configs(args.tracker_params, args.mapper_params)
         if args.no_ros:
-            seq = open_source(args.src)
+            seq = open_source(args.src, strict=args.strict)
             res = run_slam(seq, tracker_cfg, mapper_cfg, args.out, max_frames=args.frames,
-                           use_mapper=not args.no_mapper, progress=not args.no_progress)
+                           use_mapper=not args.no_mapper, progress=not args.no_progress,
+                           final_ba=not args.no_final_ba)
         else:
             if args.no_mapper:
                 print('mmdslam run: --no-mapper applies to --no-ros only', file=sys.stderr)
                 return 2
             os.makedirs(args.out, exist_ok=True)
-            bag = ensure_bag(args.src, Path(args.out), args.frames, not args.no_progress)
-            seq = open_source(bag)
+            bag = ensure_bag(args.src, Path(args.out), args.frames, not args.no_progress,
+                             strict=args.strict)
+            seq = open_source(bag, strict=args.strict)
             res = run_ros(bag, tracker_cfg, mapper_cfg, args.out, sequence=seq,
-                          rate=args.rate, progress=not args.no_progress)
+                          rate=args.rate, progress=not args.no_progress,
+                          final_ba=not args.no_final_ba)
     except (ValueError, FileNotFoundError, TimeoutError, RuntimeError) as exc:
         print(f'mmdslam run: {exc}', file=sys.stderr)
         return 1

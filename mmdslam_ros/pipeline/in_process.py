@@ -66,10 +66,15 @@ class InProcessSlam:
         import rclpy
         return self.add_node(rclpy.create_node(name, context=self.context))
 
-    def replay(self, bag_path, rate: float = 1.0):
-        """Start replaying `bag_path` from a new 'replay' node; return the BagReplayer."""
+    def replay(self, bag_path, rate: float = 1.0, clock: bool = False):
+        """Start replaying `bag_path` from a new 'replay' node; return the BagReplayer.
+
+        Args:
+            clock: also publish the bag's time on /clock (nodes with use_sim_time).
+        """
         from mmdslam_ros.nodes.replay_node import BagReplayer, topics_with_subscribers
-        replayer = BagReplayer(self.create_node('replay'), str(bag_path), rate=rate)
+        replayer = BagReplayer(self.create_node('replay'), str(bag_path), rate=rate,
+                               clock=clock)
         # Volatile topics lose what is sent before a subscriber matched: wait for the
         # tracker's colour, depth and camera_info subscriptions first.
         if not wait_until(lambda: topics_with_subscribers(replayer) >= 3, 10.0):

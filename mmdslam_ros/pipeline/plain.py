@@ -1,8 +1,10 @@
 """The plain-Python pipeline of `mmdslam run --no-ros` (DESIGN §1).
 
 Feeds a sequence straight to the Tracker and Mapper cores, no DDS: the mapper trains
-`iterations_per_keyframe` iterations after each keyframe, interleaved with tracking,
-then `outputs.write_outputs` evaluates the run.
+`iterations_per_keyframe` iterations after each keyframe, interleaved with tracking.
+After the last frame the tracker's global bundle adjustment (`Tracker.optimize_global`)
+moves every keyframe once more, the mapper takes the new poses, and
+`outputs.write_outputs` evaluates the run.
 """
 from __future__ import annotations
 
@@ -10,10 +12,12 @@ import time
 import warnings
 
 from mmdslam_ros.pipeline.outputs import write_outputs
+from mmdslam_ros.progress import Progress
 
 
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
-             use_mapper: bool = True, progress: bool = True, device=None) -> dict:
+             use_mapper: bool = True, progress: bool = True, device=None,
+             final_ba: bool = True) -> dict:
     """Run tracker and mapper on `sequence` without ROS; write and return the results.
 
     Args:
@@ -23,8 +27,9 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
         out_dir: results folder.
         max_frames: use the first N frames only.
         use_mapper: False to track only (no map.ply, no render metrics).
-        progress: show a tqdm bar.
+        progress: show progress (a bar on a terminal, else a line every few seconds).
         device: torch device of the mapper (None: its config decides).
+        final_ba: run the tracker's global BA after the last frame.
     """
     from mmdslam_ros.tracking.tracker import Tracker
 
@@ -34,12 +39,10 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
     timing = {'track_s': 0.0, 'train_s': 0.0, 'iterations': 0}
     kf_stamps: list[float] = []
     states: dict[str, int] = {}
-    frames = range(n)
-    if progress:
-        from tqdm import tqdm
-        frames = tqdm(frames, desc='tracking + mapping', unit='frame')
+    bar = Progress(n, 'tracking + mapping', 'frame', enabled=progress)
     t_start = time.perf_counter()
-    for i in frames:
+    for i in range(n):
+        bar.update(i)
         frame = sequence[i]
         t0 = time.perf_counter()
         with warnings.catch_warnings():
@@ -55,7 +58,10 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
         corrections = tracker.pop_pose_corrections()
         if corrections and mapper is not None:
             mapper.update_poses(corrections)
+    bar.update(n)
+    bar.close()
     tracker.close()
+    global_ba = final_global_ba(tracker) if final_ba else None
     if mapper is not None:
         final = tracker.keyframe_poses()
         if final:
@@ -64,7 +70,16 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
     stamps, poses = tracker.trajectory()
     return write_outputs(out_dir, sequence, n, stamps, poses, kf_stamps, mapper,
                          {'mode': 'plain-python', 'frames': n, 'wall_s': wall,
+                          'final_global_ba': global_ba,
                           'states': states, 'tracker_stats': dict(tracker.stats), **timing})
+
+
+def final_global_ba(tracker) -> dict | None:
+    """Run `tracker.optimize_global()` once; return its report (None without keyframes)."""
+    if not tracker.keyframe_poses():
+        return None
+    report = tracker.optimize_global()
+    return {k: v for k, v in report.items() if isinstance(v, (int, float, str, bool))}
 
 
 def _make_mapper(mapper_cfg, device):

@@ -4,33 +4,38 @@
 process and the mapper node in its own process (`nodes.mapper_process`), all over
 loopback DDS; the mapper trains continuously and is topped up to
 `iterations_per_keyframe` x keyframes after the last frame, then saves its PLY, which is
-loaded here for the renders of `outputs.write_outputs`. `ensure_bag` converts a dataset
-folder to a bag first.
+loaded here for the renders of `outputs.write_outputs`. After the last frame the
+tracker node runs global bundle adjustment once (`TrackerNode.optimize`, as `~/optimize`
+does) and sends the moved keyframes before the mapper's top-up. `ensure_bag` converts a
+dataset folder to a bag first.
 """
 from __future__ import annotations
 
 import os
+import sys
 import time
 import warnings
 from pathlib import Path
 
 from mmdslam_ros.pipeline.in_process import InProcessSlam
 from mmdslam_ros.pipeline.outputs import write_outputs
+from mmdslam_ros.progress import Progress, is_terminal
 
 
 def ensure_bag(src: str | Path, work_dir: Path, max_frames: int | None = None,
-               progress: bool = True) -> Path:
+               progress: bool = True, strict: bool = False) -> Path:
     """Return a bag of `src`, converting it to MCAP under `work_dir` where needed.
 
-    A bag is used as it is unless `max_frames` asks for its first frames only.
+    A bag is used as it is unless `max_frames` asks for its first frames only. The
+    conversion's progress bar is drawn on a terminal only.
     """
     from mmdslam_ros.datasets.bag import write_bag
     from mmdslam_ros.datasets.sources import detect_kind, open_source
     if detect_kind(src) == 'bag' and max_frames is None:
         return Path(src)
     bag = Path(work_dir) / 'input_bag'
-    write_bag(open_source(src), bag, storage='mcap', max_frames=max_frames, progress=progress,
-              overwrite=True)
+    write_bag(open_source(src, strict=strict), bag, storage='mcap', max_frames=max_frames,
+              progress=progress and is_terminal(sys.stderr), overwrite=True)
     return bag
 
 
@@ -47,7 +52,7 @@ def _torch_threads() -> int:
 
 def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
-            progress: bool = True) -> dict:
+            progress: bool = True, final_ba: bool = True) -> dict:
     """Replay a bag through the tracker here and the mapper node in a child process.
 
     The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
@@ -88,6 +93,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             if tn.tracker is None:
                 raise RuntimeError('the tracker node received no frame (check the bag topics)')
             tn.tracker.close()
+            global_ba = _final_global_ba(tn) if final_ba else None
             tn.publish_keyframe_path()     # the last local BA can end after the last frame
             n_kf = tn.counts['keyframes_sent']
             n_paths = tn.counts['kf_paths_sent']
@@ -117,6 +123,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             'mapping_tail_s': max(0.0, t_budget - t_last),
             'mapper_budget_iterations': per_kf * n_kf,
             'mapper_pid': mstats.get('pid'),
+            'final_global_ba': global_ba,
             'mapper_exit_code': code,
             'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
             'tracker_warnings': state['warnings'], 'mapper_warnings': mstats.get('warnings'),
@@ -137,10 +144,7 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
         TimeoutError: tracking did not finish by `end` (monotonic).
         RuntimeError: the mapper process died.
     """
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=n_frames, desc='replay -> tracker (+ mapper process)', unit='frame')
+    bar = Progress(n_frames, 'replay -> tracker (+ mapper process)', 'frame', progress)
     last_n, t_last = 0, time.perf_counter()
     idle_since = None
     try:
@@ -148,12 +152,8 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
             n = tracker_node.counts['frames_tracked']
             if n != last_n:
                 last_n, t_last = n, time.perf_counter()
-            if bar is not None:
-                bar.n = n
-                bar.set_postfix(kf=tracker_node.counts['keyframes_sent'],
-                                mapped=mp.count('keyframes_added'),
-                                its=mp.count('iterations'), refresh=False)
-                bar.refresh()
+            bar.update(n, kf=tracker_node.counts['keyframes_sent'],
+                       mapped=mp.count('keyframes_added'), its=mp.count('iterations'))
             if getattr(replayer, 'done', False) and tracker_node.wait_idle(0.0):
                 # Idle for a second after the last publish: nothing is left in flight.
                 idle_since = idle_since or time.monotonic()
@@ -167,8 +167,7 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
             mp.check_alive()
             time.sleep(0.05)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
 
 
 def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> None:
@@ -177,19 +176,21 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> N
         c = s['counts']
         return (c.get('iterations', 0) >= budget and c.get('paths_received', 0) >= n_paths
                 and not s.get('path_pending', False))
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=budget, desc='mapper training (top-up)', unit='it')
+    bar = Progress(budget, 'mapper training (top-up)', 'it', progress)
     try:
         while not mp.wait_stats(done, 0.5):
             if time.monotonic() > end:
                 raise TimeoutError(f'the mapper did not reach {budget} iterations in time '
                                    f'({mp.count("iterations")} done)')
-            if bar is not None:
-                bar.n = min(budget, mp.count('iterations'))
-                bar.refresh()
+            bar.update(min(budget, mp.count('iterations')))
     finally:
-        if bar is not None:
-            bar.n = min(budget, mp.count('iterations'))
-            bar.close()
+        bar.update(min(budget, mp.count('iterations')))
+        bar.close()
+
+
+def _final_global_ba(tracker_node) -> dict | None:
+    """Run the tracker node's global BA once; return its report (None without keyframes)."""
+    if tracker_node.tracker is None or not tracker_node.tracker.keyframe_poses():
+        return None
+    report = tracker_node.optimize()
+    return {k: v for k, v in report.items() if isinstance(v, (int, float, str, bool))}
