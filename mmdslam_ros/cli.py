@@ -24,6 +24,7 @@ COMMANDS = {
 BENCHES = {
     'tracking': ('mmdslam_ros.evaluation.bench_tracking', 'tracker accuracy and speed'),
     'mapping': ('mmdslam_ros.evaluation.bench_mapping', 'mapper quality and speed'),
+    'graph': ('mmdslam_ros.evaluation.bench_graph', 'pose graph and global BA: gtsam vs own LM'),
 }
 
 
