@@ -91,7 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              f'{LOOP_SCENE} all its laps)')
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=480)
-    parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scenes')
+    parser.add_argument('--seed', type=int, default=0,
+                        help='seed of the synthetic scenes (and of --deterministic runs)')
     parser.add_argument('--no-noise', action='store_true',
                         help='exact synthetic sensor data (no noise, no realistic sensor)')
     parser.add_argument('--realistic', action=argparse.BooleanOptionalAction, default=None,
