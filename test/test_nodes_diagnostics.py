@@ -31,10 +31,13 @@ def test_tracker_waiting_warns_and_names_the_topics():
     assert TOPICS[0] in st['message'] and TOPICS[1] in st['message']
 
 
-def test_tracker_images_without_camera_info_is_an_error():
-    st = _status(_tracker_state('waiting', 0, color_in=30,
-                                warnings={'missing_camera_info': 3}))
-    assert st['level'] == 'ERROR' and TOPICS[2] in st['message']
+def test_tracker_images_without_camera_info_warn_then_are_an_error():
+    first = _tracker_state('waiting', 0, color_in=3, warnings={'missing_camera_info': 1})
+    st = _status(first, _tracker_state('waiting', 0))
+    assert st['level'] == 'WARN' and TOPICS[2] in st['message']   # it may just be late
+    later = _tracker_state('waiting', 0, color_in=30, warnings={'missing_camera_info': 3})
+    st = _status(later, first)
+    assert st['level'] == 'ERROR' and TOPICS[2] in st['message']  # a whole period without
 
 
 def test_tracker_ok_reports_fps_latency_and_every_counter():

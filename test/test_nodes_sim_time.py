@@ -119,8 +119,10 @@ def test_both_nodes_publish_diagnostics_in_sim_time(run):
     lo, hi = run['stamps'][0], run['stamps'][-1] + 1e-6
     for name, items in by_name.items():
         assert all(lo <= t <= hi for t, _ in items), (name, [t for t, _ in items])
-    levels = {messages.diagnostic_level_name(st.level) for _, st in by_name['tracker: tracking']}
-    assert levels <= {'OK', 'WARN'}, levels
+    # A clean replay: never an error (a WARN is fine, e.g. while waiting for the first frame).
+    levels = {(messages.diagnostic_level_name(st.level), st.message)
+              for _, st in by_name['tracker: tracking']}
+    assert {lv for lv, _ in levels} <= {'OK', 'WARN'}, levels
     values = [{kv.key: kv.value for kv in st.values} for _, st in by_name['tracker: tracking']]
     assert max(float(v['fps']) for v in values) > 0
     assert {'latency_ms', 'memory_mb', 'frames_tracked', 'sync_dropped_color'} <= set(values[-1])

@@ -6,7 +6,7 @@ Pure functions, no rclpy: each node hands its counters to `tracker_status` /
 report, so a problem that stopped shows OK again one period later:
 
 - ERROR: tracking lost, an exception in the tracker or mapper worker, images arriving
-  without any camera_info;
+  for a whole period without any camera_info;
 - WARN: no input yet, or any bad-input / drop counter rose in the period (each named
   in the message with its increase);
 - OK: tracking (with its FPS) or mapping (iterations/s and Gaussian count).
@@ -84,7 +84,11 @@ def tracker_status(state: dict, previous: dict | None, elapsed_s: float, node_na
         level, message = 'ERROR', f'tracker failed on frames: {_describe(errors)}'
     elif counts.get('frames_in', 0) == 0 and (counts.get('color_in', 0)
                                              or counts.get('depth_in', 0)):
-        level, message = 'ERROR', f'images arrive but no camera_info on {topics[2]}'
+        # camera_info often follows the first images by a moment: an error only once
+        # images have come for a whole period without it.
+        before = previous.get('counts', {})
+        level = 'ERROR' if before.get('color_in', 0) or before.get('depth_in', 0) else 'WARN'
+        message = f'images arrive but no camera_info on {topics[2]}'
     elif counts.get('frames_in', 0) == 0:
         level, message = 'WARN', f'waiting for frames on {topics[0]} and {topics[1]}'
     elif new_warn:
