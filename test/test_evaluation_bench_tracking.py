@@ -159,3 +159,15 @@ def test_default_sequences():
     # explicit options replace the defaults; the old spelling keeps working
     args = parser.parse_args(['bench', 'tracking', '--scenes', '--tum', str(shared)])
     assert bench._sources(args) == [('tum', str(shared))]
+
+
+def test_final_global_ba_is_counted_and_keeps_the_trajectory(seq, frames):
+    cfg = bench.tracker_config([], use_lines=True, deterministic=True)
+    row, (stamps, _) = bench.run_sequence('gba', seq.camera, frames, True, cfg, seed=0,
+                                          final_ba=True)
+    if row.get('global_ba_count') is None:
+        pytest.skip('this tracker has no global BA statistics')
+    assert row['global_ba_count'] >= 1 and row['global_ba_ms'] > 0
+    assert len(stamps) == N_FRAMES and row['ate_cm'] < 3
+    cells = bench.display_row(row)
+    assert cells['global_ba_count'] == str(row['global_ba_count'])
