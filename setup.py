@@ -14,6 +14,8 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml') + glob('config/*.xml')),
         ('share/' + PACKAGE + '/config/cameras', glob('config/cameras/*.yaml')),
+        ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
+        ('share/' + PACKAGE + '/rviz', glob('rviz/*.rviz')),
     ],
     package_data={PACKAGE + '.mapping': ['csrc/*.cpp'], PACKAGE + '.tracking': ['data/*.npz']},
     install_requires=['setuptools', 'numpy', 'pyyaml'],

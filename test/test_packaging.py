@@ -11,7 +11,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = 'mmdslam_ros'
 EXEC_DEPENDS = {'rclpy', 'sensor_msgs', 'geometry_msgs', 'visualization_msgs', 'nav_msgs',
-                'std_msgs', 'std_srvs'}
+                'std_msgs', 'std_srvs', 'rosgraph_msgs', 'diagnostic_msgs', 'tf2_ros', 'launch',
+                'launch_ros', 'ament_index_python'}
 EXECUTABLES = ['tracker', 'mapper', 'replay', 'mmdslam']
 # Build outputs, caches and local results (as .gitignore) stay out of the copy.
 NOT_COPIED = ('.venv', '.git', 'build', 'install', 'log', 'results', '.pytest_cache',
@@ -70,6 +71,9 @@ def test_colcon_build_installs_executables_and_shared_files(colcon_install):
     share = base / 'share' / PACKAGE
     assert (share / 'package.xml').is_file()
     assert (share / 'config' / 'fastdds_localhost.xml').is_file()
+    for name in ('slam.launch.py', 'realsense.launch.py', 'bag.launch.py'):
+        assert (share / 'launch' / name).is_file(), f'launch/{name} not installed'
+    assert (share / 'rviz' / 'mmdslam.rviz').is_file()
     assert (base / 'share' / 'ament_index' / 'resource_index' / 'packages' / PACKAGE).is_file()
 
 

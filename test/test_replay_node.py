@@ -224,3 +224,28 @@ def test_replay_command_exits_2_with_one_line(tmp_path, capsys):
     assert err.startswith('replay: ') and 'bad.mcap' in err and len(err.splitlines()) == 1
     assert replay_node.run(parser.parse_args([str(tmp_path / 'x.bag'), '--remap', 'a'])) == 2
     assert 'bad remap' in capsys.readouterr().err
+
+
+def test_bag_folder_names_without_and_with_a_bag_suffix(tmp_path, capsys):
+    # rosbags' AnyReader decides ROS 1 vs ROS 2 by the suffix: `mmdslam convert` notes a
+    # `.bag` name; our reader (rosbag2 Reader) takes either.
+    from rosbags.highlevel import AnyReader
+
+    from mmdslam_ros.datasets import convert
+    from mmdslam_ros.datasets.bag import BagSequence
+    parser = argparse.ArgumentParser()
+    convert.add_arguments(parser)
+    plain, suffixed = tmp_path / 'room', tmp_path / 'room.bag'
+    for out in (plain, suffixed):
+        args = parser.parse_args(['synthetic', 'atlanta_room', str(out), '--no-progress',
+                                  '--max-frames', '2'])
+        assert convert.run(args) == 0
+        err = capsys.readouterr().err
+        assert ('AnyReader' in err) == (out == suffixed), err
+        with BagSequence(out) as seq:
+            assert len(seq) == 2
+    with AnyReader([plain]) as reader:
+        assert reader.topics
+    with pytest.raises(Exception):
+        with AnyReader([suffixed]) as reader:
+            pass

@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the convert options to `parser`."""
     parser.add_argument('kind', choices=SOURCES, help='source format (auto: detect)')
     parser.add_argument('src', help='dataset folder, or a scene name for synthetic')
-    parser.add_argument('out', help='bag folder to write (e.g. OUT.bag)')
+    parser.add_argument('out', help='bag folder to write (e.g. bags/room; no .bag suffix)')
     parser.add_argument('--storage', choices=('mcap', 'sqlite3'), default='mcap',
                         help='rosbag2 storage plugin (default mcap)')
     parser.add_argument('--depth-encoding', choices=('16UC1', '32FC1'), default='16UC1',
@@ -49,6 +49,11 @@ def run(args: argparse.Namespace) -> int:
     if args.max_frames is not None and args.max_frames < 1:
         print('mmdslam convert: --max-frames must be at least 1', file=sys.stderr)
         return 2
+    if str(args.out).rstrip('/').endswith('.bag'):
+        # rosbags' AnyReader (and tools built on it) take a path ending in .bag for ROS 1.
+        print(f'mmdslam convert: note: {args.out} ends in .bag, which rosbags\' AnyReader '
+              'reads as a ROS 1 bag; mmdslam reads it either way, but a name without the '
+              'suffix is safer', file=sys.stderr)
     try:
         seq = open_input(args.kind, args.src, args.strict)
         stats = write_bag(seq, args.out, storage=args.storage,
