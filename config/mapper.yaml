@@ -52,7 +52,13 @@ mapper:
     lr_opacity: 0.05                      # opacity logits
     lr_sh_dc: 0.0025                      # SH DC colour
     lr_sh_rest: 0.000125                  # higher SH bands
-    train_scale: 0.5                      # downscale of keyframe images for training on CPU
+    train_scale: 1.0                      # image scale of the finest training level
+    pyramid_levels: 3                     # levels, each half the size of the one above
+    pyramid_warmup: 2                     # iterations per coarse level before the next finer
+    pyramid_fine_share: 0.25              # after the warm-up, share of finest-level iterations
+    init_scale: 0.5                       # image scale the depth seeds are drawn at
+    keyframe_budget_s: 1.0                # seconds of training owed per keyframe
+    max_lag_keyframes: 4.0                # the mapper is never further behind than this
     window_size: 5                        # recent keyframes sampled for training
     n_random_old: 2                       # random older keyframes added to the window
     iterations_per_keyframe: 50           # iterations the node runs after each new keyframe
@@ -63,6 +69,11 @@ mapper:
     init_flatness: 0.1                    # normal / in-plane scale of those discs
     init_lines: false                     # MMGE only: thin line seeds along the keyframe's 3D lines
     init_line_thin: 0.5                   # their thin scales, times the pixel footprint
+    register_color: true                  # estimate colour<->depth registration (registration.py)
+    register_keyframes: 5                 # estimated over this many first keyframes
+    depth_edge_rel: 0.05                  # depth loss skips pixels by a relative jump above this
+    exposure: true                        # per-keyframe affine exposure (gain, bias per channel)
+    lr_exposure: 0.01                     # its learning rate
     background: 0.0                       # background grey level in [0, 1]
     device: 'auto'                        # 'auto' | 'cpu' | 'cuda'
     backend: 'auto'                       # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'

@@ -66,8 +66,18 @@ class MapperConfig:
     lr_opacity: float = 0.05             # opacity logits
     lr_sh_dc: float = 0.0025             # SH DC colour
     lr_sh_rest: float = 0.000125         # higher SH bands
-    # --- training schedule ---
-    train_scale: float = 0.5             # downscale of keyframe images for training on CPU
+    # --- training schedule (mapping/schedule.py) ---
+    # Finest pyramid level: full input resolution; most iterations run a level or two
+    # below it (see pyramid_*), so sensor resolution costs little on the CPU.
+    train_scale: float = 1.0             # image scale of the finest training level
+    pyramid_levels: int = 3              # levels, each half the size of the one above
+    pyramid_warmup: int = 2              # iterations per coarse level before the next finer
+    pyramid_fine_share: float = 0.25     # after the warm-up, share of finest-level iterations
+    init_scale: float = 0.5              # image scale the depth seeds are drawn at
+    # Wall-clock training per keyframe (0: iterations_per_keyframe counts instead);
+    # owed time is capped at max_lag_keyframes keyframes, so the tail is bounded.
+    keyframe_budget_s: float = 1.0       # seconds of training owed per keyframe
+    max_lag_keyframes: float = 4.0       # the mapper is never further behind than this
     window_size: int = 5                 # recent keyframes sampled for training
     n_random_old: int = 2                # random older keyframes added to the window
     iterations_per_keyframe: int = 50    # iterations the node runs after each new keyframe
@@ -85,6 +95,12 @@ class MapperConfig:
     # 38.84 / 38.19) but lowers the full method (38.89 / 38.40 vs 39.03 / 38.76).
     init_lines: bool = False             # MMGE only: thin line seeds along the keyframe's 3D lines
     init_line_thin: float = 0.5          # their thin scales, times the pixel footprint
+    # --- real sensors ---
+    register_color: bool = True          # estimate colour<->depth registration (registration.py)
+    register_keyframes: int = 5          # estimated over this many first keyframes
+    depth_edge_rel: float = 0.05         # depth loss skips pixels by a relative jump above this
+    exposure: bool = True                # per-keyframe affine exposure (gain, bias per channel)
+    lr_exposure: float = 0.01            # its learning rate
     background: float = 0.0              # background grey level in [0, 1]
     device: str = 'auto'                 # 'auto' | 'cpu' | 'cuda'
     backend: str = 'auto'                # rasteriser backend 'auto' | 'torch' | 'cpp' | 'gsplat'

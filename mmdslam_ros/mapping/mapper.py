@@ -1,8 +1,19 @@
 """The mapper core: keyframes in, Multi-Meta Gaussian map trained and rendered (§III-B).
 
 Each training iteration samples one keyframe from a window of the most recent ones plus a
-few random older ones, renders it at `train_scale`, applies the loss of eq. 19 and lets the
-evolution strategy (Multi-Meta or plain 3DGS) edit the Gaussians.
+few random older ones, renders it at a level of its image pyramid (`schedule.pyramid_level`:
+coarse first, the finest level, `train_scale`, only for a share of the iterations), applies
+the loss of eq. 19 and lets the evolution strategy (Multi-Meta or plain 3DGS) edit the
+Gaussians. `train_for` trains against a wall-clock budget per keyframe
+(`schedule.TrainBudget`), so a live mapper never falls more than `max_lag_keyframes`
+behind the tracker.
+
+Real sensors: depth is registered to the colour camera when the two are not
+(`registration`, estimated from the first keyframes), depth next to depth edges is left
+out of the depth loss (mixed and flying pixels), and each keyframe has an affine
+exposure term (gain and bias per channel) so exposure changes between frames do not
+end up in the map's colours. The map's number of Gaussians is capped (`max_gaussians`):
+new seeds make room by pruning the least opaque Gaussians.
 
 Thread-safety: `add_keyframe` and `update_poses` only queue their input under a small
 lock and return at once (the node calls them from ROS callbacks); the queue is applied
@@ -11,10 +22,11 @@ step; `render`, `stats` and `save_ply` take the model lock too.
 """
 from __future__ import annotations
 
+import resource
 import threading
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -23,7 +35,7 @@ import torch
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.mapping import atlanta, init, ply
+from mmdslam_ros.mapping import atlanta, init, ply, registration, schedule
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.evolution import align_axis_quats, classify, strategy_from_config
 from mmdslam_ros.mapping.gaussians import LINE, STABLE, SURFACE, GaussianModel
@@ -37,16 +49,52 @@ from mmdslam_ros.mapping.losses import (
 )
 from mmdslam_ros.mapping.rasterizer import render as rasterize
 
+COLOR_MODEL_TAG = 'mmdslam_color_model'   # PLY header comment: the map's colour camera
+
 
 @dataclass
 class TrainView:
-    """A keyframe as the mapper trains on it (images at train_scale, on the device)."""
+    """A keyframe as the mapper trains on it (image pyramid on the device).
+
+    `camera`, `color` and `depth` are the finest level (`train_scale`), in the colour
+    camera's frame (depth registered to it); `pyramid[k]` = (camera, colour, depth) at
+    level k, halved per level. Depth is 0 where invalid or next to a depth edge.
+    """
 
     id: int
     camera: Camera
     T_wc: np.ndarray          # [4, 4] float64
     color: torch.Tensor       # [H, W, 3] float in [0, 1]
     depth: torch.Tensor       # [H, W] metres, 0 invalid
+    pyramid: list = field(default_factory=list)
+    trained: int = 0          # training iterations on this view so far
+    median_depth: float = 0.0
+    exposure: torch.Tensor | None = None   # [2, 3] log-gain and bias (a leaf), or None
+    exposure_opt: torch.optim.Optimizer | None = None
+
+
+def mask_depth_edges(depth: np.ndarray, rel: float) -> np.ndarray:
+    """Return depth with pixels next to a relative depth jump above `rel` set to 0.
+
+    At a depth edge a real sensor returns mixed or flying pixels, and a colour/depth
+    registration error is largest there, so the depth loss should not trust them.
+    """
+    if rel <= 0:
+        return depth
+    d = depth.astype(np.float32)
+    valid = d > 0
+    big = np.where(valid, d, 0.0)
+    small = np.where(valid, d, np.inf)
+    kernel = np.ones((3, 3), np.uint8)
+    hi = cv2.dilate(big, kernel)
+    lo = cv2.erode(small, kernel)
+    edge = valid & (hi - lo > rel * d)
+    return np.where(edge, 0.0, d).astype(np.float32)
+
+
+def peak_rss_mb() -> float:
+    """Return this process's peak resident set size in MiB (Linux: ru_maxrss is KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def resolve_device(name: str | None) -> torch.device:
@@ -113,6 +161,12 @@ class Mapper:
         self._train_time = 0.0
         self._last: dict = {}
         self.scene_extent = 1.0
+        self.budget = schedule.TrainBudget(config.keyframe_budget_s, config.max_lag_keyframes)
+        self.color_model = registration.ColorModel()
+        self._alignment: registration.EdgeAlignment | None = None   # made at the first kf
+        self._raw: dict[int, tuple] = {}     # views to register again while estimating
+        self.level_iterations = [0] * max(1, config.pyramid_levels)
+        self.n_cap_pruned = 0
 
     # ----- input --------------------------------------------------------------------
     def add_keyframe(self, kf: Keyframe) -> None:
@@ -136,49 +190,127 @@ class Mapper:
         """Apply queued keyframes and pose updates now; return how many items were applied."""
         with self._pending_lock:
             items, self._pending = self._pending, []
+        if not items:
+            return 0
+        t0 = time.perf_counter()
         with self._lock:
             for kind, item in items:
                 if kind == 'keyframe':
                     self._insert_keyframe(*item)
+                    self.budget.add_keyframe()
                 else:
                     for kid, T in item.items():
                         if kid in self.views:
                             self.views[kid].T_wc = T
+        # Adding a keyframe is mapping time too: it counts against the budget.
+        self.budget.spend(time.perf_counter() - t0)
         return len(items)
 
     def _insert_keyframe(self, kf: Keyframe, depth: np.ndarray) -> None:
         cfg = self.config
-        w = max(1, int(round(kf.camera.width * cfg.train_scale)))
-        h = max(1, int(round(kf.camera.height * cfg.train_scale)))
-        cam = kf.camera.resized(w, h)
-        color = cv2.resize(kf.color, (w, h), interpolation=cv2.INTER_AREA)
-        # Nearest keeps depth edges sharp (no mixed foreground/background depths).
-        depth_s = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
-        color_f = color.astype(np.float32) / 255.0
+        if cfg.register_color:
+            self._update_registration(kf, depth)
+        camera, depth_c = self._sensor_to_color(kf.color, depth, kf.camera)
         T = np.asarray(kf.T_wc, dtype=np.float64)
+        cam_i, color_i, depth_i = self._resize(kf.color, depth_c, camera, cfg.init_scale)
         alpha = None
         if len(self.model) > 0:
-            alpha = self._render(cam, T).alpha.detach().cpu().numpy()
-        seeds = [init.depth_seeds(color_f, depth_s, cam, T, cfg.init_stride, alpha,
+            alpha = self._render(cam_i, T).alpha.detach().cpu().numpy()
+        seeds = [init.depth_seeds(color_i, depth_i, cam_i, T, cfg.init_stride, alpha,
                                   cfg.init_alpha, self._rng)]
         if len(kf.points_w):
-            seeds.append(init.point_seeds(kf.points_w, kf.point_colors, cam, T,
+            seeds.append(init.point_seeds(kf.points_w, kf.point_colors, cam_i, T,
                                           cfg.init_stride, alpha, cfg.init_alpha))
         seed = self._within_cap(init.merge_seeds(*seeds))
         if seed['means'].shape[0]:
-            self.model.append(self._seed_rows(seed, depth_s, cam, T))
+            self.model.append(self._seed_rows(seed, depth_i, cam_i, T))
         if cfg.use_multimeta and cfg.init_lines and len(kf.lines_w):
-            self._seed_lines(kf.lines_w, color_f, depth_s, cam, T, alpha)
-        self.views[kf.id] = TrainView(
-            kf.id, cam, T, torch.from_numpy(color_f).to(self.device),
-            torch.from_numpy(depth_s).to(self.device))
+            self._seed_lines(kf.lines_w, color_i, depth_i, cam_i, T, alpha)
+        exposure = opt = None
+        if cfg.exposure and self.views:
+            # The first keyframe keeps gain 1 and bias 0: it fixes the map's colour scale.
+            exposure = torch.zeros(2, 3, device=self.device, requires_grad=True)
+            opt = torch.optim.Adam([exposure], lr=cfg.lr_exposure)
+        view = TrainView(kf.id, camera, T, None, None, exposure=exposure, exposure_opt=opt)
+        self._set_pyramid(view, kf.color, depth_c, camera)
+        self.views[kf.id] = view
+        if self._alignment is not None:
+            self._raw[kf.id] = (kf.color, depth, kf.camera)
         self._add_lines(kf, depth)
         self._update_extent()
 
+    def _sensor_to_color(self, color: np.ndarray, depth: np.ndarray, camera: Camera):
+        """Return (colour camera, depth registered to it, depth edges masked)."""
+        if self.config.register_color:
+            depth = registration.register_depth(depth, self.color_model, camera)
+            camera = self.color_model.color_camera(camera)
+        return camera, mask_depth_edges(depth, self.config.depth_edge_rel)
+
+    def _set_pyramid(self, view: TrainView, color: np.ndarray, depth: np.ndarray,
+                     camera: Camera) -> None:
+        levels = []
+        for sc in schedule.pyramid_scales(self.config.train_scale, self.config.pyramid_levels):
+            cam_l, color_l, depth_l = self._resize(color, depth, camera, sc)
+            levels.append((cam_l, torch.from_numpy(color_l).to(self.device),
+                           torch.from_numpy(depth_l).to(self.device)))
+        valid = depth[depth > 0]
+        view.pyramid = levels
+        view.camera, view.color, view.depth = levels[0]
+        view.median_depth = float(np.median(valid)) if valid.size else 0.0
+
+    def _update_registration(self, kf: Keyframe, depth: np.ndarray) -> None:
+        """Add a keyframe to the colour<->depth estimate (first `register_keyframes` only).
+
+        Views added before the estimate changed are registered again with the new one;
+        after `register_keyframes` keyframes the estimate is frozen.
+        """
+        if self._alignment is None:
+            if self.views:
+                return                    # frozen
+            self._alignment = registration.EdgeAlignment(kf.camera)
+        if not self._alignment.add(kf.color, depth):
+            return
+        model = self._alignment.model()
+        if model != self.color_model:
+            self.color_model = model
+            for vid, (color, raw, cam) in self._raw.items():
+                cam_c, depth_c = self._sensor_to_color(color, raw, cam)
+                self._set_pyramid(self.views[vid], color, depth_c, cam_c)
+        if self._alignment.pairs >= self.config.register_keyframes:
+            self._alignment = None
+            self._raw.clear()
+
+    @staticmethod
+    def _resize(color: np.ndarray, depth: np.ndarray, camera: Camera, scale: float):
+        """Return (camera, colour [h, w, 3] float in [0, 1], depth [h, w]) at `scale`."""
+        w = max(1, int(round(camera.width * scale)))
+        h = max(1, int(round(camera.height * scale)))
+        if (w, h) == (camera.width, camera.height):
+            return camera, color.astype(np.float32) / 255.0, depth.astype(np.float32)
+        color_s = cv2.resize(color, (w, h), interpolation=cv2.INTER_AREA)
+        # Nearest keeps depth edges sharp (no mixed foreground/background depths).
+        depth_s = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        return camera.resized(w, h), color_s.astype(np.float32) / 255.0, depth_s
+
     def _within_cap(self, seed: dict) -> dict:
-        """Return the seeds, a random subset of them if they would exceed max_gaussians."""
-        room = max(self.config.max_gaussians - len(self.model), 0)
+        """Return the seeds, after pruning the least opaque Gaussians to make room for them.
+
+        The cap bounds memory on long runs; a new keyframe's area still gets its seeds.
+        Only when the seeds alone exceed the cap is a random subset of them kept.
+        """
+        cap = self.config.max_gaussians
         n = seed['means'].shape[0]
+        excess = len(self.model) + n - cap
+        if excess > 0 and len(self.model) > 0:
+            k = min(excess, len(self.model))
+            with torch.no_grad():
+                order = torch.argsort(self.model.opacities())
+            mask = torch.zeros(len(self.model), dtype=torch.bool, device=self.device)
+            mask[order[:k]] = True
+            self.model.remove(mask)
+            self.n_cap_pruned += k
+            self._dir_cache = None
+        room = max(cap - len(self.model), 0)
         if n <= room:
             return seed
         pick = self._rng.choice(n, room, replace=False)
@@ -251,8 +383,7 @@ class Mapper:
     def _update_extent(self) -> None:
         centres = np.array([v.T_wc[:3, 3] for v in self.views.values()])
         radius = 1.1 * np.linalg.norm(centres - centres.mean(0), axis=1).max()
-        depths = [float(v.depth[v.depth > 0].median()) for v in self.views.values()
-                  if bool((v.depth > 0).any())]
+        depths = [v.median_depth for v in self.views.values() if v.median_depth > 0]
         # Small hand-held baselines give a tiny camera radius; the scene depth is a
         # better size for the densification thresholds then.
         self.scene_extent = float(max(radius, np.median(depths) if depths else 1.0, 1e-3))
@@ -269,6 +400,10 @@ class Mapper:
             'opacity_logits': c.lr_opacity, 'sh_dc': c.lr_sh_dc, 'sh_rest': c.lr_sh_rest})
 
     # ----- training -----------------------------------------------------------------
+    def color_camera(self, camera: Camera) -> Camera:
+        """Return the colour camera the map is trained in for a sensor camera (registration)."""
+        return self.color_model.color_camera(camera) if self.config.register_color else camera
+
     def _render(self, camera: Camera, T_wc: np.ndarray, scales: torch.Tensor | None = None):
         m = self.model
         bg = torch.full((3,), float(self.config.background), device=self.device)
@@ -295,23 +430,69 @@ class Mapper:
         """
         for _ in range(int(iterations)):
             self.apply_pending()
-            if not self.views or len(self.model) == 0:
+            if not self._one_step():
                 break
-            with self._lock:
-                t0 = time.perf_counter()
-                window = self._window()
-                self._step(self.views[window[int(self._rng.integers(len(window)))]])
-                self._train_time += time.perf_counter() - t0
         return {**self._last, **self.stats()}
+
+    def train_for(self, max_s: float, idle: bool = False) -> int:
+        """Train for up to `max_s` seconds of wall clock, spending the keyframe budget.
+
+        Stops early when nothing is owed (`keyframe_budget_s` per keyframe, see
+        `schedule.TrainBudget`) unless `idle`: then it trains on for the whole `max_s`
+        (free time, e.g. while the tracker waits for frames). At least one step runs if
+        anything is owed or `idle`.
+
+        Returns:
+            The number of iterations run.
+        """
+        end = time.perf_counter() + float(max_s)
+        n = 0
+        while True:
+            self.apply_pending()
+            if not idle and self.budget.done():
+                break
+            if n > 0 and time.perf_counter() >= end:
+                break
+            if not self._one_step():
+                break
+            n += 1
+        return n
+
+    def budget_done(self) -> bool:
+        """Return True when the training time owed to the keyframes so far is spent."""
+        with self._pending_lock:
+            pending = any(kind == 'keyframe' for kind, _ in self._pending)
+        return not pending and self.budget.done()
+
+    def _one_step(self) -> bool:
+        """Run one training step on a view of the window; False when there is nothing to train."""
+        if not self.views or len(self.model) == 0:
+            return False
+        with self._lock:
+            t0 = time.perf_counter()
+            window = self._window()
+            self._step(self.views[window[int(self._rng.integers(len(window)))]])
+            dt = time.perf_counter() - t0
+            self._train_time += dt
+            self.budget.spend(dt)
+        return True
 
     def _step(self, view: TrainView) -> None:
         cfg = self.config
         m = self.model
         self.iteration += 1
-        out = self._render(view.camera, view.T_wc)
+        level = schedule.pyramid_level(view.trained, len(view.pyramid), cfg.pyramid_warmup,
+                                       cfg.pyramid_fine_share, self._rng)
+        view.trained += 1
+        self.level_iterations[level] += 1
+        camera, color, depth = view.pyramid[level]
+        out = self._render(camera, view.T_wc)
         self.strategy.step_pre_backward(m, out, self.strategy_state, self.iteration)
-        l_rgb = l1_color(out.color, view.color)
-        l_depth = l1_depth(out.depth, view.depth)
+        pred = out.color
+        if view.exposure is not None:
+            pred = apply_exposure(pred, view.exposure)
+        l_rgb = l1_color(pred, color)
+        l_depth = l1_depth(out.depth, depth)
         zero = out.color.sum() * 0
         l_shape, l_dir = zero, zero
         if cfg.use_structural_losses and cfg.use_multimeta:
@@ -328,6 +509,9 @@ class Mapper:
         loss.backward()
         m.optimizer.step()
         m.optimizer.zero_grad(set_to_none=True)
+        if view.exposure_opt is not None:
+            view.exposure_opt.step()
+            view.exposure_opt.zero_grad(set_to_none=True)
         self.strategy.step_post_backward(m, out, self.strategy_state, self.iteration)
         self._last = {k: float(v.detach()) for k, v in (
             ('loss', loss), ('l_rgb', l_rgb), ('l_depth', l_depth), ('l_shape', l_shape),
@@ -373,6 +557,11 @@ class Mapper:
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render the map at any camera and pose.
 
+        `camera` is the sensor's (depth) camera, as in the keyframes; the map is rendered
+        through the colour camera the registration estimated for it (the same camera
+        when colour and depth are registered), so the colour compares with the sensor's
+        colour image.
+
         Returns:
             color [H, W, 3] uint8, depth [H, W] float32 (alpha-normalised, 0 where alpha
             < min_alpha), alpha [H, W] float32.
@@ -381,7 +570,7 @@ class Mapper:
             if len(self.model) == 0:
                 z = np.zeros((camera.height, camera.width), np.float32)
                 return np.zeros((camera.height, camera.width, 3), np.uint8), z, z.copy()
-            out = self._render(camera, np.asarray(T_wc, dtype=np.float64))
+            out = self._render(self.color_camera(camera), np.asarray(T_wc, dtype=np.float64))
         alpha = out.alpha.cpu().numpy().astype(np.float32)
         color = (out.color.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         depth = np.where(alpha >= min_alpha, out.depth.cpu().numpy() / np.maximum(alpha, 1e-6),
@@ -398,19 +587,35 @@ class Mapper:
                     'keyframes': len(self.views), 'last_loss': self._last.get('loss'),
                     'param_bytes': int(mem), 'scene_extent': self.scene_extent,
                     'free_parameters': m.free_parameter_count(),
+                    'max_gaussians': self.config.max_gaussians,
+                    'cap_pruned': self.n_cap_pruned,
+                    'peak_rss_mb': peak_rss_mb(),
+                    'iterations_per_level': list(self.level_iterations),
+                    'color_model': {'scale': self.color_model.scale,
+                                    'tx': self.color_model.tx, 'ty': self.color_model.ty},
+                    **self.budget.stats(),
                     'density': {k: v for k, v in self.strategy_state.items()
                                 if k.startswith('n_')}}
 
     def save_ply(self, path: str | Path) -> Path:
         """Write the map as a 3DGS PLY (with mm_type / mm_state); return the path."""
+        c = self.color_model
+        note = (f'{COLOR_MODEL_TAG} {c.scale!r} {c.tx!r} {c.ty!r} {c._fx!r} {c._fy!r}',)
         with self._lock:
-            return ply.save_ply(self.model, path)
+            return ply.save_ply(self.model, path, comments=note)
 
     def load_ply(self, path: str | Path) -> None:
         """Replace the map by the Gaussians of a PLY file (keyframes are kept)."""
         model = ply.load_ply(path, self.device)
+        color_model = registration.ColorModel()
+        for line in ply.read_ply_comments(path):
+            words = line.split()
+            if len(words) == 6 and words[0] == COLOR_MODEL_TAG:
+                s, tx, ty, fx, fy = map(float, words[1:])
+                color_model = registration.ColorModel(s, tx, ty, _fx=fx, _fy=fy)
         with self._lock:
             self.model = model
+            self.color_model = color_model
             self._make_optimizer(self.scene_extent)
             self.strategy_state = self.strategy.initialize_state(self.scene_extent)
             self._dir_cache = None
@@ -422,6 +627,11 @@ class Mapper:
         mapper = cls(config, device)
         mapper.load_ply(path)
         return mapper
+
+
+def apply_exposure(color: torch.Tensor, exposure: torch.Tensor) -> torch.Tensor:
+    """Return colour [H, W, 3] through an affine exposure [2, 3]: exp(log-gain) c + bias."""
+    return color * torch.exp(exposure[0]) + exposure[1]
 
 
 def _chunked_reference(points, axes, segments, atl, radius, snap_deg, segment_deg,

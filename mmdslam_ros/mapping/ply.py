@@ -31,8 +31,12 @@ def property_names(sh_degree: int) -> list[str]:
 
 
 @torch.no_grad()
-def save_ply(model: GaussianModel, path: str | Path) -> Path:
-    """Write the model to a binary little-endian 3DGS PLY file; return the path."""
+def save_ply(model: GaussianModel, path: str | Path, comments: tuple[str, ...] = ()) -> Path:
+    """Write the model to a binary little-endian 3DGS PLY file; return the path.
+
+    Args:
+        comments: header comment lines (ASCII, one line each), e.g. sensor metadata.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     n = len(model)
@@ -58,7 +62,9 @@ def save_ply(model: GaussianModel, path: str | Path) -> Path:
     arr['mm_state'] = model.states.cpu().numpy()
     arr['mm_tss'] = model.tss.cpu().numpy()
     arr['mm_n'] = model.ratio_n.cpu().numpy()
-    header = ['ply', 'format binary_little_endian 1.0', f'element vertex {n}']
+    header = ['ply', 'format binary_little_endian 1.0']
+    header += [f'comment {c}' for c in comments if c and '\n' not in c]
+    header += [f'element vertex {n}']
     header += [f'property float {name}' for name in names] + ['end_header']
     with open(path, 'wb') as f:
         f.write(('\n'.join(header) + '\n').encode('ascii'))
@@ -112,6 +118,15 @@ def read_ply_vertices(path: str | Path) -> np.ndarray:
         raise ValueError(f'{path}: truncated: {count} vertices need {need} bytes, '
                          f'{len(data) - body} present')
     return np.frombuffer(data, dtype=dtype, count=count, offset=body)
+
+
+def read_ply_comments(path: str | Path) -> list[str]:
+    """Return the header comment lines of a PLY file (without the 'comment ' prefix)."""
+    with open(path, 'rb') as f:
+        head = f.read(65536)
+    end = head.find(b'end_header')
+    lines = head[:end if end >= 0 else len(head)].decode('ascii', errors='replace')
+    return [line[8:].strip() for line in lines.splitlines() if line.startswith('comment ')]
 
 
 def load_ply(path: str | Path, device: str | torch.device = 'cpu') -> GaussianModel:

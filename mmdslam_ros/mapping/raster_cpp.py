@@ -41,6 +41,21 @@ SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('blend_tiles.cpp', 'project_gaussians.cpp'))
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-fopenmp-simd', '-pthread', '-shared',
          '-fPIC', '-std=c++17')
+# On x86 with AVX-512, one 16-pixel tile row fits one 512-bit register of floats; GCC
+# picks 256-bit vectors unless told (measured with bench_raster: ~20 % less CPU time).
+
+
+def _has_avx512() -> bool:
+    if platform.machine() not in ('x86_64', 'AMD64'):
+        return False
+    try:
+        return ' avx512f' in Path('/proc/cpuinfo').read_text(errors='replace')
+    except OSError:
+        return False
+
+
+if _has_avx512():
+    FLAGS = FLAGS + ('-mprefer-vector-width=512',)
 _status = {'why': ''}
 
 

@@ -1,0 +1,103 @@
+"""When and at what resolution the mapper trains: keeping up live on a CPU (§III-B, issue 10).
+
+The paper trains its map beside the tracker on a GPU; on a CPU the mapper has to ration
+its time, or it falls ever further behind the tracker and leaves a long tail after the
+last frame. Two pure policies, kept apart from the mapper so they can be tested alone:
+
+- `TrainBudget`: every keyframe grants `per_keyframe_s` seconds of training (wall clock).
+  Time not yet spent is owed; what is owed never exceeds `max_lag_keyframes` keyframes'
+  worth: the excess is dropped (and counted), so the mapper is never more than that many
+  keyframes behind and the tail after the last keyframe is at most
+  `max_lag_keyframes * per_keyframe_s`.
+- `pyramid_level`: a view is trained coarse to fine. Its first iterations run at the
+  coarsest level of its image pyramid (cheap, and what a new view's Gaussians need first:
+  position, colour and coverage); after `warmup` iterations per level it reaches the
+  finest level, which then takes only the share `fine_share` of its iterations, the
+  others a level above: a full-resolution step costs four times a half-resolution one
+  and pays only for detail the half-resolution steps have left.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class TrainBudget:
+    """Owed training seconds: granted per keyframe, spent by training, capped (bounded lag).
+
+    Times are passed in (seconds), so the policy is deterministic and testable.
+    """
+
+    def __init__(self, per_keyframe_s: float, max_lag_keyframes: float):
+        if per_keyframe_s < 0 or max_lag_keyframes <= 0:
+            raise ValueError(f'per_keyframe_s must be >= 0 and max_lag_keyframes > 0, got '
+                             f'{per_keyframe_s} and {max_lag_keyframes}')
+        self.per_keyframe_s = float(per_keyframe_s)
+        self.max_lag_keyframes = float(max_lag_keyframes)
+        self.owed_s = 0.0       # training seconds still owed
+        self.granted_s = 0.0    # granted in total (after the cap)
+        self.spent_s = 0.0      # spent in total (owed or not)
+        self.dropped_s = 0.0    # grants dropped by the cap
+        self.keyframes = 0
+
+    @property
+    def cap_s(self) -> float:
+        """Return the most that can be owed: max_lag_keyframes keyframes' worth."""
+        return self.max_lag_keyframes * self.per_keyframe_s
+
+    def add_keyframe(self) -> None:
+        """Grant one keyframe's training time (what exceeds the cap is dropped)."""
+        self.keyframes += 1
+        owed = self.owed_s + self.per_keyframe_s
+        self.dropped_s += max(0.0, owed - self.cap_s)
+        new = min(owed, self.cap_s)
+        self.granted_s += new - self.owed_s
+        self.owed_s = new
+
+    def spend(self, seconds: float) -> None:
+        """Book `seconds` of training (training beyond what is owed is free time)."""
+        seconds = max(0.0, float(seconds))
+        self.spent_s += seconds
+        self.owed_s = max(0.0, self.owed_s - seconds)
+
+    def lag_keyframes(self) -> float:
+        """Return how many keyframes' worth of training is owed."""
+        return self.owed_s / self.per_keyframe_s if self.per_keyframe_s > 0 else 0.0
+
+    def done(self) -> bool:
+        """Return True when nothing is owed."""
+        return self.owed_s <= 0.0
+
+    def stats(self) -> dict:
+        """Return the budget's counters (seconds) for the mapper's stats."""
+        return {'budget_left_s': self.owed_s, 'budget_granted_s': self.granted_s,
+                'budget_spent_s': self.spent_s, 'budget_dropped_s': self.dropped_s,
+                'lag_keyframes': self.lag_keyframes()}
+
+
+def pyramid_level(view_iterations: int, levels: int, warmup: int, fine_share: float,
+                  rng: np.random.Generator) -> int:
+    """Return the pyramid level (0 = finest) of a view's next training iteration.
+
+    Args:
+        view_iterations: iterations this view has been trained so far.
+        levels: pyramid levels (1: no pyramid).
+        warmup: iterations per level before the next finer one starts.
+        fine_share: after the warm-up, the share of iterations at level 0 (the rest at 1).
+        rng: random generator (the finest-level draw).
+    """
+    if levels <= 1:
+        return 0
+    coarse = levels - 1 - int(view_iterations) // max(1, int(warmup))
+    if coarse > 0:
+        return coarse
+    return 0 if rng.random() < fine_share else 1
+
+
+def pyramid_scales(finest_scale: float, levels: int) -> list[float]:
+    """Return the image scale of each level, finest first (halved per level)."""
+    return [float(finest_scale) / 2 ** k for k in range(max(1, int(levels)))]
+
+
+# How long a node's `Mapper.train_for` call runs before the node looks at its inputs
+# (new keyframes, pose corrections, save requests) again.
+CHUNK_S = 0.25

@@ -1,0 +1,162 @@
+"""Real-sensor handling of the mapper: colour/depth registration, exposure, bounded memory."""
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping import registration
+from mmdslam_ros.mapping.config import MapperConfig
+from mmdslam_ros.mapping.mapper import Mapper, mask_depth_edges
+
+SHARED_7SCENES = Path('/work/shared/data/7scenes_redkitchen_0000_0299')
+
+
+@pytest.fixture(scope='module')
+def seq():
+    torch.set_num_threads(1)
+    return SyntheticSequence(SyntheticConfig(scene='office_boxes', width=320, height=240,
+                                             n_frames=12, seed=1))
+
+
+def _warp_color(color, s, tx, ty, camera):
+    """Colour of a camera whose pixels are u_c = s (u_d - c) + c + t of the depth camera's."""
+    M = np.float32([[s, 0, camera.cx - s * camera.cx + tx],
+                    [0, s, camera.cy - s * camera.cy + ty]])
+    return cv2.warpAffine(color, M, (camera.width, camera.height), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REFLECT)
+
+
+def _boxes_pair(seed, camera):
+    """A registered RGB-D pair: boxes in front of a wall, each surface its own colour."""
+    rng = np.random.default_rng(seed)
+    h, w = camera.height, camera.width
+    depth = np.full((h, w), 3.0, np.float32)
+    color = np.empty((h, w, 3), np.uint8)
+    color[:] = (120, 120, 110)
+    for _ in range(6):
+        x0, y0 = rng.integers(0, w - 60), rng.integers(0, h - 50)
+        x1, y1 = x0 + rng.integers(30, 90), y0 + rng.integers(25, 80)
+        depth[y0:y1, x0:x1] = rng.uniform(1.0, 2.2)
+        color[y0:y1, x0:x1] = rng.integers(20, 235, 3)
+    noise = rng.normal(0, 3, color.shape)
+    return np.clip(color + noise, 0, 255).astype(np.uint8), depth
+
+
+def test_registration_recovers_a_known_colour_offset(seq):
+    cam = seq.camera
+    align = registration.EdgeAlignment(cam)
+    for i in range(4):
+        color, depth = _boxes_pair(i, cam)
+        assert align.add(_warp_color(color, 0.92, -6.0, 2.0, cam), depth)
+    m = align.model()
+    assert not m.is_identity
+    assert m.scale == pytest.approx(0.92, abs=0.006)
+    assert m.tx == pytest.approx(-6.0, abs=1.0) and m.ty == pytest.approx(2.0, abs=1.0)
+    assert m.score > 1.5 * m.identity_score
+    # The colour camera the mapper renders through, at the same and at half resolution.
+    c = m.color_camera(cam)
+    assert c.fx == pytest.approx(m.scale * cam.fx) and c.cx == pytest.approx(cam.cx + m.tx)
+    half = m.color_camera(cam.scaled(0.5))
+    assert half.fx == pytest.approx(0.5 * c.fx) and half.cx == pytest.approx(
+        cam.scaled(0.5).cx + 0.5 * m.tx)
+    # Registered depth lands on the colour edges: the warp maps depth into colour pixels.
+    color, depth = _boxes_pair(0, cam)
+    reg = registration.register_depth(depth, m, cam)
+    want = cv2.warpAffine(depth, registration.affine(m, cam), (cam.width, cam.height),
+                          flags=cv2.INTER_NEAREST)
+    assert np.array_equal(reg, want)
+
+
+def test_registered_pairs_stay_at_the_identity(seq):
+    align = registration.EdgeAlignment(seq.camera)
+    for i in range(4):
+        align.add(*_boxes_pair(i, seq.camera))
+    assert align.model().is_identity
+    # Scenes whose painted edges outnumber their occluding ones must not fool it either.
+    for i in (0, 4, 8):
+        f = seq[i]
+        align.add(f.color, f.depth)
+    m = align.model()
+    assert m.is_identity
+    depth = seq[0].depth
+    assert registration.register_depth(depth, m, seq.camera) is depth
+
+
+@pytest.mark.skipif(not SHARED_7SCENES.exists(), reason='shared 7-Scenes piece not present')
+def test_registration_finds_the_kinect_colour_camera_on_7scenes():
+    from mmdslam_ros.datasets.sources import open_source
+    s = open_source(SHARED_7SCENES)
+    align = registration.EdgeAlignment(s.camera)
+    for i in (0, 30, 60, 90, 120):
+        f = s[i]
+        align.add(f.color, f.depth)
+    m = align.model()
+    # Kinect v1: the colour camera's focal length is ~0.9 of the depth camera's.
+    assert 0.88 < m.scale < 0.93 and abs(m.tx) < 15 and abs(m.ty) < 6
+
+
+def test_depth_edges_are_left_out_of_the_depth_loss():
+    d = np.full((20, 20), 2.0, np.float32)
+    d[:, 10:] = 1.0
+    d[0, 0] = 0.0
+    out = mask_depth_edges(d, 0.05)
+    assert (out[:, 9:11] == 0).all()                 # both sides of the jump
+    assert (out[:, :8] == d[:, :8])[1:].all() and (out[:, 12:] == 1.0).all()
+    assert out[0, 0] == 0.0
+    assert mask_depth_edges(d, 0.0) is d
+
+
+def _kf(seq, i, color=None, kid=None):
+    f = seq[i]
+    return Keyframe(i if kid is None else kid, f.stamp, f.color if color is None else color,
+                    f.depth, f.camera, f.gt_pose)
+
+
+def test_exposure_term_recovers_a_known_gain(seq):
+    cfg = MapperConfig(keyframe_budget_s=0.0, pyramid_levels=2, train_scale=0.25,
+                       init_scale=0.25, densify_start=10_000, lr_exposure=0.02,
+                       window_size=2, use_structural_losses=False)
+    mapper = Mapper(cfg, device='cpu')
+    mapper.add_keyframe(_kf(seq, 0))
+    mapper.train(150)
+    f = seq[1]
+    dark = np.clip(f.color.astype(np.float32) * 0.7, 0, 255).astype(np.uint8)
+    mapper.add_keyframe(_kf(seq, 1, color=dark))
+    mapper.train(300)
+    gain = torch.exp(mapper.views[1].exposure[0]).detach().numpy()
+    assert np.allclose(gain, 0.7, atol=0.07), gain
+    assert mapper.views[0].exposure is None        # the first keyframe fixes the scale
+    # The map keeps the reference brightness: a render at frame 1 is not darkened.
+    color, _, alpha = mapper.render(f.camera, f.gt_pose)
+    seen = alpha > 0.9
+    ratio = color[seen].mean() / max(f.color[seen].mean(), 1e-6)
+    assert 0.9 < ratio < 1.1, ratio
+
+
+def test_max_gaussians_cap_holds_and_prunes_the_least_opaque(seq):
+    cap = 250                       # below one keyframe's 300 seeds: the cap binds
+    mapper = Mapper(MapperConfig(max_gaussians=cap, keyframe_budget_s=0.0, init_scale=0.25,
+                                 densify_interval=20, densify_start=10), device='cpu')
+    mapper.add_keyframe(_kf(seq, 0))
+    mapper.apply_pending()
+    assert len(mapper.model) <= cap
+    with torch.no_grad():
+        mapper.model.params['opacity_logits'][:50] = -6.0    # the least opaque ones
+    marked = mapper.model.means[:50].detach().clone()
+    for i in range(2, 12, 2):
+        mapper.add_keyframe(_kf(seq, i))
+        mapper.train(25)
+        assert len(mapper.model) <= cap
+    st = mapper.stats()
+    assert st['cap_pruned'] > 0 and st['n_gaussians'] <= cap and st['peak_rss_mb'] > 0
+    left = mapper.model.means.detach()
+    d = torch.cdist(marked, left).min(dim=1).values
+    assert bool((d > 1e-6).all())             # every marked Gaussian was pruned
+    # The newest keyframe's view still got its own Gaussians.
+    f = seq[10]
+    _, _, alpha = mapper.render(f.camera, f.gt_pose)
+    assert alpha.mean() > 0.5
