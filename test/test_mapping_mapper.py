@@ -57,7 +57,8 @@ def test_training_raises_held_out_psnr(seq):
 
 
 def test_update_poses_moves_the_training_keyframe(seq):
-    mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, densify_start=10_000))
+    mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, densify_start=10_000,
+                                 init_scale=1.0, pyramid_levels=1, exposure=False))
     mapper.add_keyframe(keyframe(seq, 0, lines=False))
     fitted = mapper.train(60)['l_rgb']
     moved = seq[0].gt_pose.copy()

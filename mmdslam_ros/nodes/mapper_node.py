@@ -32,6 +32,7 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
 from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping import schedule
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper
 from mmdslam_ros.nodes import diagnostics, keyframe_topics, messages, params
@@ -181,6 +182,14 @@ class MapperNode(Node):
     def _train_chunk(self) -> None:
         # Caller holds `_train_lock`. The budget is spent before training: a step that
         # fails must not be retried forever.
+        if self.mapper_cfg.keyframe_budget_s > 0:
+            # Wall-clock budget per keyframe with bounded lag (mapping/schedule.py).
+            t0 = time.perf_counter()
+            n = self.mapper.train_for(schedule.CHUNK_S, idle=self.node_cfg.train_when_idle)
+            self.train_time_s += time.perf_counter() - t0
+            self.counts['iterations'] += n
+            self._budget = 0 if self.mapper.budget_done() else 1
+            return
         n = self.node_cfg.train_chunk
         if self._budget > 0:
             n = min(n, self._budget)

@@ -88,9 +88,14 @@ def _make_mapper(mapper_cfg, device):
 
 
 def _train(mapper, iterations: int, timing: dict) -> None:
-    if iterations <= 0:
+    if mapper.config.keyframe_budget_s > 0:
+        # Wall-clock budget per keyframe (mapping/schedule.py): train until it is spent.
+        t0 = time.perf_counter()
+        iterations = mapper.train_for(float('inf'))
+    elif iterations <= 0:
         return
-    t0 = time.perf_counter()
-    mapper.train(iterations)
+    else:
+        t0 = time.perf_counter()
+        mapper.train(iterations)
     timing['train_s'] += time.perf_counter() - t0
     timing['iterations'] += iterations

@@ -74,7 +74,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
     n_frames = len(sequence)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    per_kf = int(mapper_cfg.iterations_per_keyframe)
+    # A wall-clock budget per keyframe (mapping/schedule.py) replaces the iteration count.
+    per_kf = 0 if mapper_cfg.keyframe_budget_s > 0 else int(mapper_cfg.iterations_per_keyframe)
     end = time.monotonic() + timeout_s
     with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
                        with_mapper=False) as slam:
@@ -175,7 +176,7 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> N
     def done(s):
         c = s['counts']
         return (c.get('iterations', 0) >= budget and c.get('paths_received', 0) >= n_paths
-                and not s.get('path_pending', False))
+                and not s.get('path_pending', False) and s.get('budget_left', 0) <= 0)
     bar = Progress(budget, 'mapper training (top-up)', 'it', progress)
     try:
         while not mp.wait_stats(done, 0.5):
