@@ -108,20 +108,6 @@ def test_keyframes_added_while_training_run_queue_up(seq):
     assert np.median(rel) < 0.05      # the map sits on the true surfaces
 
 
-def test_bench_holds_out_non_keyframes_and_samples_points_on_depth(seq):
-    from mmdslam_ros.evaluation.bench_mapping import sample_depth_points, split_frames
-    kfs, held = split_frames(60, 4)
-    assert kfs[:3] == [0, 4, 8] and not set(kfs) & set(held)
-    assert held == [i for i in range(0, 60, 5) if i % 4]
-    f = seq[3]
-    pts, cols = sample_depth_points(f, 50, np.random.default_rng(0))
-    assert pts.shape == (50, 3) and cols.dtype == np.uint8
-    T_cw = np.linalg.inv(f.gt_pose)
-    pc = pts @ T_cw[:3, :3].T + T_cw[:3, 3]
-    uv = np.round(f.camera.project(pc)).astype(int)
-    assert np.allclose(pc[:, 2], f.depth[uv[:, 1], uv[:, 0]], rtol=1e-4)
-
-
 def test_structural_losses_leave_gaussians_out_of_view_alone(seq):
     from mmdslam_ros.mapping.gaussians import LINE, GaussianModel
     f = seq[0]
@@ -143,57 +129,3 @@ def test_structural_losses_leave_gaussians_out_of_view_alone(seq):
         moved[visible_only] = float((mapper.model.params['log_scales'].detach()[-1]
                                      - before).abs().max())
     assert moved[True] == 0.0 and moved[False] > 0.01, moved
-
-
-def test_bench_rows_are_the_mean_over_seeds():
-    from mmdslam_ros.evaluation.bench_mapping import add_arguments, mean_over_seeds
-    counts = {'weak_point': 4, 'stable_line': 1}
-    runs = [{'psnr': 30.0 + d, 'ssim': 0.9 + d / 100, 'its_per_s': 10.0 * (1 + d),
-             'n_gaussians': 100 + d, 'param_mb': 1.0, 'peak_rss_mb': 200.0 + d,
-             'counts': counts, 'density': {'n_split': 10 + 2 * d}, 'seed': d,
-             'row': '3DGS'} for d in (0, 1)]
-    res = mean_over_seeds(runs)
-    assert res['psnr'] == 30.5 and res['psnr_per_seed'] == [30.0, 31.0]
-    assert res['seeds'] == [0, 1] and res['psnr_std'] == 0.5 and res['peak_rss_mb'] == 201.0
-    assert abs(res['ssim'] - 0.905) < 1e-12 and res['its_per_s'] == 15.0
-    assert res['density'] == {'n_split': 11}
-    import argparse
-    ap = argparse.ArgumentParser()
-    add_arguments(ap)
-    args = ap.parse_args([])
-    assert args.seeds == [0, 1] and args.refine < args.iterations
-    assert ap.parse_args(['--seeds', '3', '4', '5']).seeds == [3, 4, 5]
-
-
-def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(tmp_path):
-    import argparse
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    from mmdslam_ros.evaluation.bench_mapping import add_arguments, bench_sequence
-    ap = argparse.ArgumentParser()
-    add_arguments(ap)
-    args = ap.parse_args(['--frames', '9', '--width', '64', '--height', '48',
-                          '--iterations', '24', '--refine', '4', '--seeds', '0', '1',
-                          '--threads', '1', '--points', '50'])
-    serial = bench_sequence(args, 'atlanta_room')
-    with ProcessPoolExecutor(2, mp_context=multiprocessing.get_context('spawn')) as pool:
-        pooled = bench_sequence(args, 'atlanta_room', pool)
-    assert [r['row'] for r in serial] == ['3DGS', '+MMGE', '+MMGE+SSO']
-    for a, b in zip(serial, pooled):
-        assert a['psnr_per_seed'] == b['psnr_per_seed'] and a['counts'] == b['counts']
-        assert a['iterations'] == b['iterations'] == 24
-
-
-def test_bench_set_overrides_the_mapper_config_and_rejects_unknown_keys(capsys):
-    import argparse
-
-    from mmdslam_ros.evaluation.bench_mapping import add_arguments, config_overrides, run
-    ap = argparse.ArgumentParser()
-    add_arguments(ap)
-    cfg = config_overrides(ap.parse_args(['--set', 'init_lines=true', '--set', 'tss_n=3']))
-    assert cfg.init_lines is True and cfg.tss_n == 3
-    assert run(ap.parse_args(['--set', 'no_such_field=1'])) == 2
-    assert 'no_such_field' in capsys.readouterr().err
-    assert run(ap.parse_args(['--set', 'tss_n'])) == 2
-    assert 'KEY=VALUE' in capsys.readouterr().err

@@ -1,22 +1,31 @@
-"""`mmdslam bench mapping`: mapper quality and speed, the MMGE / SSO ablation (Table III).
+"""`mmdslam bench mapping`: mapper quality and speed from the tracker's output (Table III).
 
-Ground-truth poses stand in for the tracker: every k-th frame becomes a keyframe with its
-true pose, map points sampled from its depth and (synthetic scenes) the scene's true 3D
-edges, structural and painted, as line segments. Each ablation row trains the same number
-of iterations, spread over the keyframes as they arrive (as in SLAM):
+The mapper gets what the mapper node gets: the tracker core (local mapping inline, so a
+run is deterministic) runs on the sequence, and its Keyframe records (tracked pose, the
+map points and 3D lines the keyframe sees, full-resolution images) and its keyframe-pose
+corrections after bundle adjustment are fed to the mapper in the order they appear.
+Every ablation row trains the same number of iterations, spread over the keyframes as
+they arrive:
 
 - 3DGS: MMGE off, SSO off (plain 3DGS density control, all Gaussians Weak);
 - +MMGE: Multi-Meta evolution on, structural losses off;
 - +MMGE+SSO: the full method.
 
-The last `--refine` iterations of every row run without density control or type
-conversion, so what is scored is an optimised map, not one edited a step before.
+Each row runs under every `--presets` entry: `default` (the package defaults) and
+`paper` (config/presets/paper.yaml: the paper's conversion, promotion, eq. 18 and
+initialisation rules), so the table shows both side by side. With `--oracle` one more
+row per preset trains the full method on ground-truth inputs (true poses at the same
+keyframes, points sampled from depth, the scene's true 3D edges), labelled `oracle`.
 
-Held-out views are every 5th frame with the keyframes excluded, rendered at the training
-resolution against the ground-truth image resized to it; PSNR masks pixels without valid
-depth (DESIGN §6), SSIM uses the whole image. Every row is the mean over `--seeds`. Also
-printed: iterations/s, Gaussians by type and state, peak memory, and the rasteriser speed
-table (`bench_raster`).
+Held-out views are every 5th frame with the keyframes excluded, rendered at the full
+input resolution at the tracked pose (as MonoGS evaluates) and at the ground-truth pose
+aligned into the map frame (`render_eval`); PSNR masks pixels without valid depth, SSIM
+uses the whole image. The last `--refine` iterations run without density control or
+type conversion, so what is scored is an optimised map.
+
+Scenes are split: `dev` (the synthetic scenes the package defaults were tuned on) and
+`test` (synthetic layouts and seeds never used for tuning, with Kinect-like noise, plus
+the real 7-Scenes and Replica pieces of ../shared/data, skipped with a note when absent).
 """
 from __future__ import annotations
 
@@ -25,10 +34,10 @@ import os
 import resource
 import sys
 import time
-from dataclasses import replace
+import warnings
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
@@ -36,6 +45,122 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 
 ROWS = (('3DGS', False, False), ('+MMGE', True, False), ('+MMGE+SSO', True, True))
+# The synthetic scenes whose views chose the package defaults (mapping/config.py cites
+# bench numbers on them): report nothing but development numbers on these.
+DEV_SCENES = ('atlanta_room@0', 'office_boxes@0')
+# Never used for tuning: other seeds (textures, box layouts, trajectories), a third
+# layout, and sensor noise. `scene@seed[+noise]`.
+TEST_SCENES = ('atlanta_room@11+noise', 'office_boxes@12+noise', 'lowtex_lines@13+noise')
+REAL_PIECES = ('7scenes_redkitchen_0000_0299', 'replica_room0_0000_0019')
+DEFAULT_DATA_DIR = Path(__file__).resolve().parents[3] / 'shared' / 'data'
+
+
+# --- sequences -----------------------------------------------------------------------
+def parse_scene(spec: str, default_seed: int = 0) -> tuple[str, int, bool]:
+    """Split `scene[@seed][+noise]` into (scene, seed, noise).
+
+    Raises:
+        ValueError: on a malformed seed.
+    """
+    noise = spec.endswith('+noise')
+    body = spec[:-len('+noise')] if noise else spec
+    scene, sep, seed = body.partition('@')
+    if not sep:
+        return scene, default_seed, noise
+    try:
+        return scene, int(seed), noise
+    except ValueError:
+        raise ValueError(f'scene {spec!r}: expected scene@seed[+noise], seed an integer'
+                         ) from None
+
+
+def split_sources(args) -> tuple[list[tuple[str, str]], list[str]]:
+    """Return ([(kind 'synthetic' | 'folder', spec or path)], notes on skipped pieces)."""
+    split = args.split
+    scenes = args.scenes if args.scenes is not None else (
+        list(DEV_SCENES if split == 'dev' else TEST_SCENES if split == 'test'
+             else DEV_SCENES + TEST_SCENES))
+    real = args.real if args.real is not None else (
+        [] if split == 'dev' else list(REAL_PIECES))
+    sources = [('synthetic', s) for s in scenes]
+    notes = []
+    for name in real:
+        path = Path(args.data_dir) / name
+        if path.is_dir():
+            sources.append(('folder', str(path)))
+        else:
+            notes.append(f'{name}: skipped, {path} not found (the shared real pieces are '
+                         'not on this machine)')
+    if args.tum:
+        sources.append(('folder', args.tum))
+    return sources, notes
+
+
+def load_frames(kind: str, spec: str, args):
+    """Return (name, frames, camera, true 3D edges [M, 2, 3] or empty) of one source."""
+    if kind == 'synthetic':
+        from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
+        scene, seed, noise = parse_scene(spec, args.seed)
+        cfg = SyntheticConfig(scene=scene, width=args.width, height=args.height,
+                              n_frames=args.frames, seed=seed)
+        seq = SyntheticSequence(noisy(cfg) if noise else cfg)
+        # Painted edges too: a line tracker maps door, window and poster outlines as well
+        # as room corners, so an oracle is given both.
+        return (spec, [seq[i] for i in range(len(seq))], seq.camera,
+                seq.line_segments_world(include_painted=True))
+    from mmdslam_ros.datasets.sources import open_source
+    seq = open_source(spec)
+    n = min(len(seq), args.frames)
+    frames = [seq[i] for i in range(n)]
+    if sum(f.gt_pose is not None for f in frames) < 3:
+        raise ValueError(f'{spec}: fewer than 3 frames with a ground-truth pose; the '
+                         'mapping bench needs ground truth to align and score')
+    return Path(spec).name, frames, seq.camera, np.zeros((0, 2, 3))
+
+
+@dataclass
+class Prepared:
+    """One sequence ready for the mapper: the tracker's stream, the oracle's, the views."""
+
+    name: str
+    split: str
+    events: list                 # [(keyframes [Keyframe], pose corrections dict | None)]
+    views: list                  # [EvalView] held-out views (render_eval)
+    tracking: dict               # keyframes, frames tracked, ATE, states
+    oracle: list = field(default_factory=list)   # ground-truth stream, same keyframes
+
+
+def track_sequence(frames, camera, tracker_cfg) -> dict:
+    """Run the tracker core on `frames`; return what the mapper node would be sent.
+
+    Returns:
+        events: per frame that produced any, ([Keyframe], corrections {id: T_wc} | None),
+        in order; the last one carries the final keyframe poses. Also stamps / poses of
+        the tracked frames (after BA), keyframe stamps and frame indices, and states.
+    """
+    from mmdslam_ros.tracking.tracker import Tracker
+    tracker = Tracker(camera, replace(tracker_cfg, local_mapping_thread=False))
+    events, kf_index, states = [], [], {}
+    for i, frame in enumerate(frames):
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            result = tracker.track(frame)
+        states[result.state] = states.get(result.state, 0) + 1
+        kfs = tracker.pop_keyframes()
+        corrections = tracker.pop_pose_corrections()
+        kf_index += [i] * len(kfs)
+        if kfs or corrections:
+            events.append((kfs, corrections or None))
+    if hasattr(tracker, 'optimize_global'):
+        tracker.optimize_global()
+    tracker.close()
+    final = {k: T for k, (_, T) in tracker.keyframe_poses().items()}
+    if final:
+        events.append(([], final))
+    stamps, poses = tracker.trajectory()
+    kf_stamps = [kf.stamp for kfs, _ in events for kf in kfs]
+    return {'events': events, 'stamps': stamps, 'poses': poses, 'kf_stamps': kf_stamps,
+            'kf_index': kf_index, 'states': states, 'stats': dict(tracker.stats)}
 
 
 def sample_depth_points(frame, n: int, rng: np.random.Generator):
@@ -51,109 +176,156 @@ def sample_depth_points(frame, n: int, rng: np.random.Generator):
     return pc @ T[:3, :3].T + T[:3, 3], frame.color[v, u]
 
 
-def split_frames(n: int, kf_every: int, eval_every: int = 5):
-    """Return (keyframe indices, held-out indices: every eval_every-th, keyframes excluded)."""
-    kfs = list(range(0, n, kf_every))
-    held = [i for i in range(0, n, eval_every) if i not in set(kfs)]
-    return kfs, held
+def oracle_events(frames, kf_index, lines, A_inv, points: int, seed: int) -> list:
+    """Ground-truth stream at the tracker's keyframes, in the map frame of the views.
+
+    True poses (moved by A_inv into the tracker's map frame, so the same held-out views
+    score both streams), points sampled from depth and the true 3D edges.
+    """
+    rng = np.random.default_rng(seed)
+    lines_m = (np.asarray(lines, np.float64).reshape(-1, 3) @ A_inv[:3, :3].T
+               + A_inv[:3, 3]).reshape(-1, 2, 3)
+    events = []
+    for k, i in enumerate(kf_index):
+        f = frames[i]
+        if f.gt_pose is None:
+            continue
+        pts, cols = sample_depth_points(f, points, rng)
+        pts = pts @ A_inv[:3, :3].T + A_inv[:3, 3]
+        events.append(([Keyframe(k, f.stamp, f.color, f.depth, f.camera, A_inv @ f.gt_pose,
+                                 np.arange(len(pts)), pts, cols, np.arange(len(lines_m)),
+                                 lines_m)], None))
+    return events
 
 
-def eval_view(mapper, frame, scale: float):
-    """Render a held-out frame at the training resolution; return (render, gt, mask)."""
-    from mmdslam_ros.evaluation.image_metrics import psnr, ssim
-    w = max(1, int(round(frame.camera.width * scale)))
-    h = max(1, int(round(frame.camera.height * scale)))
-    cam = frame.camera.resized(w, h)
-    gt = cv2.resize(frame.color, (w, h), interpolation=cv2.INTER_AREA)
-    mask = cv2.resize(frame.depth, (w, h), interpolation=cv2.INTER_NEAREST) > 0
-    color, _, _ = mapper.render(cam, frame.gt_pose)
-    return color, gt, psnr(color, gt, mask=mask if mask.any() else None), ssim(color, gt)
+def prepare(kind: str, spec: str, args, tracker_cfg) -> Prepared:
+    """Load a source, track it, build its held-out views (and the oracle stream)."""
+    from mmdslam_ros.evaluation.ate import ate_rmse
+    from mmdslam_ros.evaluation.render_eval import held_out_views
+    name, frames, camera, lines = load_frames(kind, spec, args)
+    tr = track_sequence(frames, camera, tracker_cfg)
+    if not tr['kf_stamps']:
+        raise ValueError(f'{name}: the tracker made no keyframe')
+    views, A = held_out_views(frames, tr['stamps'], tr['poses'], tr['kf_stamps'])
+    if not views:
+        raise ValueError(f'{name}: {len(frames)} frames leave no held-out view')
+    gt = [(f.stamp, f.gt_pose) for f in frames if f.gt_pose is not None]
+    ate = ate_rmse(np.array([s for s, _ in gt]), np.array([T for _, T in gt]),
+                   tr['stamps'], tr['poses'])
+    split = ('dev' if spec in DEV_SCENES else 'test') if kind == 'synthetic' else 'real'
+    if kind == 'synthetic' and spec not in DEV_SCENES + TEST_SCENES:
+        split = 'custom'
+    oracle = (oracle_events(frames, tr['kf_index'], lines, np.linalg.inv(A), args.points,
+                            args.seed) if args.oracle else [])
+    tracking = {'keyframes': len(tr['kf_stamps']), 'frames': len(frames),
+                'frames_tracked': int(len(tr['stamps'])), 'ate_rmse_m': ate.rmse,
+                'states': tr['states'], 'lines_in_keyframes': int(sum(
+                    len(kf.lines_w) for kfs, _ in tr['events'] for kf in kfs))}
+    return Prepared(name, split, tr['events'], views, tracking, oracle)
 
 
+# --- training one row ----------------------------------------------------------------
 def peak_rss_mb() -> float:
     """Return this process's peak resident memory in MiB (Linux ru_maxrss is KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def run_row(name: str, cfg: MapperConfig, frames, kf_idx, held_idx, lines, iterations: int,
-            points_per_kf: int, device: str | None, seed: int) -> tuple[dict, object]:
-    """Train one ablation row; return its result dict and the trained mapper."""
+def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=None):
+    """Feed a keyframe stream to a fresh mapper, training as the keyframes arrive.
+
+    The iteration budget is spread evenly over the keyframes (the last one takes the
+    remainder); pose corrections are queued as the node would and applied before the
+    next step. Returns (mapper, training seconds).
+    """
     from mmdslam_ros.mapping.mapper import Mapper
-    rng = np.random.default_rng(seed)
     mapper = Mapper(cfg, device=device)
-    if mapper.device.type == 'cuda':
-        torch.cuda.reset_peak_memory_stats()
-    per_kf = np.full(len(kf_idx), iterations // len(kf_idx))
+    n_kf = sum(len(kfs) for kfs, _ in events)
+    per_kf = np.full(max(n_kf, 1), iterations // max(n_kf, 1))
     per_kf[-1] += iterations - per_kf.sum()
-    train_s = 0.0
-    for k, i in enumerate(kf_idx):
-        f = frames[i]
-        pts, cols = sample_depth_points(f, points_per_kf, rng)
-        line_ids = np.arange(len(lines)) if len(lines) else np.zeros(0, np.int64)
-        mapper.add_keyframe(Keyframe(int(i), f.stamp, f.color, f.depth, f.camera, f.gt_pose,
-                                     np.arange(len(pts)), pts, cols, line_ids, lines))
-        t0 = time.perf_counter()
-        mapper.apply_pending()
-        mapper.train(int(per_kf[k]))
-        train_s += time.perf_counter() - t0
+    k, train_s = 0, 0.0
+    for kfs, poses in events:
+        for kf in kfs:
+            mapper.add_keyframe(kf)
+        if poses:
+            mapper.update_poses(poses)
+        if kfs:
+            t0 = time.perf_counter()
+            mapper.apply_pending()
+            mapper.train(int(per_kf[k:k + len(kfs)].sum()))
+            train_s += time.perf_counter() - t0
+            k += len(kfs)
+    mapper.apply_pending()        # corrections after the last step (final poses)
+    return mapper, train_s
+
+
+def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed: int,
+             inputs: str, opts: dict) -> dict:
+    """Train and score one (preset, row, seed, inputs) run of a prepared sequence.
+
+    Args:
+        opts: iterations, refine, train_scale, device, backend, threads, set (overrides),
+            out (folder or None), keep (views to keep as renders).
+    """
+    from mmdslam_ros.evaluation.render_eval import score_views
+    from mmdslam_ros.mapping.presets import load_preset
+    if opts.get('threads'):
+        torch.set_num_threads(opts['threads'])
+    iterations = opts['iterations']
+    cfg = load_preset(preset, **opts.get('set', {}))
+    # The map is scored right after training stops; a clone / split / conversion in the
+    # very last steps would be scored before the optimiser could settle it (3DGS, too,
+    # stops density control well before its end), so the last `refine` iterations only
+    # optimise. Same for every row.
+    cfg = replace(cfg, densify_until=max(0, iterations - opts['refine']),
+                  use_multimeta=mmge, use_structural_losses=sso, seed=seed,
+                  device=opts['device'], backend=opts['backend'],
+                  **({'train_scale': opts['train_scale']} if opts.get('train_scale') else {}))
+    events = prep.oracle if inputs == 'oracle' else prep.events
+    mapper, train_s = train_on_stream(cfg, events, iterations, opts['device'])
     stats = mapper.stats()
-    ps, ss = [], []
-    for i in held_idx:
-        _, _, p, s = eval_view(mapper, frames[i], cfg.train_scale)
-        ps.append(p)
-        ss.append(s)
-    res = {'row': name, 'psnr': float(np.mean(ps)), 'ssim': float(np.mean(ss)),
+    scores = score_views(mapper, prep.views, keep=opts.get('keep', 0))
+    if inputs == 'oracle':
+        # Its input poses are ground truth: the pose it "tracked" is the aligned GT one.
+        scores.update(psnr_track=scores['psnr_gt'], ssim_track=scores['ssim_gt'])
+    res = {'sequence': prep.name, 'split': prep.split, 'inputs': inputs, 'preset': preset,
+           'row': row, 'seed': seed,
+           **{k: v for k, v in scores.items() if k != 'renders'},
            'its_per_s': stats['iterations'] / train_s if train_s else 0.0,
            'iterations': stats['iterations'], 'n_gaussians': stats['n_gaussians'],
            'counts': stats['counts'], 'density': stats['density'],
+           'keyframe_poses': {int(i): v.T_wc.copy() for i, v in mapper.views.items()},
            'peak_rss_mb': peak_rss_mb(), 'param_mb': stats['param_bytes'] / 2 ** 20}
     if mapper.device.type == 'cuda':
         res['cuda_peak_mb'] = torch.cuda.max_memory_allocated() / 2 ** 20
-    return res, mapper
-
-
-def load_sequence(args, scene: str | None):
-    """Return (name, frames, lines [M, 2, 3]) for a synthetic scene or the --tum folder."""
-    if scene is not None:
-        from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
-        seq = SyntheticSequence(SyntheticConfig(scene=scene, width=args.width,
-                                                height=args.height, n_frames=args.frames,
-                                                seed=args.seed))
-        # Painted edges too: a line tracker (EDLines + LBD) maps door, window and poster
-        # outlines as well as room corners, so both are what the mapper would be given.
-        return (scene, [seq[i] for i in range(len(seq))],
-                seq.line_segments_world(include_painted=True))
-    from mmdslam_ros.datasets.sources import open_source
-    seq = open_source(args.tum)
-    n = min(len(seq), args.frames)
-    frames = [seq[i] for i in range(n)]
-    if any(f.gt_pose is None for f in frames):
-        raise ValueError(f'{args.tum}: frames without ground-truth pose; the mapping bench '
-                         'needs groundtruth.txt covering the frames')
-    return Path(args.tum).name, frames, np.zeros((0, 2, 3))
+    if opts.get('out'):
+        out = Path(opts['out']) / prep.name.replace('@', '_').replace('+', '_')
+        tag = f"{preset}_{inputs}_{row.strip('+').replace('+', '_')}_s{seed}"
+        mapper.save_ply(out / f'map_{tag}.ply')
+        res['renders'] = [(c, g, f'{preset} {row} ({inputs}) {lbl}')
+                          for c, g, lbl in scores['renders']]
+    return res
 
 
 def mean_over_seeds(runs: list[dict]) -> dict:
     """Average the numbers of one row's per-seed results; keep each seed's PSNR / SSIM."""
-    out = dict(runs[-1])
-    for key in ('psnr', 'ssim', 'its_per_s', 'n_gaussians', 'param_mb'):
+    out = {k: v for k, v in runs[-1].items() if k != 'renders'}
+    for key in ('psnr_track', 'ssim_track', 'psnr_gt', 'ssim_gt', 'its_per_s', 'param_mb'):
         out[key] = float(np.mean([r[key] for r in runs]))
-    out['n_gaussians'] = int(round(out['n_gaussians']))
+    out['n_gaussians'] = int(round(np.mean([r['n_gaussians'] for r in runs])))
     for key in ('counts', 'density'):
         out[key] = {k: int(round(np.mean([r[key][k] for r in runs]))) for k in runs[0][key]}
     out['peak_rss_mb'] = max(r['peak_rss_mb'] for r in runs)
     out['seeds'] = [r['seed'] for r in runs]
-    out['psnr_per_seed'] = [r['psnr'] for r in runs]
-    out['ssim_per_seed'] = [r['ssim'] for r in runs]
-    out['psnr_std'] = float(np.std(out['psnr_per_seed']))
+    for key in ('psnr_track', 'psnr_gt', 'ssim_track', 'ssim_gt'):
+        out[f'{key}_per_seed'] = [r[key] for r in runs]
+    out['psnr_std'] = float(np.std(out['psnr_track_per_seed']))
+    out.pop('keyframe_poses', None)
     return out
 
 
-_SEQUENCES: dict = {}
-
-
-def config_overrides(args) -> MapperConfig:
-    """Return MapperConfig with the --set KEY=VALUE overrides (ValueError naming a bad one)."""
+# --- the bench ---------------------------------------------------------------------------
+def set_overrides(args) -> dict:
+    """Return the --set KEY=VALUE overrides, checked against MapperConfig (ValueError)."""
     from mmdslam_ros.config import config_from_dict
     values = {}
     for item in args.set or []:
@@ -161,127 +333,151 @@ def config_overrides(args) -> MapperConfig:
         if not sep or not key:
             raise ValueError(f'--set {item!r}: expected KEY=VALUE')
         values[key.strip()] = value.strip()
-    return config_from_dict(MapperConfig, values)
+    config_from_dict(MapperConfig, values)
+    return values
 
 
-def _cached_sequence(args, scene: str | None):
-    """load_sequence, once per process (pool workers keep it between their tasks)."""
-    key = (scene, args.tum, args.frames, args.width, args.height, args.seed)
-    if key not in _SEQUENCES:
-        _SEQUENCES.clear()
-        _SEQUENCES[key] = load_sequence(args, scene)
-    return _SEQUENCES[key]
+def config_overrides(args) -> MapperConfig:
+    """Return MapperConfig with the --set KEY=VALUE overrides (ValueError naming a bad one)."""
+    from mmdslam_ros.config import config_from_dict
+    return config_from_dict(MapperConfig, set_overrides(args))
 
 
-def run_task(args, scene: str | None, row: str, mmge: bool, sso: bool, seed: int,
-             keep_outputs: bool) -> tuple[dict, list]:
-    """Train one (row, seed) of a sequence; with keep_outputs write its PLY under --out.
-
-    Returns:
-        (result dict, [(render, ground truth, label)] of the first held-out views, empty
-        unless keep_outputs).
-    """
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    name, frames, lines = _cached_sequence(args, scene)
-    kf_idx, held_idx = split_frames(len(frames), args.kf_every)
-    # The map is scored right after training stops; a clone / split / conversion in the
-    # very last steps would be scored before the optimiser could settle it (3DGS, too,
-    # stops density control well before its end), so the last --refine iterations only
-    # optimise. Same for every row.
-    cfg = replace(config_overrides(args), train_scale=args.train_scale, device=args.device,
-                  backend=args.backend, densify_until=max(0, args.iterations - args.refine),
-                  use_multimeta=mmge, use_structural_losses=sso, seed=seed)
-    res, mapper = run_row(row, cfg, frames, kf_idx, held_idx, lines, args.iterations,
-                          args.points, args.device, seed)
-    res['seed'] = seed
-    strips = []
-    if keep_outputs and args.out:
-        out = Path(args.out) / name
-        for i in held_idx[:3]:
-            color, gt, p, _ = eval_view(mapper, frames[i], cfg.train_scale)
-            strips.append((color, gt, f'{row} frame {i}: {p:.2f} dB'))
-        mapper.save_ply(out / ('map.ply' if sso else
-                               f"map_{row.strip('+').replace('+', '_')}.ply"))
-    return res, strips
-
-
-def bench_sequence(args, scene: str | None, pool=None) -> list[dict]:
-    """Run every ablation row on one sequence; write its PLY and renders under --out.
-
-    Each row is trained once per mapper seed (`--seeds`: sampling of views, map points and
-    seeding grids; the scene itself is fixed by `--seed`) and reported as the mean, since
-    one run's held-out PSNR varies by several tenths of a dB with the seed alone. With a
-    process pool the (row, seed) runs go to its workers, one torch thread each; every
-    run is independent and seeded, so the numbers do not depend on the pool.
-    """
-    name, frames, _ = _cached_sequence(args, scene)
-    if not split_frames(len(frames), args.kf_every)[1]:
-        raise ValueError(f'{name}: {len(frames)} frames leave no held-out view')
+def task_list(args) -> list[tuple]:
+    """Return the (preset, row, mmge, sso, seed, inputs) runs of one sequence."""
     seeds = list(args.seeds) if args.seeds else [args.seed]
-    tasks = [(row, mmge, sso, seed, seed == seeds[0])
-             for row, mmge, sso in ROWS for seed in seeds]
+    tasks = [(p, row, mmge, sso, s, 'tracker')
+             for p in args.presets for row, mmge, sso in ROWS for s in seeds]
+    if args.oracle:
+        tasks += [(p, ROWS[-1][0], True, True, s, 'oracle') for p in args.presets
+                  for s in seeds]
+    return tasks
+
+
+def run_opts(args) -> dict:
+    """Return the options every run of the bench shares."""
+    return {'iterations': args.iterations, 'refine': args.refine,
+            'train_scale': args.train_scale, 'device': args.device, 'backend': args.backend,
+            'threads': args.threads, 'set': set_overrides(args), 'out': args.out, 'keep': 3}
+
+
+def bench_sequence(args, prep: Prepared, pool=None) -> list[dict]:
+    """Run every (preset, row) of one prepared sequence; print its rows; write its PNGs.
+
+    Each row is trained once per mapper seed (`--seeds`) and reported as the mean, since
+    one run's held-out PSNR varies by tenths of a dB with the seed alone. With a pool the
+    runs go to its workers (a fresh process each, so peak RSS is per run); every run is
+    independent and seeded, so the numbers do not depend on the pool.
+    """
+    tasks = task_list(args)
+    opts = run_opts(args)
     if pool is None:
-        done = [run_task(args, scene, *t) for t in tasks]
+        done = [run_task(prep, *t, {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0})
+                for t in tasks]
     else:
-        futures = [pool.submit(run_task, args, scene, *t) for t in tasks]
+        futures = [pool.submit(run_task, prep, *t,
+                               {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0})
+                   for t in tasks]
         done = [f.result() for f in futures]
     results, strips = [], []
-    for row, _, _ in ROWS:
-        runs = [r for (r, _), t in zip(done, tasks) if t[0] == row]
-        strips += [s for (_, st), t in zip(done, tasks) if t[0] == row for s in st]
+    for key in dict.fromkeys((t[0], t[1], t[5]) for t in tasks):
+        runs = [r for r, t in zip(done, tasks) if (t[0], t[1], t[5]) == key]
+        strips += [s for r in runs for s in r.get('renders', [])]
         res = mean_over_seeds(runs)
-        res['sequence'] = name
         results.append(res)
         c = res['counts']
-        per_seed = ' '.join(f'{p:.2f}' for p in res['psnr_per_seed'])
-        print(f"  {name:14s} {row:10s} PSNR {res['psnr']:6.2f} ({per_seed})  "
-              f"SSIM {res['ssim']:.3f}  {res['its_per_s']:6.1f} it/s  N {res['n_gaussians']:6d}"
-              f"  stable P/L/S {c['stable_point']}/{c['stable_line']}/{c['stable_surface']}"
-              f"  weak P/L/S {c['weak_point']}/{c['weak_line']}/{c['weak_surface']}",
-              flush=True)
+        print(f"  {prep.name:22s} {res['preset']:8s} {res['row']:10s} {res['inputs']:7s} "
+              f"PSNR track {res['psnr_track']:6.2f} / GT {res['psnr_gt']:6.2f}  "
+              f"SSIM {res['ssim_track']:.3f} / {res['ssim_gt']:.3f}  "
+              f"{res['its_per_s']:6.1f} it/s  N {res['n_gaussians']:6d}  "
+              f"RSS {res['peak_rss_mb']:5.0f} MiB  stable P/L/S "
+              f"{c['stable_point']}/{c['stable_line']}/{c['stable_surface']}", flush=True)
     if args.out and strips:
         from mmdslam_ros.evaluation.report import image_strip
-        image_strip([s[:2] for s in strips], Path(args.out) / name / 'renders.png',
+        folder = Path(args.out) / prep.name.replace('@', '_').replace('+', '_')
+        image_strip([s[:2] for s in strips], folder / 'renders.png',
                     labels=[s[2] for s in strips])
     return results
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Add the bench's options."""
-    parser.add_argument('--scenes', nargs='*', default=['atlanta_room', 'office_boxes'],
-                        help='synthetic scenes (none with --tum only)')
-    parser.add_argument('--tum', default=None, help='a TUM RGB-D folder with groundtruth.txt')
-    parser.add_argument('--frames', type=int, default=60, help='frames per sequence')
+    parser.add_argument('--split', choices=('test', 'dev', 'all'), default='test',
+                        help='test: untuned synthetic scenes + real pieces (the headline); '
+                             'dev: the scenes the defaults were tuned on; all: both')
+    parser.add_argument('--scenes', nargs='*', default=None,
+                        help='synthetic scenes scene[@seed][+noise] instead of the split\'s')
+    parser.add_argument('--real', nargs='*', default=None,
+                        help=f'real pieces under --data-dir (default for test/all: '
+                             f'{" ".join(REAL_PIECES)}; none for dev)')
+    parser.add_argument('--data-dir', default=str(DEFAULT_DATA_DIR),
+                        help='folder holding the real pieces (../shared/data)')
+    parser.add_argument('--tum', default=None,
+                        help='one more dataset folder or bag with ground truth')
+    parser.add_argument('--frames', type=int, default=60, help='frames per sequence (at most)')
     parser.add_argument('--width', type=int, default=320, help='synthetic image width')
     parser.add_argument('--height', type=int, default=240, help='synthetic image height')
-    parser.add_argument('--train-scale', type=float, default=0.5,
-                        help='training / evaluation resolution as a fraction of the input')
-    # Table III compares trained maps: at 800 its the held-out PSNR is still ~34 dB and
-    # rising fast (the newest keyframes are under-fitted), at 3000 it is ~39 dB. 3000 its x
-    # 2 seeds x 3 rows x 2 scenes is about 11 minutes on 2 quiet cores (--jobs 2; 4 seeds 21).
-    parser.add_argument('--iterations', type=int, default=3000,
-                        help='training iterations per ablation row (same for every row)')
+    parser.add_argument('--train-scale', type=float, default=None,
+                        help="training resolution as a fraction of the input (the preset's "
+                             'train_scale when omitted); evaluation is at full resolution')
+    # 2 classifications at the paper's 1000-iteration interval need > 2000 iterations.
+    # ~1 h on 2 loaded cores for the test split (3 scenes + 2 real pieces, 2 presets).
+    parser.add_argument('--iterations', type=int, default=2100,
+                        help='training iterations per run (same for every row)')
     parser.add_argument('--refine', type=int, default=100,
                         help='last iterations without density control or conversion')
-    parser.add_argument('--kf-every', type=int, default=4, help='keyframe every k frames')
+    parser.add_argument('--presets', nargs='+', default=['default', 'paper'],
+                        help="mapper presets side by side: 'default', 'paper' or a YAML file")
+    parser.add_argument('--oracle', action='store_true',
+                        help='add the full method on ground-truth inputs (labelled oracle)')
     parser.add_argument('--points', type=int, default=500,
-                        help='map points sampled from each keyframe depth')
+                        help='oracle: map points sampled from each keyframe depth')
+    parser.add_argument('--tracker-params', default=None,
+                        help='tracker YAML (tracker: ros__parameters:)')
     parser.add_argument('--device', default='auto', help="'auto', 'cpu' or 'cuda'")
     parser.add_argument('--backend', default='auto', help='rasteriser backend')
     parser.add_argument('--threads', type=int, default=None,
                         help='torch threads per run (1 when --jobs > 1)')
     parser.add_argument('--jobs', type=int, default=min(2, os.cpu_count() or 1),
-                        help='(row, seed) runs trained in parallel processes')
-    parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scene')
-    parser.add_argument('--seeds', type=int, nargs='*', default=[0, 1],
+                        help='runs trained in parallel processes')
+    parser.add_argument('--seed', type=int, default=0,
+                        help='scene seed of a --scenes entry without @seed; oracle sampling')
+    parser.add_argument('--seeds', type=int, nargs='*', default=[0],
                         help='mapper seeds; each row is trained once per seed and averaged')
     parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
-                        help='override a MapperConfig field in every row (repeatable); the '
-                             "rows' MMGE / SSO switches and the schedule still apply")
+                        help='override a MapperConfig field in every row (repeatable), on '
+                             "top of the preset; the rows' MMGE / SSO switches still apply")
     parser.add_argument('--skip-raster', action='store_true',
                         help='do not run the rasteriser speed table')
     parser.add_argument('--out', default=None, help='write results.json, PLYs and PNGs here')
+
+
+def tracker_config(path: str | None):
+    """Return TrackerConfig from a tracker parameter file's core fields (or defaults)."""
+    import dataclasses
+
+    from mmdslam_ros.config import config_from_dict, load_yaml_section
+    from mmdslam_ros.tracking.config import TrackerConfig
+    if not path:
+        return TrackerConfig()
+    names = {f.name for f in dataclasses.fields(TrackerConfig)}
+    values = load_yaml_section(path, 'tracker')
+    return config_from_dict(TrackerConfig, {k: v for k, v in values.items() if k in names})
+
+
+def _check_args(args) -> str | None:
+    if args.iterations < 1 or args.frames < 2 or args.jobs < 1 or args.refine < 0:
+        return '--iterations, --frames and --jobs must be positive, --refine not negative'
+    try:
+        set_overrides(args)
+        from mmdslam_ros.mapping.presets import load_preset
+        for p in args.presets:
+            load_preset(p)
+        for spec in args.scenes or []:
+            parse_scene(spec)
+    except ValueError as exc:
+        return str(exc)
+    return None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -291,51 +487,71 @@ def run(args: argparse.Namespace) -> int:
         args.threads = 1     # one torch thread per worker: the workers share the cores
     if args.threads:
         torch.set_num_threads(args.threads)
-    if args.iterations < 1 or args.frames < 2 or args.kf_every < 1 or args.jobs < 1:
-        print('bench mapping: --iterations, --frames, --kf-every and --jobs must be positive',
-              file=sys.stderr)
+    problem = _check_args(args)
+    if problem:
+        print(f'bench mapping: {problem}', file=sys.stderr)
         return 2
     try:
-        config_overrides(args)
+        tracker_cfg = tracker_config(args.tracker_params)
     except ValueError as exc:
         print(f'bench mapping: {exc}', file=sys.stderr)
         return 2
-    sources = [(s, None) for s in (args.scenes or [])] + ([(None, args.tum)] if args.tum else [])
+    sources, notes = split_sources(args)
     if not sources:
-        print('bench mapping: nothing to run (no --scenes and no --tum)', file=sys.stderr)
+        print('bench mapping: nothing to run (no scenes, real pieces or --tum)',
+              file=sys.stderr)
         return 2
-    print(f'mapping bench: {args.frames} frames, keyframe every {args.kf_every}, '
-          f'{args.iterations} iterations per row, train scale {args.train_scale}, '
+    print(f'mapping bench ({args.split}): up to {args.frames} frames, tracker keyframes, '
+          f'{args.iterations} iterations per run, presets {" ".join(args.presets)}, '
           f'mapper seeds {args.seeds or [args.seed]} (mean reported), '
           f'torch threads {torch.get_num_threads()} per run, {args.jobs} parallel runs'
-          + (f", overrides {' '.join(args.set)}" if args.set else ''),
-          flush=True)
-    results = []
+          + (f", overrides {' '.join(args.set)}" if args.set else ''), flush=True)
+    for note in notes:
+        print(f'  {note}')
+    results, tracking = [], {}
     t0 = time.perf_counter()
     pool = None
     if args.jobs > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
-        pool = ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context('spawn'))
+        pool = ProcessPoolExecutor(args.jobs, mp_context=multiprocessing.get_context('spawn'),
+                                   max_tasks_per_child=1)
     try:
-        for scene, _ in sources:
-            results += bench_sequence(args, scene, pool)
+        for kind, spec in sources:
+            try:
+                prep = prepare(kind, spec, args, tracker_cfg)
+            except (ValueError, OSError) as exc:
+                if kind == 'folder' and spec == args.tum:
+                    raise
+                notes.append(f'{spec}: skipped, {exc}')
+                print(f'  {notes[-1]}', flush=True)
+                continue
+            tr = prep.tracking
+            tracking[prep.name] = tr
+            print(f"  {prep.name} ({prep.split}): tracker {tr['frames_tracked']}/"
+                  f"{tr['frames']} frames, {tr['keyframes']} keyframes, ATE "
+                  f"{100 * tr['ate_rmse_m']:.2f} cm; {len(prep.views)} held-out views at "
+                  f'{prep.views[0].camera.width}x{prep.views[0].camera.height}', flush=True)
+            results += bench_sequence(args, prep, pool)
     except (ValueError, OSError) as exc:
         print(f'bench mapping: {exc}', file=sys.stderr)
         return 2
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
-    cols = ['sequence', 'row', 'psnr', 'psnr_std', 'ssim', 'its_per_s', 'n_gaussians',
-            'peak_rss_mb']
+    cols = ['sequence', 'split', 'inputs', 'preset', 'row', 'psnr_track', 'ssim_track',
+            'psnr_gt', 'ssim_gt', 'psnr_std', 'its_per_s', 'n_gaussians', 'peak_rss_mb']
     print()
     print(format_table(results, cols))
+    if args.jobs == 1:
+        print('(peak_rss_mb with --jobs 1 is the whole process so far; with --jobs >= 2 '
+              'each run has its own process)')
     raster = []
     if not args.skip_raster:
         from mmdslam_ros.evaluation.bench_raster import bench_rasterizer
-        w = int(round(args.width * args.train_scale))
-        h = int(round(args.height * args.train_scale))
-        print(f'\nrasteriser speed at the training resolution {w}x{h}:')
+        scale = args.train_scale or MapperConfig().train_scale
+        w, h = int(round(args.width * scale)), int(round(args.height * scale))
+        print(f'\nrasteriser speed at the synthetic training resolution {w}x{h}:')
         raster = bench_rasterizer(resolutions=((w, h),), counts=(20000,), iters=2,
                                   device='cuda' if torch.cuda.is_available()
                                   and args.device != 'cpu' else 'cpu')
@@ -344,11 +560,14 @@ def run(args: argparse.Namespace) -> int:
         write_results_json(Path(args.out) / 'results.json',
                            {'args': {k: v for k, v in vars(args).items()
                                      if not k.startswith('_')},
-                            'mapping': results, 'raster': raster,
-                            'notes': 'PSNR masks pixels without valid depth; SSIM is plain '
-                                     'single-scale over the whole image; held-out views are '
-                                     'every 5th frame, keyframes excluded, at the training '
-                                     'resolution'})
+                            'mapping': results, 'tracking': tracking, 'raster': raster,
+                            'skipped': notes,
+                            'notes': 'inputs=tracker: keyframes, poses, points and lines from '
+                                     'the tracker; psnr_track at the tracked pose, psnr_gt at '
+                                     'the aligned ground-truth pose; PSNR masks pixels without '
+                                     'valid depth; SSIM single-scale over the whole image; '
+                                     'held-out views every 5th frame, keyframes excluded, at '
+                                     'the full input resolution'})
         print(f'wrote {args.out}/results.json')
     return 0
 

@@ -79,7 +79,7 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
         if ate is not None:
             results.update(render_metrics(out, sequence, n_frames, kf_stamps, mapper,
                                            _pairs(gt_stamps, gt_poses, stamps, poses),
-                                           gt_index))
+                                           gt_index, tracked=(stamps, poses)))
     write_results_json(out / 'results.json', results)
     return results
 
@@ -113,7 +113,9 @@ def summary_text(res: dict, out_dir) -> str:
              f'  ATE RMSE {fmt(res.get("ate_rmse_m"), ".4f")} m' +
              (f'  ({res["ate_error"]})' if 'ate_error' in res else ''),
              f'  PSNR {fmt(res.get("psnr_db"), ".2f")} dB, SSIM {fmt(res.get("ssim"), ".3f")}'
-             f' over {res.get("eval_frames", 0)} renders at ground-truth poses',
+             f' over {res.get("eval_frames", 0)} renders at aligned ground-truth poses; '
+             f'PSNR {fmt(res.get("psnr_track_db"), ".2f")} dB, SSIM '
+             f'{fmt(res.get("ssim_track"), ".3f")} at the tracked poses',
              f'  tracker {fmt(res.get("tracker_fps"), ".1f")} FPS, mapper '
              f'{fmt(res.get("mapper_its_per_s"), ".1f")} its/s, system '
              f'{fmt(res.get("system_fps"), ".2f")} FPS, wall {fmt(res.get("wall_s"), ".1f")} s']

@@ -1,9 +1,10 @@
-"""Render metrics of a run: PSNR and SSIM at ground-truth poses (DESIGN §6).
+"""Render metrics of a run: PSNR and SSIM at aligned ground-truth and at tracked poses.
 
-PSNR (pixels with valid ground-truth depth only) and plain SSIM of renders at the
-ground-truth poses of every 5th non-keyframe frame, at the sequence's full resolution.
-The map lives in the tracker's frame, so each ground-truth pose is first moved into it
-by the rigid transform that best maps estimated onto ground-truth poses (`map_to_world`).
+PSNR (pixels with valid ground-truth depth only) and plain SSIM of renders of every 5th
+non-keyframe frame, at the sequence's full resolution (DESIGN §6), at two poses: the
+ground-truth pose moved into the map's (the tracker's) frame by the rigid transform that
+best maps estimated onto ground-truth poses (`map_to_world`): psnr_db / ssim; and the
+tracked pose, as MonoGS evaluates, tracking error included: psnr_track_db / ssim_track.
 """
 from __future__ import annotations
 
@@ -11,46 +12,24 @@ from pathlib import Path
 
 import numpy as np
 
-EVAL_EVERY = 5      # evaluation renders every 5th non-keyframe frame (DESIGN §6)
-
-
-def eval_frame_indices(stamps, kf_stamps, every: int = EVAL_EVERY) -> list[int]:
-    """Return the indices of every `every`-th frame, keyframes (stamps within 1 ms) out."""
-    kf = np.sort(np.asarray(list(kf_stamps), dtype=np.float64))
-    out = []
-    for i in range(0, len(stamps), every):
-        if len(kf):
-            j = np.searchsorted(kf, stamps[i])
-            near = [abs(kf[k] - stamps[i]) for k in (j - 1, j) if 0 <= k < len(kf)]
-            if near and min(near) < 1e-3:
-                continue
-        out.append(i)
-    return out
-
-
-def map_to_world(gt_poses: np.ndarray, est_poses: np.ndarray) -> np.ndarray:
-    """Return the rigid A [4, 4] that best maps estimated poses onto ground truth.
-
-    Uses whole poses (A = T_gt T_est^-1 averaged: chordal rotation mean, then the mean
-    translation), not positions only: on a short, nearly straight trajectory the
-    position-only Umeyama rotation of the ATE is ill-conditioned, and a render at a
-    slightly wrong rotation would be scored as a bad map.
-
-    Args:
-        gt_poses: [K, 4, 4] ground-truth T_wc of associated frames.
-        est_poses: [K, 4, 4] estimated T_wc of the same frames.
-    """
-    rel = gt_poses @ np.linalg.inv(est_poses)
-    U, _, Vt = np.linalg.svd(rel[:, :3, :3].sum(axis=0))
-    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    t = np.mean(gt_poses[:, :3, 3] - est_poses[:, :3, 3] @ R.T, axis=0)
-    A = np.eye(4)
-    A[:3, :3], A[:3, 3] = R, t
-    return A
+from mmdslam_ros.evaluation.render_eval import (  # noqa: F401 - re-exported here
+    EVAL_EVERY,
+    eval_frame_indices,
+    map_to_world,
+    match_stamps,
+)
 
 
 def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
-                    gt_index) -> dict:
+                   gt_index, tracked=None) -> dict:
+    """Score renders of the held-out frames; write DIR/renders.png (at ground-truth poses).
+
+    Args:
+        ate_pairs: (ground-truth poses, estimated poses) of associated frames.
+        gt_index: frame indices that have a ground-truth pose.
+        tracked: (stamps [N], T_wc [N, 4, 4]) of the tracked frames, for the renders at
+            the tracked pose; None to score at ground-truth poses only.
+    """
     from mmdslam_ros.evaluation.image_metrics import psnr, ssim
     from mmdslam_ros.evaluation.report import image_strip
 
@@ -58,7 +37,9 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
     stamps = np.asarray(sequence.stamps, dtype=np.float64)[:n_frames]
     has_gt = set(gt_index.tolist())
     picks = [i for i in eval_frame_indices(stamps, kf_stamps) if i in has_gt]
+    k_tr = match_stamps(stamps, tracked[0]) if tracked is not None else None
     psnrs, ssims, pairs, labels = [], [], [], []
+    psnrs_tr, ssims_tr = [], []
     for i in picks:
         frame = sequence[i]
         T_map = A_inv @ frame.gt_pose      # ground truth moved into the map's frame
@@ -69,6 +50,10 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
         s = ssim(color, frame.color)
         psnrs.append(p)
         ssims.append(s)
+        if k_tr is not None and k_tr[i] >= 0:
+            c_tr = np.asarray(mapper.render(frame.camera, np.asarray(tracked[1])[k_tr[i]])[0])
+            psnrs_tr.append(psnr(c_tr, frame.color, mask=mask if mask.any() else None))
+            ssims_tr.append(ssim(c_tr, frame.color))
         if len(pairs) < 4 or i == picks[-1]:
             pairs.append((color, frame.color))
             labels.append(f'frame {i}: PSNR {p:.1f} dB')
@@ -78,6 +63,10 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
     if psnrs:
         res.update({'psnr_db': float(np.mean(psnrs)), 'ssim': float(np.mean(ssims)),
                     'psnr_per_frame': [float(p) for p in psnrs]})
+    if psnrs_tr:
+        res.update({'psnr_track_db': float(np.mean(psnrs_tr)),
+                    'ssim_track': float(np.mean(ssims_tr)), 'eval_frames_track': len(psnrs_tr),
+                    'psnr_track_per_frame': [float(p) for p in psnrs_tr]})
         if len(pairs) > 5:
             pairs, labels = pairs[:4] + pairs[-1:], labels[:4] + labels[-1:]
         image_strip(pairs, out / 'renders.png', labels)

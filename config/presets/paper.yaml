@@ -1,0 +1,22 @@
+# MMD-SLAM's mapping rules as the paper states them (§III-B2, eq. 18), where the package
+# defaults differ. Only these fields are set; every other MapperConfig field keeps its
+# package default. Use: `mmdslam bench mapping --presets paper`, or pass the file as a
+# mapper parameter file (`mmdslam run SRC --out DIR --mapper-params <this file>`).
+mapper:
+  ros__parameters:
+    # "we reclassify all Weak Gaussians every 1000 iterations" (package: 100).
+    conversion_interval: 1000
+    # Promotion at TSS = n and nothing else: no point-roundness, pair-ratio or
+    # renders-since-last-classification gates (package: 1.5 / 1.5 / 10).
+    point_ratio: .inf
+    pair_ratio: .inf
+    tss_min_seen: 0
+    # Eq. 18 on every Gaussian with a dominant direction: Weak ones too, whatever the
+    # angle to its nearest segment or Atlanta direction (package: Stable only, 10 / 5 deg).
+    dir_stable_only: false
+    dir_segment_deg: 90.0
+    atlanta_snap_deg: 90.0
+    # One initialisation in every ablation row: Weak spheres at the seeds, as 3DGS
+    # (package: flat discs on planar depth in the Multi-Meta rows only).
+    init_discs: false
+    init_lines: false
