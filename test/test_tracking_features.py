@@ -63,9 +63,15 @@ def test_orb_count_levels_and_sigma2(extractor, frames):
     assert len(np.unique(pts.octave)) >= 5  # features come from many pyramid levels
     np.testing.assert_allclose(pts.sigma2, cfg.scale_factor ** (2 * pts.octave))
     assert pts.desc.shape == (len(pts), 32) and pts.desc.dtype == np.uint8
-    # depth is read at the keypoint: compare with the frame's depth image
+    # depth is the median of the keypoint's window (0 across a depth edge): where kept,
+    # it agrees with the frame's depth at the keypoint to within the window's spread
     u, v = np.rint(pts.uv).astype(int).T
-    np.testing.assert_allclose(pts.depth, clean_depth(frames[0].depth, 0.1, 8.0)[v, u])
+    at_pixel = clean_depth(frames[0].depth, 0.1, 8.0)[v, u]
+    kept = pts.depth > 0
+    assert kept.mean() > 0.7
+    both = kept & (at_pixel > 0)
+    np.testing.assert_allclose(pts.depth[both], at_pixel[both],
+                               rtol=extractor.cfg.depth_edge_jump)
 
 
 def test_grid_spread_takes_every_cell_before_second_best():

@@ -22,6 +22,8 @@ class TrackerConfig:
     depth_sigma: float = 0.003          # depth noise std at 1 m (m, grows with z^2): RGB-D row
     depth_min: float = 0.1              # nearest usable depth (m)
     depth_max: float = 8.0              # farthest usable depth (m)
+    depth_edge_radius: float = 4.0      # keypoint depth: median of this window (px at 640)
+    depth_edge_jump: float = 0.04       # ... refused (2D row only) above this relative jump
     min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)
     max_lines: int = 80                 # longest line segments kept per frame (caps LBD cost)
     line_samples: int = 16              # depth samples along a segment for its 3D fit

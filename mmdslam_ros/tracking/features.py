@@ -40,9 +40,22 @@ class LineFeatures:
     desc: np.ndarray      # [M, 32] uint8 LBD descriptors
     P_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of p (beta(p))
     Q_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of q (beta(q))
+    described: np.ndarray | None = None  # [M] bool, desc computed; None: all of them
 
     def __len__(self) -> int:
         return len(self.seg)
+
+    def described_mask(self) -> np.ndarray:
+        """Return [M] bool: which segments carry an LBD descriptor."""
+        if self.described is None:
+            return np.ones(len(self.seg), bool)
+        return self.described
+
+    def subset(self, idx: np.ndarray) -> LineFeatures:
+        """Return the segments `idx` (indices or a mask) as new line features."""
+        described = None if self.described is None else self.described[idx]
+        return LineFeatures(self.seg[idx], self.desc[idx], self.P_c[idx], self.Q_c[idx],
+                            described)
 
     @staticmethod
     def empty() -> LineFeatures:
@@ -78,6 +91,52 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     out = np.zeros(len(uv), dtype=np.float64)
     out[inside] = depth[v[inside], u[inside]]
     return out
+
+
+def robust_depth(depth: np.ndarray, uv: np.ndarray, radius: int = 2,
+                 max_jump: float = 0.04) -> np.ndarray:
+    """Read each keypoint's depth from its neighbourhood, refusing it across a depth edge.
+
+    A keypoint is a corner of the colour image, which on real sensors rarely sits on the
+    same pixel as its depth: colour and depth come from two cameras (misregistration of
+    a few to tens of pixels), and silhouettes carry flying pixels. Near a depth
+    discontinuity the nearest depth pixel may belong to either surface, and a wrong one
+    puts a metric error of the jump size into eq. 2. So the depth of a keypoint is the
+    median of the valid pixels in its (2 radius + 1)^2 window, and 0 (no depth: eq. 1,
+    the 2D row) when that window spans a jump larger than `max_jump` x depth or holds
+    fewer than half valid pixels.
+
+    Args:
+        depth: [H, W] float32 metres, 0 = invalid.
+        uv: [N, 2] keypoint positions.
+        radius: half-size of the window in pixels (0 reads the nearest pixel only).
+        max_jump: largest accepted (max - min) / median depth inside the window.
+
+    Returns:
+        [N] float64 depth in metres, 0 where missing or ambiguous.
+    """
+    if radius <= 0 or len(uv) == 0:
+        return sample_depth(depth, uv)
+    h, w = depth.shape
+    offs = np.arange(-radius, radius + 1)
+    u = np.rint(uv[:, 0]).astype(np.int64)
+    v = np.rint(uv[:, 1]).astype(np.int64)
+    uu = u[:, None, None] + offs[None, None, :]
+    vv = v[:, None, None] + offs[None, :, None]
+    inside = (uu >= 0) & (uu < w) & (vv >= 0) & (vv < h)
+    patch = depth[np.clip(vv, 0, h - 1), np.clip(uu, 0, w - 1)].astype(np.float64)
+    # Invalid pixels sort last as +inf: the first n_valid entries of each row are the
+    # valid depths in order, which gives min, median and max without NaN reductions.
+    patch = np.where(inside & (patch > 0), patch, np.inf).reshape(len(uv), -1)
+    patch.sort(axis=1)
+    n_valid = np.count_nonzero(np.isfinite(patch), axis=1)
+    rows = np.arange(len(uv))
+    last = np.maximum(n_valid - 1, 0)
+    with np.errstate(invalid='ignore'):  # inf - inf in windows without any depth
+        med = 0.5 * (patch[rows, last // 2] + patch[rows, (last + 1) // 2])
+        spread = patch[rows, last] - patch[:, 0]
+        ok = (2 * n_valid >= patch.shape[1]) & (spread <= max_jump * med)
+    return np.where(ok, med, 0.0)
 
 
 def spread_over_grid(uv: np.ndarray, response: np.ndarray, cell: float, n_keep: int,
@@ -129,16 +188,41 @@ class FeatureExtractor:
             self._ed.setParams(params)
             self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
 
-    def extract(self, gray: np.ndarray, depth: np.ndarray) -> FrameFeatures:
+    def extract(self, gray: np.ndarray, depth: np.ndarray, describe_lines: bool = True
+                ) -> FrameFeatures:
         """Extract the features of one frame.
 
         Args:
             gray: [H, W] uint8 image.
             depth: [H, W] float32 metres, 0 = invalid (already cleaned).
+            describe_lines: compute every segment's LBD descriptor now; False leaves
+                that to `describe_lines` for the segments that need one.
         """
         points = self.extract_points(gray, depth)
-        lines = self.extract_lines(gray, depth) if self.cfg.use_lines else LineFeatures.empty()
+        lines = (self.extract_lines(gray, depth, describe_lines) if self.cfg.use_lines
+                 else LineFeatures.empty())
         return FrameFeatures(points, lines)
+
+    def describe_lines(self, gray: np.ndarray, lines: LineFeatures,
+                       idx: np.ndarray | None = None) -> LineFeatures:
+        """Compute the missing LBD descriptors of segments `idx` (None: all), in place.
+
+        LBD is the costliest part of line extraction and grows with every described
+        segment, while a tracked frame only needs the descriptors of segments that lie
+        near a predicted map line. Segments LBD cannot describe stay undescribed.
+
+        Returns:
+            `lines` itself, with `desc` and `described` filled in.
+        """
+        described = lines.described_mask().copy()
+        todo = np.flatnonzero(~described) if idx is None else \
+            np.asarray(idx, np.int64)[~described[idx]]
+        if len(todo):
+            ids, desc = self.describe_segments(gray, lines.seg[todo])
+            lines.desc[todo[ids]] = desc
+            described[todo[ids]] = True
+        lines.described = described
+        return lines
 
     def extract_points(self, gray: np.ndarray, depth: np.ndarray) -> PointFeatures:
         """Detect grid-spread ORB keypoints with descriptors, levels and depths."""
@@ -155,8 +239,9 @@ class FeatureExtractor:
         keep = spread_over_grid(uv, response, self.cfg.grid_cell * self.px_scale,
                                 self.cfg.n_features)
         uv, octave, angle, desc = uv[keep], octave[keep], angle[keep], desc[keep]
+        radius = int(round(self.cfg.depth_edge_radius * self.px_scale))
         return PointFeatures(uv, octave, angle, self.sigma2_levels[octave], desc,
-                             sample_depth(depth, uv))
+                             robust_depth(depth, uv, radius, self.cfg.depth_edge_jump))
 
     def detect_segments(self, gray: np.ndarray) -> np.ndarray:
         """Run EDLines and return the longest segments [M, 4] above the minimum length."""
@@ -182,8 +267,13 @@ class FeatureExtractor:
         ids = np.array([k.class_id for k in out_lines], dtype=np.int64)
         return ids, desc
 
-    def extract_lines(self, gray: np.ndarray, depth: np.ndarray) -> LineFeatures:
-        """Detect, describe and lift line segments; drop those without a 3D fit."""
+    def extract_lines(self, gray: np.ndarray, depth: np.ndarray, describe: bool = True
+                      ) -> LineFeatures:
+        """Detect, lift and (if `describe`) describe segments; drop those without a 3D fit.
+
+        With `describe`, segments LBD cannot describe are dropped; without, every
+        lifted segment is kept undescribed (see `describe_lines`).
+        """
         seg = self.detect_segments(gray)
         if len(seg) == 0:
             return LineFeatures.empty()
@@ -192,6 +282,9 @@ class FeatureExtractor:
         seg, P, Q = seg[ok], P[ok], Q[ok]
         if len(seg) == 0:
             return LineFeatures.empty()
+        if not describe:
+            return LineFeatures(seg, np.zeros((len(seg), 32), np.uint8), P, Q,
+                                np.zeros(len(seg), bool))
         ids, desc = self.describe_segments(gray, seg)
         return LineFeatures(seg[ids], desc, P[ids], Q[ids])
 

@@ -87,6 +87,32 @@ def _segment_angle(seg: np.ndarray) -> np.ndarray:
     return np.arctan2(seg[:, 3] - seg[:, 1], seg[:, 2] - seg[:, 0])
 
 
+def line_candidates(seg_pred: np.ndarray, seg_feat: np.ndarray, max_angle_deg: float = 10.0,
+                    max_dist: float = 15.0) -> np.ndarray:
+    """Return [L, M] bool: detected segments geometrically compatible with each prediction.
+
+    A candidate is nearly parallel to the prediction (undirected angle), its midpoint is
+    close to the predicted infinite line, and the two segments overlap along it.
+    """
+    L, M = len(seg_pred), len(seg_feat)
+    if L == 0 or M == 0:
+        return np.zeros((L, M), bool)
+    da = _segment_angle(seg_pred)[:, None] - _segment_angle(seg_feat)[None, :]
+    da = np.abs((da + np.pi / 2) % np.pi - np.pi / 2)
+    p, q = seg_pred[:, :2], seg_pred[:, 2:]
+    d = q - p
+    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    n = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
+    u = d / length[:, None]
+    mid = 0.5 * (seg_feat[:, :2] + seg_feat[:, 2:])
+    rel = mid[None, :, :] - p[:, None, :]
+    perp = np.abs(np.einsum('lmk,lk->lm', rel, n))
+    along = np.einsum('lmk,lk->lm', rel, u)
+    half_f = 0.5 * np.linalg.norm(seg_feat[:, 2:] - seg_feat[:, :2], axis=1)
+    overlap = (along > -half_f[None, :]) & (along < length[:, None] + half_f[None, :])
+    return (da < np.deg2rad(max_angle_deg)) & (perp < max_dist) & overlap
+
+
 def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray,
                 desc_feat: np.ndarray, max_angle_deg: float = 10.0, max_dist: float = 15.0,
                 max_hamming: int = 80, ratio: float = 0.9) -> tuple:
@@ -107,20 +133,7 @@ def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray
     L, M = len(seg_pred), len(seg_feat)
     if L == 0 or M == 0:
         return (np.zeros(0, np.int64),) * 3
-    da = _segment_angle(seg_pred)[:, None] - _segment_angle(seg_feat)[None, :]
-    da = np.abs((da + np.pi / 2) % np.pi - np.pi / 2)
-    p, q = seg_pred[:, :2], seg_pred[:, 2:]
-    d = q - p
-    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-    n = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
-    u = d / length[:, None]
-    mid = 0.5 * (seg_feat[:, :2] + seg_feat[:, 2:])
-    rel = mid[None, :, :] - p[:, None, :]
-    perp = np.abs(np.einsum('lmk,lk->lm', rel, n))
-    along = np.einsum('lmk,lk->lm', rel, u)
-    half_f = 0.5 * np.linalg.norm(seg_feat[:, 2:] - seg_feat[:, :2], axis=1)
-    overlap = (along > -half_f[None, :]) & (along < length[:, None] + half_f[None, :])
-    geo = (da < np.deg2rad(max_angle_deg)) & (perp < max_dist) & overlap
+    geo = line_candidates(seg_pred, seg_feat, max_angle_deg, max_dist)
     # Only the geometric candidates (a few per map line) need a descriptor distance.
     rows_g, cols_g = np.nonzero(geo)
     ham = np.full((L, M), 1 << 20, dtype=np.int64)

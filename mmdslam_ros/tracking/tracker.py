@@ -26,12 +26,17 @@ from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.config import TrackerConfig
-from mmdslam_ros.tracking.features import FeatureExtractor, FrameFeatures, clean_depth
+from mmdslam_ros.tracking.features import (
+    FeatureExtractor,
+    FrameFeatures,
+    LineFeatures,
+    clean_depth,
+)
 from mmdslam_ros.tracking.global_ba import global_bundle_adjust
 from mmdslam_ros.tracking.landmarks import KeyFrame, Map
 from mmdslam_ros.tracking.local_mapping import LocalMapper, create_landmarks
 from mmdslam_ros.tracking.loop_closing import LoopCloser
-from mmdslam_ros.tracking.matching import match_by_projection, match_lines
+from mmdslam_ros.tracking.matching import line_candidates, match_by_projection, match_lines
 from mmdslam_ros.tracking.relocalisation import relocalise
 
 STATES = ('initialised', 'ok', 'lost', 'relocalised', 'skipped')
@@ -103,13 +108,17 @@ class Tracker:
         self._last_rel: np.ndarray | None = None    # T_ref_c of the last tracked frame
         self._velocity = np.eye(4)                  # T_c(k) c(k-1)
         self._last_stamp: float | None = None
+        self._prev_depth: np.ndarray | None = None
+        self._gray: np.ndarray | None = None
+        self._stale = False
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
         self._records: list[Keyframe] = []
         self.stats = {'frames': 0, 'keyframes': 0, 'lost': 0, 'relocalised': 0, 'skipped': 0,
                       'ba_runs': 0, 'mean_ba_ms': 0.0, 'lines_matched': 0,
                       'line_residuals': 0, 'loops_detected': 0, 'loops_accepted': 0,
-                      'loops_rejected': 0, 'global_ba_count': 0, 'global_ba_ms': 0.0}
+                      'loops_rejected': 0, 'global_ba_count': 0, 'global_ba_ms': 0.0,
+                      'stale_depth': 0}
 
     def close(self) -> None:
         """Stop the local-mapping and loop-closing threads (after their queued keyframes)."""
@@ -205,12 +214,26 @@ class Tracker:
             return self._skip(frame, f'frame {frame.index}: only {100 * valid:.1f}% of depth '
                                      'pixels are valid (NaN, zero or out of range)', t0)
         gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
-        feats = self.extractor.extract(gray, depth)
+        # Line descriptors are computed later, only for segments near a predicted map
+        # line and, on keyframes, for the rest (LBD is the costliest line step).
+        feats = self.extractor.extract(gray, depth, describe_lines=False)
+        self._gray = gray
         n_depth = int(np.count_nonzero(feats.points.depth > 0))
         if len(feats.points) < self.cfg.min_features or n_depth < self.cfg.min_features // 2:
             return self._skip(frame, f'frame {frame.index}: too few features '
                                      f'({len(feats.points)} ORB, {n_depth} with depth)', t0)
         self._last_stamp = frame.stamp
+        stale = self._stale_depth(frame.depth)
+        self._stale = False
+        if stale and self._initialised:
+            # The depth image repeats the previous one (a driver or dataset that re-sends
+            # the last depth when a new one is late): it shows the scene from the last
+            # pose, so this frame is tracked from its colour alone (eq. 1 / eq. 3 rows)
+            # and makes no keyframe.
+            self.stats['stale_depth'] += 1
+            self._stale = True
+            feats.points.depth[:] = 0.0
+            feats = FrameFeatures(feats.points, LineFeatures.empty())
         if not self._initialised:
             return self._initialise(frame, feats, depth, t0)
         if self._lost:
@@ -223,6 +246,13 @@ class Tracker:
                 result.message = 'tracking lost: too few inliers; ' + result.message
             return result
         return self._accept(frame, feats, depth, state, 'ok', t0)
+
+    def _stale_depth(self, depth: np.ndarray) -> bool:
+        """Return whether `depth` equals the previous frame's depth (and remember it)."""
+        depth = np.asarray(depth)
+        prev, self._prev_depth = self._prev_depth, depth.copy()
+        return (prev is not None and prev.shape == depth.shape
+                and np.array_equal(prev, depth, equal_nan=True))
 
     def _check_frame(self, frame: RGBDFrame) -> str:
         h, w = self.camera.height, self.camera.width
@@ -280,6 +310,7 @@ class Tracker:
                            f'and {np.count_nonzero(kf.line_lm >= 0)} lines')
 
     def _make_keyframe(self, frame, feats, depth, state: _FrameState, T_wc) -> KeyFrame:
+        feats = self._describe_all_lines(feats, state)
         kf = KeyFrame(self.map.new_keyframe_id(), frame.stamp, T_wc.copy(), feats,
                       state.point_lm.copy(), state.line_lm.copy(), frame.color, depth,
                       self.camera)
@@ -293,6 +324,17 @@ class Tracker:
         self._frames_since_kf = 0
         return kf
 
+    def _describe_all_lines(self, feats: FrameFeatures, state: _FrameState) -> FrameFeatures:
+        """Describe a new keyframe's remaining segments; drop those LBD cannot describe."""
+        if len(feats.lines) == 0:
+            return feats
+        lines = self.extractor.describe_lines(self._gray, feats.lines)
+        keep = lines.described_mask()
+        if keep.all():
+            return feats
+        state.line_lm = state.line_lm[keep]
+        return FrameFeatures(feats.points, lines.subset(keep))
+
     def _record(self, kf: KeyFrame) -> Keyframe:
         pid = kf.point_lm[kf.point_lm >= 0]
         lid = kf.line_lm[kf.line_lm >= 0]
@@ -304,7 +346,7 @@ class Tracker:
 
     def _need_keyframe(self, state: _FrameState) -> bool:
         cfg = self.cfg
-        if self._frames_since_kf < cfg.kf_min_frames:
+        if self._stale or self._frames_since_kf < cfg.kf_min_frames:
             return False
         if self._frames_since_kf >= cfg.kf_max_frames:
             return True
@@ -433,10 +475,15 @@ class Tracker:
         if len(front) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         seg_pred = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
-        qi, ti, _ = match_lines(seg_pred, L_desc[front], feats.lines.seg, feats.lines.desc,
+        lines = feats.lines
+        near = line_candidates(seg_pred, lines.seg, cfg.line_max_angle_deg,
+                               cfg.line_max_dist * self.px).any(0)
+        self.extractor.describe_lines(self._gray, lines, np.flatnonzero(near))
+        ok = np.flatnonzero(lines.described_mask())
+        qi, ti, _ = match_lines(seg_pred, L_desc[front], lines.seg[ok], lines.desc[ok],
                                 cfg.line_max_angle_deg, cfg.line_max_dist * self.px,
                                 cfg.line_max_hamming, cfg.line_ratio)
-        return front[qi], ti
+        return front[qi], ok[ti]
 
     def _count_visibility(self, T_cw, pt_ids, P_w, state: _FrameState) -> None:
         cam = self.camera
