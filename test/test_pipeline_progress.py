@@ -54,19 +54,27 @@ def test_a_terminal_gets_the_tqdm_bar_and_disabled_writes_nothing():
     assert quiet.getvalue() == ''
 
 
-def test_mmdslam_run_into_a_pipe_does_not_flood_the_log(tmp_path):
-    # `mmdslam run` with its output going to a file (as under ros2 launch or CI).
+def _run(args, env, timeout):
+    # Bytes, not text=True: universal newlines would turn a bar's '\r' into '\n'.
+    done = subprocess.run([sys.executable, '-m', 'mmdslam_ros.cli', *args],
+                          capture_output=True, timeout=timeout, env=env)
+    return (done.returncode, done.stdout.decode('utf-8', 'replace'),
+            done.stderr.decode('utf-8', 'replace'))
+
+
+def test_mmdslam_synth_and_run_into_a_pipe_do_not_flood_the_log(tmp_path):
+    # `mmdslam synth` and `mmdslam run` with their output going to a file (as under
+    # ros2 launch or CI).
     src = tmp_path / 'room'
     env = dict(os.environ, OMP_NUM_THREADS='1')
-    made = subprocess.run([sys.executable, '-m', 'mmdslam_ros.cli', 'synth', str(src),
-                           '--frames', '25', '--width', '160', '--height', '120'],
-                          capture_output=True, text=True, timeout=120, env=env)
-    assert made.returncode == 0, made.stderr[-2000:]
-    done = subprocess.run([sys.executable, '-m', 'mmdslam_ros.cli', 'run', str(src), '--out',
-                           str(tmp_path / 'out'), '--no-ros', '--no-final-ba'],
-                          capture_output=True, text=True, timeout=280, env=env)
-    assert done.returncode == 0, done.stderr[-2000:]
-    assert '\r' not in done.stderr, 'a progress bar was drawn into a pipe'
-    progress = [line for line in done.stderr.splitlines() if 'tracking + mapping' in line]
-    assert 1 <= len(progress) <= 3, done.stderr[-2000:]
-    assert 'results in' in done.stdout
+    code, _, err = _run(['synth', str(src), '--frames', '25', '--width', '160', '--height',
+                         '120'], env, 120)
+    assert code == 0, err[-2000:]
+    assert '\r' not in err, 'mmdslam synth drew a bar into a pipe'
+    code, out, err = _run(['run', str(src), '--out', str(tmp_path / 'out'), '--no-ros',
+                           '--no-final-ba'], env, 280)
+    assert code == 0, err[-2000:]
+    assert '\r' not in err, 'a progress bar was drawn into a pipe'
+    progress = [line for line in err.splitlines() if 'tracking + mapping' in line]
+    assert 1 <= len(progress) <= 3, err[-2000:]
+    assert 'results in' in out

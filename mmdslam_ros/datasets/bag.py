@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import shutil
 import struct
+import sys
 import time
 import warnings
 from dataclasses import dataclass
@@ -24,6 +25,7 @@ from mmdslam_ros.datasets.sequence import FrameSequence, FrameSkipped, sequence_
 from mmdslam_ros.datasets.tum import associate, interpolate_poses
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat
+from mmdslam_ros.progress import is_terminal
 
 FRAME_ID = 'camera_color_optical_frame'
 MAP_FRAME = 'map'
@@ -148,7 +150,7 @@ def write_bag(seq, out_path: str | Path, storage: str = 'mcap', depth_encoding: 
     plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
     start = time.perf_counter()
     frames = range(count)
-    if progress:
+    if progress and is_terminal(sys.stderr):     # a bar only where it redraws in place
         from tqdm import tqdm
         frames = tqdm(frames, desc=f'{sequence_name(seq)} -> {out_path.name}',
                       unit='frame')

@@ -42,6 +42,7 @@ from mmdslam_ros.datasets import sensor_model
 from mmdslam_ros.datasets.synthetic_scene import SCENE_NAMES, Scene, build_scene
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import pose_to_tum
+from mmdslam_ros.progress import is_terminal
 
 SCENES = SCENE_NAMES
 TUM_DEPTH_SCALE = 5000.0           # TUM RGB-D: depth PNG value / 5000 = metres
@@ -493,7 +494,7 @@ def write_tum_folder(seq: SyntheticSequence, out_dir, progress: bool = True,
     depth_lines = [_tum_header('depth maps', name, 'timestamp filename')]
     gt_lines = [_tum_header('ground truth trajectory', name, 'timestamp tx ty tz qx qy qz qw')]
     bar = None
-    if progress:
+    if progress and is_terminal(sys.stderr):     # a bar only where it redraws in place
         try:
             from tqdm import tqdm
             bar = tqdm(total=len(seq), desc='synth', unit='frame')
