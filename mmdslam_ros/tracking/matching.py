@@ -115,7 +115,8 @@ def line_candidates(seg_pred: np.ndarray, seg_feat: np.ndarray, max_angle_deg: f
 
 def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray,
                 desc_feat: np.ndarray, max_angle_deg: float = 10.0, max_dist: float = 15.0,
-                max_hamming: int = 80, ratio: float = 0.9) -> tuple:
+                max_hamming: int = 80, ratio: float = 0.9, geo: np.ndarray | None = None
+                ) -> tuple:
     """Match predicted 2D segments of map lines to detected segments (LBD + geometry).
 
     A candidate must be nearly parallel to the prediction (undirected angle), its midpoint
@@ -126,6 +127,7 @@ def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray
         desc_map: [L, 32] LBD descriptors of the map lines.
         seg_feat: [M, 4] detected segments.
         desc_feat: [M, 32] their descriptors.
+        geo: [L, M] bool from `line_candidates` with the same gates, when already known.
 
     Returns:
         (map indices [K], feature indices [K], Hamming distances [K]).
@@ -133,7 +135,8 @@ def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray
     L, M = len(seg_pred), len(seg_feat)
     if L == 0 or M == 0:
         return (np.zeros(0, np.int64),) * 3
-    geo = line_candidates(seg_pred, seg_feat, max_angle_deg, max_dist)
+    if geo is None:
+        geo = line_candidates(seg_pred, seg_feat, max_angle_deg, max_dist)
     # Only the geometric candidates (a few per map line) need a descriptor distance.
     rows_g, cols_g = np.nonzero(geo)
     ham = np.full((L, M), 1 << 20, dtype=np.int64)

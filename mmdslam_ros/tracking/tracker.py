@@ -251,7 +251,10 @@ class Tracker:
         """Return whether `depth` equals the previous frame's depth (and remember it)."""
         depth = np.asarray(depth)
         prev, self._prev_depth = self._prev_depth, depth.copy()
-        return (prev is not None and prev.shape == depth.shape
+        if prev is None or prev.shape != depth.shape:
+            return False
+        # A sparse grid of pixels tells almost every new frame apart at 1/64 of the cost.
+        return (np.array_equal(prev[::8, ::8], depth[::8, ::8], equal_nan=True)
                 and np.array_equal(prev, depth, equal_nan=True))
 
     def _check_frame(self, frame: RGBDFrame) -> str:
@@ -476,13 +479,13 @@ class Tracker:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         seg_pred = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
         lines = feats.lines
-        near = line_candidates(seg_pred, lines.seg, cfg.line_max_angle_deg,
-                               cfg.line_max_dist * self.px).any(0)
-        self.extractor.describe_lines(self._gray, lines, np.flatnonzero(near))
+        geo = line_candidates(seg_pred, lines.seg, cfg.line_max_angle_deg,
+                              cfg.line_max_dist * self.px)
+        self.extractor.describe_lines(self._gray, lines, np.flatnonzero(geo.any(0)))
         ok = np.flatnonzero(lines.described_mask())
         qi, ti, _ = match_lines(seg_pred, L_desc[front], lines.seg[ok], lines.desc[ok],
                                 cfg.line_max_angle_deg, cfg.line_max_dist * self.px,
-                                cfg.line_max_hamming, cfg.line_ratio)
+                                cfg.line_max_hamming, cfg.line_ratio, geo=geo[:, ok])
         return front[qi], ok[ti]
 
     def _count_visibility(self, T_cw, pt_ids, P_w, state: _FrameState) -> None:
