@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='atlanta_room | office_boxes | lowtex_lines')
     parser.add_argument('--seed', type=int, default=0, help='scene, path and noise seed')
     parser.add_argument('--iterations-per-keyframe', type=int, default=None,
-                        help='mapper iterations after each keyframe (default: config)')
+                        help='mapper iterations after each keyframe instead of the '
+                             'wall-clock keyframe_budget_s (default: the budget)')
     parser.add_argument('--rate', type=float, default=0.0,
                         help='replay speed factor; 0 = as fast as the tracker takes it')
 
@@ -62,7 +63,8 @@ def run(args: argparse.Namespace) -> int:
     write_bag(seq, bag, storage='mcap', overwrite=True)
     mapper_cfg = MapperConfig()
     if args.iterations_per_keyframe is not None:
-        mapper_cfg = dataclasses.replace(mapper_cfg,
+        # An iteration count per keyframe instead of the wall-clock budget.
+        mapper_cfg = dataclasses.replace(mapper_cfg, keyframe_budget_s=0.0,
                                          iterations_per_keyframe=args.iterations_per_keyframe)
     try:
         res = run_ros(bag, TrackerConfig(), mapper_cfg, out, sequence=seq, rate=args.rate)

@@ -62,6 +62,7 @@ def test_tracker_and_mapper_processes_exchange_every_keyframe(tmp_path):
         'mapper': _start('mmdslam_ros.nodes.mapper_node', [
             '--params-file', str(ROOT / 'config' / 'mapper.yaml'),
             '-p', f'output_dir:={tmp_path / "mapper"}', '-p', 'iterations_per_keyframe:=5',
+            '-p', 'keyframe_budget_s:=0.0',
             '-p', 'train_when_idle:=false', '-p', 'render_rate_hz:=0.5'], logs['mapper']),
     }
     context = rclpy.Context()

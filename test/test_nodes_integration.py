@@ -67,7 +67,7 @@ def run(tmp_path_factory):
                     bundles.append(kf)
         return cb
 
-    mapper_cfg = MapperConfig(iterations_per_keyframe=20)
+    mapper_cfg = MapperConfig(iterations_per_keyframe=20, keyframe_budget_s=0.0)  # count its
     with InProcessSlam(TrackerConfig(), mapper_cfg,
                        {'sensor_qos': False, 'max_pending_frames': 1000, 'queue_size': 100,
                         'publish_map_every_n': 5, 'output_dir': str(tmp / 'tracker')},

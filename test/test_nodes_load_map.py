@@ -41,7 +41,7 @@ def nodes(tmp_path_factory):
     torch.set_num_threads(1)
     tmp = tmp_path_factory.mktemp('load_map')
     seq = SyntheticSequence(SyntheticConfig(width=160, height=120, n_frames=12, fps=10.0))
-    cfg = MapperConfig(iterations_per_keyframe=10)
+    cfg = MapperConfig(iterations_per_keyframe=10, keyframe_budget_s=0.0)
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
     made = []

@@ -32,7 +32,9 @@ def result(tmp_path_factory):
                                                   fps=10.0)))
     bag = tmp / 'bag'
     write_bag(seq, bag, progress=False)
-    mapper_cfg = dataclasses.replace(MapperConfig(), iterations_per_keyframe=PER_KF)
+    # An iteration budget (keyframe_budget_s=0), so the count below is exact.
+    mapper_cfg = dataclasses.replace(MapperConfig(), iterations_per_keyframe=PER_KF,
+                                     keyframe_budget_s=0.0)
     res = run_ros(bag, TrackerConfig(), mapper_cfg, tmp / 'out', sequence=seq, rate=0.0,
                   timeout_s=300.0, progress=False)
     return res, tmp / 'out'

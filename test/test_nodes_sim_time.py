@@ -54,7 +54,8 @@ def run(tmp_path_factory):
         return cb
 
     sim = {'use_sim_time': True, 'diagnostics_period_s': 0.5}
-    with InProcessSlam(TrackerConfig(), MapperConfig(iterations_per_keyframe=5),
+    mcfg = MapperConfig(iterations_per_keyframe=5, keyframe_budget_s=0.0)
+    with InProcessSlam(TrackerConfig(), mcfg,
                        {'sensor_qos': False, 'max_pending_frames': 1000, 'queue_size': 100,
                         'output_dir': str(tmp / 'tracker'), **sim},
                        {'output_dir': str(tmp / 'mapper'), 'train_when_idle': False,

@@ -80,7 +80,7 @@ class MapperConfig:
     max_lag_keyframes: float = 4.0       # the mapper is never further behind than this
     window_size: int = 5                 # recent keyframes sampled for training
     n_random_old: int = 2                # random older keyframes added to the window
-    iterations_per_keyframe: int = 50    # iterations the node runs after each new keyframe
+    iterations_per_keyframe: int = 50    # iterations per new keyframe if keyframe_budget_s = 0
     sh_degree: int = 0                   # spherical harmonics degree (0 on CPU)
     init_stride: int = 4                 # pixel stride of depth-densified initialisation
     init_alpha: float = 0.5              # densify where the current map's alpha is below this

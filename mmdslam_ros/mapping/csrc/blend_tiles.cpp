@@ -187,13 +187,20 @@ inline void atomic_add(S* dst, S v) {
   }
 }
 
+// The backward walk takes kRows tile rows at once: the ten per-Gaussian gradient sums are
+// then one horizontal reduction over kRows * 16 lanes instead of kRows reductions over 16
+// (the reductions, not the per-pixel arithmetic, dominated the single-row walk).
+constexpr int kRows = 2;
+constexpr int kLanes = kTile * kRows;
+
 template <typename S>
 struct RowGrads {
-  // Back-to-front state of the 16 pixels of one tile row, one array per quantity.
-  alignas(64) S T[kTile], T_final[kTile], dC0[kTile], dC1[kTile], dC2[kTile], dD[kTile];
-  alignas(64) S bg_term[kTile], acc_r[kTile], acc_g[kTile], acc_b[kTile], acc_d[kTile];
-  alignas(64) S last_a[kTile], last_r[kTile], last_g[kTile], last_b[kTile], last_d[kTile];
-  alignas(64) int32_t count[kTile];
+  // Back-to-front state of the kLanes pixels of kRows tile rows, one array per quantity.
+  alignas(64) S T[kLanes], T_final[kLanes], dC0[kLanes], dC1[kLanes], dC2[kLanes], dD[kLanes];
+  alignas(64) S bg_term[kLanes], acc_r[kLanes], acc_g[kLanes], acc_b[kLanes], acc_d[kLanes];
+  alignas(64) S last_a[kLanes], last_r[kLanes], last_g[kLanes], last_b[kLanes], last_d[kLanes];
+  alignas(64) S lx[kLanes], ly[kLanes];   // lane offsets: column, row within the band
+  alignas(64) int32_t count[kLanes];
 };
 
 template <typename S>
@@ -220,10 +227,16 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
     const int64_t xa = (ti % tiles_x) * kTile, y0 = (ti / tiles_x) * kTile;
     const int nx = static_cast<int>(std::min<int64_t>(kTile, width - xa));
     const S xa_s = S(xa), xb_s = S(xa + nx - 1);
-    for (int64_t y = y0; y < y0 + kTile && y < height; ++y) {
+    for (int i = 0; i < kLanes; ++i) {
+      s.lx[i] = S(i % kTile);
+      s.ly[i] = S(i / kTile);
+    }
+    for (int64_t y = y0; y < y0 + kTile && y < height; y += kRows) {
       int32_t max_count = 0;
-      for (int i = 0; i < kTile; ++i) {
-        const int64_t p = y * width + xa + std::min(i, nx - 1);
+      for (int i = 0; i < kLanes; ++i) {
+        const int64_t row = y + i / kTile, col = i % kTile;
+        const bool inside = row < height && col < nx;
+        const int64_t p = std::min(row, height - 1) * width + xa + std::min<int64_t>(col, nx - 1);
         s.T[i] = s.T_final[i] = final_T[p];
         s.dC0[i] = dl_color[3 * p];
         s.dC1[i] = dl_color[3 * p + 1];
@@ -233,20 +246,21 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         s.bg_term[i] = dl_alpha[p] - (bg[0] * s.dC0[i] + bg[1] * s.dC1[i] + bg[2] * s.dC2[i]);
         s.acc_r[i] = s.acc_g[i] = s.acc_b[i] = s.acc_d[i] = 0;
         s.last_a[i] = s.last_r[i] = s.last_g[i] = s.last_b[i] = s.last_d[i] = 0;
-        s.count[i] = i < nx ? counts[p] : 0;
+        s.count[i] = inside ? counts[p] : 0;
         max_count = std::max(max_count, s.count[i]);
       }
-      const S py = S(y);
+      const S py = S(y), py_last = S(std::min<int64_t>(y + kRows - 1, height - 1));
       for (int64_t k = max_count - 1; k >= 0; --k) {
-        if (!t.crosses(k, py, xa_s, xb_s)) continue;
-        const S dx0 = t.mx[k] - xa_s, dy = t.my[k] - py;
+        if (!t.crosses(k, py, xa_s, xb_s) && !t.crosses(k, py_last, xa_s, xb_s)) continue;
+        const S dx0 = t.mx[k] - xa_s, dy0 = t.my[k] - py;
         const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
         const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
         const int32_t kk = static_cast<int32_t>(k);
         S g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0, g7 = 0, g8 = 0, g9 = 0;
 #pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
-        for (int i = 0; i < kTile; ++i) {
-          const S dx = dx0 - S(i);
+        for (int i = 0; i < kLanes; ++i) {
+          const S dx = dx0 - s.lx[i];
+          const S dy = dy0 - s.ly[i];
           const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
           const S G = vexp(power);
           const S raw = op * G;
