@@ -7,7 +7,10 @@ uniform in [0.3, 1), random colours. The camera is TUM-like (fx = fy = 525 at 64
 scaled to each resolution). Per-tile list lengths are printed so that runs compare.
 
 Run as `python -m mmdslam_ros.evaluation.bench_raster` (short defaults); the mapping
-benchmark calls `bench_rasterizer`.
+benchmark calls `bench_rasterizer`. `--breakdown` adds, for the cpp backend, the process
+CPU time of each stage of one training render: projection, depth sort + tile lists,
+blending, the backward pass (blend and projection together) and what remains (Python
+and autograd overhead), so a profile says where the time goes.
 """
 from __future__ import annotations
 
@@ -127,6 +130,59 @@ def bench_rasterizer(resolutions=((320, 240), (640, 480)), counts=(20000, 100000
     return rows
 
 
+def stage_breakdown(resolutions=((640, 480),), counts=(20000,), iters: int = 3,
+                    seed: int = 0, verbose: bool = True) -> list[dict]:
+    """Return per-stage CPU milliseconds of a cpp forward+backward render (see module doc).
+
+    Each dict holds width, height, n, project_ms, sort_ms (depth argsort and tile lists),
+    blend_ms, backward_ms, other_ms (the full step minus those) and total_ms.
+    """
+    from mmdslam_ros.mapping.raster_torch import TILE_SIZE
+    if not raster_cpp.is_available():
+        raise RuntimeError(f'the cpp backend is not available: {raster_cpp.why()}')
+    rows = []
+    for (w, h) in resolutions:
+        camera = BASE_CAMERA.resized(w, h)
+        T = torch.eye(4)
+        for n in counts:
+            base = room_scene(n, seed)
+            bg = torch.zeros(3)
+            acc = dict.fromkeys(('project_ms', 'sort_ms', 'blend_ms', 'backward_ms',
+                                 'total_ms'), 0.0)
+            for it in range(iters + 1):       # the first run warms up (build, allocator)
+                params = {k: t.clone().requires_grad_(True) for k, t in base.items()}
+                c0 = time.process_time()
+                proj = raster_cpp.project_gaussians_cpp(**params, camera=camera, T_wc=T,
+                                                        tile_size=TILE_SIZE)
+                c1 = time.process_time()
+                tiles = raster_cpp.intersect_tiles_cpp(proj, camera, TILE_SIZE)
+                c2 = time.process_time()
+                color, depth, _ = raster_cpp.blend_tiles_cpp(proj, tiles, camera, bg)
+                c3 = time.process_time()
+                (color.mean() + 0.1 * depth.mean()).backward()
+                c4 = time.process_time()
+                render(**params, camera=camera, T_wc=T, backend='cpp')   # the full call
+                c5 = time.process_time()
+                if it == 0:
+                    continue
+                acc['project_ms'] += c1 - c0
+                acc['sort_ms'] += c2 - c1
+                acc['blend_ms'] += c3 - c2
+                acc['backward_ms'] += c4 - c3
+                acc['total_ms'] += (c4 - c0) + max(0.0, (c5 - c4) - (c3 - c0))
+            row = {'width': w, 'height': h, 'n': n,
+                   **{k: 1e3 * v / iters for k, v in acc.items()}}
+            row['other_ms'] = row['total_ms'] - sum(row[k] for k in (
+                'project_ms', 'sort_ms', 'blend_ms', 'backward_ms'))
+            rows.append(row)
+            if verbose:
+                print(f"cpp stages {w}x{h} N={n}: project {row['project_ms']:.1f} ms, "
+                      f"sort+tiles {row['sort_ms']:.1f}, blend {row['blend_ms']:.1f}, "
+                      f"backward {row['backward_ms']:.1f}, other {row['other_ms']:.1f} "
+                      f"(total {row['total_ms']:.1f} ms CPU)", flush=True)
+    return rows
+
+
 def _sync(device: str) -> None:
     if device.startswith('cuda'):
         torch.cuda.synchronize()
@@ -171,6 +227,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='torch intra-op threads (the cpp kernels follow them unless '
                              'MMDSLAM_RASTER_THREADS is set)')
     parser.add_argument('--device', default='cpu', help='cpu or cuda')
+    parser.add_argument('--breakdown', action='store_true',
+                        help='also print CPU ms per stage of the cpp backend')
 
 
 def run(args: argparse.Namespace) -> int:
@@ -182,6 +240,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     print(HEADER, flush=True)
     bench_rasterizer(args.resolutions, args.counts, args.backends, args.iters, args.device)
+    if args.breakdown:
+        stage_breakdown(args.resolutions, args.counts, args.iters)
     return 0
 
 
