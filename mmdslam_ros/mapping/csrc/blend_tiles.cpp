@@ -249,9 +249,11 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         s.count[i] = inside ? counts[p] : 0;
         max_count = std::max(max_count, s.count[i]);
       }
-      const S py = S(y), py_last = S(std::min<int64_t>(y + kRows - 1, height - 1));
+      // The band of rows y .. y + kRows - 1 as one test: centre and half height.
+      const S py = S(y), half = S(0.5) * S(kRows - 1), band_y = py + half;
       for (int64_t k = max_count - 1; k >= 0; --k) {
-        if (!t.crosses(k, py, xa_s, xb_s) && !t.crosses(k, py_last, xa_s, xb_s)) continue;
+        if (!(std::fabs(t.my[k] - band_y) <= t.ey[k] + half && t.mx[k] + t.ex[k] >= xa_s
+              && t.mx[k] - t.ex[k] <= xb_s)) continue;
         const S dx0 = t.mx[k] - xa_s, dy0 = t.my[k] - py;
         const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
         const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
