@@ -63,8 +63,9 @@ def test_mmge_seeds_planar_depth_as_weak_surface_discs_and_3dgs_as_spheres():
     kf = Keyframe(0, f.stamp, f.color, f.depth, f.camera, f.gt_pose)
     normals_c, planar = init.depth_normal_map(f.depth, f.camera, step=1)
     for mmge in (True, False):
-        mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, use_multimeta=mmge),
-                        device='cpu')
+        # Seeds from the full-resolution depth, unmasked, as the normals above are.
+        mapper = Mapper(MapperConfig(train_scale=1.0, init_scale=1.0, init_stride=2,
+                                     depth_edge_rel=0.0, use_multimeta=mmge), device='cpu')
         mapper.add_keyframe(kf)
         mapper.apply_pending()
         m = mapper.model
