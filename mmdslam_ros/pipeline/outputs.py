@@ -119,6 +119,11 @@ def summary_text(res: dict, out_dir) -> str:
              f'  tracker {fmt(res.get("tracker_fps"), ".1f")} FPS, mapper '
              f'{fmt(res.get("mapper_its_per_s"), ".1f")} its/s, system '
              f'{fmt(res.get("system_fps"), ".2f")} FPS, wall {fmt(res.get("wall_s"), ".1f")} s']
+    core = res.get('mapper') or {}
+    if 'n_gaussians' in core:       # bounded memory (issue 10): map size and peak RSS
+        lines.append(f'  map {core["n_gaussians"]} Gaussians (cap {core.get("max_gaussians")}),'
+                     f' peak RSS of the mapper\'s process {fmt(core.get("peak_rss_mb"), ".0f")}'
+                     ' MiB')
     if 'tracking_wall_s' in res:
         lines += [f'  live (mapper process training beside tracking): '
                   f'{fmt(res.get("system_fps_live"), ".2f")} FPS over '
