@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from mmdslam_ros import registration
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.mapping import registration
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper, mask_depth_edges
 

@@ -33,9 +33,10 @@ import cv2
 import numpy as np
 import torch
 
+from mmdslam_ros import registration
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.mapping import atlanta, init, ply, registration, schedule
+from mmdslam_ros.mapping import atlanta, init, ply, schedule
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.evolution import align_axis_quats, classify, strategy_from_config
 from mmdslam_ros.mapping.gaussians import LINE, STABLE, SURFACE, GaussianModel
