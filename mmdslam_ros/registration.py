@@ -135,7 +135,7 @@ class EdgeAlignment:
     """
 
     def __init__(self, camera: Camera, max_shift_px: float = 32.0,
-                 scale_range: tuple[float, float] = (0.8, 1.1), scale_step: float = 0.005,
+                 scale_range: tuple[float, float] = (0.8, 1.1), scale_step: float = 0.01,
                  min_gain: float = 0.5, factor: float = 0.5, min_edges: float = 0.005,
                  min_pairs: int = 3):
         self.camera = camera
@@ -177,14 +177,18 @@ class EdgeAlignment:
         # The identity's score: the best within a pixel and 1 % of scale of it, as the
         # grid does not hold sub-pixel offsets a registered sensor may still show.
         k1 = int(np.argmin(np.abs(self.scales - 1.0)))
-        identity = float(vol[max(0, k1 - 2):k1 + 3, m - 1:m + 2, m - 1:m + 2].max())
+        identity = float(vol[max(0, k1 - 1):k1 + 2, m - 1:m + 2, m - 1:m + 2].max())
         k, r, q = np.unravel_index(int(np.argmax(vol)), vol.shape)
         best = float(vol[k, r, q])
         # A peak on the border of the searched range is a trend, not a match; and a true
         # offset is every view's own best too, where a chance alignment of an edge with
         # texture or another edge is one view's only.
         border = k in (0, len(self.scales) - 1) or max(abs(r - m), abs(q - m)) >= m
-        agree = sum(abs(pk - k) <= 2 and abs(pr - r) <= 1 and abs(pq - q) <= 1
+        # Agreeing: within 2 % of scale and 2 pixels (half resolution); a scale change
+        # of 1 % moves edges near the image border by ~1.5 pixels, so the two trade off.
+        ks = max(1, int(round(0.02 / max(self.scales[1] - self.scales[0], 1e-9)))) \
+            if len(self.scales) > 1 else 0
+        agree = sum(abs(pk - k) <= ks and abs(pr - r) <= 2 and abs(pq - q) <= 2
                     for pk, pr, pq in self.peaks)
         if (best < identity * (1.0 + self.min_gain) or border or self.pairs < self.min_pairs
                 or 3 * agree < 2 * self.pairs):
