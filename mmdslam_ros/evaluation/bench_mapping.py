@@ -52,7 +52,13 @@ DEV_SCENES = ('atlanta_room@0', 'office_boxes@0')
 # layout, and sensor noise. `scene@seed[+noise]`.
 TEST_SCENES = ('atlanta_room@11+noise', 'office_boxes@12+noise', 'lowtex_lines@13+noise')
 REAL_PIECES = ('7scenes_redkitchen_0000_0299', 'replica_room0_0000_0019')
-DEFAULT_DATA_DIR = Path(__file__).resolve().parents[3] / 'shared' / 'data'
+
+
+def default_data_dir() -> Path:
+    """Return ../shared/data beside the source checkout, else beside the working directory."""
+    beside_repo = Path(__file__).resolve().parents[3] / 'shared' / 'data'
+    beside_cwd = Path.cwd().parent / 'shared' / 'data'
+    return beside_repo if beside_repo.is_dir() or not beside_cwd.is_dir() else beside_cwd
 
 
 # --- sequences -----------------------------------------------------------------------
@@ -410,7 +416,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--real', nargs='*', default=None,
                         help=f'real pieces under --data-dir (default for test/all: '
                              f'{" ".join(REAL_PIECES)}; none for dev)')
-    parser.add_argument('--data-dir', default=str(DEFAULT_DATA_DIR),
+    parser.add_argument('--data-dir', default=str(default_data_dir()),
                         help='folder holding the real pieces (../shared/data)')
     parser.add_argument('--tum', default=None,
                         help='one more dataset folder or bag with ground truth')
@@ -420,8 +426,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--train-scale', type=float, default=None,
                         help="training resolution as a fraction of the input (the preset's "
                              'train_scale when omitted); evaluation is at full resolution')
-    # 2 classifications at the paper's 1000-iteration interval need > 2000 iterations.
-    # ~1 h on 2 loaded cores for the test split (3 scenes + 2 real pieces, 2 presets).
+    # Two classifications at the paper's 1000-iteration interval need > 2000 iterations
+    # (below 1000 the paper preset's MMGE rows never convert and equal 3DGS). Slow on a
+    # CPU: `--frames 30 --iterations 600 --oracle --real 7scenes...` (skipped) took 52 min
+    # for the 3 test scenes on 2 cores shared with other jobs (--jobs 2, 1-7 it/s).
     parser.add_argument('--iterations', type=int, default=2100,
                         help='training iterations per run (same for every row)')
     parser.add_argument('--refine', type=int, default=100,
