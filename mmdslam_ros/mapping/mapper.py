@@ -59,14 +59,15 @@ class TrainView:
 
     `camera`, `color` and `depth` are the finest level (`train_scale`), in the colour
     camera's frame (depth registered to it); `pyramid[k]` = (camera, colour, depth) at
-    level k, halved per level. Depth is 0 where invalid or next to a depth edge.
+    level k, halved per level. Colour is uint8, depth float16 metres, 0 where invalid or
+    next to a depth edge.
     """
 
     id: int
     camera: Camera
     T_wc: np.ndarray          # [4, 4] float64
-    color: torch.Tensor       # [H, W, 3] float in [0, 1]
-    depth: torch.Tensor       # [H, W] metres, 0 invalid
+    color: torch.Tensor       # [H, W, 3] uint8
+    depth: torch.Tensor       # [H, W] float16 metres, 0 invalid
     pyramid: list = field(default_factory=list)
     trained: int = 0          # training iterations on this view so far
     median_depth: float = 0.0
@@ -252,8 +253,11 @@ class Mapper:
         levels = []
         for sc in schedule.pyramid_scales(self.config.train_scale, self.config.pyramid_levels):
             cam_l, color_l, depth_l = self._resize(color, depth, camera, sc)
-            levels.append((cam_l, torch.from_numpy(color_l).to(self.device),
-                           torch.from_numpy(depth_l).to(self.device)))
+            # Stored compactly (uint8 colour, float16 depth: ~2 MB per 640x480 keyframe
+            # instead of ~6.5); `_step` converts the level it trains on.
+            color_u8 = np.clip(color_l * 255.0 + 0.5, 0, 255).astype(np.uint8)
+            levels.append((cam_l, torch.from_numpy(color_u8).to(self.device),
+                           torch.from_numpy(depth_l.astype(np.float16)).to(self.device)))
         valid = depth[depth > 0]
         view.pyramid = levels
         view.camera, view.color, view.depth = levels[0]
@@ -487,6 +491,8 @@ class Mapper:
         view.trained += 1
         self.level_iterations[level] += 1
         camera, color, depth = view.pyramid[level]
+        color = color.to(torch.float32) / 255.0
+        depth = depth.to(torch.float32)
         out = self._render(camera, view.T_wc)
         self.strategy.step_pre_backward(m, out, self.strategy_state, self.iteration)
         pred = out.color
