@@ -74,6 +74,10 @@ tracker:
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     reloc_keyframes: 8                    # candidate keyframes tried when relocalising
     reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation
+    color_registration: 'off'             # 'off', 'auto' (estimated on the first frame), 'fixed'
+    color_scale: 1.0                      # 'fixed': colour focal length / given focal length
+    color_shift_x: 0.0                    # 'fixed': colour principal point shift (px at 640)
+    color_shift_y: 0.0                    # 'fixed': ... vertical (px at 640)
     use_loop_closing: true                # detect loops, correct them, then run global BA
     loop_min_gap: 15                      # candidates are at least this many keyframes older
     loop_min_score: 0.02                  # least bag-of-words similarity of a candidate

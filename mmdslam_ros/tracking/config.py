@@ -55,6 +55,13 @@ class TrackerConfig:
     local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
     reloc_keyframes: int = 8            # candidate keyframes tried when relocalising
     reloc_min_inliers: int = 30         # PnP inliers needed to accept a relocalisation
+    # Colour/depth registration (mmdslam_ros/registration.py): depth of a sensor whose two
+    # images are not registered is warped into the colour image, which is then tracked
+    # with the colour camera's intrinsics (focal s f, principal point shifted by t).
+    color_registration: str = 'off'     # 'off', 'auto' (estimated on the first frame), 'fixed'
+    color_scale: float = 1.0            # 'fixed': colour focal length / given focal length
+    color_shift_x: float = 0.0          # 'fixed': colour principal point shift (px at 640)
+    color_shift_y: float = 0.0          # 'fixed': ... vertical (px at 640)
     # Loop closing and global BA (tracking/loop_closing.py, global_ba.py; LOOP owns this block)
     use_loop_closing: bool = True       # detect loops, correct them, then run global BA
     loop_min_gap: int = 15              # candidates are at least this many keyframes older

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mmdslam_ros import registration
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import se3_inverse, transform_points
@@ -84,11 +85,19 @@ class Tracker:
     """Track RGB-D frames of one camera against a point-line map."""
 
     def __init__(self, camera: Camera, config: TrackerConfig = TrackerConfig()):
-        """Create a tracker for `camera` images; local mapping starts if configured."""
-        self.camera = camera
+        """Create a tracker for `camera` images; local mapping starts if configured.
+
+        Raises:
+            ValueError: `config.color_registration` is not 'off', 'auto' or 'fixed'.
+        """
+        self.input_camera = camera
         self.cfg = config
         self.px = camera.width / 640.0
-        self.extractor = FeatureExtractor(camera, config)
+        self.color_model, self._estimate_pending = self._initial_color_model(camera, config)
+        # Features are tracked in the colour image, so the tracker's camera is the colour
+        # camera: the given one unless the sensor's two images are not registered.
+        self.camera = self.color_model.color_camera(camera)
+        self.extractor = FeatureExtractor(self.camera, config)
         self._mapper: LocalMapper | None = None
         self._loop: LoopCloser | None = None
         self.reset()
@@ -119,6 +128,41 @@ class Tracker:
                       'line_residuals': 0, 'loops_detected': 0, 'loops_accepted': 0,
                       'loops_rejected': 0, 'global_ba_count': 0, 'global_ba_ms': 0.0,
                       'stale_depth': 0}
+
+    @staticmethod
+    def _initial_color_model(camera: Camera, cfg: TrackerConfig):
+        mode = cfg.color_registration
+        if mode not in ('off', 'auto', 'fixed'):
+            raise ValueError(f"TrackerConfig.color_registration is {mode!r}: expected 'off', "
+                             "'auto' or 'fixed'")
+        identity = registration.ColorModel(_fx=camera.fx, _fy=camera.fy)
+        if mode != 'fixed':
+            return identity, mode == 'auto'
+        if not (np.isfinite(cfg.color_scale) and 0.5 <= cfg.color_scale <= 2.0):
+            raise ValueError(f'TrackerConfig.color_scale is {cfg.color_scale}: expected the '
+                             'ratio of the colour to the given focal length, in [0.5, 2]')
+        px = camera.width / 640.0
+        return registration.ColorModel(float(cfg.color_scale), cfg.color_shift_x * px,
+                                       cfg.color_shift_y * px, 0.0, 0.0, camera.fx,
+                                       camera.fy), False
+
+    def _estimate_color_model(self, color: np.ndarray, depth: np.ndarray) -> None:
+        """Estimate the colour/depth registration on the first frame ('auto').
+
+        Edges of colour and depth are aligned (`registration.estimate`); a registered
+        sensor comes out as the identity and changes nothing. Otherwise the tracker
+        switches to the colour camera before it builds its map.
+        """
+        self._estimate_pending = False
+        model = registration.estimate(color, depth, self.input_camera)
+        if model.is_identity:
+            return
+        stats = dict(self.stats)
+        self.color_model = model
+        self.camera = model.color_camera(self.input_camera)
+        self.extractor = FeatureExtractor(self.camera, self.cfg)
+        self.reset()
+        self.stats.update(stats)
 
     def close(self) -> None:
         """Stop the local-mapping and loop-closing threads (after their queued keyframes)."""
@@ -213,6 +257,10 @@ class Tracker:
         if valid < self.cfg.min_valid_depth:
             return self._skip(frame, f'frame {frame.index}: only {100 * valid:.1f}% of depth '
                                      'pixels are valid (NaN, zero or out of range)', t0)
+        if self._estimate_pending and not self._initialised:
+            self._estimate_color_model(np.ascontiguousarray(frame.color), depth)
+        # Depth seen by another camera than colour: look it up where colour sees it.
+        depth = registration.register_depth(depth, self.color_model, self.input_camera)
         gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
         # Line descriptors are computed later, only for segments near a predicted map
         # line and, on keyframes, for the rest (LBD is the costliest line step).
@@ -306,11 +354,14 @@ class Tracker:
         self._frames.append((frame.stamp, kf.id, np.eye(4)))
         self._mapper.submit(kf)
         self._after_mapping()
+        m = self.color_model
+        note = ('' if m.is_identity else f'; depth registered to colour (focal x{m.scale:.3f}, '
+                f'principal point shifted by ({m.tx:.1f}, {m.ty:.1f}) px)')
         return TrackResult(frame.stamp, T_wc, 'initialised', True, kf.id,
                            int(np.count_nonzero(kf.point_lm >= 0)),
                            int(np.count_nonzero(kf.line_lm >= 0)), self._elapsed(t0),
                            f'map initialised with {np.count_nonzero(kf.point_lm >= 0)} points '
-                           f'and {np.count_nonzero(kf.line_lm >= 0)} lines')
+                           f'and {np.count_nonzero(kf.line_lm >= 0)} lines' + note)
 
     def _make_keyframe(self, frame, feats, depth, state: _FrameState, T_wc) -> KeyFrame:
         feats = self._describe_all_lines(feats, state)
