@@ -10,6 +10,10 @@ remain the tracker is lost and relocalises against keyframes without a new map.
 
 Frames are stored relative to their reference keyframe, so BA corrections of the
 keyframes move the whole trajectory, as in ORB-SLAM.
+
+A sensor whose colour and depth come from two cameras (Kinect v1) is tracked in the
+colour camera (`color_registration`): depth is warped into the colour image with the map
+of `mmdslam_ros.registration`, given or estimated on the first frame.
 """
 from __future__ import annotations
 
