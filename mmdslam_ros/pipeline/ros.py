@@ -98,7 +98,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             tn.publish_keyframe_path()     # the last local BA can end after the last frame
             n_kf = tn.counts['keyframes_sent']
             n_paths = tn.counts['kf_paths_sent']
-            if not mp.wait_stats(lambda s: s['counts'].get('keyframes_added', 0) >= n_kf,
+            if not mp.wait_stats(lambda s: _bundles_settled(s) >= n_kf,
                                  max(1.0, min(end - time.monotonic(), 30.0))):
                 warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} keyframe '
                               'bundles', stacklevel=2)
@@ -169,6 +169,13 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
             time.sleep(0.05)
     finally:
         bar.close()
+
+
+def _bundles_settled(stats: dict) -> int:
+    """Count the keyframe bundles the mapper is done with: added, or dropped as broken."""
+    dropped = stats.get('bundles') or {}
+    return (stats['counts'].get('keyframes_added', 0) + dropped.get('timed_out', 0)
+            + dropped.get('malformed', 0))
 
 
 def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> None:
