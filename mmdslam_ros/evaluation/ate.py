@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mmdslam_ros.evaluation.trajectory import associate, read_tum_trajectory
+from mmdslam_ros.evaluation.trajectory import as_trajectories, associate, read_tum_trajectory
 from mmdslam_ros.geometry import umeyama_alignment
 
 MIN_MATCHED = 3  # a rigid alignment needs three non-collinear positions
@@ -62,17 +62,8 @@ def ate_rmse(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray
     Raises:
         ValueError: mismatched inputs, non-finite poses, or fewer than 3 associated frames.
     """
-    gt_stamps = np.asarray(gt_stamps, dtype=np.float64).reshape(-1)
-    est_stamps = np.asarray(est_stamps, dtype=np.float64).reshape(-1)
-    gt_poses = np.asarray(gt_poses, dtype=np.float64)
-    est_poses = np.asarray(est_poses, dtype=np.float64)
-    for name, stamps, poses in (('ground truth', gt_stamps, gt_poses),
-                                ('estimate', est_stamps, est_poses)):
-        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) != len(stamps):
-            raise ValueError(f'ate_rmse: {name} needs [N] stamps and [N, 4, 4] poses, got '
-                             f'{stamps.shape} and {poses.shape}')
-        if not np.all(np.isfinite(poses[:, :3, 3])):
-            raise ValueError(f'ate_rmse: {name} has non-finite positions')
+    gt_stamps, gt_poses, est_stamps, est_poses = as_trajectories(
+        'ate_rmse', gt_stamps, gt_poses, est_stamps, est_poses, whole_pose=False)
     idx_gt, idx_est = associate(gt_stamps, est_stamps, max_dt)
     if len(idx_gt) < MIN_MATCHED:
         raise ValueError(_association_failure(gt_stamps, est_stamps, len(idx_gt), max_dt))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmdslam_ros.evaluation.trajectory import associate
+from mmdslam_ros.evaluation.trajectory import as_trajectories, associate
 
 
 @dataclass
@@ -85,17 +85,8 @@ def rpe(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,
     delta_tol = max_dt if delta_tol is None else delta_tol
     if not 0 <= delta_tol < delta_s:
         raise ValueError(f'rpe: delta_tol must be in [0, delta_s), got {delta_tol}')
-    gt_stamps = np.asarray(gt_stamps, dtype=np.float64).reshape(-1)
-    est_stamps = np.asarray(est_stamps, dtype=np.float64).reshape(-1)
-    gt_poses = np.asarray(gt_poses, dtype=np.float64)
-    est_poses = np.asarray(est_poses, dtype=np.float64)
-    for name, stamps, poses in (('ground truth', gt_stamps, gt_poses),
-                                ('estimate', est_stamps, est_poses)):
-        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) != len(stamps):
-            raise ValueError(f'rpe: {name} needs [N] stamps and [N, 4, 4] poses, got '
-                             f'{stamps.shape} and {poses.shape}')
-        if not np.all(np.isfinite(poses)):
-            raise ValueError(f'rpe: {name} has non-finite poses')
+    gt_stamps, gt_poses, est_stamps, est_poses = as_trajectories(
+        'rpe', gt_stamps, gt_poses, est_stamps, est_poses)
     idx_gt, idx_est = associate(gt_stamps, est_stamps, max_dt)
     order = np.argsort(est_stamps[idx_est], kind='stable')
     idx_gt, idx_est = idx_gt[order], idx_est[order]

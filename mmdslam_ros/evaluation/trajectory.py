@@ -142,3 +142,29 @@ def associate(stamps_a: np.ndarray, stamps_b: np.ndarray,
     pairs.sort()
     idx = np.asarray(pairs, dtype=np.int64)
     return idx[:, 0], idx[:, 1]
+
+
+def as_trajectories(who: str, gt_stamps, gt_poses, est_stamps, est_poses,
+                    whole_pose: bool = True) -> tuple:
+    """Return both trajectories as float64 arrays, checked for shape and finiteness.
+
+    Args:
+        who: the caller's name, first word of every error message.
+        whole_pose: require the rotation to be finite too (else positions only).
+
+    Raises:
+        ValueError: stamps and poses do not match in length or shape, or are not finite.
+    """
+    out = []
+    for name, stamps, poses in (('ground truth', gt_stamps, gt_poses),
+                                ('estimate', est_stamps, est_poses)):
+        stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
+        poses = np.asarray(poses, dtype=np.float64)
+        if poses.ndim != 3 or poses.shape[1:] != (4, 4) or len(poses) != len(stamps):
+            raise ValueError(f'{who}: {name} needs [N] stamps and [N, 4, 4] poses, got '
+                             f'{stamps.shape} and {poses.shape}')
+        if not np.all(np.isfinite(poses if whole_pose else poses[:, :3, 3])):
+            raise ValueError(f'{who}: {name} has non-finite '
+                             f'{"poses" if whole_pose else "positions"}')
+        out += [stamps, poses]
+    return tuple(out)
