@@ -12,7 +12,8 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper, mask_depth_edges
 
-SHARED_7SCENES = Path('/work/shared/data/7scenes_redkitchen_0000_0299')
+SHARED_7SCENES = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
+                  / '7scenes_redkitchen_0000_0299')
 
 
 @pytest.fixture(scope='module')
