@@ -82,6 +82,11 @@ def test_installed_mmdslam_command_runs(colcon_install):
     site = base / 'lib' / f'python{sys.version_info.major}.{sys.version_info.minor}' \
         / 'site-packages'
     assert (site / PACKAGE / '__init__.py').is_file()
+    # Data the code loads at run time: loop closing's vocabulary, the C++ rasteriser sources,
+    # and the paper preset.
+    assert (site / PACKAGE / 'tracking' / 'data' / 'orb_vocabulary.npz').is_file()
+    assert list((site / PACKAGE / 'mapping' / 'csrc').glob('*.cpp'))
+    assert (base / 'share' / PACKAGE / 'config' / 'presets' / 'paper.yaml').is_file()
     env = dict(os.environ)
     env['PYTHONPATH'] = str(site)
     proc = subprocess.run([str(base / 'lib' / PACKAGE / 'mmdslam'), '--help'], env=env,
