@@ -6,23 +6,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from synthetic_inputs import random_trajectory
 
 from mmdslam_ros import cli
 from mmdslam_ros.evaluation.ate import ate_from_files, ate_rmse
 from mmdslam_ros.evaluation.trajectory import associate, read_tum_trajectory, write_tum_trajectory
 from mmdslam_ros.geometry import se3_exp
-
-
-def random_trajectory(n, seed=0, t0=1305031102.0, dt=1.0 / 30):
-    """Return stamps [n] and a smooth, non-planar random walk of poses [n, 4, 4]."""
-    rng = np.random.default_rng(seed)
-    stamps = t0 + dt * np.arange(n)
-    poses = np.empty((n, 4, 4))
-    T = np.eye(4)
-    for i in range(n):
-        T = T @ se3_exp(np.concatenate([rng.normal(0, 0.03, 3), rng.normal(0, 0.02, 3)]))
-        poses[i] = T
-    return stamps, poses
 
 
 def moved(poses, T):

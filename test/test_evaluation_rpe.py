@@ -1,21 +1,10 @@
 """Relative pose error over 1 s (mmdslam_ros.evaluation.rpe), checked against evo's RPE."""
 import numpy as np
 import pytest
+from synthetic_inputs import random_trajectory
 
 from mmdslam_ros.evaluation.rpe import rotation_angle_deg, rpe
 from mmdslam_ros.geometry import se3_exp, so3_exp
-
-
-def random_trajectory(n, seed=0, t0=1305031102.0, dt=1.0 / 30):
-    """Return stamps [n] and a smooth, non-planar random walk of poses [n, 4, 4]."""
-    rng = np.random.default_rng(seed)
-    stamps = t0 + dt * np.arange(n)
-    poses = np.empty((n, 4, 4))
-    T = np.eye(4)
-    for i in range(n):
-        T = T @ se3_exp(np.concatenate([rng.normal(0, 0.03, 3), rng.normal(0, 0.02, 3)]))
-        poses[i] = T
-    return stamps, poses
 
 
 def perturbed(poses, seed, sigma_t=0.01, sigma_r=0.01):

@@ -5,6 +5,7 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from synthetic_inputs import boxes_pair, warp_color
 
 from mmdslam_ros import registration
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
@@ -23,36 +24,12 @@ def seq():
                                              n_frames=12, seed=1))
 
 
-def _warp_color(color, s, tx, ty, camera):
-    """Colour of a camera whose pixels are u_c = s (u_d - c) + c + t of the depth camera's."""
-    M = np.float32([[s, 0, camera.cx - s * camera.cx + tx],
-                    [0, s, camera.cy - s * camera.cy + ty]])
-    return cv2.warpAffine(color, M, (camera.width, camera.height), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REFLECT)
-
-
-def _boxes_pair(seed, camera):
-    """A registered RGB-D pair: boxes in front of a wall, each surface its own colour."""
-    rng = np.random.default_rng(seed)
-    h, w = camera.height, camera.width
-    depth = np.full((h, w), 3.0, np.float32)
-    color = np.empty((h, w, 3), np.uint8)
-    color[:] = (120, 120, 110)
-    for _ in range(6):
-        x0, y0 = rng.integers(0, w - 60), rng.integers(0, h - 50)
-        x1, y1 = x0 + rng.integers(30, 90), y0 + rng.integers(25, 80)
-        depth[y0:y1, x0:x1] = rng.uniform(1.0, 2.2)
-        color[y0:y1, x0:x1] = rng.integers(20, 235, 3)
-    noise = rng.normal(0, 3, color.shape)
-    return np.clip(color + noise, 0, 255).astype(np.uint8), depth
-
-
 def test_registration_recovers_a_known_colour_offset(seq):
     cam = seq.camera
     align = registration.EdgeAlignment(cam)
     for i in range(4):
-        color, depth = _boxes_pair(i, cam)
-        assert align.add(_warp_color(color, 0.92, -6.0, 2.0, cam), depth)
+        color, depth = boxes_pair(i, cam)
+        assert align.add(warp_color(color, cam, 0.92, -6.0, 2.0), depth)
     m = align.model()
     assert not m.is_identity
     assert m.scale == pytest.approx(0.92, abs=0.006)
@@ -65,7 +42,7 @@ def test_registration_recovers_a_known_colour_offset(seq):
     assert half.fx == pytest.approx(0.5 * c.fx) and half.cx == pytest.approx(
         cam.scaled(0.5).cx + 0.5 * m.tx)
     # Registered depth lands on the colour edges: the warp maps depth into colour pixels.
-    color, depth = _boxes_pair(0, cam)
+    color, depth = boxes_pair(0, cam)
     reg = registration.register_depth(depth, m, cam)
     want = cv2.warpAffine(depth, registration.affine(m, cam), (cam.width, cam.height),
                           flags=cv2.INTER_NEAREST)
@@ -75,7 +52,7 @@ def test_registration_recovers_a_known_colour_offset(seq):
 def test_registered_pairs_stay_at_the_identity(seq):
     align = registration.EdgeAlignment(seq.camera)
     for i in range(4):
-        align.add(*_boxes_pair(i, seq.camera))
+        align.add(*boxes_pair(i, seq.camera))
     assert align.model().is_identity
     # Scenes whose painted edges outnumber their occluding ones must not fool it either.
     for i in (0, 4, 8):

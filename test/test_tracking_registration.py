@@ -8,9 +8,9 @@ is deterministic.
 import warnings
 from dataclasses import replace
 
-import cv2
 import numpy as np
 import pytest
+from synthetic_inputs import boxes_pair, warp_color
 
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.evaluation.ate import ate_rmse
@@ -25,19 +25,11 @@ from mmdslam_ros.tracking.tracker import Tracker
 SCALE, TX, TY = 1.08, 5.0, -3.0
 
 
-def _color_of_other_camera(color, camera, s=SCALE, tx=TX, ty=TY):
-    """Colour as a camera with pixels u_c = s (u_d - c) + c + t of the depth camera sees it."""
-    M = np.float32([[s, 0, camera.cx - s * camera.cx + tx],
-                    [0, s, camera.cy - s * camera.cy + ty]])
-    return cv2.warpAffine(color, M, (camera.width, camera.height), flags=cv2.INTER_LINEAR,
-                          borderMode=cv2.BORDER_REFLECT)
-
-
 @pytest.fixture(scope='module')
 def boxes():
     seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, n_frames=60)))
     frames = [seq[i] for i in range(60)]
-    unregistered = [replace(f, color=_color_of_other_camera(f.color, seq.camera))
+    unregistered = [replace(f, color=warp_color(f.color, seq.camera, SCALE, TX, TY))
                     for f in frames]
     return seq.camera, frames, unregistered
 
@@ -83,18 +75,8 @@ def test_tracker_tracks_in_the_registered_colour_camera(boxes):
 
 def _boxes_frame(camera, seed=0):
     """One unregistered RGB-D frame: boxes in front of a wall, each surface its own colour."""
-    rng = np.random.default_rng(seed)
-    h, w = camera.height, camera.width
-    depth = np.full((h, w), 3.0, np.float32)
-    color = np.empty((h, w, 3), np.uint8)
-    color[:] = (120, 120, 110)
-    for _ in range(6):
-        x0, y0 = rng.integers(0, w - 60), rng.integers(0, h - 50)
-        x1, y1 = x0 + rng.integers(30, 90), y0 + rng.integers(25, 80)
-        depth[y0:y1, x0:x1] = rng.uniform(1.0, 2.2)
-        color[y0:y1, x0:x1] = rng.integers(20, 235, 3)
-    color = np.clip(color + rng.normal(0, 3, color.shape), 0, 255).astype(np.uint8)
-    color = _color_of_other_camera(color, camera, 0.92, -6.0, 2.0)
+    color, depth = boxes_pair(seed, camera)
+    color = warp_color(color, camera, 0.92, -6.0, 2.0)
     return RGBDFrame(0.0, color, depth, camera, np.eye(4), 0)
 
 
