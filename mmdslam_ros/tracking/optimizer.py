@@ -402,40 +402,42 @@ class _BAProblem:
         # dense W of gigabytes (and is slower to build and multiply from a few million entries
         # on); above _DENSE_W_MAX entries W is assembled sparse instead.
         sparse_w = [Kf * len(f) * 6 * d > _DENSE_W_MAX for f, d in zip(self.free_lms, self.dims)]
-        W = [([], [], []) if sp else np.zeros((Kf, len(f), 6, d))
+        # Dense W is filled as [Kf, 6, Lf, d]: its [6·Kf, d·Lf] form is then a free view.
+        W = [([], [], []) if sp else np.zeros((Kf, 6, len(f), d))
              for sp, f, d in zip(sparse_w, self.free_lms, self.dims)]
         for block, lin, use, ops in zip(self.blocks, lins, self.uses, self.ops):
             n = len(block)
             if n == 0:
                 continue
             w = _weights(block, lin, use, robust)
-            J = lin.J_pose if lin.J_lm is None else np.concatenate([lin.J_pose, lin.J_lm], 2)
-            JtW = np.multiply(J.transpose(0, 2, 1), w[:, None, None],
-                              out=np.empty((n, J.shape[2], J.shape[1])))
-            # One batched product gives every per-observation block [[A, B], [Bᵀ, C]].
-            blocks_n = np.matmul(JtW, J)
-            grad_n = np.matmul(JtW, lin.r[:, :, None])[:, :, 0]
-            Hpp += (ops['pose'] @ blocks_n[:, :6, :6].reshape(n, 36)).reshape(Kf, 6, 6)
-            gp += ops['pose'] @ grad_n[:, :6]
+            Jp = lin.J_pose
+            JpW = np.multiply(Jp.transpose(0, 2, 1), w[:, None, None],
+                              out=np.empty((n, 6, Jp.shape[1])))
+            # Per-observation blocks [[A, B], [Bᵀ, C]] as separate contiguous products: the
+            # summing operators then read them without copies.
+            Hpp += (ops['pose'] @ np.matmul(JpW, Jp).reshape(n, 36)).reshape(Kf, 6, 6)
+            gp += ops['pose'] @ np.matmul(JpW, lin.r[:, :, None])[:, :, 0]
             if lin.J_lm is None:
                 continue
             gi = block.group
             d = self.dims[gi]
             Lf = len(self.free_lms[gi])
-            Hll[gi] += (ops['lm'] @ blocks_n[:, 6:, 6:].reshape(n, d * d)).reshape(Lf, d, d)
-            gl[gi] += ops['lm'] @ grad_n[:, 6:]
+            Jl = lin.J_lm
+            JlW = np.multiply(Jl.transpose(0, 2, 1), w[:, None, None],
+                              out=np.empty((n, d, Jl.shape[1])))
+            Hll[gi] += (ops['lm'] @ np.matmul(JlW, Jl).reshape(n, d * d)).reshape(Lf, d, d)
+            gl[gi] += ops['lm'] @ np.matmul(JlW, lin.r[:, :, None])[:, :, 0]
             sel_b, kp_b, kl_b, unique = ops['pair']
+            B = np.matmul(JpW[sel_b], Jl[sel_b])
             if sparse_w[gi]:
                 W[gi][0].append(kp_b)
                 W[gi][1].append(kl_b)
-                W[gi][2].append(blocks_n[sel_b, :6, 6:])
+                W[gi][2].append(B)
             elif unique:  # the usual case: a block sees each landmark once per keyframe
-                W[gi][kp_b, kl_b] += blocks_n[sel_b, :6, 6:]
+                W[gi][kp_b, :, kl_b] += B
             else:
-                np.add.at(W[gi], (kp_b, kl_b), blocks_n[sel_b, :6, 6:])
-        # [Kf, Lf, 6, d] -> one dense [6·Kf, d·Lf] matrix for the Schur products.
-        W = [_sparse_w(w, Kf, len(f), d) if sp else
-             w.transpose(0, 2, 1, 3).reshape(6 * Kf, len(f) * d)
+                np.add.at(W[gi], (kp_b, slice(None), kl_b), B)
+        W = [_sparse_w(w, Kf, len(f), d) if sp else w.reshape(6 * Kf, len(f) * d)
              for sp, w, f, d in zip(sparse_w, W, self.free_lms, self.dims)]
         return NormalEquations(Hpp, gp, Hll, gl, W)
 
