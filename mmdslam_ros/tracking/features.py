@@ -8,6 +8,7 @@ back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
 """
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -187,6 +188,7 @@ class FeatureExtractor:
             params.NFAValidation = True
             self._ed.setParams(params)
             self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
+        self._worker: ThreadPoolExecutor | None = None  # ORB beside EDLines (`extract`)
 
     def extract(self, gray: np.ndarray, depth: np.ndarray, describe_lines: bool = True
                 ) -> FrameFeatures:
@@ -198,10 +200,19 @@ class FeatureExtractor:
             describe_lines: compute every segment's LBD descriptor now; False leaves
                 that to `describe_lines` for the segments that need one.
         """
-        points = self.extract_points(gray, depth)
-        lines = (self.extract_lines(gray, depth, describe_lines) if self.cfg.use_lines
-                 else LineFeatures.empty())
-        return FrameFeatures(points, lines)
+        if not self.cfg.use_lines:
+            return FrameFeatures(self.extract_points(gray, depth), LineFeatures.empty())
+        # ORB and EDLines both run in OpenCV without the GIL: on a second core the points
+        # are detected while the lines are, which takes the shorter of the two off the
+        # frame time. The results do not depend on which finishes first.
+        if self._worker is None:
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix='orb')
+        orb = self._worker.submit(self._orb.detectAndCompute, gray, None)
+        try:
+            lines = self.extract_lines(gray, depth, describe_lines)
+        finally:
+            kps, desc = orb.result()
+        return FrameFeatures(self._select_points(kps, desc, depth), lines)
 
     def describe_lines(self, gray: np.ndarray, lines: LineFeatures,
                        idx: np.ndarray | None = None) -> LineFeatures:
@@ -227,6 +238,10 @@ class FeatureExtractor:
     def extract_points(self, gray: np.ndarray, depth: np.ndarray) -> PointFeatures:
         """Detect grid-spread ORB keypoints with descriptors, levels and depths."""
         kps, desc = self._orb.detectAndCompute(gray, None)
+        return self._select_points(kps, desc, depth)
+
+    def _select_points(self, kps, desc, depth: np.ndarray) -> PointFeatures:
+        """Keep grid-spread keypoints of one detection and read their depths."""
         if desc is None or len(kps) == 0:
             return PointFeatures(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0),
                                  np.zeros(0), np.zeros((0, 32), np.uint8), np.zeros(0))
