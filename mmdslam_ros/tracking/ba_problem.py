@@ -110,11 +110,20 @@ def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth
     return blocks
 
 
+def _pose_rows(poses: np.ndarray, pose_idx: np.ndarray) -> np.ndarray:
+    """Return the pose of each observation: [N, 4, 4], or one [4, 4] when there is one pose.
+
+    The factors transform by a single pose with one matrix product; a stack of N copies
+    of it (the pose-only fit) would cost N small products and N copies.
+    """
+    return poses[0] if len(poses) == 1 else poses[pose_idx]
+
+
 def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf, row_scale=None):
     extra = () if bf is None else (bf,)
 
     def evaluate(poses, landmarks):
-        T = poses[pose_idx]
+        T = _pose_rows(poses, pose_idx)
         P = P_fixed if lm_idx is None else landmarks[lm_idx]
         if len(obs) == 0:
             m = obs.shape[1] if obs.ndim == 2 else 2
@@ -153,13 +162,14 @@ def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=N
         if n == 0:
             return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
         P, Q = endpoints(landmarks)
-        return wrap(*factors.line_2d(poses[pi], P, Q, coeffs, cam.fx, cam.fy, cam.cx, cam.cy))
+        return wrap(*factors.line_2d(_pose_rows(poses, pi), P, Q, coeffs, cam.fx, cam.fy,
+                                     cam.cx, cam.cy))
 
     def eval_3d(poses, landmarks):
         if n == 0:
             return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
         P, Q = endpoints(landmarks)
-        return wrap(*factors.line_3d(poses[pi], P, Q, Bp, Bq, cfg.line_omega))
+        return wrap(*factors.line_3d(_pose_rows(poses, pi), P, Q, Bp, Bq, cfg.line_omega))
 
     li = None if lm_idx is None else np.asarray(lm_idx)
     return [ResidualBlock(eval_2d, pi, np.full(n, 1.0 / cfg.line_2d_sigma ** 2), CHI2_95[2],

@@ -58,14 +58,24 @@ def _pose_jacobian(J_X: np.ndarray, X_c: np.ndarray) -> np.ndarray:
     return J
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Return the cross products a × b [N, 3] of vectors a, b [N, 3] (np.cross is slower)."""
+    out = np.empty(a.shape)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
 def _inverse_depth(z: np.ndarray) -> np.ndarray:
     """Return 1/z, NaN where z <= 0: a point behind the camera has no projection.
 
     The NaN rows make the optimiser treat those observations as outliers (χ² = inf) and
     reject any step that moves a point behind its camera.
     """
-    with np.errstate(divide='ignore', invalid='ignore'):
-        return np.where(z > 0, 1.0 / z, np.nan)
+    # divide(where=) instead of errstate: the pose fit calls this every LM step, and
+    # entering an errstate context costs more than the division.
+    return np.divide(1.0, z, out=np.full(np.shape(z), np.nan), where=z > 0)
 
 
 def _projection(X_c: np.ndarray, fx: float, fy: float, cx: float, cy: float):
@@ -233,11 +243,11 @@ def line_3d(T_cw, P_w, Q_w, Bp, Bq, omega, eps=LINE_3D_EPS):
     # pulls back to g × (Bq − Bp).
     for row, (X_w, B_X, J_X_w) in enumerate(((P_w, Bp, J_P), (Q_w, Bq, J_Q))):
         X_c, R = _to_camera(T_cw, X_w)
-        c = np.cross(X_c - Bp, X_c - Bq) / seg_len[:, None]
+        c = _cross(X_c - Bp, X_c - Bq) / seg_len[:, None]
         d_line, grad_line = _smooth_norm(c, eps)
         d_end, grad_end = _smooth_norm(X_c - B_X, eps)
         r[:, row] = d_line + omega * d_end
-        J_X = (np.cross(grad_line, seg) / seg_len[:, None] + omega * grad_end)[:, None, :]
+        J_X = (_cross(grad_line, seg) / seg_len[:, None] + omega * grad_end)[:, None, :]
         J_pose[:, row] = _pose_jacobian(J_X, X_c)[:, 0]
         J_X_w[:, row] = _chain_rotation(J_X, R)[:, 0]
     return r, J_pose, J_P, J_Q

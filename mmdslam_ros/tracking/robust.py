@@ -19,8 +19,8 @@ def huber_weights(chi2: np.ndarray, delta: float) -> np.ndarray:
     """
     chi2 = np.asarray(chi2, dtype=np.float64)
     norm = np.sqrt(np.maximum(chi2, 0.0))
-    with np.errstate(divide='ignore', invalid='ignore'):
-        return np.where(norm <= delta, 1.0, delta / norm)
+    # delta / max(norm, delta) is exactly 1 inside and needs no errstate (called per LM step).
+    return delta / np.maximum(norm, delta)
 
 
 def robust_cost(chi2: np.ndarray, delta: float | None) -> np.ndarray:
