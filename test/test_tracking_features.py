@@ -242,6 +242,20 @@ def test_lbd_matching_between_nearby_frames_is_mostly_correct(seq, extractor, fr
     assert np.mean(ti == tb[qi]) >= 0.9
 
 
+def test_lines_extracted_on_the_worker_thread_equal_a_sequential_extraction(extractor,
+                                                                            frames):
+    gray = cv2.cvtColor(frames[1].color, cv2.COLOR_RGB2GRAY)
+    depth = clean_depth(frames[1].depth, 0.1, 8.0)
+    feats = extractor.extract(gray, depth)
+    points, lines = extractor.extract_points(gray, depth), extractor.extract_lines(gray, depth)
+    assert len(feats.lines) == len(lines) >= 10
+    for a, b in ((feats.points.uv, points.uv), (feats.points.desc, points.desc),
+                 (feats.points.depth, points.depth), (feats.lines.seg, lines.seg),
+                 (feats.lines.desc, lines.desc), (feats.lines.P_c, lines.P_c)):
+        np.testing.assert_array_equal(a, b)
+    assert feats.lines.described_mask().all()
+
+
 def test_hamming_matches_bit_count():
     rng = np.random.default_rng(1)
     a = rng.integers(0, 256, (6, 1, 32), dtype=np.uint8)

@@ -8,7 +8,7 @@ back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
 """
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -65,12 +65,24 @@ class LineFeatures:
                             np.zeros((0, 3)), np.zeros((0, 3)))
 
 
-@dataclass
 class FrameFeatures:
-    """Everything the tracker extracts from one frame."""
+    """Everything the tracker extracts from one frame.
 
-    points: PointFeatures
-    lines: LineFeatures
+    The lines may still be in the making on the extractor's worker thread (`extract`):
+    `lines` waits for them the first time it is read.
+    """
+
+    def __init__(self, points: PointFeatures, lines: LineFeatures | Future):
+        """Pair a frame's points with its lines (or the future of them)."""
+        self.points = points
+        self._lines = lines
+
+    @property
+    def lines(self) -> LineFeatures:
+        """Return the frame's line features (waiting for them if still being extracted)."""
+        if isinstance(self._lines, Future):
+            self._lines = self._lines.result()
+        return self._lines
 
 
 def clean_depth(depth: np.ndarray, depth_min: float, depth_max: float) -> np.ndarray:
@@ -188,7 +200,7 @@ class FeatureExtractor:
             params.NFAValidation = True
             self._ed.setParams(params)
             self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
-        self._worker: ThreadPoolExecutor | None = None  # ORB beside EDLines (`extract`)
+        self._worker: ThreadPoolExecutor | None = None  # lines beside ORB (`extract`)
 
     def extract(self, gray: np.ndarray, depth: np.ndarray, describe_lines: bool = True
                 ) -> FrameFeatures:
@@ -202,17 +214,19 @@ class FeatureExtractor:
         """
         if not self.cfg.use_lines:
             return FrameFeatures(self.extract_points(gray, depth), LineFeatures.empty())
-        # ORB and EDLines both run in OpenCV without the GIL: on a second core the points
-        # are detected while the lines are, which takes the shorter of the two off the
-        # frame time. The results do not depend on which finishes first.
+        # EDLines and LBD run in OpenCV without the GIL, and a tracker needs the lines only
+        # after a first pose fit to the points: on a second core the lines are extracted
+        # (and described) while ORB runs and the points are matched here. The features do
+        # not depend on which thread finishes first.
         if self._worker is None:
-            self._worker = ThreadPoolExecutor(1, thread_name_prefix='orb')
-        orb = self._worker.submit(self._orb.detectAndCompute, gray, None)
+            self._worker = ThreadPoolExecutor(1, thread_name_prefix='lines')
+        lines = self._worker.submit(self.extract_lines, gray, depth, describe_lines)
         try:
-            lines = self.extract_lines(gray, depth, describe_lines)
-        finally:
-            kps, desc = orb.result()
-        return FrameFeatures(self._select_points(kps, desc, depth), lines)
+            points = self.extract_points(gray, depth)
+        except BaseException:
+            lines.cancel()
+            raise
+        return FrameFeatures(points, lines)
 
     def describe_lines(self, gray: np.ndarray, lines: LineFeatures,
                        idx: np.ndarray | None = None) -> LineFeatures:

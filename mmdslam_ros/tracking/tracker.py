@@ -266,9 +266,9 @@ class Tracker:
         # Depth seen by another camera than colour: look it up where colour sees it.
         depth = registration.register_depth(depth, self.color_model, self.input_camera)
         gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
-        # Line descriptors are computed later, only for segments near a predicted map
-        # line and, on keyframes, for the rest (LBD is the costliest line step).
-        feats = self.extractor.extract(gray, depth, describe_lines=False)
+        # Lines, their 3D fit and their LBD descriptors come from the extractor's worker
+        # thread while ORB and the point matching run here (see FeatureExtractor.extract).
+        feats = self.extractor.extract(gray, depth)
         self._gray = gray
         n_depth = int(np.count_nonzero(feats.points.depth > 0))
         if len(feats.points) < self.cfg.min_features or n_depth < self.cfg.min_features // 2:
