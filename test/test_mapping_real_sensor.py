@@ -115,6 +115,42 @@ def test_exposure_term_recovers_a_known_gain(seq):
     assert 0.9 < ratio < 1.1, ratio
 
 
+def test_render_at_a_stamp_uses_the_keyframes_exposure_in_time(seq, tmp_path):
+    cfg = MapperConfig(keyframe_budget_s=0.0, pyramid_levels=1, train_scale=0.25,
+                       init_scale=0.25)
+    mapper = Mapper(cfg, device='cpu')
+    for i in (0, 4, 8):
+        mapper.add_keyframe(_kf(seq, i))
+    mapper.apply_pending()
+    log_half = float(np.log(0.5))
+    with torch.no_grad():
+        mapper.views[4].exposure[0] = log_half      # keyframe 4 half as bright
+        mapper.views[8].exposure[:] = 0.0
+    t0, t4, t8 = seq[0].stamp, seq[4].stamp, seq[8].stamp
+    assert np.allclose(mapper.exposure_at(t4)[0], log_half)
+    # Between keyframes the log-gain is interpolated in time; outside them it is held.
+    assert np.allclose(mapper.exposure_at(0.25 * t0 + 0.75 * t4)[0], 0.75 * log_half)
+    assert np.allclose(mapper.exposure_at(0.5 * (t4 + t8))[0], 0.5 * log_half)
+    assert np.allclose(mapper.exposure_at(t0 - 10.0), 0.0)
+    f = seq[4]
+    plain, _, alpha = mapper.render(f.camera, f.gt_pose)
+    dark, _, _ = mapper.render(f.camera, f.gt_pose, stamp=t4)
+    seen = (alpha > 0.9) & (plain.max(axis=-1) > 20)
+    ratio = dark[seen].astype(float).mean() / plain[seen].astype(float).mean()
+    assert 0.45 < ratio < 0.55, ratio
+    # The table travels with the map: a map loaded from its PLY predicts the same.
+    path = mapper.save_ply(tmp_path / 'map.ply')
+    loaded = Mapper.from_ply(path, cfg, device='cpu')
+    for t in (t0, 0.5 * (t0 + t4), t4, t8 + 1.0):
+        assert np.allclose(loaded.exposure_at(t), mapper.exposure_at(t), atol=1e-6)
+    # Without the exposure term there is nothing to predict.
+    off = Mapper(MapperConfig(exposure=False, keyframe_budget_s=0.0, init_scale=0.25),
+                 device='cpu')
+    off.add_keyframe(_kf(seq, 0))
+    off.apply_pending()
+    assert off.exposure_at(t0) is None
+
+
 def test_max_gaussians_cap_holds_and_prunes_the_least_opaque(seq):
     cap = 250                       # below one keyframe's 300 seeds: the cap binds
     mapper = Mapper(MapperConfig(max_gaussians=cap, keyframe_budget_s=0.0, init_scale=0.25,

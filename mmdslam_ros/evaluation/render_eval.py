@@ -11,9 +11,14 @@ Which pose such a frame is rendered at matters once the poses come from the trac
 
 Held-out views are every 5th frame with the keyframes left out, at the full input
 resolution; PSNR counts the pixels with valid ground-truth depth, SSIM the whole image.
+A map with an exposure model renders each view through the exposure it predicts at the
+view's stamp (interpolated between the keyframes' estimates: a sensor's auto-exposure
+changes the image, not the scene); the scores without it are kept beside them
+(`*_no_exposure`).
 """
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,6 +36,7 @@ class EvalView:
     camera: object             # the sequence camera (full input resolution)
     T_tracked: np.ndarray      # [4, 4] T_wc the tracker estimated (map frame)
     T_gt: np.ndarray           # [4, 4] ground-truth T_wc moved into the map frame
+    stamp: float | None = None  # the frame's stamp (the map's exposure prediction)
 
 
 def map_to_world(gt_poses: np.ndarray, est_poses: np.ndarray) -> np.ndarray:
@@ -117,30 +123,46 @@ def held_out_views(frames, tracked_stamps, tracked_poses, kf_stamps,
     A_inv = np.linalg.inv(A)
     ok = set(has)
     views = [EvalView(i, frames[i].color, frames[i].depth, frames[i].camera,
-                      tracked_poses[k[i]], A_inv @ frames[i].gt_pose)
+                      tracked_poses[k[i]], A_inv @ frames[i].gt_pose, float(stamps[i]))
              for i in eval_frame_indices(stamps, kf_stamps, every) if i in ok]
     return views, A
+
+
+def render_color(mapper, camera, T_wc: np.ndarray, stamp: float | None = None
+                 ) -> np.ndarray:
+    """Return a colour render [H, W, 3] uint8, through the map's exposure at `stamp`.
+
+    A renderer whose `render` takes no `stamp` (no exposure model) renders plainly.
+    """
+    if stamp is not None and 'stamp' in inspect.signature(mapper.render).parameters:
+        return np.asarray(mapper.render(camera, T_wc, stamp=stamp)[0])
+    return np.asarray(mapper.render(camera, T_wc)[0])
 
 
 def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     """Render every view at its tracked and its aligned ground-truth pose; score both.
 
     Args:
-        mapper: anything with `render(camera, T_wc) -> (color uint8, depth, alpha)`.
+        mapper: anything with `render(camera, T_wc, stamp=None) -> (color uint8, depth,
+            alpha)`; with `stamp` the colour goes through the map's exposure at that time.
         views: the held-out views.
         keep: return the renders of this many views (at the ground-truth pose) for strips.
 
     Returns:
         psnr_track / ssim_track (tracked pose), psnr_gt / ssim_gt (aligned ground-truth
-        pose), their per-frame lists, eval_frames, and `renders`: [(render, image, label)].
+        pose), their per-frame lists, the same at the tracked pose without the exposure
+        (psnr_track_no_exposure, ssim_track_no_exposure), eval_frames, and `renders`:
+        [(render, image, label)].
     """
     from mmdslam_ros.evaluation.image_metrics import psnr, ssim
-    per = {'psnr_track': [], 'ssim_track': [], 'psnr_gt': [], 'ssim_gt': []}
+    per = {'psnr_track': [], 'ssim_track': [], 'psnr_gt': [], 'ssim_gt': [],
+           'psnr_track_no_exposure': [], 'ssim_track_no_exposure': []}
     renders = []
     for j, v in enumerate(views):
         mask = v.depth > 0
-        for tag, T in (('track', v.T_tracked), ('gt', v.T_gt)):
-            color = np.asarray(mapper.render(v.camera, T)[0])
+        for tag, T, stamp in (('track', v.T_tracked, v.stamp), ('gt', v.T_gt, v.stamp),
+                              ('track_no_exposure', v.T_tracked, None)):
+            color = render_color(mapper, v.camera, T, stamp)
             p = psnr(color, v.color, mask=mask if mask.any() else None)
             per[f'psnr_{tag}'].append(float(p))
             per[f'ssim_{tag}'].append(float(ssim(color, v.color)))

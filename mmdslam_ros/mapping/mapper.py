@@ -51,6 +51,7 @@ from mmdslam_ros.mapping.losses import (
 from mmdslam_ros.mapping.rasterizer import render as rasterize
 
 COLOR_MODEL_TAG = 'mmdslam_color_model'   # PLY header comment: the map's colour camera
+EXPOSURE_TAG = 'mmdslam_exposure'         # PLY header comment: one keyframe's stamp, exposure
 
 
 @dataclass
@@ -73,6 +74,7 @@ class TrainView:
     median_depth: float = 0.0
     exposure: torch.Tensor | None = None   # [2, 3] log-gain and bias (a leaf), or None
     exposure_opt: torch.optim.Optimizer | None = None
+    stamp: float = 0.0        # the keyframe's stamp (seconds): where its exposure holds
 
 
 def mask_depth_edges(depth: np.ndarray, rel: float) -> np.ndarray:
@@ -169,6 +171,8 @@ class Mapper:
         self._raw: dict[int, tuple] = {}     # views to register again while estimating
         self.level_iterations = [0] * max(1, config.pyramid_levels)
         self.n_cap_pruned = 0
+        # Keyframe exposures read from a PLY (a map loaded without its keyframes).
+        self._loaded_exposures: tuple[np.ndarray, np.ndarray] | None = None
 
     # ----- input --------------------------------------------------------------------
     def add_keyframe(self, kf: Keyframe) -> None:
@@ -233,7 +237,8 @@ class Mapper:
             # The first keyframe keeps gain 1 and bias 0: it fixes the map's colour scale.
             exposure = torch.zeros(2, 3, device=self.device, requires_grad=True)
             opt = torch.optim.Adam([exposure], lr=cfg.lr_exposure)
-        view = TrainView(kf.id, camera, T, None, None, exposure=exposure, exposure_opt=opt)
+        view = TrainView(kf.id, camera, T, None, None, exposure=exposure, exposure_opt=opt,
+                         stamp=float(kf.stamp))
         self._set_pyramid(view, kf.color, depth_c, camera)
         self.views[kf.id] = view
         if self._alignment is not None:
@@ -559,15 +564,50 @@ class Mapper:
         return direction_loss(m.dominant_axes(idx[seen]), targets[seen])
 
     # ----- output -------------------------------------------------------------------
+    def exposures(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return the keyframes' (stamps [K], exposures [K, 2, 3]) in time order.
+
+        Exposure is log-gain and bias per channel (`apply_exposure`); the first keyframe's
+        is the identity (it fixes the map's colour scale). Empty when the exposure term is
+        off; a map loaded from a PLY returns the table saved with it.
+        """
+        if not self.views and self._loaded_exposures is not None:
+            return self._loaded_exposures
+        if not self.config.exposure or not self.views:
+            return np.zeros(0), np.zeros((0, 2, 3))
+        with self._lock:
+            rows = sorted((v.stamp, np.zeros((2, 3)) if v.exposure is None
+                           else v.exposure.detach().cpu().numpy().astype(np.float64))
+                          for v in self.views.values())
+        return np.array([r[0] for r in rows]), np.stack([r[1] for r in rows])
+
+    def exposure_at(self, stamp: float) -> np.ndarray | None:
+        """Return the exposure [2, 3] the map predicts at `stamp`, or None without one.
+
+        A frame between two keyframes was taken with an exposure between theirs (auto-
+        exposure drifts smoothly between keyframes a fraction of a second apart), so the
+        keyframes' log-gains and biases are interpolated linearly in time and held
+        constant before the first and after the last keyframe. Only keyframes enter:
+        nothing is fitted to the frame itself.
+        """
+        stamps, values = self.exposures()
+        if len(stamps) == 0 or stamp is None or not np.isfinite(stamp):
+            return None
+        flat = values.reshape(len(stamps), 6)
+        return np.array([np.interp(float(stamp), stamps, flat[:, j])
+                         for j in range(6)]).reshape(2, 3)
+
     @torch.no_grad()
-    def render(self, camera: Camera, T_wc: np.ndarray, min_alpha: float = 0.2
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def render(self, camera: Camera, T_wc: np.ndarray, min_alpha: float = 0.2,
+               stamp: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Render the map at any camera and pose.
 
         `camera` is the sensor's (depth) camera, as in the keyframes; the map is rendered
         through the colour camera the registration estimated for it (the same camera
         when colour and depth are registered), so the colour compares with the sensor's
-        colour image.
+        colour image. With `stamp`, the colour goes through the exposure the map predicts
+        at that time (`exposure_at`), as the sensor's image at that time would; without,
+        the map's own colours (the first keyframe's exposure).
 
         Returns:
             color [H, W, 3] uint8, depth [H, W] float32 (alpha-normalised, 0 where alpha
@@ -578,8 +618,13 @@ class Mapper:
                 z = np.zeros((camera.height, camera.width), np.float32)
                 return np.zeros((camera.height, camera.width, 3), np.uint8), z, z.copy()
             out = self._render(self.color_camera(camera), np.asarray(T_wc, dtype=np.float64))
+            exposure = self.exposure_at(stamp) if stamp is not None else None
         alpha = out.alpha.cpu().numpy().astype(np.float32)
-        color = (out.color.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        pred = out.color
+        if exposure is not None:
+            pred = apply_exposure(pred, torch.as_tensor(exposure, dtype=pred.dtype,
+                                                        device=pred.device))
+        color = (pred.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
         depth = np.where(alpha >= min_alpha, out.depth.cpu().numpy() / np.maximum(alpha, 1e-6),
                          0.0).astype(np.float32)
         return color, depth, alpha
@@ -607,22 +652,32 @@ class Mapper:
     def save_ply(self, path: str | Path) -> Path:
         """Write the map as a 3DGS PLY (with mm_type / mm_state); return the path."""
         c = self.color_model
-        note = (f'{COLOR_MODEL_TAG} {c.scale!r} {c.tx!r} {c.ty!r} {c._fx!r} {c._fy!r}',)
+        note = [f'{COLOR_MODEL_TAG} {c.scale!r} {c.tx!r} {c.ty!r} {c._fx!r} {c._fy!r}']
+        for stamp, e in zip(*self.exposures()):
+            note.append(' '.join([EXPOSURE_TAG, repr(float(stamp))]
+                                 + [repr(float(x)) for x in e.reshape(-1)]))
         with self._lock:
-            return ply.save_ply(self.model, path, comments=note)
+            return ply.save_ply(self.model, path, comments=tuple(note))
 
     def load_ply(self, path: str | Path) -> None:
         """Replace the map by the Gaussians of a PLY file (keyframes are kept)."""
         model = ply.load_ply(path, self.device)
         color_model = registration.ColorModel()
+        exposures = []
         for line in ply.read_ply_comments(path):
             words = line.split()
             if len(words) == 6 and words[0] == COLOR_MODEL_TAG:
                 s, tx, ty, fx, fy = map(float, words[1:])
                 color_model = registration.ColorModel(s, tx, ty, _fx=fx, _fy=fy)
+            elif len(words) == 8 and words[0] == EXPOSURE_TAG:
+                exposures.append(tuple(map(float, words[1:])))
+        exposures.sort()
+        table = (np.array([e[0] for e in exposures]),
+                 np.array([e[1:] for e in exposures]).reshape(-1, 2, 3))
         with self._lock:
             self.model = model
             self.color_model = color_model
+            self._loaded_exposures = table
             self._make_optimizer(self.scene_extent)
             self.strategy_state = self.strategy.initialize_state(self.scene_extent)
             self._dir_cache = None
