@@ -48,7 +48,7 @@ mapper:
     max_gaussians: 200000                 # hard cap on the number of Gaussians
     lr_means: 0.0005                      # means learning rate, times the scene extent
     lr_quats: 0.001                       # rotation quaternions
-    lr_scales: 0.005                      # log-scales
+    lr_scales: 0.02                       # log-scales
     lr_opacity: 0.05                      # opacity logits
     lr_sh_dc: 0.0025                      # SH DC colour
     lr_sh_rest: 0.000125                  # higher SH bands
