@@ -62,9 +62,10 @@ class MapperConfig:
     # (+0.5 dB held-out PSNR measured at 600 its).
     # A live CPU run trains each keyframe only ~5-10 times, and seeds start as large as
     # their grid spacing: log-scales need 4x 3DGS's step to shrink onto detail in that
-    # many its. Held-out PSNR at the tracked pose with lr_scales 0.005 -> 0.02 (tracker
-    # streams, seed 0, /tmp/mq harness = bench_mapping.train_on_stream + score_views):
-    # 7-Scenes piece, 364 its: 19.38 -> 19.71 dB; demo stream, 312 its: 26.54 -> 27.48;
+    # many its. Held-out PSNR at the tracked pose with lr_scales 0.005 -> 0.02 (the
+    # tracker's stream as bench mapping builds it, trained by its train_on_stream, scored
+    # by render_eval.score_views, seed 0): 7-Scenes piece, 364 its: 19.38 -> 19.71 dB
+    # (18.85 -> 19.22 without the exposure prediction); demo stream, 312 its: 26.54 -> 27.48;
     # Replica piece, 300 its: 27.82 -> 28.87 (with lr_sh_dc 0.005); test_mapping_mapper's
     # 64x48 scene, 300 its: 26.23 -> 26.44. (lr_sh_dc 0.005 as well: about as good on
     # 7-Scenes and the demo, but 23.67 on that small scene.)
