@@ -38,7 +38,7 @@ tracker:
     fast_threshold: 12                    # FAST corner threshold (lower = more candidates)
     grid_cell: 40                         # cell size (px at 640 wide) for spreading features
     bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
-    depth_sigma: 0.003                    # depth noise std at 1 m (m, grows with z^2): RGB-D row
+    depth_sigma: 0.0015
     depth_min: 0.1                        # nearest usable depth (m)
     depth_max: 8.0                        # farthest usable depth (m)
     depth_edge_radius: 4.0                # keypoint depth: median of this window (px at 640)

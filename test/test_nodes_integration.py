@@ -170,7 +170,8 @@ def test_save_map_services_write_the_ply_and_the_trajectory(run):
     assert response.success, response.message
     path = run['tmp'] / 'mapper' / 'map.ply'
     assert response.message == str(path)
-    head = path.read_bytes()[:400]
+    # The header holds comments (colour model, one exposure line per keyframe) first.
+    head = path.read_bytes().split(b'end_header', 1)[0]
     assert head.startswith(b'ply') and b'element vertex' in head
     response = run['service']['tracker']
     assert response.success, response.message

@@ -19,7 +19,11 @@ class TrackerConfig:
     fast_threshold: int = 12            # FAST corner threshold (lower = more candidates)
     grid_cell: int = 40                 # cell size (px at 640 wide) for spreading features
     bf: float = 40.0                    # baseline x fx (px*m) for the virtual right coordinate
-    depth_sigma: float = 0.003          # depth noise std at 1 m (m, grows with z^2): RGB-D row
+    # Depth noise std at 1 m (m, grows with z^2), the information of the RGB-D row: Kinect
+    # v1's is 1.4 mm (Khoshelham & Elberink 2012), as in the synthetic sensor. 3 mm gave
+    # 2.03 / 0.125 / 0.140 / 0.216 cm ATE (7-Scenes / atlanta / office / lowtex, lines on,
+    # --deterministic), 1.5 mm gives 1.90 / 0.108 / 0.105 / 0.264 cm.
+    depth_sigma: float = 0.0015
     depth_min: float = 0.1              # nearest usable depth (m)
     depth_max: float = 8.0              # farthest usable depth (m)
     depth_edge_radius: float = 4.0      # keypoint depth: median of this window (px at 640)
