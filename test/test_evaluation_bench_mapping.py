@@ -165,7 +165,7 @@ class SceneRenderer:
     def __init__(self, scene, A=np.eye(4)):
         self.scene, self.A = scene, A     # A: map frame -> scene world
 
-    def render(self, camera, T_wc):
+    def render(self, camera, T_wc, stamp=None):
         from mmdslam_ros.datasets.synthetic import render_view
         color, depth = render_view(self.scene, camera, self.A @ T_wc)
         return cv2.GaussianBlur(color, (3, 3), 0), depth, (depth > 0).astype(np.float32)

@@ -253,7 +253,6 @@ def test_lines_extracted_on_the_worker_thread_equal_a_sequential_extraction(extr
                  (feats.points.depth, points.depth), (feats.lines.seg, lines.seg),
                  (feats.lines.desc, lines.desc), (feats.lines.P_c, lines.P_c)):
         np.testing.assert_array_equal(a, b)
-    assert feats.lines.described_mask().all()
 
 
 def test_hamming_matches_bit_count():

@@ -9,14 +9,13 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.evaluation.ate import ate_rmse
 from mmdslam_ros.tracking.config import TrackerConfig
-from mmdslam_ros.tracking.features import FeatureExtractor, clean_depth, robust_depth
+from mmdslam_ros.tracking.features import robust_depth
 from mmdslam_ros.tracking.tracker import Tracker
 
 SEVEN_SCENES = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
@@ -92,25 +91,6 @@ def test_stale_depth_frame_is_tracked_from_colour_and_makes_no_keyframe(room):
     assert ate.rmse < 0.0050
 
 
-def test_lazy_line_descriptors_equal_eager_ones(room):
-    camera, frames = room
-    ex = FeatureExtractor(camera, TrackerConfig())
-    gray = cv2.cvtColor(frames[5].color, cv2.COLOR_RGB2GRAY)
-    depth = clean_depth(frames[5].depth, 0.1, 8.0)
-    eager = ex.extract(gray, depth).lines
-    lazy = ex.extract(gray, depth, describe_lines=False).lines
-    assert len(lazy) >= len(eager) >= 10 and not lazy.described_mask().any()
-    half = np.arange(0, len(lazy), 2)
-    ex.describe_lines(gray, lazy, half)
-    assert lazy.described_mask()[half].all() and not lazy.described_mask()[1::2].any()
-    ex.describe_lines(gray, lazy)
-    kept = lazy.subset(lazy.described_mask())
-    np.testing.assert_array_equal(kept.seg, eager.seg)
-    np.testing.assert_array_equal(kept.desc, eager.desc)
-
-
-@pytest.mark.skipif(not SEVEN_SCENES.is_dir(),
-                    reason=f'real 7-Scenes piece absent: {SEVEN_SCENES}')
 def test_seven_scenes_kitchen_ate_with_lines():
     from mmdslam_ros.datasets.sources import open_source
     seq = open_source(str(SEVEN_SCENES))

@@ -18,7 +18,6 @@ changes the image, not the scene); the scores without it are kept beside them
 """
 from __future__ import annotations
 
-import inspect
 from dataclasses import dataclass
 
 import numpy as np
@@ -130,13 +129,8 @@ def held_out_views(frames, tracked_stamps, tracked_poses, kf_stamps,
 
 def render_color(mapper, camera, T_wc: np.ndarray, stamp: float | None = None
                  ) -> np.ndarray:
-    """Return a colour render [H, W, 3] uint8, through the map's exposure at `stamp`.
-
-    A renderer whose `render` takes no `stamp` (no exposure model) renders plainly.
-    """
-    if stamp is not None and 'stamp' in inspect.signature(mapper.render).parameters:
-        return np.asarray(mapper.render(camera, T_wc, stamp=stamp)[0])
-    return np.asarray(mapper.render(camera, T_wc)[0])
+    """Return a colour render [H, W, 3] uint8, through the map's exposure at `stamp`."""
+    return np.asarray(mapper.render(camera, T_wc, stamp=stamp)[0])
 
 
 def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:

@@ -41,22 +41,13 @@ class LineFeatures:
     desc: np.ndarray      # [M, 32] uint8 LBD descriptors
     P_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of p (beta(p))
     Q_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of q (beta(q))
-    described: np.ndarray | None = None  # [M] bool, desc computed; None: all of them
 
     def __len__(self) -> int:
         return len(self.seg)
 
-    def described_mask(self) -> np.ndarray:
-        """Return [M] bool: which segments carry an LBD descriptor."""
-        if self.described is None:
-            return np.ones(len(self.seg), bool)
-        return self.described
-
     def subset(self, idx: np.ndarray) -> LineFeatures:
         """Return the segments `idx` (indices or a mask) as new line features."""
-        described = None if self.described is None else self.described[idx]
-        return LineFeatures(self.seg[idx], self.desc[idx], self.P_c[idx], self.Q_c[idx],
-                            described)
+        return LineFeatures(self.seg[idx], self.desc[idx], self.P_c[idx], self.Q_c[idx])
 
     @staticmethod
     def empty() -> LineFeatures:
@@ -202,15 +193,12 @@ class FeatureExtractor:
             self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
         self._worker: ThreadPoolExecutor | None = None  # lines beside ORB (`extract`)
 
-    def extract(self, gray: np.ndarray, depth: np.ndarray, describe_lines: bool = True
-                ) -> FrameFeatures:
+    def extract(self, gray: np.ndarray, depth: np.ndarray) -> FrameFeatures:
         """Extract the features of one frame.
 
         Args:
             gray: [H, W] uint8 image.
             depth: [H, W] float32 metres, 0 = invalid (already cleaned).
-            describe_lines: compute every segment's LBD descriptor now; False leaves
-                that to `describe_lines` for the segments that need one.
         """
         if not self.cfg.use_lines:
             return FrameFeatures(self.extract_points(gray, depth), LineFeatures.empty())
@@ -220,34 +208,13 @@ class FeatureExtractor:
         # not depend on which thread finishes first.
         if self._worker is None:
             self._worker = ThreadPoolExecutor(1, thread_name_prefix='lines')
-        lines = self._worker.submit(self.extract_lines, gray, depth, describe_lines)
+        lines = self._worker.submit(self.extract_lines, gray, depth)
         try:
             points = self.extract_points(gray, depth)
         except BaseException:
             lines.cancel()
             raise
         return FrameFeatures(points, lines)
-
-    def describe_lines(self, gray: np.ndarray, lines: LineFeatures,
-                       idx: np.ndarray | None = None) -> LineFeatures:
-        """Compute the missing LBD descriptors of segments `idx` (None: all), in place.
-
-        LBD is the costliest part of line extraction and grows with every described
-        segment, while a tracked frame only needs the descriptors of segments that lie
-        near a predicted map line. Segments LBD cannot describe stay undescribed.
-
-        Returns:
-            `lines` itself, with `desc` and `described` filled in.
-        """
-        described = lines.described_mask().copy()
-        todo = np.flatnonzero(~described) if idx is None else \
-            np.asarray(idx, np.int64)[~described[idx]]
-        if len(todo):
-            ids, desc = self.describe_segments(gray, lines.seg[todo])
-            lines.desc[todo[ids]] = desc
-            described[todo[ids]] = True
-        lines.described = described
-        return lines
 
     def extract_points(self, gray: np.ndarray, depth: np.ndarray) -> PointFeatures:
         """Detect grid-spread ORB keypoints with descriptors, levels and depths."""
@@ -296,13 +263,8 @@ class FeatureExtractor:
         ids = np.array([k.class_id for k in out_lines], dtype=np.int64)
         return ids, desc
 
-    def extract_lines(self, gray: np.ndarray, depth: np.ndarray, describe: bool = True
-                      ) -> LineFeatures:
-        """Detect, lift and (if `describe`) describe segments; drop those without a 3D fit.
-
-        With `describe`, segments LBD cannot describe are dropped; without, every
-        lifted segment is kept undescribed (see `describe_lines`).
-        """
+    def extract_lines(self, gray: np.ndarray, depth: np.ndarray) -> LineFeatures:
+        """Detect, lift and describe segments; drop those without a 3D fit or an LBD."""
         seg = self.detect_segments(gray)
         if len(seg) == 0:
             return LineFeatures.empty()
@@ -311,9 +273,6 @@ class FeatureExtractor:
         seg, P, Q = seg[ok], P[ok], Q[ok]
         if len(seg) == 0:
             return LineFeatures.empty()
-        if not describe:
-            return LineFeatures(seg, np.zeros((len(seg), 32), np.uint8), P, Q,
-                                np.zeros(len(seg), bool))
         ids, desc = self.describe_segments(gray, seg)
         return LineFeatures(seg[ids], desc, P[ids], Q[ids])
 

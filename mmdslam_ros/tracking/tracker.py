@@ -122,7 +122,6 @@ class Tracker:
         self._velocity = np.eye(4)                  # T_c(k) c(k-1)
         self._last_stamp: float | None = None
         self._prev_depth: np.ndarray | None = None
-        self._gray: np.ndarray | None = None
         self._stale = False
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
@@ -269,7 +268,6 @@ class Tracker:
         # Lines, their 3D fit and their LBD descriptors come from the extractor's worker
         # thread while ORB and the point matching run here (see FeatureExtractor.extract).
         feats = self.extractor.extract(gray, depth)
-        self._gray = gray
         n_depth = int(np.count_nonzero(feats.points.depth > 0))
         if len(feats.points) < self.cfg.min_features or n_depth < self.cfg.min_features // 2:
             return self._skip(frame, f'frame {frame.index}: too few features '
@@ -368,7 +366,6 @@ class Tracker:
                            f'and {np.count_nonzero(kf.line_lm >= 0)} lines' + note)
 
     def _make_keyframe(self, frame, feats, depth, state: _FrameState, T_wc) -> KeyFrame:
-        feats = self._describe_all_lines(feats, state)
         kf = KeyFrame(self.map.new_keyframe_id(), frame.stamp, T_wc.copy(), feats,
                       state.point_lm.copy(), state.line_lm.copy(), frame.color, depth,
                       self.camera)
@@ -381,17 +378,6 @@ class Tracker:
         self.stats['keyframes'] += 1
         self._frames_since_kf = 0
         return kf
-
-    def _describe_all_lines(self, feats: FrameFeatures, state: _FrameState) -> FrameFeatures:
-        """Describe a new keyframe's remaining segments; drop those LBD cannot describe."""
-        if len(feats.lines) == 0:
-            return feats
-        lines = self.extractor.describe_lines(self._gray, feats.lines)
-        keep = lines.described_mask()
-        if keep.all():
-            return feats
-        state.line_lm = state.line_lm[keep]
-        return FrameFeatures(feats.points, lines.subset(keep))
 
     def _record(self, kf: KeyFrame) -> Keyframe:
         pid = kf.point_lm[kf.point_lm >= 0]
@@ -536,12 +522,10 @@ class Tracker:
         lines = feats.lines
         geo = line_candidates(seg_pred, lines.seg, cfg.line_max_angle_deg,
                               cfg.line_max_dist * self.px)
-        self.extractor.describe_lines(self._gray, lines, np.flatnonzero(geo.any(0)))
-        ok = np.flatnonzero(lines.described_mask())
-        qi, ti, _ = match_lines(seg_pred, L_desc[front], lines.seg[ok], lines.desc[ok],
+        qi, ti, _ = match_lines(seg_pred, L_desc[front], lines.seg, lines.desc,
                                 cfg.line_max_angle_deg, cfg.line_max_dist * self.px,
-                                cfg.line_max_hamming, cfg.line_ratio, geo=geo[:, ok])
-        return front[qi], ok[ti]
+                                cfg.line_max_hamming, cfg.line_ratio, geo=geo)
+        return front[qi], ti
 
     def _count_visibility(self, T_cw, pt_ids, P_w, state: _FrameState) -> None:
         cam = self.camera
