@@ -72,6 +72,7 @@ tracker:
     pose_rounds: 3                        # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
+    ba_child_process: true
     reloc_keyframes: 8                    # candidate keyframes tried when relocalising
     reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation
     color_registration: 'off'             # 'off', 'auto' (estimated on the first frame), 'fixed'

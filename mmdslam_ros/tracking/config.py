@@ -57,6 +57,9 @@ class TrackerConfig:
     pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
     local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
+    # With local mapping on its thread: solve local and global BA in a child process
+    # (tracking/ba_process.py), so the solve never holds the tracking thread's GIL.
+    ba_child_process: bool = True
     reloc_keyframes: int = 8            # candidate keyframes tried when relocalising
     reloc_min_inliers: int = 30         # PnP inliers needed to accept a relocalisation
     # Colour/depth registration (mmdslam_ros/registration.py): depth of a sensor whose two

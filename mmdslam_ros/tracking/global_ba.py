@@ -17,10 +17,10 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
-from mmdslam_ros.tracking.ba_problem import local_bundle_adjust
+from mmdslam_ros.tracking import ba_process
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.landmarks import Map, id_mask
-from mmdslam_ros.tracking.local_mapping import gather_observations
+from mmdslam_ros.tracking.local_mapping import gather_observations, use_child_process
 
 
 def _empty_report(n_kf: int, reason: str) -> dict:
@@ -65,8 +65,9 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
                                         ln_ids, poses_cw, lines)
     fixed = np.zeros(len(kfs), bool)
     fixed[0] = True  # the first keyframe is the world frame (gauge)
-    new_poses, new_points, new_lines, p_in, l_in, res = local_bundle_adjust(
-        poses_cw, fixed, points, lines, obs, camera, cfg, iterations=iterations)
+    new_poses, new_points, new_lines, p_in, l_in, res = ba_process.solve(
+        use_child_process(cfg), poses_cw, fixed, points, lines, obs, camera, cfg,
+        iterations=iterations)
     if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()
             and np.isfinite(new_lines).all()):
         warnings.warn('global BA diverged; the map is left as it was', RuntimeWarning,

@@ -6,7 +6,8 @@ frame can match them). The mapper thread then culls landmarks that are rarely fo
 where they should be visible, and runs local BA over the keyframe and its covisible
 neighbours (`local_window` keyframes free; others that see those landmarks, and the
 first keyframe, fixed), writing poses and landmarks back under the map lock and
-publishing the keyframe poses as corrections.
+publishing the keyframe poses as corrections. The BA itself is solved in a child process
+(`ba_process`) when local mapping is threaded, so it does not hold the GIL.
 """
 from __future__ import annotations
 
@@ -19,11 +20,8 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
-from mmdslam_ros.tracking.ba_problem import (
-    BAObservations,
-    local_bundle_adjust,
-    orient_observations,
-)
+from mmdslam_ros.tracking import ba_process
+from mmdslam_ros.tracking.ba_problem import BAObservations, orient_observations
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.landmarks import KeyFrame, Map, id_mask
 
@@ -74,6 +72,8 @@ class LocalMapper:
         self.on_processed = None   # callable(kf) after a keyframe was mapped (loop closing)
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
+        if use_child_process(cfg):
+            ba_process.start()      # it imports NumPy while the first frames are tracked
         if cfg.local_mapping_thread:
             self._thread = threading.Thread(target=self._run, name='local_mapping', daemon=True)
             self._thread.start()
@@ -184,8 +184,8 @@ class LocalMapper:
             lines = np.hstack([self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]])
             obs, refs = gather_observations(self.map, kfs, pt_ids, in_local, ln_ids,
                                             poses_cw, lines)
-        new_poses, new_points, new_lines, p_in, l_in, _ = local_bundle_adjust(
-            poses_cw, fixed, points, lines, obs, self.camera, cfg)
+        new_poses, new_points, new_lines, p_in, l_in, _ = ba_process.solve(
+            use_child_process(cfg), poses_cw, fixed, points, lines, obs, self.camera, cfg)
         if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()):
             warnings.warn(f'local BA at keyframe {kf.id} diverged; results dropped',
                           RuntimeWarning, stacklevel=2)
@@ -212,6 +212,11 @@ class LocalMapper:
         with self._corr_lock:
             self._corrections = snapshot
         return True
+
+
+def use_child_process(cfg: TrackerConfig) -> bool:
+    """Whether BA solves go to the child process: threaded local mapping and the switch."""
+    return cfg.ba_child_process and cfg.local_mapping_thread
 
 
 def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.ndarray,

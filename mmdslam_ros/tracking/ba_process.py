@@ -1,0 +1,144 @@
+"""Bundle adjustment solved in a child process, so that it never holds the tracker's GIL.
+
+Local BA (about 150 ms of CPU per keyframe at 640x480) is mostly small NumPy operations
+that keep the GIL; on a thread it stalls the tracking thread for as long as it runs. With
+`TrackerConfig.ba_child_process` (and local mapping on its own thread) the gathered
+problem is pickled to one child process per Python process
+(`python -m mmdslam_ros.tracking.ba_process`), solved there by the same
+`local_bundle_adjust`, and the result pickled back; the caller's thread waits on the pipe
+without the GIL. A plain subprocess rather than multiprocessing: 'spawn' and
+'forkserver' re-import the parent's main script (a script without a main guard would run
+twice) and forking a process with DDS and BA threads is not safe. The child ignores
+SIGINT and exits when its stdin closes (the parent exits or calls `shutdown`). If it
+cannot start or dies, solves run on the calling thread, with one warning naming why.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import pickle
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import warnings
+from pathlib import Path
+
+from mmdslam_ros.tracking.ba_problem import local_bundle_adjust
+
+_HEADER = struct.Struct('<Q')
+
+
+class _Child:
+    """One `python -m mmdslam_ros.tracking.ba_process`; one request at a time."""
+
+    def __init__(self):
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[2])   # the folder holding mmdslam_ros
+        env['PYTHONPATH'] = os.pathsep.join(p for p in (root, env.get('PYTHONPATH')) if p)
+        self.proc = subprocess.Popen([sys.executable, '-m', 'mmdslam_ros.tracking.ba_process'],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        self.lock = threading.Lock()
+
+    def call(self, args: tuple, kwargs: dict):
+        with self.lock:
+            _send(self.proc.stdin, (args, kwargs))
+            ok, value = _receive(self.proc.stdout)
+        if not ok:
+            raise value
+        return value
+
+    def close(self) -> None:
+        try:
+            self.proc.stdin.close()
+            self.proc.wait(timeout=5)
+        except (OSError, subprocess.TimeoutExpired):
+            self.proc.kill()
+
+
+_child: _Child | None = None
+_failed: str | None = None          # why the child is unusable; solves then run here
+_lock = threading.Lock()
+
+
+def _send(stream, obj) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_HEADER.pack(len(data)))
+    stream.write(data)
+    stream.flush()
+
+
+def _receive(stream):
+    head = stream.read(_HEADER.size)
+    if len(head) < _HEADER.size:
+        raise EOFError('the BA child process closed its pipe')
+    (n,) = _HEADER.unpack(head)
+    data = stream.read(n)
+    if len(data) < n:
+        raise EOFError('the BA child process closed its pipe mid-message')
+    return pickle.loads(data)
+
+
+def start() -> None:
+    """Start the child now (it imports NumPy while the caller goes on); no-op if running."""
+    global _child, _failed
+    with _lock:
+        if _child is None and _failed is None:
+            try:
+                _child = _Child()
+            except OSError as exc:
+                _failed = f'cannot start it: {exc!r}'
+                warnings.warn(f'BA child process unusable ({_failed}); solving on the calling '
+                              'thread', RuntimeWarning, stacklevel=3)
+
+
+def solve(use_child: bool, *args, **kwargs) -> tuple:
+    """Return `local_bundle_adjust(*args, **kwargs)`, computed in the child if `use_child`."""
+    global _child, _failed
+    if use_child:
+        start()
+        child = _child
+        if child is not None:
+            try:
+                return child.call(args, kwargs)
+            except (EOFError, OSError, pickle.PickleError) as exc:
+                with _lock:
+                    if _failed is None:
+                        warnings.warn(f'BA child process unusable ({exc!r}); solving on the '
+                                      'calling thread from now on', RuntimeWarning,
+                                      stacklevel=2)
+                    _failed, _child = repr(exc), None
+                child.close()
+    return local_bundle_adjust(*args, **kwargs)
+
+
+@atexit.register
+def shutdown() -> None:
+    """Stop the child process (a later solve starts a new one)."""
+    global _child
+    with _lock:
+        child, _child = _child, None
+    if child is not None:
+        child.close()
+
+
+def _serve() -> None:
+    """The child's loop: read (args, kwargs), write (ok, result or exception), until EOF."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr          # stray prints must not corrupt the result pipe
+    while True:
+        try:
+            args, kwargs = _receive(stdin)
+        except EOFError:
+            return
+        try:
+            reply = (True, local_bundle_adjust(*args, **kwargs))
+        except Exception as exc:  # noqa: BLE001 - the parent re-raises it
+            reply = (False, exc)
+        _send(stdout, reply)
+
+
+if __name__ == '__main__':
+    _serve()

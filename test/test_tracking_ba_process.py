@@ -1,0 +1,124 @@
+"""BA solved in a child process (tracking/ba_process.py): same result, safe fallback."""
+import os
+import subprocess
+import sys
+import textwrap
+import warnings
+
+import numpy as np
+import pytest
+
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
+from mmdslam_ros.tracking import ba_process, global_ba
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.tracker import Tracker
+
+
+@pytest.fixture(scope='module')
+def problem():
+    """The arguments of one real global BA solve (a tracked synthetic map)."""
+    seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, 30)))
+    cfg = TrackerConfig(local_mapping_thread=False, use_loop_closing=False)
+    tracker = Tracker(seq.camera, cfg)
+    for i in range(len(seq)):
+        tracker.track(seq[i])
+    tracker.close()
+    captured = []
+
+    def capture(use_child, *args, **kwargs):
+        captured.append((args, kwargs))
+        return ba_process.local_bundle_adjust(*args, **kwargs)
+    mp = pytest.MonkeyPatch()
+    mp.setattr(ba_process, 'solve', capture)
+    try:
+        global_ba.global_bundle_adjust(tracker.map, seq.camera, cfg)
+    finally:
+        mp.undo()
+    assert len(captured) == 1
+    return captured[0]
+
+
+def _assert_same(a, b):
+    for x, y in zip(a[:5], b[:5]):
+        np.testing.assert_allclose(x, y, rtol=0, atol=1e-12)
+    assert a[5].cost_history == pytest.approx(b[5].cost_history, rel=1e-12)
+
+
+def test_child_process_solve_equals_the_inline_solve(problem):
+    args, kwargs = problem
+    inline = ba_process.solve(False, *args, **kwargs)
+    child = ba_process.solve(True, *args, **kwargs)
+    assert ba_process._child is not None and ba_process._child.proc.poll() is None
+    assert ba_process._child.proc.pid != os.getpid()
+    _assert_same(child, inline)
+    assert inline[5].cost_history[-1] < inline[5].cost_history[0]
+
+
+def test_an_error_in_the_child_is_raised_in_the_caller(problem):
+    args, kwargs = problem
+    bad = (args[0][:, :3],) + args[1:]          # poses [K, 3, 4]: not poses
+    with pytest.raises(Exception) as inline:
+        ba_process.solve(False, *bad, **kwargs)
+    with pytest.raises(type(inline.value)):
+        ba_process.solve(True, *bad, **kwargs)
+    assert ba_process._child is not None and ba_process._child.proc.poll() is None
+
+
+def test_a_dead_child_falls_back_to_the_calling_thread_with_a_warning(problem, monkeypatch):
+    args, kwargs = problem
+    ba_process.start()
+    monkeypatch.setattr(ba_process, '_failed', None)   # restored for the other tests
+    ba_process._child.proc.kill()
+    ba_process._child.proc.wait()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        result = ba_process.solve(True, *args, **kwargs)
+        again = ba_process.solve(True, *args, **kwargs)
+    messages = [str(w.message) for w in caught]
+    assert sum('BA child process unusable' in m for m in messages) == 1, messages
+    _assert_same(result, ba_process.solve(False, *args, **kwargs))
+    _assert_same(again, result)
+    assert ba_process._child is None and ba_process._failed
+
+
+def test_the_child_does_not_rerun_a_script_without_a_main_guard(tmp_path):
+    # multiprocessing's 'spawn' would import the script again in the child.
+    marker = tmp_path / 'runs.txt'
+    script = tmp_path / 'no_guard.py'
+    script.write_text(textwrap.dedent(f'''
+        import numpy as np
+        from mmdslam_ros.tracking import ba_process
+        with open({str(marker)!r}, 'a') as f:
+            f.write('run\\n')
+        try:
+            ba_process.solve(True, np.zeros((1, 3, 4)))      # wrong arguments: raises
+        except Exception as exc:
+            print('raised', type(exc).__name__)
+        print('child', ba_process._child is not None)
+    '''))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                         timeout=120, cwd=tmp_path,
+                         env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
+    assert out.returncode == 0, out.stderr
+    assert 'raised' in out.stdout and 'child True' in out.stdout
+    assert marker.read_text().splitlines() == ['run']
+
+
+def test_threaded_local_mapping_uses_the_child_and_inline_does_not(monkeypatch):
+    calls = []
+    real = ba_process.solve
+
+    def spy(use_child, *args, **kwargs):
+        calls.append(use_child)
+        return real(use_child, *args, **kwargs)
+    monkeypatch.setattr(ba_process, 'solve', spy)
+    seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, 25)))
+    for threaded in (True, False):
+        calls.clear()
+        tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=threaded,
+                                                    use_loop_closing=False))
+        for i in range(len(seq)):
+            tracker.track(seq[i])
+        tracker.close()
+        assert calls and set(calls) == {threaded}
+        assert tracker.stats['ba_runs'] > 0
