@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help)
@@ -57,10 +58,21 @@ def _add_module_arguments(module: str, parser: argparse.ArgumentParser) -> None:
     mod.add_arguments(parser)
 
 
+def _one_blas_thread(words: tuple, argv: list) -> None:
+    # `run` and `demo` track here and map in a child process, and share the cores out
+    # themselves (the mapper sets its torch threads). NumPy's BLAS and OpenCV would start a
+    # thread per core on top, which stalls the tracker on a small machine. Set before NumPy
+    # is imported; a value the user exported wins.
+    if words[:1] in (('run',), ('demo',)) and '--no-ros' not in argv:
+        for var in ('OMP_NUM_THREADS', 'OPENBLAS_NUM_THREADS', 'MKL_NUM_THREADS'):
+            os.environ.setdefault(var, '1')
+
+
 def main(argv=None) -> int:
     """Run the `mmdslam` command line."""
     argv = list(sys.argv[1:] if argv is None else argv)
     words = tuple(a for a in argv if not a.startswith('-'))[:2]
+    _one_blas_thread(words, argv)
     args = build_parser(words).parse_args(argv)
     if getattr(args, '_import_error', None):
         print(f'mmdslam: cannot load {args._module}: {args._import_error}', file=sys.stderr)

@@ -165,10 +165,11 @@ class SceneRenderer:
     def __init__(self, scene, A=np.eye(4)):
         self.scene, self.A = scene, A     # A: map frame -> scene world
 
-    def render(self, camera, T_wc, stamp=None):
+    def render_exposures(self, camera, T_wc, stamps):
         from mmdslam_ros.datasets.synthetic import render_view
         color, depth = render_view(self.scene, camera, self.A @ T_wc)
-        return cv2.GaussianBlur(color, (3, 3), 0), depth, (depth > 0).astype(np.float32)
+        color = cv2.GaussianBlur(color, (3, 3), 0)
+        return [color.copy() for _ in stamps], depth, (depth > 0).astype(np.float32)
 
 
 def test_tracked_and_ground_truth_pose_scores_differ_when_tracking_has_error():

@@ -138,6 +138,10 @@ def test_render_at_a_stamp_uses_the_keyframes_exposure_in_time(seq, tmp_path):
     seen = (alpha > 0.9) & (plain.max(axis=-1) > 20)
     ratio = dark[seen].astype(float).mean() / plain[seen].astype(float).mean()
     assert 0.45 < ratio < 0.55, ratio
+    # One rasterisation through several exposures gives the separate renders.
+    both, _, alpha2 = mapper.render_exposures(f.camera, f.gt_pose, [t4, None])
+    assert np.array_equal(both[0], dark) and np.array_equal(both[1], plain)
+    assert np.array_equal(alpha2, alpha)
     # The table travels with the map: a map loaded from its PLY predicts the same.
     path = mapper.save_ply(tmp_path / 'map.ply')
     loaded = Mapper.from_ply(path, cfg, device='cpu')

@@ -46,10 +46,10 @@ def nodes(tmp_path_factory):
     rclpy.init(context=ctx)
     made = []
 
-    def make(name):
+    def make(name, train_when_idle=False):
         node = MapperNode(name, context=ctx, parameter_overrides=node_parameters(
-            cfg, output_dir=str(tmp / name), train_when_idle=False, save_on_shutdown=False,
-            render_rate_hz=0.0))
+            cfg, output_dir=str(tmp / name), train_when_idle=train_when_idle,
+            save_on_shutdown=False, render_rate_hz=0.0))
         made.append(node)
         return node
 
@@ -151,3 +151,55 @@ def test_ply_of_another_sh_degree_is_refused(nodes):
     check_map_file(nodes['ply'], degree)            # the right degree passes
     with pytest.raises(ValueError, match=f'sh_degree {degree + 1}'):
         check_map_file(nodes['ply'], degree + 1)
+
+
+def test_save_map_does_not_wait_behind_training_that_never_stops(nodes):
+    # With train_when_idle the worker re-takes the training lock after every chunk; a
+    # save that merely waited for the lock could wait for many chunks (seconds each).
+    import time
+    node = nodes['make']('mapper_idle', train_when_idle=True)
+    started = []
+    real = node._train_chunk
+
+    def counted():
+        started.append(time.monotonic())
+        real()
+    node._train_chunk = counted
+    with node._lock:
+        node._new_kfs.append(_keyframe(nodes['seq'], 0))
+        node._lock.notify()
+    end = time.monotonic() + 60
+    while len(started) < 3 and time.monotonic() < end:
+        time.sleep(0.01)
+    assert len(started) >= 3, 'the worker did not train on its own'
+    for _ in range(3):
+        before = len(started)
+        path = node.save_map()
+        assert path.is_file()
+        assert len(started) - before <= 1     # at most a chunk that began as save was called
+
+
+def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
+    # OpenMP thread counts are per thread: what counts is what the worker sees.
+    import time
+
+    import torch
+    from rclpy.parameter import Parameter
+    node = nodes['make']('mapper_threads', train_when_idle=True)
+    seen = []
+    real = node._step
+
+    def step(new, path):
+        seen.append(torch.get_num_threads())
+        real(new, path)
+    node._step = step
+    with node._lock:
+        node._new_kfs.append(_keyframe(nodes['seq'], 0))
+        node._lock.notify()
+    for n in (2, 1):
+        assert node.set_parameters([Parameter('torch_threads', value=n)])[0].successful
+        end = time.monotonic() + 30
+        while not (seen and seen[-1] == n) and time.monotonic() < end:
+            time.sleep(0.01)
+        assert seen[-1] == n
+    assert not node.set_parameters([Parameter('torch_threads', value=-1)])[0].successful

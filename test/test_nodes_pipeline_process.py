@@ -68,6 +68,12 @@ def test_accuracy_and_timings_are_finite(result):
     assert math.isfinite(res['psnr_db']) and res['psnr_db'] > 15.0
     assert res['eval_frames'] >= 3
     assert 0 < res['tracking_wall_s'] <= res['wall_s']
+    # The whole command, split: every phase counted once, none negative.
+    t = res['timings_s']
+    assert set(t) == {'mapper_start', 'live', 'final_global_ba', 'mapping_tail', 'save_map',
+                      'evaluation'}
+    assert min(t.values()) >= 0 and t['live'] == res['tracking_wall_s'] and t['evaluation'] > 0
+    assert t['live'] + t['mapping_tail'] + t['save_map'] <= res['wall_s'] + 1e-6
 
 
 def test_a_mapper_process_that_fails_is_reported_with_its_log(tmp_path):

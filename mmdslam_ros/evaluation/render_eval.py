@@ -127,18 +127,19 @@ def held_out_views(frames, tracked_stamps, tracked_poses, kf_stamps,
     return views, A
 
 
-def render_color(mapper, camera, T_wc: np.ndarray, stamp: float | None = None
-                 ) -> np.ndarray:
-    """Return a colour render [H, W, 3] uint8, through the map's exposure at `stamp`."""
-    return np.asarray(mapper.render(camera, T_wc, stamp=stamp)[0])
+def render_colors(mapper, camera, T_wc: np.ndarray, stamps: list) -> list[np.ndarray]:
+    """Return colour renders [H, W, 3] uint8 of one view, through the map's exposure at
+    each stamp (None: without), from one rasterisation (`render_exposures`)."""
+    return [np.asarray(c) for c in mapper.render_exposures(camera, T_wc, stamps)[0]]
 
 
 def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     """Render every view at its tracked and its aligned ground-truth pose; score both.
 
     Args:
-        mapper: anything with `render(camera, T_wc, stamp=None) -> (color uint8, depth,
-            alpha)`; with `stamp` the colour goes through the map's exposure at that time.
+        mapper: anything with `render_exposures(camera, T_wc, stamps) -> ([color uint8 per
+            stamp], depth, alpha)`, each colour through the map's exposure at its stamp
+            (None: without), as `Mapper.render_exposures`.
         views: the held-out views.
         keep: return the renders of this many views (at the ground-truth pose) for strips.
 
@@ -154,9 +155,9 @@ def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     renders = []
     for j, v in enumerate(views):
         mask = v.depth > 0
-        for tag, T, stamp in (('track', v.T_tracked, v.stamp), ('gt', v.T_gt, v.stamp),
-                              ('track_no_exposure', v.T_tracked, None)):
-            color = render_color(mapper, v.camera, T, stamp)
+        track, track_raw = render_colors(mapper, v.camera, v.T_tracked, [v.stamp, None])
+        gt = render_colors(mapper, v.camera, v.T_gt, [v.stamp])[0]
+        for tag, color in (('track', track), ('gt', gt), ('track_no_exposure', track_raw)):
             p = psnr(color, v.color, mask=mask if mask.any() else None)
             per[f'psnr_{tag}'].append(float(p))
             per[f'ssim_{tag}'].append(float(ssim(color, v.color)))

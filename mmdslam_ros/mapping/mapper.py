@@ -613,21 +613,38 @@ class Mapper:
             color [H, W, 3] uint8, depth [H, W] float32 (alpha-normalised, 0 where alpha
             < min_alpha), alpha [H, W] float32.
         """
+        colors, depth, alpha = self.render_exposures(camera, T_wc, [stamp], min_alpha)
+        return colors[0], depth, alpha
+
+    @torch.no_grad()
+    def render_exposures(self, camera: Camera, T_wc: np.ndarray, stamps: list,
+                         min_alpha: float = 0.2) -> tuple[list, np.ndarray, np.ndarray]:
+        """Render one view once and return its colour through each stamp's exposure.
+
+        As `render`, for several stamps (None: the map's own colours) from one
+        rasterisation: the exposure is an affine colour transform of the render.
+
+        Returns:
+            ([color [H, W, 3] uint8 per stamp], depth [H, W] float32, alpha [H, W] float32).
+        """
         with self._lock:
             if len(self.model) == 0:
                 z = np.zeros((camera.height, camera.width), np.float32)
-                return np.zeros((camera.height, camera.width, 3), np.uint8), z, z.copy()
+                blank = np.zeros((camera.height, camera.width, 3), np.uint8)
+                return [blank.copy() for _ in stamps], z, z.copy()
             out = self._render(self.color_camera(camera), np.asarray(T_wc, dtype=np.float64))
-            exposure = self.exposure_at(stamp) if stamp is not None else None
+            exposures = [self.exposure_at(s) if s is not None else None for s in stamps]
         alpha = out.alpha.cpu().numpy().astype(np.float32)
-        pred = out.color
-        if exposure is not None:
-            pred = apply_exposure(pred, torch.as_tensor(exposure, dtype=pred.dtype,
-                                                        device=pred.device))
-        color = (pred.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        colors = []
+        for exposure in exposures:
+            pred = out.color
+            if exposure is not None:
+                pred = apply_exposure(pred, torch.as_tensor(exposure, dtype=pred.dtype,
+                                                            device=pred.device))
+            colors.append((pred.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8))
         depth = np.where(alpha >= min_alpha, out.depth.cpu().numpy() / np.maximum(alpha, 1e-6),
                          0.0).astype(np.float32)
-        return color, depth, alpha
+        return colors, depth, alpha
 
     def stats(self) -> dict:
         """Return map statistics: sizes, counts by state x type, speed, last loss, memory."""

@@ -10,12 +10,15 @@ at `render_rate_hz`. `~/save_map` writes the PLY; so does shutdown (Ctrl-C loses
 `~/load_map` replaces the Gaussians by a PLY that `~/save_map` wrote (`map_file`) to go on
 training; a file that is not one is refused with the reason and the map is left as it was.
 Bundle timeouts, the render rate and the stats / `/diagnostics` periods follow the node's
-clock, so they honour `use_sim_time`.
+clock, so they honour `use_sim_time`. `torch_threads` may be changed at run time (the
+worker applies it before its next step): `mmdslam run` gives the mapper every core once
+tracking is done.
 """
 from __future__ import annotations
 
 import argparse
 import collections
+import contextlib
 import json
 import os
 import threading
@@ -57,7 +60,8 @@ class MapperNode(Node):
         super().__init__(node_name, **kwargs)
         self.node_cfg = params.declare_config(self, MapperNodeConfig)
         self.mapper_cfg = params.declare_config(self, MapperConfig)
-        params.add_validation(self, [MapperNodeConfig, MapperConfig], MAPPER_RANGES)
+        params.add_validation(self, [MapperNodeConfig, MapperConfig], MAPPER_RANGES,
+                              on_change=self._on_params)
         cfg = self.node_cfg
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
         self.assembler = keyframe_topics.BundleAssembler(
@@ -72,6 +76,10 @@ class MapperNode(Node):
         self._stamp_to_id: dict[int, int] = {}
         self._lock = threading.Condition()
         self._train_lock = threading.Lock()
+        # Callers other than the worker waiting for _train_lock (save, load, render): the
+        # worker re-takes the lock after every chunk, so it lets them go first.
+        self._lock_waiters = 0
+        self._want_threads: int | None = None    # torch_threads set at run time
         self._new_kfs: collections.deque = collections.deque()
         self._path: PathMsg | None = None
         self._budget = 0
@@ -136,6 +144,9 @@ class MapperNode(Node):
                                               and not self.node_cfg.train_when_idle)
                 if not self._new_kfs and self._path is None and idle and not self._stop:
                     self._lock.wait(0.2)
+                while self._lock_waiters and not self._stop:
+                    self._lock.wait(0.05)
+                threads, self._want_threads = self._want_threads, None
                 if self._stop:
                     return
                 new = list(self._new_kfs)
@@ -143,6 +154,9 @@ class MapperNode(Node):
                 path, self._path = self._path, None
                 self._busy = True
             try:
+                if threads:
+                    import torch
+                    torch.set_num_threads(threads)   # on the thread that trains
                 self._step(new, path)
             except Exception as exc:  # noqa: BLE001 - keep mapping after a bad step
                 self.warnings.warn('mapper_error', f'mapping step failed: {exc!r}')
@@ -151,6 +165,26 @@ class MapperNode(Node):
                 with self._lock:
                     self._busy = False
                     self._lock.notify_all()
+
+    def _on_params(self, changes: dict) -> None:
+        # `ros2 param set /mapper torch_threads N`: e.g. all cores once tracking is done.
+        if changes.get('torch_threads', 0) > 0:
+            with self._lock:
+                self._want_threads = int(changes['torch_threads'])
+                self._lock.notify_all()
+
+    @contextlib.contextmanager
+    def _train_access(self):
+        """Hold `_train_lock` from outside the worker, which yields it at its next chunk."""
+        with self._lock:
+            self._lock_waiters += 1
+        try:
+            with self._train_lock:
+                yield
+        finally:
+            with self._lock:
+                self._lock_waiters -= 1
+                self._lock.notify_all()
 
     def _step(self, new: list[Keyframe], path: PathMsg | None) -> None:
         with self._train_lock:
@@ -268,7 +302,7 @@ class MapperNode(Node):
             # The path the worker has not taken yet still belongs in the saved map; keyframes
             # it has not taken are not added here (destroy_node adds them first).
             pending_path, self._path = self._path, None
-        with self._train_lock:
+        with self._train_access():
             if pending_path is not None:
                 self._apply_path(pending_path)
             self.mapper.apply_pending()      # keyframes and poses queued in the core
@@ -297,7 +331,7 @@ class MapperNode(Node):
         path = Path(path or self.get_parameter('map_file').value
                     or Path(self.get_parameter('output_dir').value) / 'map.ply')
         check_map_file(path, self.mapper_cfg.sh_degree)
-        with self._train_lock:
+        with self._train_access():
             self.mapper.load_ply(path)
         self.counts['maps_loaded'] += 1
         return path

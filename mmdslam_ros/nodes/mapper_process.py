@@ -52,6 +52,8 @@ class MapperProcess:
         node.create_subscription(String, f'/{NODE_NAME}/stats', self._on_stats,
                                  reliable_qos(10))
         self._save = node.create_client(Trigger, f'/{NODE_NAME}/save_map')
+        from rclpy.parameter_client import AsyncParameterClient
+        self._params = AsyncParameterClient(node, f'/{NODE_NAME}')
 
     def _on_stats(self, msg: String) -> None:
         try:
@@ -136,6 +138,19 @@ class MapperProcess:
         while self.stats_count() <= n and time.monotonic() < end:
             time.sleep(0.05)
         return self.stats()
+
+    def set_torch_threads(self, n: int, timeout_s: float = 10.0) -> bool:
+        """Set the node's `torch_threads` parameter; return whether it was accepted."""
+        from rclpy.parameter import Parameter
+        self.check_alive()
+        if not self._params.wait_for_services(timeout_sec=timeout_s):
+            return False
+        future = self._params.set_parameters([Parameter('torch_threads', value=int(n))])
+        end = time.monotonic() + timeout_s
+        while not future.done() and time.monotonic() < end:
+            time.sleep(0.02)
+        res = future.result() if future.done() else None
+        return bool(res and res.results and res.results[0].successful)
 
     def save_map(self, timeout_s: float = 60.0) -> Path:
         """Call ~/save_map; return the PLY path the node wrote.

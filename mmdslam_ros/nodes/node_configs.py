@@ -63,7 +63,7 @@ class MapperNodeConfig:
     bundle_qos_depth: int = 100        # history of the keyframe topics (transient local)
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
-    torch_threads: int = 0             # torch intra-op threads (0 = torch's default)
+    torch_threads: int = 0             # torch intra-op threads (0 = torch's default; settable)
     map_file: str = ''                 # PLY ~/load_map reads ('' = output_dir/map.ply)
     diagnostics_period_s: float = 1.0  # /diagnostics period (s, node clock; 0 = off)
 

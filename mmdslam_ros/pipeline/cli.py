@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
 from mmdslam_ros.pipeline.outputs import summary_text
@@ -69,12 +70,14 @@ def run(args: argparse.Namespace) -> int:
                 print('mmdslam run: --no-mapper applies to --no-ros only', file=sys.stderr)
                 return 2
             os.makedirs(args.out, exist_ok=True)
+            t0 = time.perf_counter()
             bag = ensure_bag(args.src, Path(args.out), args.frames, not args.no_progress,
                              strict=args.strict)
+            timings = {'input_bag': time.perf_counter() - t0}
             seq = open_source(bag, strict=args.strict)
             res = run_ros(bag, tracker_cfg, mapper_cfg, args.out, sequence=seq,
                           rate=args.rate, progress=not args.no_progress,
-                          final_ba=not args.no_final_ba)
+                          final_ba=not args.no_final_ba, timings=timings)
     except (ValueError, FileNotFoundError, TimeoutError, RuntimeError) as exc:
         print(f'mmdslam run: {exc}', file=sys.stderr)
         return 1

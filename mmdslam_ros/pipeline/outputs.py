@@ -12,6 +12,7 @@ trajectory.png and renders.png (render | ground truth pairs).
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +34,7 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
     from mmdslam_ros.evaluation.report import plot_trajectory, write_results_json
     from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
 
+    t_eval = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     stamps = np.asarray(stamps, dtype=np.float64)
@@ -80,6 +82,8 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
             results.update(render_metrics(out, sequence, n_frames, kf_stamps, mapper,
                                            _pairs(gt_stamps, gt_poses, stamps, poses),
                                            gt_index, tracked=(stamps, poses)))
+    if 'timings_s' in results:
+        results['timings_s']['evaluation'] = time.perf_counter() - t_eval
     write_results_json(out / 'results.json', results)
     return results
 
@@ -124,6 +128,9 @@ def summary_text(res: dict, out_dir) -> str:
         lines.append(f'  map {core["n_gaussians"]} Gaussians (cap {core.get("max_gaussians")}),'
                      f' peak RSS of the mapper\'s process {fmt(core.get("peak_rss_mb"), ".0f")}'
                      ' MiB')
+    if res.get('timings_s'):
+        lines.append('  time (s): ' + ', '.join(f'{k.replace("_", " ")} {v:.1f}'
+                                                for k, v in res['timings_s'].items()))
     if 'tracking_wall_s' in res:
         lines += [f'  live (mapper process training beside tracking): '
                   f'{fmt(res.get("system_fps_live"), ".2f")} FPS over '

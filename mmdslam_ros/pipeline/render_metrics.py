@@ -20,7 +20,7 @@ from mmdslam_ros.evaluation.render_eval import (  # noqa: F401 - re-exported her
     eval_frame_indices,
     map_to_world,
     match_stamps,
-    render_color,
+    render_colors,
 )
 
 
@@ -47,7 +47,7 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
     for i in picks:
         frame = sequence[i]
         T_map = A_inv @ frame.gt_pose      # ground truth moved into the map's frame
-        color = render_color(mapper, frame.camera, T_map, float(stamps[i]))
+        color = render_colors(mapper, frame.camera, T_map, [float(stamps[i])])[0]
         mask = frame.depth > 0
         p = psnr(color, frame.color, mask=mask if mask.any() else None)
         s = ssim(color, frame.color)
@@ -55,10 +55,9 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
         ssims.append(s)
         if k_tr is not None and k_tr[i] >= 0:
             T_tr = np.asarray(tracked[1])[k_tr[i]]
-            c_tr = render_color(mapper, frame.camera, T_tr, float(stamps[i]))
+            c_tr, c_raw = render_colors(mapper, frame.camera, T_tr, [float(stamps[i]), None])
             psnrs_tr.append(psnr(c_tr, frame.color, mask=mask if mask.any() else None))
             ssims_tr.append(ssim(c_tr, frame.color))
-            c_raw = render_color(mapper, frame.camera, T_tr)
             psnrs_raw.append(psnr(c_raw, frame.color, mask=mask if mask.any() else None))
             ssims_raw.append(ssim(c_raw, frame.color))
         if len(pairs) < 4 or i == picks[-1]:

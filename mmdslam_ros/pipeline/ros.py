@@ -52,7 +52,7 @@ def _torch_threads() -> int:
 
 def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
-            progress: bool = True, final_ba: bool = True) -> dict:
+            progress: bool = True, final_ba: bool = True, timings: dict | None = None) -> dict:
     """Replay a bag through the tracker here and the mapper node in a child process.
 
     The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
@@ -63,7 +63,9 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
     Timings in the results: `tracking_wall_s` (first frame published -> last frame
     tracked) and `system_fps_live` = frames / tracking_wall_s, `mapping_tail_s` (last
     frame tracked -> mapper budget reached), `system_fps` = frames / `wall_s` (replay
-    start -> map saved).
+    start -> map saved). `timings_s` splits the whole command: the given `timings` (the
+    bag conversion), mapper_start, live, final_global_ba, mapping_tail, save_map and
+    evaluation (`write_outputs`).
     """
     from mmdslam_ros.datasets.sources import open_source
     from mmdslam_ros.mapping.mapper import Mapper
@@ -86,6 +88,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                             'stats_period_s': 0.2, 'torch_threads': _torch_threads()},
                            out_dir)
         try:
+            t_boot = time.perf_counter()
             mp.start()
             mp.wait_ready(min(180.0, timeout_s))     # importing torch takes a while
             t_start = time.perf_counter()
@@ -94,7 +97,12 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             if tn.tracker is None:
                 raise RuntimeError('the tracker node received no frame (check the bag topics)')
             tn.tracker.close()
+            t_gba = time.perf_counter()
+            # Nothing tracks any more: the mapper's tail may use every core.
+            if not mp.set_torch_threads(os.cpu_count() or 1):
+                warnings.warn('the mapper did not take torch_threads for its tail', stacklevel=2)
             global_ba = _final_global_ba(tn) if final_ba else None
+            t_gba = time.perf_counter() - t_gba
             tn.publish_keyframe_path()     # the last local BA can end after the last frame
             n_kf = tn.counts['keyframes_sent']
             n_paths = tn.counts['kf_paths_sent']
@@ -131,7 +139,13 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             'bundle_counters': mstats.get('bundles'), 'sync': state['sync'],
             'tracker_counts': state['counts'], 'track_s': tn.track_time_s,
             'train_s': mstats.get('train_s'), 'iterations': iterations,
-            'tracker_stats': tracker_stats}
+            'tracker_stats': tracker_stats,
+            'timings_s': {'mapper_start': t_start - t_boot, 'live': tracking_wall,
+                          'final_global_ba': t_gba, 'mapping_tail': max(0.0, t_budget - t_last),
+                          'save_map': t_done - t_budget}}
+    info['timings_s'] = {**(timings or {}), **info['timings_s']}
+    import torch
+    torch.set_num_threads(os.cpu_count() or 1)   # the mapper process is gone: every core
     mapper = Mapper.from_ply(ply_path, mapper_cfg)
     return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps, mapper, info,
                          map_ply=ply_path, mapper_stats=mstats.get('mapper'))
