@@ -97,7 +97,7 @@ def spin_node(node_cls, argv: list[str] | None) -> int:
     from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
     rclpy.init(args=argv)
-    node = None
+    node = executor = None
     try:
         try:
             node = node_cls()
@@ -110,6 +110,10 @@ def spin_node(node_cls, argv: list[str] | None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        if executor is not None:
+            # Let callbacks still running finish before the node goes: a timer that
+            # publishes into a destroyed node would only leave an error in the log.
+            executor.shutdown(timeout_sec=5.0)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
