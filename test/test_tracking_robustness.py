@@ -91,6 +91,8 @@ def test_stale_depth_frame_is_tracked_from_colour_and_makes_no_keyframe(room):
     assert ate.rmse < 0.0050
 
 
+@pytest.mark.skipif(not SEVEN_SCENES.is_dir(),
+                    reason=f'real 7-Scenes piece absent: {SEVEN_SCENES}')
 def test_seven_scenes_kitchen_ate_with_lines():
     from mmdslam_ros.datasets.sources import open_source
     seq = open_source(str(SEVEN_SCENES))
