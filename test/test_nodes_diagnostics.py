@@ -122,3 +122,34 @@ def test_transform_stamped_round_trip_and_clock():
     np.testing.assert_allclose(m.transform_to_matrix(msg), T, atol=1e-12)
     clock = m.clock_msg(5_000_000_123)
     assert clock.clock.sec == 5 and clock.clock.nanosec == 123
+
+
+def test_a_publish_racing_shutdown_is_dropped_quietly_but_real_errors_raise():
+    from mmdslam_ros.nodes.common import publish_unless_shutting_down
+
+    class Context:
+        def __init__(self):
+            self.up = True
+
+        def ok(self):
+            return self.up
+
+    class Node:
+        context = Context()
+
+    class Publisher:
+        sent = []
+
+        def publish(self, msg):
+            if not Node.context.ok():
+                raise RuntimeError("Failed to publish: publisher's context is invalid")
+            if msg == 'bad':
+                raise TypeError('not a message')
+            self.sent.append(msg)
+
+    pub, node = Publisher(), Node()
+    assert publish_unless_shutting_down(node, pub, 'a') and pub.sent == ['a']
+    with pytest.raises(TypeError):
+        publish_unless_shutting_down(node, pub, 'bad')   # the context is fine: a real error
+    Node.context.up = False
+    assert publish_unless_shutting_down(node, pub, 'b') is False and pub.sent == ['a']

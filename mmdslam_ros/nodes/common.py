@@ -92,6 +92,22 @@ def ros_argv(args: argparse.Namespace) -> list[str]:
     return ['mmdslam', *extra]
 
 
+def publish_unless_shutting_down(node, publisher, msg) -> bool:
+    """Publish `msg`; return False, quietly, when Ctrl-C invalidated the context meanwhile.
+
+    A timer or worker that publishes while the context shuts down would otherwise leave
+    'Failed to publish: publisher's context is invalid' in the log. An error while the
+    context is still valid is raised as usual.
+    """
+    try:
+        publisher.publish(msg)
+        return True
+    except Exception:  # noqa: BLE001 - re-raised unless the context is gone
+        if node.context.ok():
+            raise
+        return False
+
+
 def spin_node(node_cls, argv: list[str] | None) -> int:
     """Run one node the Jazzy way until Ctrl-C or an external shutdown."""
     from rclpy.exceptions import ParameterException

@@ -43,6 +43,7 @@ from mmdslam_ros.nodes.common import (
     WarningCounters,
     add_node_arguments,
     bundle_qos,
+    publish_unless_shutting_down,
     reliable_qos,
     ros_argv,
     spin_node,
@@ -264,7 +265,7 @@ class MapperNode(Node):
             color, _, _ = self.mapper.render(kf.camera, kf.T_wc)
         msg = messages.color_image_msg(np.asarray(color), kf.stamp,
                                        messages.keyframe_frame_id(kf.id))
-        self.pub_render.publish(msg)
+        publish_unless_shutting_down(self, self.pub_render, msg)
         self.counts['renders'] += 1
 
     def stats(self) -> dict:
@@ -291,7 +292,8 @@ class MapperNode(Node):
     def publish_stats(self) -> None:
         """Publish ~/stats (std_msgs/String JSON)."""
         self._last_stats = self._now()
-        self.pub_stats.publish(String(data=json.dumps(self.stats())))
+        publish_unless_shutting_down(self, self.pub_stats,
+                                     String(data=json.dumps(self.stats())))
 
     def save_map(self, out_dir: str | Path | None = None) -> Path:
         """Write map.ply to `out_dir` (default: the output_dir parameter); return its path."""
@@ -358,7 +360,8 @@ class MapperNode(Node):
         status = diagnostics.mapper_status(stats, prev_stats, elapsed,
                                            self.get_fully_qualified_name())
         self._diag_prev = (t, stats)
-        self.pub_diag.publish(messages.diagnostic_array(now.to_msg(), [status]))
+        publish_unless_shutting_down(self, self.pub_diag,
+                                     messages.diagnostic_array(now.to_msg(), [status]))
 
     def destroy_node(self):
         """Add keyframes still queued, stop the worker and save the map if configured."""

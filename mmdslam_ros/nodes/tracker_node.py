@@ -57,6 +57,7 @@ from mmdslam_ros.nodes.common import (
     WarningCounters,
     add_node_arguments,
     bundle_qos,
+    publish_unless_shutting_down,
     reliable_qos,
     ros_argv,
     sensor_qos,
@@ -464,7 +465,8 @@ class TrackerNode(Node):
             (cfg.color_topic, cfg.depth_topic, cfg.camera_info_topic),
             latency_ms=1e3 * lat_sum / lat_n if lat_n else None)
         self._diag_prev = (t, state)
-        self.pub_diag.publish(messages.diagnostic_array(now.to_msg(), [status]))
+        publish_unless_shutting_down(self, self.pub_diag,
+                                     messages.diagnostic_array(now.to_msg(), [status]))
 
     def state(self) -> dict:
         """Return what ~/state publishes: tracking state, counters and warning counts."""
@@ -479,7 +481,8 @@ class TrackerNode(Node):
                             if isinstance(v, (int, float, str, bool))}}
 
     def _publish_state(self) -> None:
-        self.pub_state.publish(String(data=json.dumps(self.state())))
+        publish_unless_shutting_down(self, self.pub_state,
+                                     String(data=json.dumps(self.state())))
 
     # --- services ------------------------------------------------------------------------------
     def _on_reset(self, request, response):
