@@ -122,3 +122,25 @@ def test_threaded_local_mapping_uses_the_child_and_inline_does_not(monkeypatch):
         tracker.close()
         assert calls and set(calls) == {threaded}
         assert tracker.stats['ba_runs'] > 0
+
+
+def test_the_child_loop_ends_quietly_when_the_parent_is_gone(problem):
+    import io
+
+    class Gone(io.RawIOBase):
+        def writable(self):
+            return True
+
+        def write(self, data):
+            raise BrokenPipeError(32, 'Broken pipe')
+    request = io.BytesIO()
+    ba_process._send(request, problem)
+    request.seek(0)
+    ba_process.serve(request, Gone())       # returns: no traceback from the child
+    # and with a parent that reads, the same request is answered
+    request.seek(0)
+    answer = io.BytesIO()
+    ba_process.serve(request, answer)
+    answer.seek(0)
+    ok, result = ba_process._receive(answer)
+    assert ok and result[0].shape == problem[0][0].shape

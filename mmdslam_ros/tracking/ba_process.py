@@ -123,11 +123,8 @@ def shutdown() -> None:
         child.close()
 
 
-def _serve() -> None:
+def serve(stdin, stdout) -> None:
     """The child's loop: read (args, kwargs), write (ok, result or exception), until EOF."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    stdin, stdout = sys.stdin.buffer, sys.stdout.buffer
-    sys.stdout = sys.stderr          # stray prints must not corrupt the result pipe
     while True:
         try:
             args, kwargs = _receive(stdin)
@@ -137,8 +134,14 @@ def _serve() -> None:
             reply = (True, local_bundle_adjust(*args, **kwargs))
         except Exception as exc:  # noqa: BLE001 - the parent re-raises it
             reply = (False, exc)
-        _send(stdout, reply)
+        try:
+            _send(stdout, reply)
+        except OSError:              # the parent is gone (it exited mid-solve)
+            return
 
 
 if __name__ == '__main__':
-    _serve()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _pipe_in, _pipe_out = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr          # stray prints must not corrupt the result pipe
+    serve(_pipe_in, _pipe_out)
