@@ -46,10 +46,10 @@ def nodes(tmp_path_factory):
     rclpy.init(context=ctx)
     made = []
 
-    def make(name, train_when_idle=False):
+    def make(name, train_when_idle=False, **node_values):
         node = MapperNode(name, context=ctx, parameter_overrides=node_parameters(
             cfg, output_dir=str(tmp / name), train_when_idle=train_when_idle,
-            save_on_shutdown=False, render_rate_hz=0.0))
+            save_on_shutdown=False, render_rate_hz=0.0, **node_values))
         made.append(node)
         return node
 
@@ -185,7 +185,7 @@ def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
 
     import torch
     from rclpy.parameter import Parameter
-    node = nodes['make']('mapper_threads', train_when_idle=True)
+    node = nodes['make']('mapper_threads', train_when_idle=True, torch_threads=3)
     seen = []
     real = node._step
 
@@ -196,6 +196,10 @@ def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
     with node._lock:
         node._new_kfs.append(_keyframe(nodes['seq'], 0))
         node._lock.notify()
+    end = time.monotonic() + 30
+    while not seen and time.monotonic() < end:
+        time.sleep(0.01)
+    assert seen[0] == 3          # the start-up value reaches the worker
     for n in (2, 1):
         assert node.set_parameters([Parameter('torch_threads', value=n)])[0].successful
         end = time.monotonic() + 30

@@ -127,12 +127,6 @@ def held_out_views(frames, tracked_stamps, tracked_poses, kf_stamps,
     return views, A
 
 
-def render_colors(mapper, camera, T_wc: np.ndarray, stamps: list) -> list[np.ndarray]:
-    """Return colour renders [H, W, 3] uint8 of one view, through the map's exposure at
-    each stamp (None: without), from one rasterisation (`render_exposures`)."""
-    return [np.asarray(c) for c in mapper.render_exposures(camera, T_wc, stamps)[0]]
-
-
 def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     """Render every view at its tracked and its aligned ground-truth pose; score both.
 
@@ -155,8 +149,9 @@ def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     renders = []
     for j, v in enumerate(views):
         mask = v.depth > 0
-        track, track_raw = render_colors(mapper, v.camera, v.T_tracked, [v.stamp, None])
-        gt = render_colors(mapper, v.camera, v.T_gt, [v.stamp])[0]
+        # One rasterisation per pose; the exposure is applied to it afterwards.
+        track, track_raw = mapper.render_exposures(v.camera, v.T_tracked, [v.stamp, None])[0]
+        gt = mapper.render_exposures(v.camera, v.T_gt, [v.stamp])[0][0]
         for tag, color in (('track', track), ('gt', gt), ('track_no_exposure', track_raw)):
             p = psnr(color, v.color, mask=mask if mask.any() else None)
             per[f'psnr_{tag}'].append(float(p))

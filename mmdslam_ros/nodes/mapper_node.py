@@ -67,20 +67,19 @@ class MapperNode(Node):
         self.warnings = WarningCounters(self.get_logger(), cfg.warn_period_s)
         self.assembler = keyframe_topics.BundleAssembler(
             cfg.bundle_timeout_s, warn=lambda m: self.warnings.warn('bundle_dropped', m))
-        if cfg.torch_threads > 0:
-            # The tracker shares these cores; oversubscribed OpenMP threads stall badly.
-            import torch
-            torch.set_num_threads(cfg.torch_threads)
         self.mapper = Mapper(self.mapper_cfg)
         self.counts = collections.Counter()
         self.keyframes: dict[int, Keyframe] = {}       # id -> latest record (for renders)
         self._stamp_to_id: dict[int, int] = {}
         self._lock = threading.Condition()
         self._train_lock = threading.Lock()
-        # Callers other than the worker waiting for _train_lock (save, load, render): the
-        # worker re-takes the lock after every chunk, so it lets them go first.
+        # Callers other than the worker waiting for _train_lock (save, load): the worker
+        # re-takes the lock after every chunk, so it lets them go first.
         self._lock_waiters = 0
-        self._want_threads: int | None = None    # torch_threads set at run time
+        # torch_threads for the worker to apply before its next step, at start-up and when
+        # changed: torch's thread count is per thread, and the worker trains. (The tracker
+        # shares these cores: oversubscribed OpenMP threads stall badly.)
+        self._want_threads: int | None = cfg.torch_threads or None
         self._new_kfs: collections.deque = collections.deque()
         self._path: PathMsg | None = None
         self._budget = 0

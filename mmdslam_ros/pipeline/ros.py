@@ -97,10 +97,10 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             if tn.tracker is None:
                 raise RuntimeError('the tracker node received no frame (check the bag topics)')
             tn.tracker.close()
-            t_gba = time.perf_counter()
             # Nothing tracks any more: the mapper's tail may use every core.
             if not mp.set_torch_threads(os.cpu_count() or 1):
                 warnings.warn('the mapper did not take torch_threads for its tail', stacklevel=2)
+            t_gba = time.perf_counter()
             global_ba = _final_global_ba(tn) if final_ba else None
             t_gba = time.perf_counter() - t_gba
             tn.publish_keyframe_path()     # the last local BA can end after the last frame
@@ -145,10 +145,14 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                           'save_map': t_done - t_budget}}
     info['timings_s'] = {**(timings or {}), **info['timings_s']}
     import torch
+    threads = torch.get_num_threads()
     torch.set_num_threads(os.cpu_count() or 1)   # the mapper process is gone: every core
-    mapper = Mapper.from_ply(ply_path, mapper_cfg)
-    return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps, mapper, info,
-                         map_ply=ply_path, mapper_stats=mstats.get('mapper'))
+    try:
+        mapper = Mapper.from_ply(ply_path, mapper_cfg)
+        return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps, mapper,
+                             info, map_ply=ply_path, mapper_stats=mstats.get('mapper'))
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,

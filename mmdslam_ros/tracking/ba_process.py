@@ -80,22 +80,28 @@ def _receive(stream):
     return pickle.loads(data)
 
 
+def _give_up(reason: str) -> None:
+    # Caller holds _lock. Warns once; every later solve runs on its calling thread.
+    global _child, _failed
+    if _failed is None:
+        warnings.warn(f'BA child process unusable ({reason}); solving on the calling thread '
+                      'from now on', RuntimeWarning, stacklevel=4)
+    _failed, _child = reason, None
+
+
 def start() -> None:
     """Start the child now (it imports NumPy while the caller goes on); no-op if running."""
-    global _child, _failed
+    global _child
     with _lock:
         if _child is None and _failed is None:
             try:
                 _child = _Child()
             except OSError as exc:
-                _failed = f'cannot start it: {exc!r}'
-                warnings.warn(f'BA child process unusable ({_failed}); solving on the calling '
-                              'thread', RuntimeWarning, stacklevel=3)
+                _give_up(f'cannot start it: {exc!r}')
 
 
 def solve(use_child: bool, *args, **kwargs) -> tuple:
     """Return `local_bundle_adjust(*args, **kwargs)`, computed in the child if `use_child`."""
-    global _child, _failed
     if use_child:
         start()
         child = _child
@@ -104,11 +110,7 @@ def solve(use_child: bool, *args, **kwargs) -> tuple:
                 return child.call(args, kwargs)
             except (EOFError, OSError, pickle.PickleError) as exc:
                 with _lock:
-                    if _failed is None:
-                        warnings.warn(f'BA child process unusable ({exc!r}); solving on the '
-                                      'calling thread from now on', RuntimeWarning,
-                                      stacklevel=2)
-                    _failed, _child = repr(exc), None
+                    _give_up(repr(exc))
                 child.close()
     return local_bundle_adjust(*args, **kwargs)
 
