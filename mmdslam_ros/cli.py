@@ -26,6 +26,8 @@ BENCHES = {
     'tracking': ('mmdslam_ros.evaluation.bench_tracking', 'tracker accuracy and speed'),
     'mapping': ('mmdslam_ros.evaluation.bench_mapping', 'mapper quality and speed'),
     'graph': ('mmdslam_ros.evaluation.bench_graph', 'pose graph and global BA: gtsam vs own LM'),
+    'depth-consistency': ('mmdslam_ros.evaluation.depth_consistency',
+                          'trajectories (ground truth too) checked against the depth images'),
 }
 
 

@@ -1,0 +1,168 @@
+"""How well a trajectory agrees with the depth images (`mmdslam bench depth-consistency`).
+
+A check of ground truth that is itself estimated (7-Scenes: KinectFusion; ScanNet:
+BundleFusion), which ATE takes on trust. For each pair of consecutive frames, frame i's
+depth is back-projected, moved into frame i+1 by the trajectory's relative pose, projected
+and compared with frame i+1's depth: the median absolute difference (metres) is small
+when the relative pose is right, whatever the colour camera shows. A step where the ground
+truth scores far worse than an estimate is a step the ground truth got wrong, and the ATE
+of the ground truth against itself with such steps taken from the estimate is a floor
+that no tracker can beat on that sequence.
+
+Pairs whose depth images are identical (a driver or dataset that repeated the last depth)
+are reported apart: their depth says nothing about the motion.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mmdslam_ros.camera import Camera
+
+
+def pair_residual(depth_a: np.ndarray, depth_b: np.ndarray, T_ba: np.ndarray, camera: Camera,
+                  stride: int = 4) -> float:
+    """Median |depth difference| (metres) of frame a's depth seen from frame b.
+
+    Args:
+        depth_a, depth_b: [H, W] metres, 0 = invalid.
+        T_ba: [4, 4] transform from camera a to camera b.
+        stride: pixel stride of the points taken from frame a.
+
+    Returns:
+        The median over the points that land on valid depth in b; NaN if none does.
+    """
+    h, w = depth_a.shape
+    v, u = np.mgrid[0:h:stride, 0:w:stride]
+    z = depth_a[v, u]
+    ok = z > 0
+    u, v, z = u[ok], v[ok], z[ok]
+    p = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], 1)
+    q = p @ T_ba[:3, :3].T + T_ba[:3, 3]
+    front = q[:, 2] > 1e-6
+    q = q[front]
+    ub = np.round(q[:, 0] / q[:, 2] * camera.fx + camera.cx).astype(np.int64)
+    vb = np.round(q[:, 1] / q[:, 2] * camera.fy + camera.cy).astype(np.int64)
+    inside = (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
+    zb = depth_b[vb[inside], ub[inside]]
+    seen = zb > 0
+    if not np.any(seen):
+        return float('nan')
+    return float(np.median(np.abs(zb[seen] - q[inside][seen, 2])))
+
+
+@dataclass
+class Consistency:
+    """Per-pair depth residuals (metres) of several trajectories over one sequence."""
+
+    repeated: np.ndarray             # [N-1] bool: depth i+1 is identical to depth i
+    residuals: dict[str, np.ndarray]  # name -> [N-1] residual of pair (i, i+1)
+
+
+def consistency(depths: list[np.ndarray], camera: Camera,
+                trajectories: dict[str, np.ndarray], stride: int = 4) -> Consistency:
+    """Score every consecutive pair of `depths` under each trajectory.
+
+    Args:
+        depths: N depth images [H, W] (metres).
+        trajectories: name -> [N, 4, 4] camera-to-world poses of the same N frames.
+    """
+    n = len(depths)
+    for name, poses in trajectories.items():
+        if len(poses) != n:
+            raise ValueError(f'trajectory {name!r} has {len(poses)} poses for {n} frames')
+    repeated = np.array([np.array_equal(depths[i], depths[i + 1]) for i in range(n - 1)],
+                        dtype=bool)
+    residuals = {}
+    for name, poses in trajectories.items():
+        r = np.empty(n - 1)
+        for i in range(n - 1):
+            T_ba = np.linalg.inv(poses[i + 1]) @ poses[i]
+            r[i] = pair_residual(depths[i], depths[i + 1], T_ba, camera, stride)
+        residuals[name] = r
+    return Consistency(repeated, residuals)
+
+
+def worse_steps(c: Consistency, name: str, than: str, margin: float) -> np.ndarray:
+    """Pairs i (not repeated) where `name` scores worse than `than` by more than `margin`."""
+    a, b = c.residuals[name], c.residuals[than]
+    return np.flatnonzero(~c.repeated & (a - b > margin))
+
+
+def replace_steps(poses: np.ndarray, other: np.ndarray, steps) -> np.ndarray:
+    """Return `poses` [N, 4, 4] with the relative motion of each step i -> i+1 in `steps`
+    taken from `other` instead; every later pose moves with it."""
+    out = np.array(poses, dtype=np.float64, copy=True)
+    for i in sorted(int(s) for s in steps):
+        moved = out[i] @ np.linalg.inv(other[i]) @ other[i + 1]
+        out[i + 1:] = (moved @ np.linalg.inv(out[i + 1]))[None] @ out[i + 1:]
+    return out
+
+
+# --- the bench ---------------------------------------------------------------------------
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the bench's options."""
+    parser.add_argument('folder', help='TUM-layout folder with groundtruth.txt')
+    parser.add_argument('--est', nargs='*', default=[],
+                        help='estimated TUM trajectories of the same frames to compare')
+    parser.add_argument('--stride', type=int, default=4, help='pixel stride of the points')
+    parser.add_argument('--margin', type=float, default=0.005,
+                        help='metres by which the ground truth must score worse than an '
+                             'estimate for a step to be counted as a ground-truth error')
+    parser.add_argument('--max-frames', type=int, default=0, help='first N frames (0 = all)')
+
+
+def _poses_at(stamps: np.ndarray, path: str) -> np.ndarray:
+    from mmdslam_ros.datasets.tum import interpolate_poses, read_tum_trajectory
+    t, T = read_tum_trajectory(Path(path))
+    poses = interpolate_poses(t, T, stamps, 0.02)
+    if not np.all(np.isfinite(poses)):
+        raise ValueError(f'{path}: no pose within 0.02 s of some frames')
+    return poses
+
+
+def run(args: argparse.Namespace) -> int:
+    """Print per-trajectory consistency, the ground truth's worst steps and the floor."""
+    from mmdslam_ros.datasets.tum import TUMSequence
+    from mmdslam_ros.evaluation.ate import ate_rmse
+    try:
+        seq = TUMSequence(args.folder)
+        n = len(seq) if args.max_frames <= 0 else min(args.max_frames, len(seq))
+        if seq.gt_poses is None or not np.all(np.isfinite(seq.gt_poses[:n])):
+            raise ValueError(f'{args.folder}: every frame needs a ground-truth pose')
+        frames = [seq[i] for i in range(n)]
+        stamps = np.array([f.stamp for f in frames])
+        trajs = {'ground truth': np.array([f.gt_pose for f in frames])}
+        for path in args.est:
+            trajs[path] = _poses_at(stamps, path)
+    except (OSError, ValueError) as exc:
+        print(f'bench depth-consistency: {exc}', file=sys.stderr)
+        return 2
+    c = consistency([f.depth for f in frames], seq.camera, trajs, args.stride)
+    ok = ~c.repeated
+    gt = trajs['ground truth']
+    steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
+    still = int(np.count_nonzero(c.repeated & (steps < 1e-3)))
+    print(f'{seq.name}: {n} frames, {int(c.repeated.sum())} pairs with a repeated depth '
+          f'image (excluded below; the ground truth moves < 1 mm at {still} of them)')
+    for name, r in c.residuals.items():
+        print(f'  {name}: median depth residual {1000 * np.nanmedian(r[ok]):.2f} mm over '
+              f'{int(ok.sum())} pairs')
+    for path in args.est:
+        bad = worse_steps(c, 'ground truth', path, args.margin)
+        rg, re = c.residuals['ground truth'], c.residuals[path]
+        print(f'  ground truth worse than {path} by > {1000 * args.margin:.0f} mm at '
+              f'{len(bad)} steps: ' + (', '.join(
+                  f'{i}->{i + 1} ({1000 * rg[i]:.1f} vs {1000 * re[i]:.1f} mm, ground truth '
+                  f'moves {100 * np.linalg.norm(gt[i + 1, :3, 3] - gt[i, :3, 3]):.1f} cm)'
+                  for i in bad) or 'none'))
+        if len(bad):
+            fixed = replace_steps(gt, trajs[path], bad)
+            floor = ate_rmse(stamps, gt, stamps, fixed).rmse
+            print(f'  ATE floor from those steps: {100 * floor:.2f} cm (ground truth with '
+                  f'them taken from {path}, against the ground truth)')
+    return 0
