@@ -44,12 +44,13 @@ def test_training_raises_held_out_psnr(seq):
         mapper.add_keyframe(keyframe(seq, i))
     mapper.apply_pending()
     before = held_out_psnr(mapper, seq)
-    out = mapper.train(300)
+    out = mapper.train(600)
     after = held_out_psnr(mapper, seq)
-    # Seeded from exact depth the map already looks roughly right (~24 dB); 300 steps must
-    # add a clear margin on views it never trained on (it reaches ~27-28 dB here).
-    assert after > before + 2.0 and after > 25.5, (before, after)
-    assert out['iterations'] == 300 and out['keyframes'] == len(KEYFRAMES)
+    # Seeded from exact depth the map already looks roughly right (~21.5 dB); 600 steps
+    # must add a clear margin on views it never trained on (29.8-30.8 dB here over mapper
+    # seeds 0-2; at 300 steps it is still in its transient, 23-26 dB by the seed).
+    assert after > before + 4.0 and after > 27.5, (before, after)
+    assert out['iterations'] == 600 and out['keyframes'] == len(KEYFRAMES)
     counts = out['counts']
     assert sum(counts.values()) == out['n_gaussians'] == len(mapper.model)
     assert sum(v for k, v in counts.items() if k.startswith('stable')) > 0  # TSS promoted some
@@ -115,7 +116,8 @@ def test_structural_losses_leave_gaussians_out_of_view_alone(seq):
     moved = {}
     for visible_only in (True, False):
         cfg = MapperConfig(train_scale=1.0, init_stride=4, densify_start=10_000,
-                           conversion_interval=10_000, structural_visible_only=visible_only)
+                           conversion_interval=10_000, structural_visible_only=visible_only,
+                           lambda_shape=0.2)
         mapper = Mapper(cfg, device='cpu')
         mapper.add_keyframe(keyframe(seq, 0, lines=False))
         mapper.apply_pending()

@@ -4,6 +4,9 @@
 # mapper parameter file (`mmdslam run SRC --out DIR --mapper-params <this file>`).
 mapper:
   ros__parameters:
+    # The shape loss at the paper's weight lambda_shape = 0.2 (package: 0, see
+    # mapping/config.py for the measurements).
+    lambda_shape: 0.2
     # "we reclassify all Weak Gaussians every 1000 iterations" (package: 100).
     conversion_interval: 1000
     # Promotion at TSS = n and nothing else: no point-roundness, pair-ratio or

@@ -17,7 +17,15 @@ class MapperConfig:
     use_structural_losses: bool = True   # SSO: shape (eqs. 16-17) and direction (eq. 18) losses
     # --- loss weights (eq. 19) ---
     lambda_depth: float = 0.1            # weight of the L1 depth loss
-    lambda_shape: float = 0.2            # weight of the shape loss
+    # The paper's 0.2 (config/presets/paper.yaml keeps it) costs held-out PSNR at our
+    # iteration counts: +MMGE+SSO row, 2100 its, lambda_shape 0.2 -> 0 (one run each):
+    # dev atlanta_room@0 / office_boxes@0 33.06 -> 33.76 / 33.84 -> 34.39 (0.02: 33.49 /
+    # 34.06; 0.05: 33.27 / 34.24); test atlanta_room@11 / office_boxes@12 / lowtex_lines@13
+    # +noise 32.45 -> 32.59 / 33.24 -> 33.72 / 34.95 -> 34.55, Replica room0 33.30 -> 33.63;
+    # the demo's stream at its ~300 its 28.23 -> 28.69 dB; test_mapping_mapper's 64x48
+    # scene, 600 its, mapper seed 2: 27.70 -> 30.78. The loss is still computed and
+    # logged (l_shape); set the weight to use it.
+    lambda_shape: float = 0.0            # weight of the shape loss (eqs. 16-17)
     lambda_dir: float = 0.2              # weight of the direction loss
     # --- Multi-Meta evolution (§III-B2) ---
     # The paper reclassifies every 1000 its in runs of ~30k its; our CPU runs are 300 to a
