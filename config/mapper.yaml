@@ -58,7 +58,7 @@ mapper:
     pyramid_fine_share: 0.25              # after the warm-up, share of finest-level iterations
     init_scale: 0.5                       # image scale the depth seeds are drawn at
     keyframe_budget_s: 1.0                # seconds of training owed per keyframe
-    max_lag_keyframes: 4.0                # the mapper is never further behind than this
+    max_lag_keyframes: 8.0                # the mapper is never further behind than this
     window_size: 5                        # recent keyframes sampled for training
     n_random_old: 2                       # random older keyframes added to the window
     iterations_per_keyframe: 50           # iterations per new keyframe if keyframe_budget_s = 0

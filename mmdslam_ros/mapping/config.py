@@ -93,8 +93,12 @@ class MapperConfig:
     init_scale: float = 0.5              # image scale the depth seeds are drawn at
     # Wall-clock training per keyframe (0: iterations_per_keyframe counts instead);
     # owed time is capped at max_lag_keyframes keyframes, so the tail is bounded.
+    # 8 keyframes: a tail of at most 8 s. With lambda_shape 0, `mmdslam demo` (3 runs) at
+    # 8 / 4: 29.26 / 28.87 / 29.47 dB at 10.1-10.7 FPS against 28.31 / 27.90 / 28.58 dB at
+    # 12.7-13.6 FPS; `mmdslam run` on the 7-Scenes piece: 19.73 / 19.67 dB in 70 / 82 s
+    # against 19.70 / 18.70 dB in 65 / 72 s.
     keyframe_budget_s: float = 1.0       # seconds of training owed per keyframe
-    max_lag_keyframes: float = 4.0       # the mapper is never further behind than this
+    max_lag_keyframes: float = 8.0       # the mapper is never further behind than this
     window_size: int = 5                 # recent keyframes sampled for training
     n_random_old: int = 2                # random older keyframes added to the window
     iterations_per_keyframe: int = 50    # iterations per new keyframe if keyframe_budget_s = 0
