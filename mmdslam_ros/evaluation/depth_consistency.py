@@ -134,15 +134,20 @@ def run(args: argparse.Namespace) -> int:
         n = len(seq) if args.max_frames <= 0 else min(args.max_frames, len(seq))
         if seq.gt_poses is None or not np.all(np.isfinite(seq.gt_poses[:n])):
             raise ValueError(f'{args.folder}: every frame needs a ground-truth pose')
-        frames = [seq[i] for i in range(n)]
-        stamps = np.array([f.stamp for f in frames])
-        trajs = {'ground truth': np.array([f.gt_pose for f in frames])}
+        stamps, depths, gt = [], [], []
+        for i in range(n):      # depth only: colour would double the memory
+            f = seq[i]
+            stamps.append(f.stamp)
+            depths.append(f.depth)
+            gt.append(f.gt_pose)
+        stamps = np.array(stamps)
+        trajs = {'ground truth': np.array(gt)}
         for path in args.est:
             trajs[path] = _poses_at(stamps, path)
     except (OSError, ValueError) as exc:
         print(f'bench depth-consistency: {exc}', file=sys.stderr)
         return 2
-    c = consistency([f.depth for f in frames], seq.camera, trajs, args.stride)
+    c = consistency(depths, seq.camera, trajs, args.stride)
     ok = ~c.repeated
     gt = trajs['ground truth']
     steps = np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1)
