@@ -96,7 +96,8 @@ class MapperConfig:
     # 8 keyframes: a tail of at most 8 s. With lambda_shape 0, `mmdslam demo` (3 runs) at
     # 8 / 4: 29.26 / 28.87 / 29.47 dB at 10.1-10.7 FPS against 28.31 / 27.90 / 28.58 dB at
     # 12.7-13.6 FPS; `mmdslam run` on the 7-Scenes piece: 19.73 / 19.67 dB in 70 / 82 s
-    # against 19.70 / 18.70 dB in 65 / 72 s.
+    # against 19.70 / 18.70 dB in 65 / 72 s (lambda_shape 0.05 with 8: demo 27.99 / 29.17 /
+    # 28.94 / 28.15 dB, 7-Scenes 20.38 / 19.76 / 19.66 / 19.92 dB).
     keyframe_budget_s: float = 1.0       # seconds of training owed per keyframe
     max_lag_keyframes: float = 8.0       # the mapper is never further behind than this
     window_size: int = 5                 # recent keyframes sampled for training
