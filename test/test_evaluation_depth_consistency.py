@@ -87,8 +87,9 @@ def test_bench_names_an_injected_ground_truth_jump_and_its_floor(sequence, tmp_p
     assert 'median depth residual' in out
     assert 'at 1 steps: 7->8 (' in out
     from mmdslam_ros.evaluation.ate import ate_rmse
-    expected = ate_rmse(stamps, jumped(true, 7, [0.04, 0, 0]), stamps,
-                        dc.replace_steps(jumped(true, 7, [0.04, 0, 0]), est, [7])).rmse
+    # Step 7 taken from the estimate (the true motion) and the slipped ground truth's own
+    # later steps (a constant shift keeps them true) give back the true trajectory.
+    expected = ate_rmse(stamps, jumped(true, 7, [0.04, 0, 0]), stamps, true).rmse
     floor = float(out.split('ATE floor from those steps: ')[1].split(' cm')[0])
     assert floor == pytest.approx(100 * expected, abs=0.01)
     assert expected > 0.01

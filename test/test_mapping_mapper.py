@@ -54,7 +54,7 @@ def test_training_raises_held_out_psnr(seq):
     counts = out['counts']
     assert sum(counts.values()) == out['n_gaussians'] == len(mapper.model)
     assert sum(v for k, v in counts.items() if k.startswith('stable')) > 0  # TSS promoted some
-    assert out['l_shape'] >= 0 and 0 <= out['l_dir'] <= 1
+    assert out['l_shape'] == 0 and 0 <= out['l_dir'] <= 1   # default shape weight 0: skipped
 
 
 def test_update_poses_moves_the_training_keyframe(seq):

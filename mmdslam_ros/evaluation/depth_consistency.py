@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import transform_points
 
 
 def pair_residual(depth_a: np.ndarray, depth_b: np.ndarray, T_ba: np.ndarray, camera: Camera,
@@ -40,13 +41,9 @@ def pair_residual(depth_a: np.ndarray, depth_b: np.ndarray, T_ba: np.ndarray, ca
     v, u = np.mgrid[0:h:stride, 0:w:stride]
     z = depth_a[v, u]
     ok = z > 0
-    u, v, z = u[ok], v[ok], z[ok]
-    p = np.stack([(u - camera.cx) * z / camera.fx, (v - camera.cy) * z / camera.fy, z], 1)
-    q = p @ T_ba[:3, :3].T + T_ba[:3, 3]
-    front = q[:, 2] > 1e-6
-    q = q[front]
-    ub = np.round(q[:, 0] / q[:, 2] * camera.fx + camera.cx).astype(np.int64)
-    vb = np.round(q[:, 1] / q[:, 2] * camera.fy + camera.cy).astype(np.int64)
+    q = transform_points(T_ba, camera.backproject(np.stack([u[ok], v[ok]], 1), z[ok]))
+    q = q[q[:, 2] > 1e-6]
+    ub, vb = np.round(camera.project(q)).astype(np.int64).T
     inside = (ub >= 0) & (ub < w) & (vb >= 0) & (vb < h)
     zb = depth_b[vb[inside], ub[inside]]
     seen = zb > 0
@@ -163,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
         print(f'  ground truth worse than {path} by > {1000 * args.margin:.0f} mm at '
               f'{len(bad)} steps: ' + (', '.join(
                   f'{i}->{i + 1} ({1000 * rg[i]:.1f} vs {1000 * re[i]:.1f} mm, ground truth '
-                  f'moves {100 * np.linalg.norm(gt[i + 1, :3, 3] - gt[i, :3, 3]):.1f} cm)'
+                  f'moves {100 * steps[i]:.1f} cm)'
                   for i in bad) or 'none'))
         if len(bad):
             fixed = replace_steps(gt, trajs[path], bad)

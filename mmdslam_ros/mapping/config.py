@@ -23,8 +23,8 @@ class MapperConfig:
     # 34.06; 0.05: 33.27 / 34.24); test atlanta_room@11 / office_boxes@12 / lowtex_lines@13
     # +noise 32.45 -> 32.59 / 33.24 -> 33.72 / 34.95 -> 34.55, Replica room0 33.30 -> 33.63;
     # the demo's stream at its ~300 its 28.23 -> 28.69 dB; test_mapping_mapper's 64x48
-    # scene, 600 its, mapper seed 2: 27.70 -> 30.78. The loss is still computed and
-    # logged (l_shape); set the weight to use it.
+    # scene, 600 its, mapper seed 2: 27.70 -> 30.78. At 0 the term is skipped (l_shape
+    # logs 0); set a weight to use it.
     lambda_shape: float = 0.0            # weight of the shape loss (eqs. 16-17)
     lambda_dir: float = 0.2              # weight of the direction loss
     # --- Multi-Meta evolution (§III-B2) ---

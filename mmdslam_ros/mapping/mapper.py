@@ -514,8 +514,11 @@ class Mapper:
             # learning rate with nothing holding it to the images.
             vis = (out.radii.reshape(-1) > 0 if cfg.structural_visible_only
                    else torch.ones(len(m), dtype=torch.bool, device=self.device))
-            l_shape = shape_loss(m.effective_scales(vis), m.types[vis])
-            l_dir = self._direction_loss(vis)
+            # A term whose weight is 0 is neither computed nor back-propagated.
+            if cfg.lambda_shape:
+                l_shape = shape_loss(m.effective_scales(vis), m.types[vis])
+            if cfg.lambda_dir:
+                l_dir = self._direction_loss(vis)
         loss = total_loss(l_rgb, l_depth, l_shape, l_dir, cfg.lambda_depth, cfg.lambda_shape,
                           cfg.lambda_dir)
         loss.backward()
