@@ -207,3 +207,14 @@ def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
             time.sleep(0.01)
         assert seen[-1] == n
     assert not node.set_parameters([Parameter('torch_threads', value=-1)])[0].successful
+
+
+def test_refine_all_keyframes_reaches_the_mapper_at_start_and_when_set(nodes):
+    from rclpy.parameter import Parameter
+    node = nodes['make']('mapper_refine', refine_all_keyframes=True)
+    assert node.mapper.all_keyframes is True         # the start-up value
+    for on in (False, True, False):
+        assert node.set_parameters([Parameter('refine_all_keyframes', value=on)])[0].successful
+        assert node.mapper.all_keyframes is on
+        assert node.stats()['mapper']['all_keyframes'] is on
+    assert not node.set_parameters([Parameter('refine_all_keyframes', value=3)])[0].successful

@@ -10,9 +10,9 @@ at `render_rate_hz`. `~/save_map` writes the PLY; so does shutdown (Ctrl-C loses
 `~/load_map` replaces the Gaussians by a PLY that `~/save_map` wrote (`map_file`) to go on
 training; a file that is not one is refused with the reason and the map is left as it was.
 Bundle timeouts, the render rate and the stats / `/diagnostics` periods follow the node's
-clock, so they honour `use_sim_time`. `torch_threads` may be changed at run time (the
-worker applies it before its next step): `mmdslam run` gives the mapper every core once
-tracking is done.
+clock, so they honour `use_sim_time`. `torch_threads` and `refine_all_keyframes` may be
+changed at run time (the worker applies them before its next step): once tracking is done,
+`mmdslam run` gives the mapper every core and has it train every keyframe alike.
 """
 from __future__ import annotations
 
@@ -68,6 +68,7 @@ class MapperNode(Node):
         self.assembler = keyframe_topics.BundleAssembler(
             cfg.bundle_timeout_s, warn=lambda m: self.warnings.warn('bundle_dropped', m))
         self.mapper = Mapper(self.mapper_cfg)
+        self.mapper.refine_all(cfg.refine_all_keyframes)
         self.counts = collections.Counter()
         self.keyframes: dict[int, Keyframe] = {}       # id -> latest record (for renders)
         self._stamp_to_id: dict[int, int] = {}
@@ -172,6 +173,9 @@ class MapperNode(Node):
             with self._lock:
                 self._want_threads = int(changes['torch_threads'])
                 self._lock.notify_all()
+        if 'refine_all_keyframes' in changes:
+            # Read by the worker's next step; a bool needs no hand-over.
+            self.mapper.refine_all(changes['refine_all_keyframes'])
 
     @contextlib.contextmanager
     def _train_access(self):

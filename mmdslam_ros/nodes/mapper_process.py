@@ -139,18 +139,18 @@ class MapperProcess:
             time.sleep(0.05)
         return self.stats()
 
-    def set_torch_threads(self, n: int, timeout_s: float = 10.0) -> bool:
-        """Set the node's `torch_threads` parameter; return whether it was accepted."""
+    def set_parameters(self, values: dict, timeout_s: float = 10.0) -> bool:
+        """Set node parameters {name: value}; return whether every one was accepted."""
         from rclpy.parameter import Parameter
         self.check_alive()
         if not self._params.wait_for_services(timeout_sec=timeout_s):
             return False
-        future = self._params.set_parameters([Parameter('torch_threads', value=int(n))])
+        future = self._params.set_parameters([Parameter(k, value=v) for k, v in values.items()])
         end = time.monotonic() + timeout_s
         while not future.done() and time.monotonic() < end:
             time.sleep(0.02)
         res = future.result() if future.done() else None
-        return bool(res and res.results and res.results[0].successful)
+        return bool(res and res.results and all(r.successful for r in res.results))
 
     def save_map(self, timeout_s: float = 60.0) -> Path:
         """Call ~/save_map; return the PLY path the node wrote.

@@ -64,6 +64,8 @@ class MapperNodeConfig:
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
     torch_threads: int = 0             # torch intra-op threads (0 = torch's default; settable)
+    # For when no new keyframes come; `mmdslam run` sets it once the last frame is tracked.
+    refine_all_keyframes: bool = False  # train all keyframes alike, not the recent ones (settable)
     map_file: str = ''                 # PLY ~/load_map reads ('' = output_dir/map.ply)
     diagnostics_period_s: float = 1.0  # /diagnostics period (s, node clock; 0 = off)
 

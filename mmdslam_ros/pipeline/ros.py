@@ -97,9 +97,12 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             if tn.tracker is None:
                 raise RuntimeError('the tracker node received no frame (check the bag topics)')
             tn.tracker.close()
-            # Nothing tracks any more: the mapper's tail may use every core.
-            if not mp.set_torch_threads(os.cpu_count() or 1):
-                warnings.warn('the mapper did not take torch_threads for its tail', stacklevel=2)
+            # Nothing tracks any more: the mapper's tail may use every core, and no new
+            # keyframe comes, so it trains every keyframe alike (the early ones are owed most).
+            if not mp.set_parameters({'torch_threads': os.cpu_count() or 1,
+                                      'refine_all_keyframes': True}):
+                warnings.warn('the mapper did not take torch_threads / refine_all_keyframes '
+                              'for its tail', stacklevel=2)
             t_gba = time.perf_counter()
             global_ba = _final_global_ba(tn) if final_ba else None
             t_gba = time.perf_counter() - t_gba
