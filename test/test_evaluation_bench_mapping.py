@@ -51,6 +51,25 @@ def test_default_bench_feeds_the_mapper_the_trackers_keyframes_and_poses(prepare
     assert res['inputs'] == 'tracker' and res['iterations'] == 24
 
 
+def test_tail_share_trains_every_keyframe_after_the_stream(prepared):
+    # As the mapper node's tail in `mmdslam run`: the last share of the iterations comes
+    # after the last keyframe and samples every keyframe, not the recent window.
+    _, prep = prepared
+    cfg = dataclasses.replace(MapperConfig(), train_scale=0.25, window_size=1, n_random_old=0)
+    n_kf = sum(len(kfs) for kfs, _ in prep.events)
+    assert n_kf >= 2
+    live, _ = bm.train_on_stream(cfg, prep.events, 12 * n_kf)
+    tailed, _ = bm.train_on_stream(cfg, prep.events, 12 * n_kf, tail=6 * n_kf)
+    assert live.iteration == tailed.iteration == 12 * n_kf
+    assert not live.all_keyframes and tailed.all_keyframes
+    # A one-keyframe window trains each keyframe only while it is the latest: the first
+    # gets its evenly spread share; with the tail it gets half of that plus its tail draws.
+    first = min(live.views)
+    assert live.views[first].trained == 12
+    assert tailed.views[first].trained > 6
+    assert bm.run(parse(['--tail-share', '1.0'])) == 2
+
+
 def test_oracle_row_is_labelled_and_trained_on_aligned_ground_truth(prepared):
     args, prep = prepared
     tasks = bm.task_list(args)

@@ -236,15 +236,20 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=None):
+def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=None,
+                    tail: int = 0):
     """Feed a keyframe stream to a fresh mapper, training as the keyframes arrive.
 
-    The iteration budget is spread evenly over the keyframes (the last one takes the
-    remainder); pose corrections are queued as the node would and applied before the
-    next step. Returns (mapper, training seconds).
+    The iteration budget less `tail` is spread evenly over the keyframes (the last one
+    takes the remainder); pose corrections are queued as the node would and applied
+    before the next step. The last `tail` iterations come after the stream and train
+    every keyframe alike (`Mapper.refine_all`), as the mapper node's tail in `mmdslam
+    run`. Returns (mapper, training seconds).
     """
     from mmdslam_ros.mapping.mapper import Mapper
     mapper = Mapper(cfg, device=device)
+    tail = min(max(0, int(tail)), iterations)
+    iterations -= tail
     n_kf = sum(len(kfs) for kfs, _ in events)
     per_kf = np.full(max(n_kf, 1), iterations // max(n_kf, 1))
     per_kf[-1] += iterations - per_kf.sum()
@@ -261,6 +266,11 @@ def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=Non
             train_s += time.perf_counter() - t0
             k += len(kfs)
     mapper.apply_pending()        # corrections after the last step (final poses)
+    if tail:
+        t0 = time.perf_counter()
+        mapper.refine_all(True)
+        mapper.train(tail)
+        train_s += time.perf_counter() - t0
     return mapper, train_s
 
 
@@ -287,7 +297,8 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
                   device=opts['device'], backend=opts['backend'],
                   **({'train_scale': opts['train_scale']} if opts.get('train_scale') else {}))
     events = prep.oracle if inputs == 'oracle' else prep.events
-    mapper, train_s = train_on_stream(cfg, events, iterations, opts['device'])
+    mapper, train_s = train_on_stream(cfg, events, iterations, opts['device'],
+                                      tail=round(iterations * opts.get('tail_share', 0.0)))
     stats = mapper.stats()
     scores = score_views(mapper, prep.views, keep=opts.get('keep', 0))
     if inputs == 'oracle':
@@ -362,7 +373,7 @@ def task_list(args) -> list[tuple]:
 
 def run_opts(args) -> dict:
     """Return the options every run of the bench shares."""
-    return {'iterations': args.iterations, 'refine': args.refine,
+    return {'iterations': args.iterations, 'refine': args.refine, 'tail_share': args.tail_share,
             'train_scale': args.train_scale, 'device': args.device, 'backend': args.backend,
             'threads': args.threads, 'set': set_overrides(args), 'out': args.out, 'keep': 3}
 
@@ -434,6 +445,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='training iterations per run (same for every row)')
     parser.add_argument('--refine', type=int, default=100,
                         help='last iterations without density control or conversion')
+    parser.add_argument('--tail-share', type=float, default=0.0,
+                        help='share of the iterations trained after the last keyframe over '
+                             'every keyframe alike (the tail of `mmdslam run`)')
     parser.add_argument('--presets', nargs='+', default=['default', 'paper'],
                         help="mapper presets side by side: 'default', 'paper' or a YAML file")
     parser.add_argument('--oracle', action='store_true',
@@ -476,6 +490,8 @@ def tracker_config(path: str | None):
 def _check_args(args) -> str | None:
     if args.iterations < 1 or args.frames < 2 or args.jobs < 1 or args.refine < 0:
         return '--iterations, --frames and --jobs must be positive, --refine not negative'
+    if not 0.0 <= args.tail_share < 1.0:
+        return f'--tail-share must be in [0, 1), got {args.tail_share}'
     try:
         set_overrides(args)
         from mmdslam_ros.mapping.presets import load_preset
