@@ -61,7 +61,7 @@ def test_tail_share_trains_every_keyframe_after_the_stream(prepared):
     live, _ = bm.train_on_stream(cfg, prep.events, 12 * n_kf)
     tailed, _ = bm.train_on_stream(cfg, prep.events, 12 * n_kf, tail=6 * n_kf)
     assert live.iteration == tailed.iteration == 12 * n_kf
-    assert not live.all_keyframes and tailed.all_keyframes
+    assert not live.refine_all_keyframes and tailed.refine_all_keyframes
     # A one-keyframe window trains each keyframe only while it is the latest: the first
     # gets its evenly spread share; with the tail it gets half of that plus its tail draws.
     first = min(live.views)

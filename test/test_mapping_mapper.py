@@ -59,20 +59,20 @@ def test_training_raises_held_out_psnr(seq):
 
 def test_refine_all_trains_the_keyframes_the_window_left_behind(seq):
     # A window of the 2 latest keyframes and no random older ones: the first 3 keyframes
-    # are never trained; refine_all trains all 5 and fits the early ones better.
+    # are never trained; refine_all_keyframes trains all 5 and fits the early ones better.
     cfg = MapperConfig(train_scale=1.0, init_stride=2, window_size=2, n_random_old=0)
     early = KEYFRAMES[:3]
 
     def fit(refine_all):
         mapper = Mapper(cfg, device='cpu')
-        mapper.refine_all(refine_all)
+        mapper.refine_all_keyframes = refine_all
         for i in KEYFRAMES:
             mapper.add_keyframe(keyframe(seq, i))
         mapper.train(150)
         trained = [mapper.views[i].trained for i in KEYFRAMES]
         vals = [psnr(mapper.render(seq[i].camera, seq[i].gt_pose)[0], seq[i].color,
                      mask=seq[i].depth > 0) for i in early]
-        return trained, float(np.mean(vals)), mapper.stats()['all_keyframes']
+        return trained, float(np.mean(vals)), mapper.stats()['refine_all_keyframes']
 
     trained, recent_psnr, flag = fit(False)
     assert trained[:3] == [0, 0, 0] and sum(trained) == 150 and flag is False

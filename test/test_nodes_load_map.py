@@ -212,9 +212,9 @@ def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
 def test_refine_all_keyframes_reaches_the_mapper_at_start_and_when_set(nodes):
     from rclpy.parameter import Parameter
     node = nodes['make']('mapper_refine', refine_all_keyframes=True)
-    assert node.mapper.all_keyframes is True         # the start-up value
+    assert node.mapper.refine_all_keyframes is True         # the start-up value
     for on in (False, True, False):
         assert node.set_parameters([Parameter('refine_all_keyframes', value=on)])[0].successful
-        assert node.mapper.all_keyframes is on
-        assert node.stats()['mapper']['all_keyframes'] is on
+        assert node.mapper.refine_all_keyframes is on
+        assert node.stats()['mapper']['refine_all_keyframes'] is on
     assert not node.set_parameters([Parameter('refine_all_keyframes', value=3)])[0].successful

@@ -58,7 +58,7 @@ def test_mapper_saved_ply_and_reached_budget(result):
     assert res['mapper_iterations'] >= PER_KF * res['keyframes_sent']
     assert res['mapper']['n_gaussians'] > 0
     # Once tracking is done the tail trains every keyframe alike (refine_all_keyframes).
-    assert res['mapper']['all_keyframes'] is True
+    assert res['mapper']['refine_all_keyframes'] is True
 
 
 def test_accuracy_and_timings_are_finite(result):

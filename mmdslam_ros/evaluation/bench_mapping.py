@@ -243,7 +243,7 @@ def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=Non
     The iteration budget less `tail` is spread evenly over the keyframes (the last one
     takes the remainder); pose corrections are queued as the node would and applied
     before the next step. The last `tail` iterations come after the stream and train
-    every keyframe alike (`Mapper.refine_all`), as the mapper node's tail in `mmdslam
+    every keyframe alike (`Mapper.refine_all_keyframes`), as the mapper node's tail in `mmdslam
     run`. Returns (mapper, training seconds).
     """
     from mmdslam_ros.mapping.mapper import Mapper
@@ -268,7 +268,7 @@ def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=Non
     mapper.apply_pending()        # corrections after the last step (final poses)
     if tail:
         t0 = time.perf_counter()
-        mapper.refine_all(True)
+        mapper.refine_all_keyframes = True
         mapper.train(tail)
         train_s += time.perf_counter() - t0
     return mapper, train_s

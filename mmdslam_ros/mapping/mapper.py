@@ -171,8 +171,13 @@ class Mapper:
         self._raw: dict[int, tuple] = {}     # views to register again while estimating
         self.level_iterations = [0] * max(1, config.pyramid_levels)
         self.n_cap_pruned = 0
-        # Sample every keyframe alike instead of the recent window (`refine_all`).
-        self.all_keyframes = False
+        # True: every training step draws from all keyframes alike, not the recent window.
+        # Live, the window follows the camera (recent keyframes plus a few random older
+        # ones); once no new keyframes come (the sequence ended, the robot stopped), the
+        # early keyframes are the least trained, and training all alike raises the map's
+        # PSNR over the whole sequence (README, the 7-Scenes run). The mapper node's
+        # parameter of the same name sets it.
+        self.refine_all_keyframes = False
         # Keyframe exposures read from a PLY (a map loaded without its keyframes).
         self._loaded_exposures: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -425,19 +430,9 @@ class Mapper:
                          sh_degree=None if m.sh_degree == 0 else m.sh_degree,
                          background=bg, backend=self.config.backend)
 
-    def refine_all(self, on: bool = True) -> None:
-        """Train on every keyframe alike (True) or on the recent window (False, the default).
-
-        Live, the window follows the camera: recent keyframes plus a few random older
-        ones. Once no new keyframes come (the sequence ended, the robot stopped), the
-        early keyframes have had the fewest iterations; training all of them alike
-        raises the map's PSNR over the whole sequence (README, the 7-Scenes tail).
-        """
-        self.all_keyframes = bool(on)
-
     def _window(self) -> list[int]:
         ids = list(self.views)
-        if self.all_keyframes:
+        if self.refine_all_keyframes:
             return ids
         recent = ids[-self.config.window_size:]
         old = ids[:-self.config.window_size]
@@ -677,7 +672,7 @@ class Mapper:
                     'cap_pruned': self.n_cap_pruned,
                     'peak_rss_mb': peak_rss_mb(),
                     'iterations_per_level': list(self.level_iterations),
-                    'all_keyframes': self.all_keyframes,
+                    'refine_all_keyframes': self.refine_all_keyframes,
                     'color_model': {'scale': self.color_model.scale,
                                     'tx': self.color_model.tx, 'ty': self.color_model.ty},
                     **self.budget.stats(),

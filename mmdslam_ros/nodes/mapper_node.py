@@ -68,7 +68,7 @@ class MapperNode(Node):
         self.assembler = keyframe_topics.BundleAssembler(
             cfg.bundle_timeout_s, warn=lambda m: self.warnings.warn('bundle_dropped', m))
         self.mapper = Mapper(self.mapper_cfg)
-        self.mapper.refine_all(cfg.refine_all_keyframes)
+        self.mapper.refine_all_keyframes = cfg.refine_all_keyframes
         self.counts = collections.Counter()
         self.keyframes: dict[int, Keyframe] = {}       # id -> latest record (for renders)
         self._stamp_to_id: dict[int, int] = {}
@@ -175,7 +175,7 @@ class MapperNode(Node):
                 self._lock.notify_all()
         if 'refine_all_keyframes' in changes:
             # Read by the worker's next step; a bool needs no hand-over.
-            self.mapper.refine_all(changes['refine_all_keyframes'])
+            self.mapper.refine_all_keyframes = bool(changes['refine_all_keyframes'])
 
     @contextlib.contextmanager
     def _train_access(self):
