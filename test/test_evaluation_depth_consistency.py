@@ -104,3 +104,47 @@ def test_bench_refuses_a_trajectory_that_misses_frames(sequence, tmp_path, capsy
                      margin=0.005, max_frames=0)
     assert dc.run(args) == 2
     assert 'no pose within 0.02 s of some frames' in capsys.readouterr().err
+
+
+def turned_short(poses, factor):
+    """The poses with every rotation relative to the first scaled by `factor` (the path kept)."""
+    from mmdslam_ros.geometry import so3_exp, so3_log
+    out = poses.copy()
+    R0 = poses[0, :3, :3]
+    for i in range(len(poses)):
+        out[i, :3, :3] = R0 @ so3_exp(factor * so3_log(R0.T @ poses[i, :3, :3]))
+    return out
+
+
+def test_gap_report_scores_far_pairs_and_measures_a_short_turn(sequence):
+    depths = [sequence[i].depth for i in range(len(sequence))]
+    true = np.array([sequence[i].gt_pose for i in range(len(sequence))])
+    short = turned_short(true, 0.5)
+    g = dc.gap_report(depths, sequence.camera, {'true': true, 'short': short}, gap=10,
+                      reference='true', every=2, stride=2)
+    assert g.pairs.tolist() == [0, 2, 4]
+    assert g.angle_ratio['true'] == pytest.approx(1.0)
+    # Rotations about the first pose halved: the relative angles halve alike.
+    assert g.angle_ratio['short'] == pytest.approx(0.5, abs=0.02)
+    assert np.all(g.residuals['true'] < 0.003)
+    # Half a degree short over 10 frames: three times the depth residual of the truth.
+    assert np.nanmedian(g.residuals['short']) > 2.5 * np.nanmedian(g.residuals['true'])
+    with pytest.raises(ValueError, match='gap 16 needs'):
+        dc.gap_report(depths, sequence.camera, {'true': true}, gap=16, reference='true')
+
+
+def test_bench_gaps_print_residuals_and_the_turn_ratio(sequence, tmp_path, capsys):
+    folder = write_tum_folder(sequence, tmp_path / 'seq', progress=False)
+    stamps = np.array([sequence[i].stamp for i in range(len(sequence))])
+    true = np.array([sequence[i].gt_pose for i in range(len(sequence))])
+    write_tum_trajectory(tmp_path / 'short.txt', stamps, turned_short(true, 0.8))
+    args = Namespace(folder=str(folder), est=[str(tmp_path / 'short.txt')], stride=2,
+                     margin=0.005, max_frames=0, gaps=[5])
+    assert dc.run(args) == 0
+    out = capsys.readouterr().out
+    assert 'pairs 5 frames apart (3 pairs):' in out
+    ratio = float(out.split('turns ')[1].split(' x the ground truth')[0])
+    assert ratio == pytest.approx(0.8, abs=0.03)
+    args.gaps = [40]
+    assert dc.run(args) == 2
+    assert '--gaps 40 needs 1 <= gap < 16 frames' in capsys.readouterr().err

@@ -11,6 +11,12 @@ that no tracker can beat on that sequence.
 
 Pairs whose depth images are identical (a driver or dataset that repeated the last depth)
 are reported apart: their depth says nothing about the motion.
+
+With `--gaps K ...` the same residual is taken over pairs K frames apart (`gap_report`),
+where an estimate's slow drift shows and one noisy ground-truth step does not dominate;
+each estimate also gets the ratio of its rotation angles over those pairs to the ground
+truth's, which exposes a wrong focal length or an unregistered colour camera (angles
+come out short by the ratio of the focal lengths).
 """
 from __future__ import annotations
 
@@ -84,6 +90,51 @@ def consistency(depths: list[np.ndarray], camera: Camera,
     return Consistency(repeated, residuals)
 
 
+def rotation_angle(T: np.ndarray) -> float:
+    """Return the rotation angle (rad) of a [4, 4] transform."""
+    c = 0.5 * (np.trace(T[:3, :3]) - 1.0)
+    return float(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+@dataclass
+class GapReport:
+    """Depth residuals of pairs `gap` frames apart, per trajectory, and rotation ratios."""
+
+    gap: int
+    pairs: np.ndarray                 # [P] first frame of each pair (i, i + gap)
+    residuals: dict[str, np.ndarray]  # name -> [P] median depth residual (m)
+    angle_ratio: dict[str, float]     # name -> sum(angle * gt angle) / sum(gt angle^2)
+
+
+def gap_report(depths: list[np.ndarray], camera: Camera, trajectories: dict[str, np.ndarray],
+               gap: int, reference: str, every: int = 5, stride: int = 4) -> GapReport:
+    """Score pairs (i, i + gap), i = 0, every, ..., under each trajectory.
+
+    Pairs whose two depth images are identical are left out. `angle_ratio` is the
+    least-squares slope of each trajectory's relative rotation angles on `reference`'s
+    (1 for the reference itself; 0.9 for a tracker that turns 10 % too little).
+
+    Raises:
+        ValueError: no pair fits in the sequence (gap >= number of frames) or gap < 1.
+    """
+    n = len(depths)
+    if gap < 1 or gap >= n:
+        raise ValueError(f'gap {gap} needs 1 <= gap < {n} (the number of frames)')
+    first = np.array([i for i in range(0, n - gap, max(1, every))
+                      if not np.array_equal(depths[i], depths[i + gap])], dtype=np.int64)
+    residuals, angles = {}, {}
+    for name, poses in trajectories.items():
+        rel = [np.linalg.inv(poses[i + gap]) @ poses[i] for i in first]
+        residuals[name] = np.array([pair_residual(depths[i], depths[i + gap], T, camera,
+                                                  stride) for i, T in zip(first, rel)])
+        angles[name] = np.array([rotation_angle(T) for T in rel])
+    ref = angles[reference]
+    den = float(np.sum(ref * ref))
+    ratio = {name: (float(np.sum(a * ref)) / den if den > 0 else float('nan'))
+             for name, a in angles.items()}
+    return GapReport(gap, first, residuals, ratio)
+
+
 def worse_steps(c: Consistency, name: str, than: str, margin: float) -> np.ndarray:
     """Pairs i (not repeated) where `name` scores worse than `than` by more than `margin`."""
     a, b = c.residuals[name], c.residuals[than]
@@ -111,6 +162,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='metres by which the ground truth must score worse than an '
                              'estimate for a step to be counted as a ground-truth error')
     parser.add_argument('--max-frames', type=int, default=0, help='first N frames (0 = all)')
+    parser.add_argument('--gaps', type=int, nargs='*', default=[],
+                        help='also score pairs this many frames apart (every 5th frame) '
+                             'and print each estimate\'s rotation-angle ratio to the '
+                             'ground truth over them, e.g. --gaps 10 40 80')
 
 
 def _poses_at(stamps: np.ndarray, path: str) -> np.ndarray:
@@ -167,4 +222,15 @@ def run(args: argparse.Namespace) -> int:
             floor = ate_rmse(stamps, gt, stamps, fixed).rmse
             print(f'  ATE floor from those steps: {100 * floor:.2f} cm (ground truth with '
                   f'them taken from {path}, against the ground truth)')
+    for gap in getattr(args, 'gaps', None) or []:
+        if not 1 <= gap < n:
+            print(f'bench depth-consistency: --gaps {gap} needs 1 <= gap < {n} frames',
+                  file=sys.stderr)
+            return 2
+        g = gap_report(depths, seq.camera, trajs, gap, 'ground truth', stride=args.stride)
+        print(f'pairs {gap} frames apart ({len(g.pairs)} pairs):')
+        for name, r in g.residuals.items():
+            turn = ('' if name == 'ground truth' else
+                    f', turns {g.angle_ratio[name]:.3f} x the ground truth\'s angle')
+            print(f'  {name}: median depth residual {1000 * np.nanmedian(r):.2f} mm{turn}')
     return 0
