@@ -210,3 +210,36 @@ def test_bad_parameters_are_refused_with_the_parameter_named():
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_a_registered_colour_camera_is_not_taken_for_a_camera_info_change():
+    """With color_registration on, the tracker works in the colour camera (its own
+    intrinsics); camera_info keeps the sensor's, and must not read as a changed camera."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from mmdslam_ros.nodes.tracker_node import TrackerNode
+    seq = SyntheticSequence(SyntheticConfig(width=320, height=240, n_frames=6, fps=10.0))
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = TrackerNode(context=context, parameter_overrides=[
+            Parameter('color_registration', value='fixed'),
+            Parameter('color_scale', value=0.95), Parameter('color_shift_x', value=4.0),
+            Parameter('use_loop_closing', value=False),
+            Parameter('local_mapping_thread', value=False)])
+        for i in range(len(seq)):
+            f = seq[i]
+            t = f.stamp
+            node._process(int(round(t * 1e9)), image_to_msg(f.color, 'rgb8', t, 'camera'),
+                          image_to_msg(f.depth, '32FC1', t, 'camera'),
+                          camera_to_camera_info(f.camera, t, 'camera'))
+        assert node.tracker.camera != seq.camera            # tracking the colour camera
+        assert node.tracker.camera.fx == pytest.approx(0.95 * seq.camera.fx)
+        assert node.state()['warnings'].get('camera_changed', 0) == 0
+        assert node.counts['frames_tracked'] == len(seq)
+        assert node.last_state == 'ok'
+        node.tracker.close()
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

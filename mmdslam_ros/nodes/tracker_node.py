@@ -270,7 +270,7 @@ class TrackerNode(Node):
             return
         if self.tracker is None:
             self.tracker = Tracker(frame.camera, self.tracker_cfg)
-        elif frame.camera != self.tracker.camera:
+        elif frame.camera != self.tracker.input_camera:
             self.warnings.warn('camera_changed',
                                f'camera_info changed to {frame.camera} mid-run; frames '
                                'dropped (call ~/reset to start over with it)')
