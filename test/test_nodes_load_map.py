@@ -172,11 +172,21 @@ def test_save_map_does_not_wait_behind_training_that_never_stops(nodes):
     while len(started) < 3 and time.monotonic() < end:
         time.sleep(0.01)
     assert len(started) >= 3, 'the worker did not train on its own'
+    locked = []
+    real_save = node.mapper.save_ply
+
+    def timed_save(path):
+        locked.append(time.monotonic())          # save_ply runs under the training lock
+        real_save(path)
+    node.mapper.save_ply = timed_save
     for _ in range(3):
-        before = len(started)
+        called = time.monotonic()
         path = node.save_map()
         assert path.is_file()
-        assert len(started) - before <= 1     # at most a chunk that began as save was called
+        # Chunks that began after the call and before the save got the lock are chunks
+        # the save waited behind: none, or one that began as the save was called.
+        behind = [t for t in started if called < t < locked[-1]]
+        assert len(behind) <= 1, (len(behind), locked[-1] - called)
 
 
 def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
