@@ -64,13 +64,15 @@ def test_tracker_tracks_in_the_registered_colour_camera(boxes):
     # the tracker does not know, 0.22 cm with the colour camera's model.
     assert off > 0.008
     assert fixed < 0.0035 and fixed < 1.5 * base + 0.0005
-    # Keyframes carry registered depth and the colour camera (what the mapper trains on).
+    # Keyframes go to the mapper as the sensor gave them: its camera and its depth
+    # (cleaned, not registered); the mapper registers them itself, so the map's colour
+    # camera is found from the sensor camera whether or not tracking registered.
     kf = tracker.pop_keyframes()[0]
-    assert kf.camera == c
+    assert kf.camera == camera
     cfg = tracker.cfg
-    want = register_depth(clean_depth(unregistered[0].depth, cfg.depth_min, cfg.depth_max),
-                          tracker.color_model, camera)
-    assert np.array_equal(kf.depth, want) and not np.array_equal(kf.depth, registered[0].depth)
+    want = clean_depth(unregistered[0].depth, cfg.depth_min, cfg.depth_max)
+    assert np.array_equal(kf.depth, want)
+    assert not np.array_equal(want, register_depth(want, tracker.color_model, camera))
 
 
 def _boxes_frame(camera, seed=0):

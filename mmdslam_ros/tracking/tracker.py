@@ -122,6 +122,7 @@ class Tracker:
         self._velocity = np.eye(4)                  # T_c(k) c(k-1)
         self._last_stamp: float | None = None
         self._prev_depth: np.ndarray | None = None
+        self._sensor_depth: np.ndarray | None = None  # this frame's depth before registration
         self._stale = False
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
@@ -262,7 +263,9 @@ class Tracker:
                                      'pixels are valid (NaN, zero or out of range)', t0)
         if self._estimate_pending and not self._initialised:
             self._estimate_color_model(np.ascontiguousarray(frame.color), depth)
-        # Depth seen by another camera than colour: look it up where colour sees it.
+        # Depth seen by another camera than colour: look it up where colour sees it. The
+        # mapper gets keyframes as the sensor gave them (it registers them itself).
+        self._sensor_depth = depth
         depth = registration.register_depth(depth, self.color_model, self.input_camera)
         gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
         # Lines, their 3D fit and their LBD descriptors come from the extractor's worker
@@ -383,7 +386,13 @@ class Tracker:
         pid = kf.point_lm[kf.point_lm >= 0]
         lid = kf.line_lm[kf.line_lm >= 0]
         pts, lns = self.map.points, self.map.lines
-        return Keyframe(kf.id, kf.stamp, kf.color, kf.depth, kf.camera, kf.T_wc.copy(),
+        # The colour camera shares the depth camera's pose (registration.ColorModel), so
+        # the keyframe goes out in the sensor's camera with the sensor's depth: the mapper
+        # trains and renders every sensor camera alike whether or not tracking registered.
+        depth, camera = kf.depth, kf.camera
+        if not self.color_model.is_identity and self._sensor_depth is not None:
+            depth, camera = self._sensor_depth, self.input_camera
+        return Keyframe(kf.id, kf.stamp, kf.color, depth, camera, kf.T_wc.copy(),
                         pid.astype(np.int64), pts.pos[pid].copy(), pts.color[pid].copy(),
                         lid.astype(np.int64),
                         np.stack([lns.P[lid], lns.Q[lid]], axis=1).reshape(-1, 2, 3))
