@@ -247,11 +247,15 @@ def test_lines_extracted_on_the_worker_thread_equal_a_sequential_extraction(extr
     gray = cv2.cvtColor(frames[1].color, cv2.COLOR_RGB2GRAY)
     depth = clean_depth(frames[1].depth, 0.1, 8.0)
     feats = extractor.extract(gray, depth)
+    # Wait for the worker before extracting again on this thread: an extractor's EDLines
+    # and LBD objects are not to be used from two threads at once (the tracker only ever
+    # calls `extract`, whose one worker runs the frames' lines in turn).
+    threaded = feats.lines
     points, lines = extractor.extract_points(gray, depth), extractor.extract_lines(gray, depth)
-    assert len(feats.lines) == len(lines) >= 10
+    assert len(threaded) == len(lines) >= 10
     for a, b in ((feats.points.uv, points.uv), (feats.points.desc, points.desc),
-                 (feats.points.depth, points.depth), (feats.lines.seg, lines.seg),
-                 (feats.lines.desc, lines.desc), (feats.lines.P_c, lines.P_c)):
+                 (feats.points.depth, points.depth), (threaded.seg, lines.seg),
+                 (threaded.desc, lines.desc), (threaded.P_c, lines.P_c)):
         np.testing.assert_array_equal(a, b)
 
 
