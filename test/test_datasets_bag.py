@@ -223,7 +223,7 @@ def test_convert_command_writes_bag(tmp_path, capsys):
     import argparse
 
     from test_datasets_readers import make_tum
-    folder, stamps, _ = make_tum(tmp_path, n=3)
+    folder, stamps, _ = make_tum(tmp_path, name='rgbd_dataset_freiburg2_xyz', n=3)
     parser = argparse.ArgumentParser()
     convert.add_arguments(parser)
     args = parser.parse_args(['auto', str(folder), str(tmp_path / 'tum.bag'), '--no-progress',
@@ -233,6 +233,10 @@ def test_convert_command_writes_bag(tmp_path, capsys):
     with BagSequence(tmp_path / 'tum.bag') as seq:
         assert len(seq) == 2 and seq.camera.fx == 520.9
         np.testing.assert_allclose(seq.stamps, stamps[:2], atol=1e-9)
+        # freiburg2 frames are undistorted on reading; the bag holds them as read, with a
+        # pinhole camera_info, so reading it does not undistort them again.
+        from mmdslam_ros.datasets.tum import TUMSequence
+        np.testing.assert_array_equal(seq[1].color, TUMSequence(folder)[1].color)
     assert convert.run(args) == 2  # exists
     assert 'already exists' in capsys.readouterr().err
     args = parser.parse_args(['tum', str(folder), str(folder), '--overwrite'])

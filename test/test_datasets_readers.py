@@ -49,7 +49,7 @@ def _poses(n: int) -> list[np.ndarray]:
             for i in range(n)]
 
 
-def make_tum(root: Path, name='rgbd_dataset_freiburg2_xyz', n=4, far_depth_index=None,
+def make_tum(root: Path, name='rgbd_dataset_freiburg3_office', n=4, far_depth_index=None,
              w=640, h=480):
     """Write a TUM folder; depth stamps jittered by a few ms, optionally one 25 ms away."""
     folder = root / name
@@ -119,7 +119,8 @@ def test_tum_reads_values_units_and_groundtruth(tmp_path):
         assert frame.depth[0, 0] == 0.0
         # groundtruth.txt stamps are rounded to 0.1 ms, so the pose is interpolated.
         np.testing.assert_allclose(frame.gt_pose, poses[i], atol=2e-3)
-    assert seq.camera == Camera(520.9, 521.0, 325.1, 249.7, 640, 480)
+    assert seq.camera == Camera(535.4, 539.2, 320.1, 247.6, 640, 480)
+    assert seq.distortion is None          # freiburg3's images are undistorted already
 
 
 def test_tum_association_drops_far_depth(tmp_path):
@@ -136,6 +137,39 @@ def test_associate_is_one_to_one_and_greedy():
     # 0.010 takes 0.008 (diff 2 ms) before 0.0 can; 0.0 is then 30.1 ms from 0.0301: unpaired.
     assert associate(first, second, 0.02) == [(1, 0)]
     assert associate(first, second, 0.031) == [(0, 1), (1, 0)]
+
+
+@pytest.mark.parametrize('index', [1, 2])
+def test_tum_freiburg1_and_2_frames_come_out_undistorted(tmp_path, index):
+    from mmdslam_ros.undistortion import Undistorter
+    folder, _, _ = make_tum(tmp_path, name=f'rgbd_dataset_freiburg{index}_desk', n=2)
+    seq = TUMSequence(folder)
+    assert seq.distortion is not None and seq.distortion[0] > 0.2   # TUM's k1
+    raw = TUMSequence(folder, camera=seq.camera)                    # no distortion given
+    assert raw.distortion is None
+    und = Undistorter(seq.camera, seq.distortion)
+    f, r = seq[1], raw[1]
+    np.testing.assert_array_equal(r.color, _color(1, 640, 480))
+    np.testing.assert_array_equal(f.color, und.color(r.color))
+    np.testing.assert_array_equal(f.depth, und.depth(r.depth))
+    assert not np.array_equal(f.color, r.color)
+    # Depth is moved, never blended: every undistorted value is one of the raw values.
+    assert np.isin(f.depth[f.depth > 0], r.depth).all()
+
+
+def test_tum_camera_yaml_distortion_is_read_and_checked(tmp_path):
+    folder, _, _ = make_tum(tmp_path, name='my_recording', n=2)
+    base = 'fx: 500\nfy: 500\ncx: 320\ncy: 240\nwidth: 640\nheight: 480\n'
+    (folder / 'camera.yaml').write_text(base + 'distortion: [0.1, -0.2, 0, 0, 0.05]\n')
+    np.testing.assert_allclose(TUMSequence(folder).distortion, [0.1, -0.2, 0, 0, 0.05])
+    (folder / 'camera.yaml').write_text(base + 'distortion: [0, 0, 0, 0, 0]\n')
+    assert TUMSequence(folder).distortion is None
+    (folder / 'camera.yaml').write_text(base + 'distortion: [0.1, 0.2, 0.3]\n')
+    with pytest.raises(DatasetError, match='distortion has 3 coefficients'):
+        TUMSequence(folder)
+    (folder / 'camera.yaml').write_text(base + 'distortion: [0.1, .nan, 0, 0]\n')
+    with pytest.raises(DatasetError, match='not all finite'):
+        TUMSequence(folder)
 
 
 @pytest.mark.parametrize('index,expected', [(1, 517.3), (2, 520.9), (3, 535.4)])

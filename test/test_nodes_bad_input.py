@@ -243,3 +243,36 @@ def test_a_registered_colour_camera_is_not_taken_for_a_camera_info_change():
         node.destroy_node()
     finally:
         rclpy.try_shutdown(context=context)
+
+
+def test_camera_info_distortion_is_undistorted_or_named_when_unusable():
+    """A CameraInfo with plumb-bob D: frames are undistorted into the pinhole image of K
+    before tracking; a model the package does not undistort is warned about by name."""
+    import rclpy
+
+    from mmdslam_ros.nodes.tracker_node import TrackerNode
+    from mmdslam_ros.undistortion import Undistorter
+    seq = SyntheticSequence(SyntheticConfig(width=320, height=240, n_frames=2, fps=10.0))
+    f = seq[1]
+    d = [0.2624, -0.9531, -0.0054, 0.0026, 1.1633]
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = TrackerNode(context=context)
+        color = image_to_msg(f.color, 'rgb8', f.stamp, 'camera')
+        depth = image_to_msg(f.depth, '32FC1', f.stamp, 'camera')
+        info = camera_to_camera_info(f.camera, f.stamp, 'camera')
+        info.d = d
+        frame = node._to_frame(1, color, depth, info)
+        und = Undistorter(f.camera, d)
+        np.testing.assert_array_equal(frame.color, und.color(f.color))
+        np.testing.assert_array_equal(frame.depth, und.depth(f.depth))
+        assert frame.camera == f.camera
+        info.distortion_model = 'equidistant'
+        info.d = [0.1, 0.0, 0.0, 0.0]
+        frame = node._to_frame(2, color, depth, info)
+        np.testing.assert_array_equal(frame.color, f.color)
+        assert node.state()['warnings'].get('distortion_ignored', 0) == 1
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

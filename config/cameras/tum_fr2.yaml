@@ -6,3 +6,6 @@ cy: 249.7
 width: 640
 height: 480
 depth_scale: 5000.0
+# TUM's published plumb-bob coefficients [k1, k2, p1, p2, k3] of the freiburg2 colour images
+# (the depth is registered to them): frames are undistorted on reading.
+distortion: [0.2312, -0.7849, -0.0033, -0.0001, 0.9172]

@@ -26,6 +26,7 @@ from mmdslam_ros.datasets.tum import associate, interpolate_poses
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat
 from mmdslam_ros.progress import is_terminal
+from mmdslam_ros.undistortion import undistorter_for
 
 FRAME_ID = 'camera_color_optical_frame'
 MAP_FRAME = 'map'
@@ -374,11 +375,15 @@ class BagSequence(FrameSequence):
         if K[0, 0] <= 0 or K[1, 1] <= 0 or msg.width == 0 or msg.height == 0:
             raise DatasetError(self.path, f'camera_info on {self.topics.camera_info!r} is '
                                f'empty (K={K.reshape(-1).tolist()}, {msg.width}x{msg.height})')
+        camera = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(msg.width), int(msg.height))
+        self._undistort = None
         if np.any(np.asarray(msg.d) != 0):
-            warnings.warn(f'{self.path}: camera_info has non-zero distortion '
-                          f'({msg.distortion_model}); images are used as they are',
-                          stacklevel=4)
-        return Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(msg.width), int(msg.height))
+            try:
+                self._undistort = undistorter_for(camera, msg.distortion_model, msg.d)
+            except ValueError as exc:
+                warnings.warn(f'{self.path}: camera_info distortion is not usable ({exc}); '
+                              'images are used as they are', stacklevel=4)
+        return camera
 
     def _fetch(self, conns: list, log_ns: int, header_ns: int):
         # A log time can be shared by several messages of a topic: pick ours by its stamp.
@@ -418,6 +423,8 @@ class BagSequence(FrameSequence):
             if image.shape[:2] != size:
                 raise DatasetError(self.path, f'topic {topic!r} image is {image.shape[1]}x'
                                    f'{image.shape[0]}, camera_info says {size[1]}x{size[0]}')
+        if getattr(self, '_undistort', None) is not None:
+            color, depth = self._undistort.color(color), self._undistort.depth(depth)
         return color, depth
 
     def close(self) -> None:

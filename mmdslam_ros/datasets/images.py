@@ -162,6 +162,36 @@ def read_camera_yaml(path: str | Path) -> tuple[Camera, float | None]:
     return camera, scale
 
 
+def read_camera_distortion(path: str | Path) -> np.ndarray | None:
+    """Return the optional `distortion: [k1, k2, p1, p2, k3]` of a camera file (None: none).
+
+    Raises:
+        DatasetError: the file cannot be read or the coefficients are not 4, 5 or 8
+            finite numbers.
+    """
+    from mmdslam_ros.undistortion import check_coefficients
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DatasetError(path, f'cannot read camera file: {exc}') from None
+    if not isinstance(data, dict) or data.get('distortion') is None:
+        return None
+    try:
+        return check_coefficients(data['distortion'])
+    except ValueError as exc:
+        raise DatasetError(path, f'camera file key distortion: {exc}') from None
+
+
+def shipped_camera_file(name: str) -> Path:
+    """Return the path of `config/cameras/<name>.yaml` shipped with the package."""
+    from mmdslam_ros.ros_env import find_config_file
+    try:
+        return Path(find_config_file(f'cameras/{name}.yaml'))
+    except FileNotFoundError as exc:
+        raise DatasetError(f'config/cameras/{name}.yaml', str(exc)) from None
+
+
 def shipped_camera(name: str) -> tuple[Camera, float | None]:
     """Return the camera of `config/cameras/<name>.yaml` shipped with the package."""
     from mmdslam_ros.ros_env import find_config_file

@@ -16,11 +16,13 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import (
+    read_camera_distortion,
     read_camera_yaml,
-    shipped_camera,
+    shipped_camera_file,
 )
 from mmdslam_ros.datasets.sequence import FrameSequence
 from mmdslam_ros.geometry import pose_from_tum, quat_to_rotation, rotation_to_quat
+from mmdslam_ros.undistortion import Undistorter, check_coefficients
 
 TUM_DEPTH_SCALE = 5000.0
 
@@ -178,19 +180,25 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 def freiburg_camera(folder: Path) -> tuple[Camera, float | None]:
     """Pick the published freiburg1/2/3 intrinsics from a TUM folder name."""
+    return read_camera_yaml(freiburg_camera_file(folder))
+
+
+def freiburg_camera_file(folder: Path) -> Path:
+    """Return the shipped camera file (intrinsics, distortion) of a TUM folder name."""
     match = re.search(r'freiburg([123])', folder.resolve().name)
     if not match:
         raise DatasetError(folder, 'cannot tell the camera: pass a Camera, add camera.yaml '
                            '(fx fy cx cy width height depth_scale) to the folder, or keep '
                            'the TUM name (rgbd_dataset_freiburg{1,2,3}_...)')
-    return shipped_camera(f'tum_fr{match.group(1)}')
+    return shipped_camera_file(f'tum_fr{match.group(1)}')
 
 
 class TUMSequence(FrameSequence):
     """A TUM RGB-D sequence folder, read lazily in the sequence protocol."""
 
     def __init__(self, path: str | Path, camera: Camera | None = None, max_dt: float = 0.02,
-                 depth_scale: float | None = None, strict: bool = False):
+                 depth_scale: float | None = None, strict: bool = False,
+                 distortion=None):
         """Index the folder: lists, association, ground truth and intrinsics.
 
         Args:
@@ -201,6 +209,10 @@ class TUMSequence(FrameSequence):
             depth_scale: PNG value per metre; else camera.yaml's, else 5000.
             strict: raise on the first unreadable image instead of skipping its frame
                 with a SkippedFrameWarning (see `FrameSequence`).
+            distortion: OpenCV coefficients [k1, k2, p1, p2(, k3)] of the images; else,
+                without `camera`, the camera file's `distortion` (freiburg1 and 2 ship
+                TUM's). Frames come out undistorted into the pinhole image of the same K
+                (`mmdslam_ros.undistortion`), depth by nearest pixel.
         """
         self.path = Path(path)
         if not self.path.is_dir():
@@ -227,8 +239,20 @@ class TUMSequence(FrameSequence):
         yaml_scale = None
         if camera is None:
             cam_file = self.path / 'camera.yaml'
-            camera, yaml_scale = (read_camera_yaml(cam_file) if cam_file.is_file()
-                                  else freiburg_camera(self.path))
+            if not cam_file.is_file():
+                cam_file = freiburg_camera_file(self.path)
+            camera, yaml_scale = read_camera_yaml(cam_file)
+            if distortion is None:
+                distortion = read_camera_distortion(cam_file)
         self.camera = camera
+        self.distortion = None if distortion is None else check_coefficients(distortion)
+        self._undistort = (None if self.distortion is None
+                           else Undistorter(camera, self.distortion))
         self.depth_scale = float(depth_scale or yaml_scale or TUM_DEPTH_SCALE)
         self._skip_unreadable(strict)
+
+    def _images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        color, depth = super()._images(i)
+        if self._undistort is not None:
+            color, depth = self._undistort.color(color), self._undistort.depth(depth)
+        return color, depth

@@ -74,6 +74,7 @@ from mmdslam_ros.nodes.tf_broadcast import TfBroadcaster
 from mmdslam_ros.tf_tree import Rep105Frames, transform_from_xyz_rpy
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
+from mmdslam_ros.undistortion import undistorter_for
 
 COLOR_ENCODINGS = ('rgb8', 'bgr8', 'mono8')
 DEPTH_ENCODINGS = ('16UC1', 'mono16', '32FC1')
@@ -93,6 +94,8 @@ class TrackerNode(Node):
         self.sync = StampSynchronizer(cfg.approx_sync, cfg.approx_sync_max_interval,
                                       cfg.queue_size)
         self.tracker: Tracker | None = None
+        self._undistort_key = None             # (camera, model, D) the undistorter is for
+        self._undistorter = None
         self.camera_info: CameraInfo | None = None
         self.counts = collections.Counter()   # frames_in, frames_tracked, keyframes_sent, ...
         self.last_state = 'waiting'
@@ -325,8 +328,24 @@ class TrackerNode(Node):
         if bad:
             self.warnings.warn('invalid_depth', f'{bad} depth pixels are NaN, inf or '
                                'negative; treated as invalid')
+        undistort = self._undistorter_for(camera, info)
+        if undistort is not None:
+            # Tracking and mapping model a pinhole camera: the images of K without D.
+            color, depth = undistort.color(color), undistort.depth(depth)
         return RGBDFrame(stamp=ns * 1e-9, color=color, depth=depth, camera=camera,
                          index=self.counts['frames_tracked'])
+
+    def _undistorter_for(self, camera, info: CameraInfo):
+        key = (camera, info.distortion_model, tuple(float(v) for v in info.d))
+        if key != self._undistort_key:
+            self._undistort_key = key
+            try:
+                self._undistorter = undistorter_for(camera, info.distortion_model, key[2])
+            except ValueError as exc:
+                self._undistorter = None
+                self.warnings.warn('distortion_ignored', f'camera_info distortion is not '
+                                   f'usable ({exc}); images are used as they are')
+        return self._undistorter
 
     # --- output --------------------------------------------------------------------------------
     def _publish_keyframes(self) -> None:
