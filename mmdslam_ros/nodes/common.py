@@ -108,6 +108,26 @@ def publish_unless_shutting_down(node, publisher, msg) -> bool:
         return False
 
 
+def shutdown_executor(executor, timeout_s: float) -> bool:
+    """Stop an rclpy executor and wait up to `timeout_s` for the callbacks it is running.
+
+    rclpy 7.1's `Executor.shutdown(timeout_sec)` returns without waiting: it tests the
+    shutdown flag it has just set. The executor's own work tracker tells when the running
+    callbacks are done (private in rclpy, so looked up defensively), and a
+    MultiThreadedExecutor's thread pool is shut down after them.
+
+    Returns:
+        True when no callback was still running at the end.
+    """
+    executor.shutdown(timeout_sec=0.0)
+    tracker = getattr(executor, '_work_tracker', None)
+    done = bool(tracker.wait(timeout_s)) if hasattr(tracker, 'wait') else True
+    pool = getattr(executor, '_executor', None)
+    if done and hasattr(pool, 'shutdown'):
+        pool.shutdown(wait=True)
+    return done
+
+
 def spin_node(node_cls, argv: list[str] | None) -> int:
     """Run one node the Jazzy way until Ctrl-C or an external shutdown."""
     from rclpy.exceptions import ParameterException
@@ -127,9 +147,11 @@ def spin_node(node_cls, argv: list[str] | None) -> int:
         pass
     finally:
         if executor is not None:
-            # Let callbacks still running finish before the node goes: a timer that
-            # publishes into a destroyed node would only leave an error in the log.
-            executor.shutdown(timeout_sec=5.0)
+            # Let callbacks still running finish before the node goes: a callback that
+            # publishes into a destroyed node can crash the process.
+            if not shutdown_executor(executor, 60.0):
+                print(f'{node_cls.__name__}: callbacks still running after 60 s',
+                      file=sys.stderr)
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -85,7 +85,10 @@ class InProcessSlam:
 
     def __exit__(self, *exc) -> None:
         import rclpy
-        self.executor.shutdown(timeout_sec=5.0)
+
+        from mmdslam_ros.nodes.common import shutdown_executor
+        # Callbacks still running must end before their nodes are destroyed.
+        shutdown_executor(self.executor, 60.0)
         for node in reversed(self.nodes):
             node.destroy_node()
         rclpy.try_shutdown(context=self.context)
