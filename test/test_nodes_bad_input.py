@@ -81,7 +81,8 @@ def system():
             time.sleep(0.05)
         yield {'seq': seq, 'tracker': tracker, 'pubs': pubs, 'got': got, 'lock': lock}
     finally:
-        executor.shutdown(timeout_sec=5.0)
+        from mmdslam_ros.nodes.common import shutdown_executor
+        shutdown_executor(executor, 30.0)      # callbacks end before the nodes go
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown(context=context)

@@ -116,7 +116,8 @@ def test_tracker_and_mapper_processes_exchange_every_keyframe(tmp_path):
     finally:
         for name, p in procs.items():
             codes[name] = _stop(p)
-        executor.shutdown(timeout_sec=2.0)
+        from mmdslam_ros.nodes.common import shutdown_executor
+        shutdown_executor(executor, 30.0)      # callbacks end before the nodes go
         node.destroy_node()
         rclpy.try_shutdown(context=context)
         for f in logs.values():
