@@ -91,3 +91,10 @@ tracker:
     global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
     pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: 20             # LM iterations of the loop pose graph
+    dense_gaps: 2
+    dense_sigma_m: 0.003                  # std of an ICP edge: translation (m)
+    dense_sigma_deg: 0.15                 # ... rotation (degrees)
+    dense_odometry_sigma_m: 0.0025        # std of a BA relative pose: translation (m)
+    dense_odometry_sigma_deg: 0.15        # ... rotation (degrees)
+    dense_max_step_m: 0.05                # an ICP edge this far from the BA's is dropped (m)
+    dense_max_step_deg: 3.0               # ... or this far in rotation (degrees)

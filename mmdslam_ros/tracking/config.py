@@ -82,3 +82,13 @@ class TrackerConfig:
     global_ba_iterations: int = 10      # LM iterations of global BA (eq. 8)
     pose_graph_backend: str = 'gtsam'   # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: int = 20     # LM iterations of the loop pose graph
+    # Dense keyframe edges after global BA (tracking/dense_refine.py): point-to-plane ICP
+    # of each keyframe's depth onto its next dense_gaps keyframes (0 = off), in a pose
+    # graph with the BA's relative poses (their std below).
+    dense_gaps: int = 2
+    dense_sigma_m: float = 0.003            # std of an ICP edge: translation (m)
+    dense_sigma_deg: float = 0.15           # ... rotation (degrees)
+    dense_odometry_sigma_m: float = 0.0025  # std of a BA relative pose: translation (m)
+    dense_odometry_sigma_deg: float = 0.15  # ... rotation (degrees)
+    dense_max_step_m: float = 0.05      # an ICP edge this far from the BA's is dropped (m)
+    dense_max_step_deg: float = 3.0     # ... or this far in rotation (degrees)

@@ -97,6 +97,21 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
             'time_ms': 1e3 * (time.perf_counter() - t0), 'message': ''}
 
 
+def move_landmarks(map_: Map, corr: dict, n_pts: int, n_lns: int) -> None:
+    """Move the first n_pts points and n_lns lines with their creating keyframe's
+    correction C = T_wc_new @ inv(T_wc_old) in `corr` {keyframe id: C} (others stay)."""
+    C = np.tile(np.eye(4), (max(corr) + 1, 1, 1))
+    for i, c in corr.items():
+        C[i] = c
+    for table, n, cols in ((map_.points, n_pts, ('pos',)), (map_.lines, n_lns, ('P', 'Q'))):
+        first = table.first_kf[:n]
+        ok = np.flatnonzero(table.alive[:n] & (first <= max(corr)))
+        Ck = C[first[ok]]
+        for c in cols:
+            X = table._cols[c][ok]
+            table._cols[c][ok] = np.einsum('nij,nj->ni', Ck[:, :3, :3], X) + Ck[:, :3, 3]
+
+
 def propagate_corrections(map_: Map, corr: dict, optimised: list[int], n_pts: int,
                           n_lns: int) -> None:
     """Move keyframes and landmarks added during an optimisation with their parent's fix.

@@ -41,7 +41,11 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.config import TrackerConfig
-from mmdslam_ros.tracking.global_ba import global_bundle_adjust, propagate_corrections
+from mmdslam_ros.tracking.global_ba import (
+    global_bundle_adjust,
+    move_landmarks,
+    propagate_corrections,
+)
 from mmdslam_ros.tracking.landmarks import KeyFrame, Map
 from mmdslam_ros.tracking.matching import match_brute_force, match_by_projection, match_lines
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary, bow_score
@@ -266,17 +270,7 @@ class LoopCloser:
         return graph, ids, len(self.map.points), len(self.map.lines)
 
     def _move_landmarks(self, corr: dict, n_pts: int, n_lns: int) -> None:
-        C = np.tile(np.eye(4), (max(corr) + 1, 1, 1))
-        for i, c in corr.items():
-            C[i] = c
-        for table, n, cols in ((self.map.points, n_pts, ('pos',)),
-                               (self.map.lines, n_lns, ('P', 'Q'))):
-            first = table.first_kf[:n]
-            ok = np.flatnonzero(table.alive[:n] & (first <= max(corr)))
-            Ck = C[first[ok]]
-            for c in cols:
-                X = table._cols[c][ok]
-                table._cols[c][ok] = np.einsum('nij,nj->ni', Ck[:, :3, :3], X) + Ck[:, :3, 3]
+        move_landmarks(self.map, corr, n_pts, n_lns)
 
     def _fuse(self, kf: KeyFrame, cand: int) -> tuple[int, int]:
         """Replace the landmarks duplicated around the loop by the old ones; return counts."""

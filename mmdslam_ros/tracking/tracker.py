@@ -31,6 +31,7 @@ from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.dense_refine import refine_keyframes
 from mmdslam_ros.tracking.features import (
     FeatureExtractor,
     FrameFeatures,
@@ -196,15 +197,23 @@ class Tracker:
         Waits for a global BA already running (after a loop), not for tracking or local
         BA. The new keyframe poses reach the mapper through `pop_pose_corrections`.
 
+        After it, with `dense_gaps` > 0, ICP edges between neighbouring keyframes refine
+        the keyframes in a pose graph (`tracking.dense_refine`).
+
         Returns:
             The report of `global_ba.global_bundle_adjust` (ok, keyframes, points, lines,
-            iterations, initial_cost, final_cost, time_ms, message).
+            iterations, initial_cost, final_cost, time_ms, message), with the dense
+            refinement's report under 'dense' (None when it did not run).
         """
         with self._mapper.global_lock:
             report = global_bundle_adjust(self.map, self.camera, self.cfg)
+            # Dense depth edges between neighbouring keyframes (dense_refine.py).
+            dense = (refine_keyframes(self.map, self.camera, self.cfg, self._mapper.ba_lock)
+                     if report['ok'] and self.cfg.dense_gaps > 0 else None)
+        report['dense'] = dense
         if report['ok']:
             self._own_gba[0] += 1
-            self._own_gba[1] += report['time_ms']
+            self._own_gba[1] += report['time_ms'] + (dense['time_ms'] if dense else 0.0)
             self._mapper.publish_corrections()
         self._after_mapping()
         return report

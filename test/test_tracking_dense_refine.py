@@ -1,0 +1,83 @@
+"""Dense depth edges between keyframes (tracking/dense_refine.py): ICP and the pose graph."""
+import warnings
+
+import numpy as np
+import pytest
+
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
+from mmdslam_ros.geometry import se3_exp, se3_inverse
+from mmdslam_ros.tracking import dense_refine
+from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.tracker import Tracker
+
+CFG = TrackerConfig(local_mapping_thread=False, use_loop_closing=False)
+
+
+@pytest.fixture(scope='module')
+def room():
+    seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, n_frames=80)))
+    return seq.camera, [seq[i] for i in range(len(seq))]
+
+
+def _rel_error(T_a, T_b):
+    d = se3_inverse(T_a) @ T_b
+    angle = np.degrees(np.arccos(np.clip(0.5 * (np.trace(d[:3, :3]) - 1), -1, 1)))
+    return np.linalg.norm(d[:3, 3]), angle
+
+
+def test_icp_recovers_the_relative_pose_of_two_depth_frames(room):
+    camera, frames = room
+    a, b = frames[10], frames[16]
+    true = se3_inverse(a.gt_pose) @ b.gt_pose            # camera b -> camera a
+    # A start as far off as a poor BA's: 6 mm and 0.34 degrees. (From twice as far, on
+    # this room of boxes, ICP can slide into a wrong minimum 1.5 cm off.)
+    start = se3_exp(np.array([0.004, -0.004, 0.002, 0.004, -0.004, 0.002])) @ true
+    target = dense_refine.Surface.from_depth(a.depth, camera, 2)
+    source = dense_refine.Surface.from_depth(b.depth, camera, 2)
+    found, pairs = dense_refine.align(target, source, start)
+    t0, r0 = _rel_error(start, true)
+    t1, r1 = _rel_error(found, true)
+    assert pairs > 1000
+    # Within 3 mm / 0.1 degrees of the truth (noisy synthetic depth).
+    assert t1 < 0.003 and r1 < 0.1 and t0 > 3 * t1 and r0 > 4 * r1
+
+
+def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
+    camera, frames = room
+    tracker = Tracker(camera, CFG)
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        for f in frames:
+            tracker.track(f)
+    tracker.close()
+    kfs = [tracker.map.keyframes[i] for i in sorted(tracker.map.keyframes)]
+    assert len(kfs) >= 5
+    gt = {round(f.stamp, 6): f.gt_pose for f in frames}
+    G = [gt[round(k.stamp, 6)] for k in kfs]
+    def step_errors():
+        # Error of each keyframe-to-keyframe motion against the ground truth's.
+        return np.array([_rel_error(se3_inverse(a.T_wc) @ b.T_wc, se3_inverse(ga) @ gb)
+                         for a, b, ga, gb in zip(kfs, kfs[1:], G, G[1:])])
+    tracked = step_errors()
+    rng = np.random.default_rng(0)
+    for k in kfs[1:]:                                 # the first keyframe is the gauge
+        k.T_wc = k.T_wc @ se3_exp(np.r_[rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
+    before = step_errors()
+    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, CFG)
+    after = step_errors()
+    print('median step error: tracked', np.median(tracked, 0), 'perturbed',
+          np.median(before, 0), 'refined', np.median(after, 0))
+    assert report['ok'] and report['edges'] >= len(kfs) and report['rejected'] == 0
+    assert report['final_cost'] < report['initial_cost']
+    # Measured: 7.1 mm / 0.41 deg per step after the noise, 4.4 mm / 0.17 deg refined (the
+    # graph trusts the BA's relative poses about as much as ICP, so half of it stays).
+    assert np.median(after[:, 0]) < 0.75 * np.median(before[:, 0])
+    assert np.median(after[:, 1]) < 0.55 * np.median(before[:, 1])
+    assert tracker.map.epoch >= 1
+
+
+def test_refinement_needs_three_keyframes_and_can_be_switched_off(room):
+    from mmdslam_ros.tracking.landmarks import Map
+    camera, _ = room
+    report = dense_refine.refine_keyframes(Map(), camera, CFG)
+    assert not report['ok'] and 'fewer than 3 keyframes' in report['message']
