@@ -10,7 +10,7 @@ from mmdslam_ros.tracking import dense_refine
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
-CFG = TrackerConfig(local_mapping_thread=False, use_loop_closing=False)
+CFG = TrackerConfig(local_mapping_thread=False, use_loop_closing=False, dense_gaps=2)
 
 
 @pytest.fixture(scope='module')
@@ -77,7 +77,13 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
 
 
 def test_refinement_needs_three_keyframes_and_can_be_switched_off(room):
+    from dataclasses import replace
+
     from mmdslam_ros.tracking.landmarks import Map
     camera, _ = room
     report = dense_refine.refine_keyframes(Map(), camera, CFG)
     assert not report['ok'] and 'fewer than 3 keyframes' in report['message']
+    assert TrackerConfig().dense_gaps == 0          # off by default (see the config)
+    tracker = Tracker(camera, replace(CFG, dense_gaps=0))
+    tracker.close()
+    assert tracker.optimize_global()['dense'] is None

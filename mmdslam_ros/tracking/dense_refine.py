@@ -6,13 +6,16 @@ After global BA (`Tracker.optimize_global`: the ~/optimize service and the end o
 `mmdslam run`) each keyframe is aligned to its next `dense_gaps` keyframes by
 point-to-plane ICP of its depth onto theirs (projective association, KinectFusion-style),
 and those alignments join the BA's own relative poses in one pose graph over all
-keyframes. Landmarks move with the keyframe that created them, as after a loop.
+keyframes. Landmarks move with the keyframe that created them, as after a loop. Off by
+default (`dense_gaps` 0): the mapper does not yet re-fit to corrections this large (see
+the config).
 
 Measured with `mmdslam bench tracking --deterministic --final-ba` (300 frames, lines on;
-without / with it): 7-Scenes piece 1.92 / 1.72 cm ATE (RPE 1.95 / 1.28 deg/s), loop_room
-(realistic sensor) 0.455 / 0.251 cm, lowtex_lines 0.258 / 0.197, atlanta_room 0.097 /
-0.094, office_boxes 0.101 / 0.099. It takes 7.6-8.5 s for the 73 keyframes of the
-7-Scenes piece and 3-4 s for the 31-40 of the synthetic rooms, on one core. On a
+without / with `--set dense_gaps=2`): 7-Scenes piece 1.92 / 1.72 cm ATE (RPE 1.95 / 1.28
+deg/s), loop_room (realistic sensor) 0.455 / 0.251 cm, lowtex_lines 0.258 / 0.197,
+atlanta_room 0.097 / 0.094, office_boxes 0.101 / 0.099. It takes 7.6-8.5 s for the 73
+keyframes of the 7-Scenes piece and 3-4 s for the 31-40 of the synthetic rooms, on one
+core. On a
 7-Scenes pose graph, full-resolution normals (noisier) or quarter-resolution surfaces made
 it worse (2.57 / 1.98 cm against 1.55 at half resolution), and so did edges to the next
 four keyframes (1.79). ICP from a start more than about a centimetre off can slide along
