@@ -85,8 +85,9 @@ class TrackerConfig:
     # Dense keyframe edges after global BA (tracking/dense_refine.py): point-to-plane ICP
     # of each keyframe's depth onto its next dense_gaps keyframes (0 = off), in a pose
     # graph with the BA's relative poses (their std below). 2 lowers ATE (7-Scenes 1.92 ->
-    # 1.72 cm with --final-ba) but is off by default: in `mmdslam run` the mapper, trained
-    # on the earlier poses, then rendered 2.5 dB worse at the tracked poses.
+    # 1.72 cm with --final-ba) but is off by default: in `mmdslam run` the mapper, whose
+    # Gaussians stay where the earlier poses put them, then rendered 2.5 dB worse at the
+    # tracked poses.
     dense_gaps: int = 0
     dense_sigma_m: float = 0.003            # std of an ICP edge: translation (m)
     dense_sigma_deg: float = 0.15           # ... rotation (degrees)

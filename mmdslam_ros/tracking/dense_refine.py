@@ -7,7 +7,8 @@ After global BA (`Tracker.optimize_global`: the ~/optimize service and the end o
 point-to-plane ICP of its depth onto theirs (projective association, KinectFusion-style),
 and those alignments join the BA's own relative poses in one pose graph over all
 keyframes. Landmarks move with the keyframe that created them, as after a loop. Off by
-default (`dense_gaps` 0): the mapper does not yet re-fit to corrections this large (see
+default (`dense_gaps` 0): a correction moves only the mapper's training views, not its
+Gaussians, and in `mmdslam run` the map then rendered worse at the corrected poses (see
 the config).
 
 Measured with `mmdslam bench tracking --deterministic --final-ba` (300 frames, lines on;
