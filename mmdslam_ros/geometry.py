@@ -76,6 +76,17 @@ def se3_log(T: np.ndarray) -> np.ndarray:
     return np.concatenate([rho, phi])
 
 
+def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
+    """Return the rotation angle (degrees) of rotations R [N, 3, 3], robust near 0 and 180."""
+    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
+    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
+    # sin from the skew part keeps small angles exact, where arccos(cos) loses digits.
+    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
+                  R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    sin = 0.5 * np.linalg.norm(w, axis=1)
+    return np.degrees(np.arctan2(sin, np.clip(cos, -1.0, 1.0)))
+
+
 def se3_inverse(T: np.ndarray) -> np.ndarray:
     """Invert a 4x4 rigid transform without a general matrix inverse."""
     out = np.eye(4)

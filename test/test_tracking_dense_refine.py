@@ -76,14 +76,31 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
     assert tracker.map.epoch >= 1
 
 
-def test_refinement_needs_three_keyframes_and_can_be_switched_off(room):
+def test_optimize_global_runs_the_refinement_only_when_switched_on(room):
     from dataclasses import replace
 
     from mmdslam_ros.tracking.landmarks import Map
-    camera, _ = room
+    camera, frames = room
     report = dense_refine.refine_keyframes(Map(), camera, CFG)
     assert not report['ok'] and 'fewer than 3 keyframes' in report['message']
     assert TrackerConfig().dense_gaps == 0          # off by default (see the config)
-    tracker = Tracker(camera, replace(CFG, dense_gaps=0))
-    tracker.close()
-    assert tracker.optimize_global()['dense'] is None
+    moved = {}
+    for gaps in (0, 2):
+        tracker = Tracker(camera, replace(CFG, dense_gaps=gaps))
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            for f in frames[:24]:
+                tracker.track(f)
+        tracker.close()
+        gba = tracker.optimize_global()
+        assert gba['ok']
+        dense = gba['dense']
+        if gaps == 0:
+            assert dense is None
+        else:
+            assert dense['ok'] and dense['edges'] > 0
+        moved[gaps] = {i: k.T_wc.copy() for i, k in tracker.map.keyframes.items()}
+    # Same inputs, inline mapping: the two runs differ only by the dense step.
+    common = sorted(set(moved[0]) & set(moved[2]))
+    assert len(common) >= 3
+    assert max(np.abs(moved[0][i] - moved[2][i]).max() for i in common) > 1e-5

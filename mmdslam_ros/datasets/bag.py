@@ -292,6 +292,7 @@ class BagSequence(FrameSequence):
         self.topics = topics
         self.name = self.path.resolve().name
         self._store = typestore()
+        self._undistort = None          # set from camera_info's D (`_camera_from_info`)
         self._reader = open_reader(self.path)
         try:
             self._index(max_dt, camera)
@@ -376,7 +377,6 @@ class BagSequence(FrameSequence):
             raise DatasetError(self.path, f'camera_info on {self.topics.camera_info!r} is '
                                f'empty (K={K.reshape(-1).tolist()}, {msg.width}x{msg.height})')
         camera = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(msg.width), int(msg.height))
-        self._undistort = None
         if np.any(np.asarray(msg.d) != 0):
             try:
                 self._undistort = undistorter_for(camera, msg.distortion_model, msg.d)
@@ -423,7 +423,7 @@ class BagSequence(FrameSequence):
             if image.shape[:2] != size:
                 raise DatasetError(self.path, f'topic {topic!r} image is {image.shape[1]}x'
                                    f'{image.shape[0]}, camera_info says {size[1]}x{size[0]}')
-        if getattr(self, '_undistort', None) is not None:
+        if self._undistort is not None:
             color, depth = self._undistort.color(color), self._undistort.depth(depth)
         return color, depth
 

@@ -15,6 +15,7 @@ import yaml
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
+from mmdslam_ros.undistortion import check_coefficients
 
 # encoding -> (dtype, channels)
 ENCODINGS = {
@@ -139,6 +140,13 @@ def image_file_problem(path: str | Path, kind: str, size: tuple[int, int] | None
     return None    # another format OpenCV may read (TIFF, BMP...): decoding will tell
 
 
+def _camera_file_data(path: Path):
+    try:
+        return yaml.safe_load(path.read_text()) or {}
+    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise DatasetError(path, f'cannot read camera file: {exc}') from None
+
+
 def read_camera_yaml(path: str | Path) -> tuple[Camera, float | None]:
     """Read a camera file of `config/cameras` (fx fy cx cy width height [depth_scale]).
 
@@ -146,10 +154,7 @@ def read_camera_yaml(path: str | Path) -> tuple[Camera, float | None]:
         (camera, depth_scale), depth_scale None when the file has none.
     """
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise DatasetError(path, f'cannot read camera file: {exc}') from None
+    data = _camera_file_data(path)
     keys = ('fx', 'fy', 'cx', 'cy', 'width', 'height')
     if not isinstance(data, dict) or any(k not in data for k in keys):
         raise DatasetError(path, f'camera file needs the keys {", ".join(keys)}')
@@ -169,12 +174,8 @@ def read_camera_distortion(path: str | Path) -> np.ndarray | None:
         DatasetError: the file cannot be read or the coefficients are not 4, 5 or 8
             finite numbers.
     """
-    from mmdslam_ros.undistortion import check_coefficients
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text()) or {}
-    except (OSError, yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise DatasetError(path, f'cannot read camera file: {exc}') from None
+    data = _camera_file_data(path)
     if not isinstance(data, dict) or data.get('distortion') is None:
         return None
     try:
@@ -194,12 +195,7 @@ def shipped_camera_file(name: str) -> Path:
 
 def shipped_camera(name: str) -> tuple[Camera, float | None]:
     """Return the camera of `config/cameras/<name>.yaml` shipped with the package."""
-    from mmdslam_ros.ros_env import find_config_file
-    try:
-        path = find_config_file(f'cameras/{name}.yaml')
-    except FileNotFoundError as exc:
-        raise DatasetError(f'config/cameras/{name}.yaml', str(exc)) from None
-    return read_camera_yaml(path)
+    return read_camera_yaml(shipped_camera_file(name))
 
 
 def check_frame_sizes(camera: Camera, color: np.ndarray, depth: np.ndarray,

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.geometry import transform_points
+from mmdslam_ros.geometry import rotation_angle_deg, transform_points
 
 
 def pair_residual(depth_a: np.ndarray, depth_b: np.ndarray, T_ba: np.ndarray, camera: Camera,
@@ -90,12 +90,6 @@ def consistency(depths: list[np.ndarray], camera: Camera,
     return Consistency(repeated, residuals)
 
 
-def rotation_angle(T: np.ndarray) -> float:
-    """Return the rotation angle (rad) of a [4, 4] transform."""
-    c = 0.5 * (np.trace(T[:3, :3]) - 1.0)
-    return float(np.arccos(np.clip(c, -1.0, 1.0)))
-
-
 @dataclass
 class GapReport:
     """Depth residuals of pairs `gap` frames apart, per trajectory, and rotation ratios."""
@@ -127,7 +121,8 @@ def gap_report(depths: list[np.ndarray], camera: Camera, trajectories: dict[str,
         rel = [np.linalg.inv(poses[i + gap]) @ poses[i] for i in first]
         residuals[name] = np.array([pair_residual(depths[i], depths[i + gap], T, camera,
                                                   stride) for i, T in zip(first, rel)])
-        angles[name] = np.array([rotation_angle(T) for T in rel])
+        angles[name] = (rotation_angle_deg(np.array([T[:3, :3] for T in rel]))
+                        if len(rel) else np.zeros(0))
     ref = angles[reference]
     den = float(np.sum(ref * ref))
     ratio = {name: (float(np.sum(a * ref)) / den if den > 0 else float('nan'))

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmdslam_ros.evaluation.trajectory import as_trajectories, associate
+from mmdslam_ros.geometry import rotation_angle_deg  # noqa: F401 - also imported from here
 
 
 @dataclass
@@ -42,17 +43,6 @@ class RPEResult:
                 'rpe_rot_median_deg': self.rot_median_deg,
                 'rpe_rot_max_deg': self.rot_max_deg, 'n_pairs': self.n_pairs,
                 'delta_s': self.delta_s}
-
-
-def rotation_angle_deg(R: np.ndarray) -> np.ndarray:
-    """Return the rotation angle (degrees) of rotations R [N, 3, 3], robust near 0 and 180."""
-    R = np.asarray(R, dtype=np.float64).reshape(-1, 3, 3)
-    cos = 0.5 * (np.trace(R, axis1=1, axis2=2) - 1.0)
-    # sin from the skew part keeps small angles exact, where arccos(cos) loses digits.
-    w = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
-                  R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    sin = 0.5 * np.linalg.norm(w, axis=1)
-    return np.degrees(np.arctan2(sin, np.clip(cos, -1.0, 1.0)))
 
 
 def rpe(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,

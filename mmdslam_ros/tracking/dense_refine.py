@@ -14,24 +14,26 @@ the config).
 Measured with `mmdslam bench tracking --deterministic --final-ba` (300 frames, lines on;
 without / with `--set dense_gaps=2`): 7-Scenes piece 1.92 / 1.72 cm ATE (RPE 1.95 / 1.28
 deg/s), loop_room (realistic sensor) 0.455 / 0.251 cm, lowtex_lines 0.258 / 0.197,
-atlanta_room 0.097 / 0.094, office_boxes 0.101 / 0.099. It takes 7.6-8.5 s for the 73
-keyframes of the 7-Scenes piece and 3-4 s for the 31-40 of the synthetic rooms, on one
-core. On a
-7-Scenes pose graph, full-resolution normals (noisier) or quarter-resolution surfaces made
-it worse (2.57 / 1.98 cm against 1.55 at half resolution), and so did edges to the next
-four keyframes (1.79). ICP from a start more than about a centimetre off can slide along
+atlanta_room 0.097 / 0.094, office_boxes 0.101 / 0.099; the bench's GBA ms column (global
+BA plus this step) goes from 2.2 to 9.4 s on the 7-Scenes piece (73 keyframes) and from
+0.4-1.8 to 4.4-5.2 s on the synthetic rooms. In an offline experiment (a script, not
+shipped: a gtsam pose graph over every 4th frame of a 7-Scenes trajectory, keyframe ATE),
+full-resolution normals (noisier) or quarter-resolution surfaces made it worse (2.57 /
+1.98 cm against 1.55 at half resolution), and so did edges to the next four keyframes
+(1.79). ICP from a start more than about a centimetre off can slide along
 flat walls into a wrong minimum; the gate against the BA's relative pose
 (`dense_max_step_m` / `dense_max_step_deg`) drops only gross failures.
 """
 from __future__ import annotations
 
+import contextlib
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.geometry import se3_inverse
+from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.global_ba import move_landmarks, propagate_corrections
 from mmdslam_ros.tracking.landmarks import Map
@@ -163,7 +165,7 @@ def align(target: Surface, source: Surface, T_ts: np.ndarray, sigma: float = 0.0
     return se3_inverse(T_ct), n
 
 
-def _gather(map_: Map, camera: Camera, cfg: TrackerConfig) -> tuple:
+def _gather(map_: Map) -> tuple:
     with map_.lock:
         ids = sorted(map_.keyframes)
         T = np.array([map_.keyframes[i].T_wc for i in ids])
@@ -184,7 +186,7 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None
         {ok, keyframes, edges, rejected, initial_cost, final_cost, time_ms, message}.
     """
     t0 = time.perf_counter()
-    ids, T, depths, n_pts, n_lns = _gather(map_, camera, cfg)
+    ids, T, depths, n_pts, n_lns = _gather(map_)
     report = {'ok': False, 'keyframes': len(ids), 'edges': 0, 'rejected': 0,
               'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': ''}
     if len(ids) < 3 or cfg.dense_gaps < 1:
@@ -221,7 +223,7 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None
     graph = PoseGraph(T, ei, ej, np.array(Z), np.array(info), fixed)
     T_new, pg = optimize_pose_graph(graph, cfg.pose_graph_backend, cfg.pose_graph_iterations)
     report.update(initial_cost=pg['initial_cost'], final_cost=pg['final_cost'])
-    lock = ba_lock if ba_lock is not None else _NoLock()
+    lock = ba_lock if ba_lock is not None else contextlib.nullcontext()
     with lock, map_.lock:
         corr = {}
         for a, kf_id in enumerate(ids):
@@ -241,14 +243,5 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None
 
 def _close(T: np.ndarray, T_ref: np.ndarray, cfg: TrackerConfig) -> bool:
     d = se3_inverse(T_ref) @ T
-    angle = np.degrees(np.arccos(np.clip(0.5 * (np.trace(d[:3, :3]) - 1.0), -1.0, 1.0)))
     return bool(np.linalg.norm(d[:3, 3]) <= cfg.dense_max_step_m
-                and angle <= cfg.dense_max_step_deg)
-
-
-class _NoLock:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
+                and rotation_angle_deg(d[:3, :3])[0] <= cfg.dense_max_step_deg)

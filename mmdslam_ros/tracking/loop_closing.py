@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse, transform_points
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.global_ba import (
@@ -202,7 +202,7 @@ class LoopCloser:
                 corr = {i: T_new[n] @ se3_inverse(T_old[n]) for n, i in enumerate(ids)}
                 for n, i in enumerate(ids):
                     self.map.keyframes[i].T_wc = T_new[n]
-                self._move_landmarks(corr, n_pts, n_lns)
+                move_landmarks(self.map, corr, n_pts, n_lns)
                 propagate_corrections(self.map, corr, ids, n_pts, n_lns)
                 fused_p, fused_l = self._fuse(kf, cand)
                 self.map.epoch += 1
@@ -221,8 +221,7 @@ class LoopCloser:
         self.loops.append({
             'keyframe': kf.id, 'candidate': cand, 'inliers': n_inliers,
             'correction_m': float(np.linalg.norm(C[:3, 3])),
-            'correction_deg': float(np.degrees(np.arccos(np.clip(
-                (np.trace(C[:3, :3]) - 1) / 2, -1, 1)))),
+            'correction_deg': float(rotation_angle_deg(C[:3, :3])[0]),
             'pose_graph': report, 'fused_points': fused_p, 'fused_lines': fused_l,
             'global_ba': gba, 'time_ms': 1e3 * (time.perf_counter() - t0)})
         if self.publish is not None:
@@ -268,9 +267,6 @@ class LoopCloser:
         graph = PoseGraph(T, ei, ej, np.array(Z), isotropic_info(len(ei), weight=weight),
                           fixed)
         return graph, ids, len(self.map.points), len(self.map.lines)
-
-    def _move_landmarks(self, corr: dict, n_pts: int, n_lns: int) -> None:
-        move_landmarks(self.map, corr, n_pts, n_lns)
 
     def _fuse(self, kf: KeyFrame, cand: int) -> tuple[int, int]:
         """Replace the landmarks duplicated around the loop by the old ones; return counts."""
