@@ -60,6 +60,8 @@ mapper:
     init_scale: 0.5                       # image scale the depth seeds are drawn at
     keyframe_budget_s: 1.0                # seconds of training owed per keyframe
     max_lag_keyframes: 8.0                # the mapper is never further behind than this
+    refit_move_m: 0.005                   # a correction moving a keyframe more than this
+    refit_move_deg: 0.5                   # (or this) re-owes its keyframe budget
     window_size: 5                        # recent keyframes sampled for training
     n_random_old: 2                       # random older keyframes added to the window
     iterations_per_keyframe: 50           # iterations per new keyframe if keyframe_budget_s = 0

@@ -177,6 +177,7 @@ def test_merge_line_pairs_and_surface_triples():
     m = model_with(means, scales, quats)
     m.types[:] = torch.tensor([LINE, LINE, SURFACE, SURFACE, SURFACE, LINE])
     m.promote(torch.arange(6))
+    m.anchor[:] = torch.tensor([4, 5, 7, 8, 9, 3])     # seeding keyframes
     tag_adam(m)
     strat = MultiMetaStrategy(merge_distance=0.02, merge_scale=0.01)
     state = strat.initialize_state(1.0)
@@ -193,6 +194,8 @@ def test_merge_line_pairs_and_surface_triples():
     assert s[surf, 1] == pytest.approx(mean_pair, rel=1e-4)
     assert s[surf, 0] == pytest.approx(0.0005, rel=1e-4)
     assert m.states.tolist() == [STABLE] * 3
+    # A merged Gaussian moves with its first member's keyframe (not a mean of ids).
+    assert (m.anchor[line], m.anchor[surf]) == (4, 7) and 3 in m.anchor.tolist()
 
 
 def test_prune_removes_transparent_and_huge():

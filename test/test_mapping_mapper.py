@@ -81,18 +81,63 @@ def test_refine_all_trains_the_keyframes_the_window_left_behind(seq):
     assert all_psnr > recent_psnr + 1.0, (recent_psnr, all_psnr)
 
 
-def test_update_poses_moves_the_training_keyframe(seq):
-    mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, densify_start=10_000,
-                                 init_scale=1.0, pyramid_levels=1, exposure=False))
-    mapper.add_keyframe(keyframe(seq, 0, lines=False))
+def _rigid(deg, axis, t):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.radians(deg)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    G = np.eye(4)
+    G[:3, :3] = np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+    G[:3, 3] = t
+    return G
+
+
+def test_a_pose_correction_moves_the_keyframes_gaussians_with_it(seq):
+    # Densification runs (clones, splits, merges), so children must keep their anchor too.
+    mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, densify_start=10,
+                                 densify_interval=10, init_scale=1.0, pyramid_levels=1,
+                                 exposure=False))
+    for i in (0, 12):
+        mapper.add_keyframe(keyframe(seq, i))
+    seeded = mapper.apply_pending() and len(mapper.model)
     fitted = mapper.train(60)['l_rgb']
-    moved = seq[0].gt_pose.copy()
-    moved[:3, 3] += moved[:3, :3] @ np.array([0.15, 0.0, 0.0])
-    mapper.update_poses({0: moved, 99: np.eye(4)})     # 99: not a keyframe (ignored)
-    shifted = mapper.train(1)['l_rgb']
-    assert np.allclose(mapper.views[0].T_wc, moved)
-    # The image no longer matches the map seen from the corrected pose.
-    assert shifted > 1.5 * fitted
+    assert len(mapper.model) != seeded                     # densification edited rows
+    assert set(mapper.model.anchor.tolist()) == {0, 12}
+    cam, T0, T12 = seq[0].camera, seq[0].gt_pose, seq[12].gt_pose
+    before = mapper.render(cam, T12)[0]
+
+    # The whole trajectory corrected by one rigid motion: the map moves with it, so the
+    # image at the corrected pose is the image at the old pose, and training goes on
+    # where it was instead of starting over.
+    G = _rigid(6.0, [0.2, 1.0, 0.3], [0.12, -0.05, 0.08])
+    owed = mapper.budget.owed_s
+    mapper.update_poses({0: G @ T0, 12: G @ T12, 99: np.eye(4)})   # 99: not a keyframe
+    mapper.apply_pending()
+    assert np.allclose(mapper.views[12].T_wc, G @ T12)
+    # Both moved by centimetres: each re-owes its keyframe's training budget.
+    assert mapper.n_refit_keyframes == 2
+    assert mapper.budget.owed_s - owed == pytest.approx(2 * mapper.config.keyframe_budget_s,
+                                                        abs=0.05)
+    after = mapper.render(cam, G @ T12)[0]
+    assert np.abs(after.astype(float) - before.astype(float)).mean() < 0.5, 'map not moved'
+    assert mapper.train(1)['l_rgb'] < 1.3 * fitted
+
+    # One keyframe corrected: only its own Gaussians move, by its correction.
+    means = mapper.model.means.detach().clone()
+    own = mapper.model.anchor == 12
+    D = _rigid(-3.0, [1.0, 0.0, 0.5], [0.0, 0.04, 0.0])
+    mapper.update_poses({12: D @ mapper.views[12].T_wc})
+    mapper.apply_pending()
+    assert mapper.n_refit_keyframes == 3
+    now = mapper.model.means.detach()
+    assert torch.equal(now[~own], means[~own])
+    R, t = torch.tensor(D[:3, :3]).float(), torch.tensor(D[:3, 3]).float()
+    assert torch.allclose(now[own], means[own] @ R.T + t, atol=1e-5)
+    # A sub-millimetre local-BA touch-up moves the map but owes no retraining.
+    tiny = mapper.views[0].T_wc.copy()
+    tiny[:3, 3] += 3e-4
+    mapper.update_poses({0: tiny})
+    mapper.apply_pending()
+    assert mapper.n_refit_keyframes == 3
     with pytest.raises(ValueError, match='finite 4x4'):
         mapper.update_poses({0: np.full((4, 4), np.nan)})
 

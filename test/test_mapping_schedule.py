@@ -35,6 +35,17 @@ def test_budget_lag_is_bounded_when_keyframes_come_faster_than_training():
     assert b.granted_s - b.spent_s == pytest.approx(b.owed_s)
 
 
+def test_a_correction_grant_reowes_moved_keyframes_within_the_cap():
+    b = schedule.TrainBudget(per_keyframe_s=0.5, max_lag_keyframes=4)
+    b.add_keyframe()
+    b.spend(0.5)
+    b.grant(3)                    # three keyframes moved
+    assert b.owed_s == pytest.approx(1.5) and b.keyframes == 1
+    b.grant(40)                   # the whole trajectory moved: still at most the cap
+    assert b.owed_s == pytest.approx(b.cap_s) == pytest.approx(2.0)
+    assert b.granted_s - b.spent_s == pytest.approx(b.owed_s)
+
+
 def test_budget_rejects_bad_values():
     with pytest.raises(ValueError, match='max_lag_keyframes'):
         schedule.TrainBudget(1.0, 0)

@@ -100,6 +100,8 @@ class MapperConfig:
     # 28.94 / 28.15 dB, 7-Scenes 20.38 / 19.76 / 19.66 / 19.92 dB).
     keyframe_budget_s: float = 1.0       # seconds of training owed per keyframe
     max_lag_keyframes: float = 8.0       # the mapper is never further behind than this
+    refit_move_m: float = 0.005          # a correction moving a keyframe more than this
+    refit_move_deg: float = 0.5          # (or this) re-owes its keyframe budget
     window_size: int = 5                 # recent keyframes sampled for training
     n_random_old: int = 2                # random older keyframes added to the window
     iterations_per_keyframe: int = 50    # iterations per new keyframe if keyframe_budget_s = 0

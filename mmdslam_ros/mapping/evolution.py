@@ -220,7 +220,7 @@ def merge_groups(model: GaussianModel, gtype: int, cell: float, max_scale: float
     rows = model.rows(g.reshape(-1))
     k = g.shape[0]
     mean = {n: v.reshape(k, size, *v.shape[1:]).float().mean(1) for n, v in rows.items()
-            if n not in ('quats', 'types', 'states', 'tss')}
+            if n not in ('quats', 'types', 'states', 'tss', 'anchor')}
     q = rows['quats'].reshape(k, size, 4)
     sign = torch.sign((q * q[:, :1]).sum(-1, keepdim=True))
     sign[sign == 0] = 1
@@ -245,7 +245,8 @@ def merge_groups(model: GaussianModel, gtype: int, cell: float, max_scale: float
               'states': torch.full((k,), STABLE, dtype=torch.int64, device=s.device),
               'tss': rows['tss'].reshape(k, size)[:, 0],
               'ratio_n': n.clamp_min(1.0),
-              'seen': torch.zeros(k, dtype=torch.int64, device=s.device)}
+              'seen': torch.zeros(k, dtype=torch.int64, device=s.device),
+              'anchor': rows['anchor'].reshape(k, size)[:, 0]}
     return g, merged
 
 

@@ -39,7 +39,8 @@ SH_C0 = 0.28209479177387814
 quat_to_matrix = quat_to_rotmat
 
 PARAM_NAMES = ('means', 'quats', 'log_scales', 'opacity_logits', 'sh_dc', 'sh_rest')
-BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n', 'seen')
+BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n', 'seen', 'anchor')
+NO_ANCHOR = -1
 
 
 def matrix_to_quat(R: torch.Tensor) -> torch.Tensor:
@@ -97,6 +98,9 @@ class GaussianModel:
         tss: [N] int64 Type Stability Score.
         ratio_n: [N] float n of eqs. 11-12, fixed at promotion (1 for Weak and Points).
         seen: [N] int64 training renders that saw it since the last classification.
+        anchor: [N] int64 id of the keyframe whose insertion seeded it (children of a
+            clone, split or merge keep their parent's), NO_ANCHOR for a loaded map; a
+            pose correction of that keyframe moves it rigidly (`transform_anchored`).
     """
 
     def __init__(self, sh_degree: int = 0, device: str | torch.device = 'cpu'):
@@ -112,6 +116,7 @@ class GaussianModel:
         self.tss = torch.zeros(0, dtype=torch.int64, device=self.device)
         self.ratio_n = torch.ones(0, device=self.device)
         self.seen = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self.anchor = torch.zeros(0, dtype=torch.int64, device=self.device)
         self.optimizer: torch.optim.Adam | None = None
         # Bumped by every edit that can reorder rows, so per-row caches know to refresh.
         self.version = 0
@@ -120,7 +125,8 @@ class GaussianModel:
     @staticmethod
     def new_rows(means: torch.Tensor, scales: torch.Tensor, colors: torch.Tensor,
                  opacity: float | torch.Tensor = 0.5, quats: torch.Tensor | None = None,
-                 sh_degree: int = 0, types: torch.Tensor | None = None) -> dict:
+                 sh_degree: int = 0, types: torch.Tensor | None = None,
+                 anchor: int = NO_ANCHOR) -> dict:
         """Build the rows of fresh Weak Gaussians.
 
         Args:
@@ -131,6 +137,7 @@ class GaussianModel:
             quats: [N, 4] (w, x, y, z), identity if None.
             sh_degree: SH degree of the model the rows go into.
             types: [N] int64 initial types (point if None).
+            anchor: id of the keyframe that seeds them.
         """
         n, dev = means.shape[0], means.device
         scales = scales if scales.dim() == 2 else scales[:, None].expand(-1, 3)
@@ -150,6 +157,7 @@ class GaussianModel:
             'tss': torch.zeros(n, dtype=torch.int64, device=dev),
             'ratio_n': torch.ones(n, device=dev),
             'seen': torch.zeros(n, dtype=torch.int64, device=dev),
+            'anchor': torch.full((n,), int(anchor), dtype=torch.int64, device=dev),
         }
 
     def create_optimizer(self, lrs: dict[str, float]) -> torch.optim.Adam:
@@ -291,6 +299,22 @@ class GaussianModel:
     def set_rows(self, idx: torch.Tensor, name: str, values: torch.Tensor) -> None:
         """Overwrite parameter rows in place (the tensor object, hence Adam state, stays)."""
         self.params[name][idx] = values.to(self.params[name])
+
+    @torch.no_grad()
+    def transform_anchored(self, anchor: int, delta: torch.Tensor) -> int:
+        """Move the Gaussians anchored to keyframe `anchor` by the rigid `delta` [4, 4]
+        (world to world): centres and rotations; scales, colours and Adam state stay.
+        Return how many moved."""
+        idx = torch.nonzero(self.anchor == int(anchor))[:, 0]
+        if idx.numel() == 0:
+            return 0
+        delta = delta.to(self.params['means'])
+        R, t = delta[:3, :3], delta[:3, 3]
+        self.set_rows(idx, 'means', self.params['means'][idx] @ R.T + t)
+        rot = R[None] @ quat_to_matrix(self.params['quats'][idx])
+        self.set_rows(idx, 'quats', matrix_to_quat(rot))
+        self.version += 1
+        return int(idx.numel())
 
     @torch.no_grad()
     def promote(self, idx: torch.Tensor) -> None:

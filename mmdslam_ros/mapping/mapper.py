@@ -35,6 +35,7 @@ import torch
 
 from mmdslam_ros import registration
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import rotation_angle_deg
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping import atlanta, init, ply, schedule
 from mmdslam_ros.mapping.config import MapperConfig
@@ -171,6 +172,7 @@ class Mapper:
         self._raw: dict[int, tuple] = {}     # views to register again while estimating
         self.level_iterations = [0] * max(1, config.pyramid_levels)
         self.n_cap_pruned = 0
+        self.n_refit_keyframes = 0     # keyframes whose correction re-owed their budget
         # True: every training step draws from all keyframes alike, not the recent window.
         # Live, the window follows the camera (recent keyframes plus a few random older
         # ones); once no new keyframes come (the sequence ended, the robot stopped), the
@@ -212,12 +214,35 @@ class Mapper:
                     self._insert_keyframe(*item)
                     self.budget.add_keyframe()
                 else:
-                    for kid, T in item.items():
-                        if kid in self.views:
-                            self.views[kid].T_wc = T
+                    self._move_keyframes(item)
         # Adding a keyframe is mapping time too: it counts against the budget.
         self.budget.spend(time.perf_counter() - t0)
         return len(items)
+
+    def _move_keyframes(self, poses: dict[int, np.ndarray]) -> None:
+        """Set corrected keyframe poses; each keyframe's Gaussians move rigidly with it.
+
+        A Gaussian belongs to the keyframe that seeded it (its `anchor`), so after a loop
+        closure or global BA the map follows the corrected trajectory at once instead of
+        being trained, slowly and blurrily, from the old place to the new one.
+        """
+        moved, refit = False, 0
+        for kid, T in poses.items():
+            view = self.views.get(kid)
+            if view is None:
+                continue
+            old, view.T_wc = view.T_wc, T
+            delta = T @ np.linalg.inv(old)
+            if np.abs(delta - np.eye(4)).max() > 1e-9:
+                moved |= self.model.transform_anchored(
+                    kid, torch.as_tensor(delta, dtype=torch.float32)) > 0
+            refit += bool(np.linalg.norm(T[:3, 3] - old[:3, 3]) > self.config.refit_move_m
+                          or rotation_angle_deg(delta[:3, :3])[0] > self.config.refit_move_deg)
+        if moved:
+            self._dir_cache = None
+        if refit:
+            self.budget.grant(refit)
+            self.n_refit_keyframes += refit
 
     def _insert_keyframe(self, kf: Keyframe, depth: np.ndarray) -> None:
         cfg = self.config
@@ -236,9 +261,9 @@ class Mapper:
                                           cfg.init_stride, alpha, cfg.init_alpha))
         seed = self._within_cap(init.merge_seeds(*seeds))
         if seed['means'].shape[0]:
-            self.model.append(self._seed_rows(seed, depth_i, cam_i, T))
+            self.model.append(self._seed_rows(seed, depth_i, cam_i, T, kf.id))
         if cfg.use_multimeta and cfg.init_lines and len(kf.lines_w):
-            self._seed_lines(kf.lines_w, color_i, depth_i, cam_i, T, alpha)
+            self._seed_lines(kf.lines_w, color_i, depth_i, cam_i, T, alpha, kf.id)
         exposure = opt = None
         if cfg.exposure and self.views:
             # The first keyframe keeps gain 1 and bias 0: it fixes the map's colour scale.
@@ -333,7 +358,8 @@ class Mapper:
         pick = self._rng.choice(n, room, replace=False)
         return {k: v[pick] for k, v in seed.items()}
 
-    def _seed_rows(self, seed: dict, depth: np.ndarray, cam: Camera, T_wc: np.ndarray) -> dict:
+    def _seed_rows(self, seed: dict, depth: np.ndarray, cam: Camera, T_wc: np.ndarray,
+                   anchor: int) -> dict:
         """Build Weak Gaussian rows from seeds; with MMGE, planar ones start as flat discs.
 
         Plain 3DGS seeds isotropic spheres. With MMGE on (and `init_discs`), seeds on
@@ -358,9 +384,9 @@ class Mapper:
             torch.as_tensor(seed['means'], dtype=torch.float32, device=dev),
             torch.as_tensor(scales, dtype=torch.float32, device=dev),
             torch.as_tensor(seed['colors'], dtype=torch.float32, device=dev),
-            opacity=0.5, quats=quats, sh_degree=cfg.sh_degree, types=types)
+            opacity=0.5, quats=quats, sh_degree=cfg.sh_degree, types=types, anchor=anchor)
 
-    def _seed_lines(self, lines_w, color_f, depth_s, cam, T, alpha) -> None:
+    def _seed_lines(self, lines_w, color_f, depth_s, cam, T, alpha, anchor: int) -> None:
         """MMGE: thin Weak line Gaussians along the keyframe's visible, uncovered 3D lines."""
         cfg, dev = self.config, self.device
         seed = self._within_cap(init.line_seeds(lines_w, color_f, depth_s, cam, T,
@@ -372,7 +398,8 @@ class Mapper:
         types = torch.full((t['means'].shape[0],), LINE, dtype=torch.int64, device=dev)
         self.model.append(GaussianModel.new_rows(
             t['means'], t['scales'], t['colors'], opacity=0.5,
-            quats=align_axis_quats(t['dirs']), sh_degree=cfg.sh_degree, types=types))
+            quats=align_axis_quats(t['dirs']), sh_degree=cfg.sh_degree, types=types,
+            anchor=anchor))
 
     def _add_lines(self, kf: Keyframe, depth: np.ndarray) -> None:
         lines = np.asarray(kf.lines_w, dtype=np.float64).reshape(-1, 2, 3)
@@ -670,6 +697,7 @@ class Mapper:
                     'free_parameters': m.free_parameter_count(),
                     'max_gaussians': self.config.max_gaussians,
                     'cap_pruned': self.n_cap_pruned,
+                    'refit_keyframes': self.n_refit_keyframes,
                     'peak_rss_mb': peak_rss_mb(),
                     'iterations_per_level': list(self.level_iterations),
                     'refine_all_keyframes': self.refine_all_keyframes,

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmdslam_ros.mapping.gaussians import STABLE, GaussianModel
+from mmdslam_ros.mapping.gaussians import NO_ANCHOR, STABLE, GaussianModel
 
 _TYPES = {'float': 'f4', 'float32': 'f4', 'double': 'f8', 'float64': 'f8', 'uchar': 'u1',
           'uint8': 'u1', 'char': 'i1', 'int8': 'i1', 'ushort': 'u2', 'uint16': 'u2',
@@ -171,6 +171,8 @@ def load_ply(path: str | Path, device: str | torch.device = 'cpu') -> GaussianMo
         'ratio_n': (torch.from_numpy(v['mm_n'].astype(np.float32)) if 'mm_n' in names
                     else torch.ones(n)),
         'seen': torch.zeros(n, dtype=torch.int64),
+        # Not saved: a loaded map's keyframes are gone, and new ones reuse their ids.
+        'anchor': torch.full((n,), NO_ANCHOR, dtype=torch.int64),
     }
     bad = ~torch.isfinite(torch.cat([rows['means'], rows['log_scales'], rows['quats']], 1)).all(1)
     if bool(bad.any()):

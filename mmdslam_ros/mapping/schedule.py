@@ -8,7 +8,9 @@ last frame. Two pure policies, kept apart from the mapper so they can be tested 
   Time not yet spent is owed; what is owed never exceeds `max_lag_keyframes` keyframes'
   worth: the excess is dropped (and counted), so the mapper is never more than that many
   keyframes behind and the tail after the last keyframe is at most
-  `max_lag_keyframes * per_keyframe_s`.
+  `max_lag_keyframes * per_keyframe_s`. A pose correction that moves keyframes (a loop,
+  global BA) grants each moved keyframe's worth again, within the same cap: the map
+  moved with its keyframes (`Mapper.update_poses`) but was fitted to the old poses.
 - `pyramid_level`: a view is trained coarse to fine. Its first iterations run at the
   coarsest level of its image pyramid (cheap, and what a new view's Gaussians need first:
   position, colour and coverage); after `warmup` iterations per level it reaches the
@@ -47,7 +49,12 @@ class TrainBudget:
     def add_keyframe(self) -> None:
         """Grant one keyframe's training time (what exceeds the cap is dropped)."""
         self.keyframes += 1
-        owed = self.owed_s + self.per_keyframe_s
+        self.grant(1.0)
+
+    def grant(self, keyframes: float) -> None:
+        """Grant `keyframes` keyframes' worth of training, within the cap (a pose
+        correction re-owes the training of the keyframes it moved)."""
+        owed = self.owed_s + max(0.0, float(keyframes)) * self.per_keyframe_s
         self.dropped_s += max(0.0, owed - self.cap_s)
         new = min(owed, self.cap_s)
         self.granted_s += new - self.owed_s
