@@ -91,7 +91,7 @@ tracker:
     global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
     pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: 20             # LM iterations of the loop pose graph
-    dense_gaps: 0
+    dense_gaps: 2
     dense_sigma_m: 0.003                  # std of an ICP edge: translation (m)
     dense_sigma_deg: 0.15                 # ... rotation (degrees)
     dense_odometry_sigma_m: 0.0025        # std of a BA relative pose: translation (m)

@@ -83,7 +83,7 @@ def test_optimize_global_runs_the_refinement_only_when_switched_on(room):
     camera, frames = room
     report = dense_refine.refine_keyframes(Map(), camera, CFG)
     assert not report['ok'] and 'fewer than 3 keyframes' in report['message']
-    assert TrackerConfig().dense_gaps == 0          # off by default (see the config)
+    assert TrackerConfig().dense_gaps == 2          # on by default (see the config)
     moved = {}
     for gaps in (0, 2):
         tracker = Tracker(camera, replace(CFG, dense_gaps=gaps))

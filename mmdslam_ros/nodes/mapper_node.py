@@ -85,6 +85,9 @@ class MapperNode(Node):
         self._path: PathMsg | None = None
         self._budget = 0
         self._busy = False
+        # A path taken by the worker but not applied yet: until the step that applies it
+        # has booked the training it re-owes (`budget_left`), it still counts as pending.
+        self._path_in_step = False
         self._stop = False
         self.train_time_s = 0.0
         self._last_render = 0.0
@@ -153,6 +156,7 @@ class MapperNode(Node):
                 new = list(self._new_kfs)
                 self._new_kfs.clear()
                 path, self._path = self._path, None
+                self._path_in_step = path is not None
                 self._busy = True
             try:
                 if threads:
@@ -164,7 +168,7 @@ class MapperNode(Node):
                 time.sleep(0.1)
             finally:
                 with self._lock:
-                    self._busy = False
+                    self._busy = self._path_in_step = False
                     self._lock.notify_all()
 
     def _on_params(self, changes: dict) -> None:
@@ -243,6 +247,11 @@ class MapperNode(Node):
                    if int(s) in self._stamp_to_id}
         if updates:
             self.mapper.update_poses(updates)
+            # Applied now, so the training the correction re-owes shows in budget_left
+            # before the worker reports the path as taken.
+            self.mapper.apply_pending()
+            if self.mapper_cfg.keyframe_budget_s > 0 and not self.mapper.budget_done():
+                self._budget = max(self._budget, 1)
             for kf_id, T in updates.items():
                 self.keyframes[kf_id].T_wc = T
             self.counts['pose_updates'] += 1
@@ -282,7 +291,8 @@ class MapperNode(Node):
                    'its_per_s': (self.counts['iterations'] / self.train_time_s
                                  if self.train_time_s > 0 else 0.0),
                    'train_s': self.train_time_s,
-                   'budget_left': self._budget, 'path_pending': self._path is not None,
+                   'budget_left': self._budget,
+                   'path_pending': self._path is not None or self._path_in_step,
                    'pid': os.getpid()}
         try:
             core = self.mapper.stats()

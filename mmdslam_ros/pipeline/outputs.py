@@ -135,8 +135,15 @@ def summary_text(res: dict, out_dir) -> str:
         lines += [f'  live (mapper process training beside tracking): '
                   f'{fmt(res.get("system_fps_live"), ".2f")} FPS over '
                   f'{fmt(res.get("tracking_wall_s"), ".1f")} s (first frame published -> last'
-                  f' tracked); mapping tail {fmt(res.get("mapping_tail_s"), ".1f")} s to '
-                  f'{res.get("mapper_budget_iterations")} iterations',
+                  f' tracked); mapping tail {fmt(res.get("mapping_tail_s"), ".1f")} s '
+                  + _tail_goal(res.get('mapper_budget_iterations')),
                   '  system FPS above = frames / (replay start -> map saved); tracker FPS = '
                   'frames / tracking compute; mapper its/s = iterations / training compute']
     return '\n'.join(lines)
+
+
+def _tail_goal(budget_iterations) -> str:
+    """What the mapping tail waited for: an iteration count, or the wall-clock budget."""
+    if budget_iterations:
+        return f'to {budget_iterations} iterations'
+    return 'to the keyframes\' wall-clock budget (keyframe_budget_s)'

@@ -66,6 +66,9 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
         final = tracker.keyframe_poses()
         if final:
             mapper.update_poses({i: T for i, (_, T) in final.items()})
+            # The map moves with its keyframes; the training the correction re-owed to
+            # the moved keyframes (MapperConfig.refit_move_m) is spent here.
+            _train(mapper, 0, timing)
     wall = time.perf_counter() - t_start
     stamps, poses = tracker.trajectory()
     return write_outputs(out_dir, sequence, n, stamps, poses, kf_stamps, mapper,

@@ -113,7 +113,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                                  max(1.0, min(end - time.monotonic(), 30.0))):
                 warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} keyframe '
                               'bundles', stacklevel=2)
-            _wait_budget(mp, per_kf * n_kf, n_paths, end, progress)
+            _wait_budget(mp, per_kf * n_kf, n_paths, end, progress,
+                         resend=tn.publish_keyframe_path)
             t_budget = time.perf_counter()
             ply_path = mp.save_map()
             t_done = time.perf_counter()
@@ -199,12 +200,32 @@ def _bundles_settled(stats: dict) -> int:
             + dropped.get('malformed', 0))
 
 
-def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> None:
-    """Wait until the mapper has `budget` iterations and has taken `n_paths` paths."""
+def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
+                 resend=None, resend_after_s: float = 3.0) -> int:
+    """Wait until the mapper has `budget` iterations and has taken `n_paths` paths.
+
+    A reliable keep-last topic can still lose a sample when the reader falls behind (the
+    mapper's callbacks wait on a busy training step), and only the latest path matters:
+    when all else is done and a path is still missing after `resend_after_s`, the latest
+    path is sent again (`resend()` returns how many have been sent). Return the number
+    of re-sends.
+    """
+    want = {'paths': n_paths, 'since': None, 'resent': 0}
+
     def done(s):
         c = s['counts']
-        return (c.get('iterations', 0) >= budget and c.get('paths_received', 0) >= n_paths
-                and not s.get('path_pending', False) and s.get('budget_left', 0) <= 0)
+        rest = (c.get('iterations', 0) >= budget and not s.get('path_pending', False)
+                and s.get('budget_left', 0) <= 0)
+        got = c.get('paths_received', 0)
+        if got >= want['paths']:
+            return rest
+        if rest and resend is not None:
+            now = time.monotonic()
+            want['since'] = want['since'] or now
+            if now - want['since'] > resend_after_s:
+                resend()
+                want.update(paths=got + 1, since=None, resent=want['resent'] + 1)
+        return False
     bar = Progress(budget, 'mapper training (top-up)', 'it', progress)
     try:
         while not mp.wait_stats(done, 0.5):
@@ -215,6 +236,10 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool) -> N
     finally:
         bar.update(min(budget, mp.count('iterations')))
         bar.close()
+    if want['resent']:
+        warnings.warn(f'the mapper had not taken every keyframe path; the latest was sent '
+                      f'again {want["resent"]} time(s)', stacklevel=2)
+    return want['resent']
 
 
 def _final_global_ba(tracker_node) -> dict | None:

@@ -84,11 +84,10 @@ class TrackerConfig:
     pose_graph_iterations: int = 20     # LM iterations of the loop pose graph
     # Dense keyframe edges after global BA (tracking/dense_refine.py): point-to-plane ICP
     # of each keyframe's depth onto its next dense_gaps keyframes (0 = off), in a pose
-    # graph with the BA's relative poses (their std below). 2 lowers ATE (7-Scenes 1.92 ->
-    # 1.72 cm with --final-ba) but is off by default: in `mmdslam run` the mapper, whose
-    # Gaussians stay where the earlier poses put them, then rendered 2.5 dB worse at the
-    # tracked poses.
-    dense_gaps: int = 0
+    # graph with the BA's relative poses (their std below). 7-Scenes, `--final-ba`: 1.92
+    # -> 1.72 cm; the mapper moves each Gaussian with its keyframe and re-trains the
+    # moved keyframes (`mmdslam run`: README, "Dense keyframe edges").
+    dense_gaps: int = 2
     dense_sigma_m: float = 0.003            # std of an ICP edge: translation (m)
     dense_sigma_deg: float = 0.15           # ... rotation (degrees)
     dense_odometry_sigma_m: float = 0.0025  # std of a BA relative pose: translation (m)

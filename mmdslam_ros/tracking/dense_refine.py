@@ -6,13 +6,12 @@ After global BA (`Tracker.optimize_global`: the ~/optimize service and the end o
 `mmdslam run`) each keyframe is aligned to its next `dense_gaps` keyframes by
 point-to-plane ICP of its depth onto theirs (projective association, KinectFusion-style),
 and those alignments join the BA's own relative poses in one pose graph over all
-keyframes. Landmarks move with the keyframe that created them, as after a loop. Off by
-default (`dense_gaps` 0): a correction moves only the mapper's training views, not its
-Gaussians, and in `mmdslam run` the map then rendered worse at the corrected poses (see
-the config).
+keyframes. Landmarks move with the keyframe that created them, as after a loop, and the
+mapper's Gaussians with the keyframe that seeded them (`Mapper.update_poses`).
+`dense_gaps` 0 turns it off.
 
 Measured with `mmdslam bench tracking --deterministic --final-ba` (300 frames, lines on;
-without / with `--set dense_gaps=2`): 7-Scenes piece 1.92 / 1.72 cm ATE (RPE 1.95 / 1.28
+`--set dense_gaps=0` / 2): 7-Scenes piece 1.92 / 1.72 cm ATE (RPE 1.95 / 1.28
 deg/s), loop_room (realistic sensor) 0.455 / 0.251 cm, lowtex_lines 0.258 / 0.197,
 atlanta_room 0.097 / 0.094, office_boxes 0.101 / 0.099; the bench's GBA ms column (global
 BA plus this step) goes from 2.2 to 9.4 s on the 7-Scenes piece (73 keyframes) and from

@@ -1,0 +1,54 @@
+"""`mmdslam run`'s wait for the mapper's tail: a lost keyframe path is sent again."""
+import time
+
+import pytest
+
+from mmdslam_ros.pipeline.ros import _wait_budget
+
+
+class FakeMapper:
+    """Stands in for MapperProcess: stats with a budget spent and paths counted."""
+
+    def __init__(self, paths_received: int):
+        self.s = {'counts': {'iterations': 10, 'paths_received': paths_received},
+                  'path_pending': False, 'budget_left': 0}
+
+    def wait_stats(self, predicate, timeout_s):
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if predicate(self.s):
+                return True
+            time.sleep(0.01)
+        return False
+
+    def count(self, name):
+        return self.s['counts'].get(name, 0)
+
+
+def test_a_lost_keyframe_path_is_sent_again_and_the_wait_ends():
+    mp = FakeMapper(paths_received=5)      # the tracker sent 6: one never arrived
+    sent = []
+
+    def resend():
+        sent.append(1)
+        mp.s['counts']['paths_received'] += 1     # this time it arrives
+    with pytest.warns(UserWarning, match='sent again 1 time'):
+        n = _wait_budget(mp, 0, 6, time.monotonic() + 10, False, resend=resend,
+                         resend_after_s=0.2)
+    assert n == 1 and sent == [1]
+
+
+def test_nothing_is_resent_while_the_mapper_still_owes_training():
+    mp = FakeMapper(paths_received=5)
+    mp.s['budget_left'] = 1
+    sent = []
+    with pytest.raises(TimeoutError, match='did not reach'):
+        _wait_budget(mp, 0, 6, time.monotonic() + 1.0, False, resend=lambda: sent.append(1),
+                     resend_after_s=0.2)
+    assert sent == []
+
+
+def test_all_paths_taken_needs_no_resend():
+    mp = FakeMapper(paths_received=6)
+    assert _wait_budget(mp, 0, 6, time.monotonic() + 5, False,
+                        resend=lambda: pytest.fail('resent')) == 0
