@@ -84,9 +84,16 @@ def test_tracker_and_mapper_processes_exchange_every_keyframe(tmp_path):
     try:
         replayer = BagReplayer(node, str(bag), rate=2.0)
         end = time.monotonic() + 90.0      # two interpreters importing torch/cv2 on 2 cores
+        # The keyframe topics too: a part published before discovery has matched the
+        # mapper's reader can arrive after the bundle timeout under load (the suite on 2
+        # cores once lost the first keyframe's pose, points and lines that way).
+        kf_topics = [f'/keyframe/{part}' for part in
+                     ('color', 'depth', 'camera_info', 'pose', 'points', 'lines', 'path')]
         while time.monotonic() < end and (
                 sum(p.get_subscription_count() > 0 for p in replayer.publishers.values()) < 3
-                or 'mapper' not in latest):
+                or 'mapper' not in latest
+                or not all(node.count_publishers(t) and node.count_subscribers(t)
+                           for t in kf_topics)):
             executor.spin_once(timeout_sec=0.1)
             for name, p in procs.items():
                 assert p.poll() is None, f'{name} exited early: ' + \
