@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 from synthetic_inputs import random_trajectory
 
-from mmdslam_ros.evaluation.rpe import rotation_angle_deg, rpe
-from mmdslam_ros.geometry import se3_exp, so3_exp
+from mmdslam_ros.evaluation.rpe import rpe
+from mmdslam_ros.geometry import rotation_angle_deg, se3_exp, so3_exp
 
 
 def perturbed(poses, seed, sigma_t=0.01, sigma_r=0.01):

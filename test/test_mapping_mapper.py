@@ -98,7 +98,8 @@ def test_a_pose_correction_moves_the_keyframes_gaussians_with_it(seq):
                                  exposure=False))
     for i in (0, 12):
         mapper.add_keyframe(keyframe(seq, i))
-    seeded = mapper.apply_pending() and len(mapper.model)
+    mapper.apply_pending()
+    seeded = len(mapper.model)
     fitted = mapper.train(60)['l_rgb']
     assert len(mapper.model) != seeded                     # densification edited rows
     assert set(mapper.model.anchor.tolist()) == {0, 12}

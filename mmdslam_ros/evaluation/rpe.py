@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mmdslam_ros.evaluation.trajectory import as_trajectories, associate
-from mmdslam_ros.geometry import rotation_angle_deg  # noqa: F401 - also imported from here
+from mmdslam_ros.geometry import rotation_angle_deg
 
 
 @dataclass

@@ -301,18 +301,22 @@ class GaussianModel:
         self.params[name][idx] = values.to(self.params[name])
 
     @torch.no_grad()
-    def transform_anchored(self, anchor: int, delta: torch.Tensor) -> int:
-        """Move the Gaussians anchored to keyframe `anchor` by the rigid `delta` [4, 4]
-        (world to world): centres and rotations; scales, colours and Adam state stay.
-        Return how many moved."""
-        idx = torch.nonzero(self.anchor == int(anchor))[:, 0]
+    def transform_anchored(self, deltas: dict[int, torch.Tensor]) -> int:
+        """Move the Gaussians of each keyframe id in `deltas` by its rigid correction
+        [4, 4] (world to world): centres and rotations; scales, colours and Adam state
+        stay. One pass over the rows for all keyframes. Return how many moved."""
+        if not deltas or len(self) == 0:
+            return 0
+        ids = torch.tensor(sorted(deltas), dtype=torch.int64, device=self.device)
+        D = torch.stack([deltas[int(i)] for i in ids]).to(self.params['means'])
+        slot = torch.searchsorted(ids, self.anchor).clamp_max(len(ids) - 1)
+        idx = torch.nonzero(ids[slot] == self.anchor)[:, 0]
         if idx.numel() == 0:
             return 0
-        delta = delta.to(self.params['means'])
-        R, t = delta[:3, :3], delta[:3, 3]
-        self.set_rows(idx, 'means', self.params['means'][idx] @ R.T + t)
-        rot = R[None] @ quat_to_matrix(self.params['quats'][idx])
-        self.set_rows(idx, 'quats', matrix_to_quat(rot))
+        d = D[slot[idx]]
+        R, t = d[:, :3, :3], d[:, :3, 3]
+        self.set_rows(idx, 'means', (R @ self.params['means'][idx][:, :, None])[:, :, 0] + t)
+        self.set_rows(idx, 'quats', matrix_to_quat(R @ quat_to_matrix(self.params['quats'][idx])))
         self.version += 1
         return int(idx.numel())
 

@@ -35,7 +35,7 @@ import torch
 
 from mmdslam_ros import registration
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.geometry import rotation_angle_deg
+from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping import atlanta, init, ply, schedule
 from mmdslam_ros.mapping.config import MapperConfig
@@ -226,19 +226,18 @@ class Mapper:
         closure or global BA the map follows the corrected trajectory at once instead of
         being trained, slowly and blurrily, from the old place to the new one.
         """
-        moved, refit = False, 0
+        deltas, refit = {}, 0
         for kid, T in poses.items():
             view = self.views.get(kid)
             if view is None:
                 continue
             old, view.T_wc = view.T_wc, T
-            delta = T @ np.linalg.inv(old)
+            delta = T @ se3_inverse(old)
             if np.abs(delta - np.eye(4)).max() > 1e-9:
-                moved |= self.model.transform_anchored(
-                    kid, torch.as_tensor(delta, dtype=torch.float32)) > 0
+                deltas[kid] = torch.as_tensor(delta, dtype=torch.float32)
             refit += bool(np.linalg.norm(T[:3, 3] - old[:3, 3]) > self.config.refit_move_m
                           or rotation_angle_deg(delta[:3, :3])[0] > self.config.refit_move_deg)
-        if moved:
+        if self.model.transform_anchored(deltas):
             self._dir_cache = None
         if refit:
             self.budget.grant(refit)
@@ -505,9 +504,13 @@ class Mapper:
         return n
 
     def budget_done(self) -> bool:
-        """Return True when the training time owed to the keyframes so far is spent."""
+        """Return True when the training time owed to the keyframes so far is spent.
+
+        Queued input counts as owed: a keyframe grants training, and so does a pose
+        correction that moves keyframes (`update_poses`).
+        """
         with self._pending_lock:
-            pending = any(kind == 'keyframe' for kind, _ in self._pending)
+            pending = bool(self._pending)
         return not pending and self.budget.done()
 
     def _one_step(self) -> bool:

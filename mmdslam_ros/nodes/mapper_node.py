@@ -144,7 +144,7 @@ class MapperNode(Node):
     def _work(self) -> None:
         while True:
             with self._lock:
-                idle = not self.keyframes or (self._budget <= 0
+                idle = not self.keyframes or (self._owed() <= 0
                                               and not self.node_cfg.train_when_idle)
                 if not self._new_kfs and self._path is None and idle and not self._stop:
                     self._lock.wait(0.2)
@@ -212,7 +212,7 @@ class MapperNode(Node):
                 self._apply_path(path)
             if not self.keyframes:
                 return
-            if self._budget > 0 or self.node_cfg.train_when_idle:
+            if self._owed() > 0 or self.node_cfg.train_when_idle:
                 self._train_chunk()
         now = self._now()
         if self.node_cfg.render_rate_hz > 0 and (
@@ -220,6 +220,13 @@ class MapperNode(Node):
                 or now < self._last_render):       # a replayed clock restarted
             self._last_render = now
             self.publish_render()
+
+    def _owed(self) -> int:
+        """Training still owed: iterations (iteration budget), or 1 / 0 on the mapper's
+        wall-clock budget (queued keyframes and pose corrections count as owed)."""
+        if self.mapper_cfg.keyframe_budget_s > 0:
+            return 0 if self.mapper.budget_done() else 1
+        return self._budget
 
     def _train_chunk(self) -> None:
         # Caller holds `_train_lock`. The budget is spent before training: a step that
@@ -230,7 +237,6 @@ class MapperNode(Node):
             n = self.mapper.train_for(schedule.CHUNK_S, idle=self.node_cfg.train_when_idle)
             self.train_time_s += time.perf_counter() - t0
             self.counts['iterations'] += n
-            self._budget = 0 if self.mapper.budget_done() else 1
             return
         n = self.node_cfg.train_chunk
         if self._budget > 0:
@@ -247,11 +253,6 @@ class MapperNode(Node):
                    if int(s) in self._stamp_to_id}
         if updates:
             self.mapper.update_poses(updates)
-            # Applied now, so the training the correction re-owes shows in budget_left
-            # before the worker reports the path as taken.
-            self.mapper.apply_pending()
-            if self.mapper_cfg.keyframe_budget_s > 0 and not self.mapper.budget_done():
-                self._budget = max(self._budget, 1)
             for kf_id, T in updates.items():
                 self.keyframes[kf_id].T_wc = T
             self.counts['pose_updates'] += 1
@@ -260,7 +261,7 @@ class MapperNode(Node):
         """Block until received keyframes are added and their training budget is spent."""
         end = time.monotonic() + timeout_s
         with self._lock:
-            while self._new_kfs or self._busy or self._budget > 0 or self._path is not None:
+            while self._new_kfs or self._busy or self._owed() > 0 or self._path is not None:
                 left = end - time.monotonic()
                 if left <= 0:
                     return False
@@ -291,7 +292,7 @@ class MapperNode(Node):
                    'its_per_s': (self.counts['iterations'] / self.train_time_s
                                  if self.train_time_s > 0 else 0.0),
                    'train_s': self.train_time_s,
-                   'budget_left': self._budget,
+                   'budget_left': self._owed(),
                    'path_pending': self._path is not None or self._path_in_step,
                    'pid': os.getpid()}
         try:

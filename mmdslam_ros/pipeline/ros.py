@@ -207,8 +207,7 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
     A reliable keep-last topic can still lose a sample when the reader falls behind (the
     mapper's callbacks wait on a busy training step), and only the latest path matters:
     when all else is done and a path is still missing after `resend_after_s`, the latest
-    path is sent again (`resend()` returns how many have been sent). Return the number
-    of re-sends.
+    path is sent again (`resend()`). Return the number of re-sends.
     """
     want = {'paths': n_paths, 'since': None, 'resent': 0}
 
