@@ -20,6 +20,8 @@ setup(
     ],
     package_data={PACKAGE + '.mapping': ['csrc/*.cpp'], PACKAGE + '.tracking': ['data/*.npz']},
     install_requires=['setuptools', 'numpy', 'pyyaml'],
+    # Measured against in `mmdslam bench reference` only, never imported at run time.
+    extras_require={'reference': ['open3d-cpu==0.20.0']},
     zip_safe=False,
     maintainer='mmdslam_ros maintainers',
     maintainer_email='maintainers@mmdslam.invalid',

@@ -1,0 +1,214 @@
+"""`mmdslam bench reference`: Open3D's RGB-D trackers on the bench's sequences (the floor).
+
+The peers a user compares this package with include the classic CPU methods Open3D
+ships. This benchmark runs two of them on exactly the sequences and the ATE / RPE
+protocol of `mmdslam bench tracking`, so the two tables can be read side by side:
+
+- `odometry`: frame-to-frame RGB-D odometry, the hybrid photometric + geometric term
+  (`open3d.pipelines.odometry`, Steinbrücker / Park et al.), chained over the sequence;
+- `tsdf`: frame-to-model tracking against a TSDF volume raycast at the last pose,
+  KinectFusion-style (`open3d.t.pipelines.slam`; point-to-plane ICP of the depth, the
+  voxel size `--voxel`), integrating every tracked frame.
+
+Open3D is only measured here, never used at run time: install it beside the package with
+`pip install open3d-cpu==0.20.0` (Debian needs `libusb-1.0-0`). Without it the command
+says so and exits 2. Both methods take the frames as the package's readers give them
+(colour RGB, depth in metres, the sequence's intrinsics); a frame a method fails on keeps
+the previous pose and is counted as 'failed'. FPS is frames over the time spent in Open3D.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+from mmdslam_ros.datasets.sequence import sequence_name
+from mmdslam_ros.evaluation import bench_tracking as bt
+
+METHODS = ('odometry', 'tsdf')
+COLUMNS = [('sequence', 'sequence'), ('method', 'method'), ('ate_cm', 'ATE cm'),
+           ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'), ('frames', 'frames'),
+           ('failed', 'failed'), ('fps', 'FPS')]
+INSTALL_HINT = 'pip install open3d-cpu==0.20.0 (on Debian also apt install libusb-1.0-0)'
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the benchmark's options."""
+    parser.add_argument('--scenes', nargs='*', default=None, choices=bt.synthetic_scenes(),
+                        help='synthetic scenes (default: ' + ' '.join(bt.SCENES)
+                             + '; none with --scenes alone)')
+    parser.add_argument('--tum', nargs='*', default=None, metavar='PATH',
+                        help='TUM-format folders (default: the shared 7-Scenes piece when '
+                             'present; none with --tum alone)')
+    parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
+    parser.add_argument('--frames', type=int, default=0,
+                        help='frames per synthetic scene (0 = the scene\'s own length)')
+    parser.add_argument('--max-frames', type=int, default=0,
+                        help='use only the first N frames of each TUM folder (0 = all)')
+    parser.add_argument('--voxel', type=float, default=0.01,
+                        help='TSDF voxel size (m) of the tsdf method')
+    parser.add_argument('--depth-max', type=float, default=4.0,
+                        help='depth beyond this (m) is ignored by both methods')
+    parser.add_argument('--width', type=int, default=640)
+    parser.add_argument('--height', type=int, default=480)
+    parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scenes')
+    parser.add_argument('--no-noise', action='store_true',
+                        help='exact synthetic sensor data')
+    parser.add_argument('--realistic', action=argparse.BooleanOptionalAction, default=None,
+                        help='realistic-sensor mode of the synthetic scenes')
+
+
+def _images(o3d, frame, depth_max: float):
+    depth = np.where(np.isfinite(frame.depth) & (frame.depth < depth_max), frame.depth, 0.0)
+    return (o3d.geometry.Image(np.ascontiguousarray(frame.color)),
+            o3d.geometry.Image(depth.astype(np.float32)))
+
+
+def odometry(o3d, frames: list, camera, depth_max: float = 4.0) -> tuple[np.ndarray, int]:
+    """Chain Open3D's hybrid RGB-D odometry over `frames`; return (T_wc [N, 4, 4], failed)."""
+    intr = o3d.camera.PinholeCameraIntrinsic(camera.width, camera.height, camera.fx,
+                                             camera.fy, camera.cx, camera.cy)
+    option = o3d.pipelines.odometry.OdometryOption(depth_max=depth_max)
+    term = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
+
+    def rgbd(frame):
+        color, depth = _images(o3d, frame, depth_max)
+        return o3d.geometry.RGBDImage.create_from_color_and_depth(
+            color, depth, depth_scale=1.0, depth_trunc=depth_max,
+            convert_rgb_to_intensity=True)
+
+    poses = [np.eye(4)]
+    failed = 0
+    prev = rgbd(frames[0])
+    for frame in frames[1:]:
+        cur = rgbd(frame)
+        ok, T_prev_cur, _ = o3d.pipelines.odometry.compute_rgbd_odometry(
+            cur, prev, intr, np.eye(4), term, option)
+        if not ok or not np.isfinite(T_prev_cur).all():
+            failed += 1
+            T_prev_cur = np.eye(4)
+        poses.append(poses[-1] @ T_prev_cur)
+        prev = cur
+    return np.array(poses), failed
+
+
+def tsdf_tracking(o3d, frames: list, camera, voxel: float = 0.01,
+                  depth_max: float = 4.0) -> tuple[np.ndarray, int]:
+    """Track `frames` against a raycast TSDF model (Open3D's KinectFusion-style pipeline).
+
+    Returns:
+        (T_wc [N, 4, 4], number of frames whose ICP failed and kept the previous pose).
+    """
+    core, slam = o3d.core, o3d.t.pipelines.slam
+    device = core.Device('CPU:0')
+    K = core.Tensor(np.array([[camera.fx, 0, camera.cx], [0, camera.fy, camera.cy],
+                              [0, 0, 1]]), core.Dtype.Float64)
+    model = slam.Model(voxel, 16, 40000, core.Tensor(np.eye(4)), device)
+    h, w = camera.height, camera.width
+    frame_in, raycast = slam.Frame(h, w, K, device), slam.Frame(h, w, K, device)
+    T = np.eye(4)
+    poses, failed = [], 0
+    for i, frame in enumerate(frames):
+        depth = np.where(np.isfinite(frame.depth) & (frame.depth < depth_max),
+                         frame.depth, 0.0).astype(np.float32)
+        frame_in.set_data_from_image('depth', o3d.t.geometry.Image(depth))
+        # Float depth integrates with float colour only (Open3D's type rule).
+        frame_in.set_data_from_image('color', o3d.t.geometry.Image(
+            np.ascontiguousarray(frame.color, dtype=np.float32) / 255.0))
+        if i > 0:
+            try:
+                result = model.track_frame_to_model(frame_in, raycast, 1.0, depth_max, 0.07)
+                step = result.transformation.numpy()
+                if not np.isfinite(step).all():
+                    raise RuntimeError('non-finite pose')
+                T = T @ step
+            except RuntimeError:      # a singular ICP system: keep the last pose
+                failed += 1
+        poses.append(T.copy())
+        model.update_frame_pose(i, core.Tensor(T))
+        model.integrate(frame_in, 1.0, depth_max, 8.0)
+        model.synthesize_model_frame(raycast, 1.0, 0.1, depth_max, 8.0, False)
+    return np.array(poses), failed
+
+
+def run_method(o3d, method: str, frames: list, camera, args) -> dict:
+    """Run one method on loaded frames; return a result row (ATE / RPE as bench tracking)."""
+    from mmdslam_ros.evaluation.ate import ate_rmse
+    from mmdslam_ros.evaluation.rpe import rpe
+
+    t0 = time.perf_counter()
+    if method == 'odometry':
+        poses, failed = odometry(o3d, frames, camera, args.depth_max)
+    else:
+        poses, failed = tsdf_tracking(o3d, frames, camera, args.voxel, args.depth_max)
+    elapsed = time.perf_counter() - t0
+    stamps = np.array([f.stamp for f in frames])
+    row = {'method': method, 'frames': len(frames), 'failed': failed,
+           'fps': len(frames) / max(elapsed, 1e-9)}
+    gt_stamps, gt_poses = bt._ground_truth(frames)
+    if len(gt_stamps) >= 3:
+        row['ate_cm'] = 100.0 * ate_rmse(gt_stamps, gt_poses, stamps, poses).rmse
+        try:
+            rel = rpe(gt_stamps, gt_poses, stamps, poses, delta_s=bt.RPE_DELTA_S)
+            row['rpe_t_cm'], row['rpe_r_deg'] = 100.0 * rel.trans_rmse, rel.rot_rmse_deg
+        except ValueError as exc:
+            print(f'bench reference: no RPE: {exc}', file=sys.stderr)
+    return row
+
+
+def _import_open3d():
+    try:
+        import open3d
+    except (ImportError, OSError) as exc:   # OSError: a shared library (libusb) missing
+        return None, str(exc)
+    return open3d, ''
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run every method on every sequence and print one row per run."""
+    from mmdslam_ros.evaluation.report import format_table
+
+    o3d, problem = _import_open3d()
+    if o3d is None:
+        print(f'bench reference: Open3D is not available ({problem}); {INSTALL_HINT}',
+              file=sys.stderr)
+        return 2
+    if args.frames < 0 or args.max_frames < 0 or args.voxel <= 0:
+        print('bench reference: --frames and --max-frames must be >= 0, --voxel > 0',
+              file=sys.stderr)
+        return 2
+    scenes = list(bt.SCENES) if args.scenes is None else args.scenes
+    tum = bt.default_tum() if args.tum is None else args.tum
+    if not scenes and not tum:
+        print('bench reference: nothing to run (no --scenes, no --tum)', file=sys.stderr)
+        return 2
+    from mmdslam_ros.datasets.sources import open_source
+    try:
+        opened = [open_source(p) for p in tum]
+    except (OSError, ValueError) as exc:
+        print(f'bench reference: cannot open a --tum folder: {exc}', file=sys.stderr)
+        return 2
+    # Synthetic scenes run whole (--frames sets their length); TUM folders up to --max-frames.
+    sequences = [(bt._synthetic(s, args), 0) for s in scenes] + [(o, args.max_frames)
+                                                                 for o in opened]
+    print(f'bench reference: Open3D {o3d.__version__}, methods {" ".join(args.methods)}',
+          flush=True)
+    rows = []
+    for seq, limit in sequences:
+        frames = bt._load_frames(seq, limit)
+        name = sequence_name(seq)
+        if len(frames) < 2:
+            print(f'bench reference: {name}: fewer than 2 frames', file=sys.stderr)
+            continue
+        for method in args.methods:
+            row = {'sequence': name,
+                   **run_method(o3d, method, frames, seq.camera, args)}
+            rows.append(row)
+            print(format_table([row], COLUMNS), flush=True)
+    print()
+    print(format_table(rows, COLUMNS))
+    print(f'RPE: RMSE over frame pairs {bt.RPE_DELTA_S:g} s apart; failed: frames a method '
+          'could not align (they keep the previous pose)')
+    return 0
