@@ -9,7 +9,7 @@ import pytest
 from synthetic_inputs import random_trajectory
 
 from mmdslam_ros import cli
-from mmdslam_ros.evaluation.ate import ate_from_files, ate_rmse
+from mmdslam_ros.evaluation.ate import ate_from_files, ate_rmse, piecewise_ate
 from mmdslam_ros.evaluation.trajectory import associate, read_tum_trajectory, write_tum_trajectory
 from mmdslam_ros.geometry import se3_exp
 
@@ -227,3 +227,37 @@ def test_mmdslam_eval_command(tmp_path, capsys):
     rc = cli.main(['eval', str(gt_path), str(tmp_path / 'missing.txt')])
     err = capsys.readouterr().err
     assert rc == 1 and 'missing.txt' in err and 'Traceback' not in err
+
+
+def test_piecewise_ate_aligns_each_piece_of_a_jumping_ground_truth_on_its_own(tmp_path,
+                                                                               capsys):
+    stamps, truth = random_trajectory(120, seed=4)
+    k = 70
+    jump = se3_exp(np.array([0.05, -0.03, 0.02, 0.02, -0.03, 0.01]))
+    gt = truth.copy()
+    gt[k:] = moved(truth[k:], jump)          # the ground truth jumps once at frame k
+    est = moved(truth, se3_exp(np.array([1.0, 2.0, -0.5, 0.3, 0.2, -0.1])))
+    whole = ate_rmse(stamps, gt, stamps, est).rmse
+    pieces, pooled = piecewise_ate(stamps, gt, stamps, est, [stamps[k] - 0.001])
+    assert whole > 0.01                       # one alignment charges the estimate the jump
+    assert pooled < 1e-9                      # each side alone: the estimate is exact
+    assert [r.n_matched for _, _, r in pieces] == [k, 120 - k]
+    assert pieces[1][0] == pytest.approx(stamps[k])
+    # Noise on the estimate: the pooled RMSE is the RMSE over both pieces' frames.
+    noisy = with_position_offsets(est, np.random.default_rng(5).normal(0, 0.01, (120, 3)))
+    pieces, pooled = piecewise_ate(stamps, gt, stamps, noisy, [stamps[k] - 0.001])
+    n = np.array([r.n_matched for _, _, r in pieces])
+    rm = np.array([r.rmse for _, _, r in pieces])
+    assert pooled == pytest.approx(np.sqrt((n * rm ** 2).sum() / n.sum()))
+    with pytest.raises(ValueError, match='at least 3 on each side'):
+        piecewise_ate(stamps, gt, stamps, est, [stamps[1]])
+    # The command line prints the pieces after the protocol's ATE.
+    write_tum_trajectory(tmp_path / 'gt.txt', stamps, gt)
+    write_tum_trajectory(tmp_path / 'est.txt', stamps, est)
+    assert cli.main(['eval', str(tmp_path / 'gt.txt'), str(tmp_path / 'est.txt'),
+                     '--split-at', str(stamps[k] - 0.001)]) == 0
+    out = capsys.readouterr().out
+    assert 'piece 2' in out and f'{120 - k:5d} frames' in out
+    assert cli.main(['eval', str(tmp_path / 'gt.txt'), str(tmp_path / 'est.txt'),
+                     '--split-at', str(stamps[0])]) == 1
+    assert 'on each side' in capsys.readouterr().err

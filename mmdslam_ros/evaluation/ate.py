@@ -103,3 +103,42 @@ def _association_failure(gt_stamps, est_stamps, n_matched: int, max_dt: float) -
                 f'ground truth {gt_stamps.min():.6f}..{gt_stamps.max():.6f} '
                 '(different time bases?)')
     return msg
+
+
+def piecewise_ate(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,
+                  est_poses: np.ndarray, split_stamps, max_dt: float = 0.02,
+                  align: bool = True) -> tuple[list[tuple[float, float, ATEResult]], float]:
+    """ATE of each piece of the ground truth between `split_stamps`, each aligned alone.
+
+    For ground truth that was itself estimated and jumps somewhere (a KinectFusion
+    relocalisation, say; `mmdslam bench depth-consistency` finds such steps): one rigid
+    alignment over the jump charges the estimate for it, a piece on either side does not.
+    Not the protocol's ATE (`ate_rmse`), which stays the number to report.
+
+    Args:
+        split_stamps: stamps (s) where a new piece starts; each must leave at least
+            MIN_MATCHED ground-truth poses on both sides.
+
+    Returns:
+        ([(first stamp, last stamp, ATEResult) per piece], pooled RMSE over all pieces' frames).
+
+    Raises:
+        ValueError: a split outside the ground truth or a piece too short to align.
+    """
+    gt_stamps = np.asarray(gt_stamps, dtype=np.float64)
+    est_stamps = np.asarray(est_stamps, dtype=np.float64)
+    edges = [-np.inf, *sorted(float(s) for s in split_stamps), np.inf]
+    pieces = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        g = (gt_stamps >= lo) & (gt_stamps < hi)
+        # Estimates a little outside the piece may still be the nearest to its ends.
+        e = (est_stamps >= lo - max_dt) & (est_stamps < hi + max_dt)
+        if g.sum() < MIN_MATCHED:
+            raise ValueError(f'the ground-truth piece from {lo:.6f} s to {hi:.6f} s holds '
+                             f'{int(g.sum())} poses; a split must leave at least '
+                             f'{MIN_MATCHED} on each side')
+        result = ate_rmse(gt_stamps[g], np.asarray(gt_poses)[g], est_stamps[e],
+                          np.asarray(est_poses)[e], max_dt=max_dt, align=align)
+        pieces.append((float(gt_stamps[g].min()), float(gt_stamps[g].max()), result))
+    squares = np.concatenate([r.errors ** 2 for _, _, r in pieces])
+    return pieces, float(np.sqrt(squares.mean()))

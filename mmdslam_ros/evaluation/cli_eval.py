@@ -18,6 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '0.02)')
     parser.add_argument('--no-align', action='store_true',
                         help='compare raw positions, without the rigid SE(3) alignment')
+    parser.add_argument('--split-at', type=float, nargs='+', default=None, metavar='STAMP',
+                        help='also print the ATE of each ground-truth piece between these '
+                             'stamps (s), each aligned on its own: for ground truth that '
+                             'jumps (see `mmdslam bench depth-consistency`)')
     parser.add_argument('--plot', metavar='PNG', help='write a top-view trajectory plot')
     parser.add_argument('--json', metavar='JSON', help='write the statistics as JSON')
 
@@ -45,6 +49,9 @@ def run(args: argparse.Namespace) -> int:
     print(f'  max     {result.max * 100:9.3f} cm')
     print(f'  matched {result.n_matched} of {result.n_estimated} estimated poses '
           f'({result.n_gt} ground-truth poses)')
+    if args.split_at:
+        if _print_pieces(args) != 0:
+            return 1
     try:
         if args.json:
             from mmdslam_ros.evaluation.report import write_results_json
@@ -63,4 +70,27 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f'mmdslam eval: error: {exc}', file=sys.stderr)
         return 1
+    return 0
+
+
+def _print_pieces(args: argparse.Namespace) -> int:
+    from mmdslam_ros.evaluation.ate import piecewise_ate
+    from mmdslam_ros.evaluation.trajectory import read_tum_trajectory
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')     # the whole-trajectory run printed them
+            gt = read_tum_trajectory(args.gt)
+            est = read_tum_trajectory(args.est)
+        pieces, pooled = piecewise_ate(*gt, *est, args.split_at, max_dt=args.max_dt,
+                                       align=not args.no_align)
+    except (OSError, ValueError) as exc:
+        print(f'mmdslam eval: error: {exc}', file=sys.stderr)
+        return 1
+    print('ATE per ground-truth piece, each aligned on its own (not the protocol\'s ATE):')
+    for i, (lo, hi, r) in enumerate(pieces, 1):
+        print(f'  piece {i}  {lo:.3f}-{hi:.3f} s  {r.n_matched:5d} frames  '
+              f'rmse {r.rmse * 100:8.3f} cm')
+    print(f'  pooled  rmse {pooled * 100:8.3f} cm over '
+          f'{sum(r.n_matched for _, _, r in pieces)} frames')
     return 0
