@@ -62,3 +62,14 @@ def test_open3d_methods_follow_the_synthetic_camera(method, frames):
     est_motion = np.linalg.inv(poses[0]) @ poses[-1]
     error = np.linalg.norm(est_motion[:3, 3] - gt_motion[:3, 3])
     assert error < 0.2 * np.linalg.norm(gt_motion[:3, 3])
+
+
+def test_the_command_prints_a_row_and_writes_the_trajectory(tmp_path, capsys):
+    _open3d()
+    assert cli.main(['bench', 'reference', '--scenes', 'office_boxes', '--frames', '4',
+                     '--tum', '--methods', 'odometry', '--width', '160', '--height', '120',
+                     '--out', str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert 'office_boxes  odometry' in out
+    lines = (tmp_path / 'office_boxes-odometry' / 'trajectory.txt').read_text().splitlines()
+    assert len([ln for ln in lines if ln and not ln.startswith('#')]) == 4

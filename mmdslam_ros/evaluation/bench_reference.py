@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -54,6 +55,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--width', type=int, default=640)
     parser.add_argument('--height', type=int, default=480)
     parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scenes')
+    parser.add_argument('--out', type=Path, default=None,
+                        help='write <out>/<sequence>-<method>/trajectory.txt (TUM format)')
     parser.add_argument('--no-noise', action='store_true',
                         help='exact synthetic sensor data')
     parser.add_argument('--realistic', action=argparse.BooleanOptionalAction, default=None,
@@ -146,7 +149,7 @@ def run_method(o3d, method: str, frames: list, camera, args) -> dict:
     elapsed = time.perf_counter() - t0
     stamps = np.array([f.stamp for f in frames])
     row = {'method': method, 'frames': len(frames), 'failed': failed,
-           'fps': len(frames) / max(elapsed, 1e-9)}
+           'fps': len(frames) / max(elapsed, 1e-9), 'poses': poses}
     gt_stamps, gt_poses = bt._ground_truth(frames)
     if len(gt_stamps) >= 3:
         row['ate_cm'] = 100.0 * ate_rmse(gt_stamps, gt_poses, stamps, poses).rmse
@@ -169,6 +172,7 @@ def _import_open3d():
 def run(args: argparse.Namespace) -> int:
     """Run every method on every sequence and print one row per run."""
     from mmdslam_ros.evaluation.report import format_table
+    from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
 
     o3d, problem = _import_open3d()
     if o3d is None:
@@ -205,8 +209,12 @@ def run(args: argparse.Namespace) -> int:
         for method in args.methods:
             row = {'sequence': name,
                    **run_method(o3d, method, frames, seq.camera, args)}
+            poses = row.pop('poses')
             rows.append(row)
             print(format_table([row], COLUMNS), flush=True)
+            if args.out is not None:
+                write_tum_trajectory(args.out / f'{name}-{method}' / 'trajectory.txt',
+                                     np.array([f.stamp for f in frames]), poses)
     print()
     print(format_table(rows, COLUMNS))
     print(f'RPE: RMSE over frame pairs {bt.RPE_DELTA_S:g} s apart; failed: frames a method '
