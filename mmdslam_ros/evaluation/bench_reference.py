@@ -152,12 +152,12 @@ def run_method(o3d, method: str, frames: list, camera, args) -> dict:
            'fps': len(frames) / max(elapsed, 1e-9), 'poses': poses}
     gt_stamps, gt_poses = bt._ground_truth(frames)
     if len(gt_stamps) >= 3:
-        row['ate_cm'] = 100.0 * ate_rmse(gt_stamps, gt_poses, stamps, poses).rmse
         try:
+            row['ate_cm'] = 100.0 * ate_rmse(gt_stamps, gt_poses, stamps, poses).rmse
             rel = rpe(gt_stamps, gt_poses, stamps, poses, delta_s=bt.RPE_DELTA_S)
             row['rpe_t_cm'], row['rpe_r_deg'] = 100.0 * rel.trans_rmse, rel.rot_rmse_deg
         except ValueError as exc:
-            print(f'bench reference: no RPE: {exc}', file=sys.stderr)
+            print(f'bench reference: {method}: no ATE / RPE: {exc}', file=sys.stderr)
     return row
 
 
