@@ -75,6 +75,10 @@ class Undistorter:
                          self._near_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT,
                          borderValue=0.0)
 
+    def images(self, color: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (colour, depth) of one frame undistorted (`color`, `depth`)."""
+        return self.color(color), self.depth(depth)
+
     def _check(self, image: np.ndarray) -> None:
         h, w = image.shape[:2]
         if (w, h) != (self.camera.width, self.camera.height):

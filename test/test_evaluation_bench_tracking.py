@@ -147,7 +147,7 @@ def test_overrides_reach_the_tracker_config():
 def test_default_sequences():
     parser = cli.build_parser(('bench', 'tracking'))
     args = parser.parse_args(['bench', 'tracking'])
-    sources = bench._sources(args)
+    sources = bench.selected_sources(args, bench.default_scenes())
     scenes = [what for kind, what in sources if kind == 'synthetic']
     assert scenes[:3] == ['atlanta_room', 'office_boxes', 'lowtex_lines']
     assert (bench.LOOP_SCENE in scenes) == (bench.LOOP_SCENE in SYNTHETIC_SCENES)
@@ -158,7 +158,7 @@ def test_default_sequences():
     assert [Path(p).resolve() for p in tum] == [shared.resolve()]
     # explicit options replace the defaults; the old spelling keeps working
     args = parser.parse_args(['bench', 'tracking', '--scenes', '--tum', str(shared)])
-    assert bench._sources(args) == [('tum', str(shared))]
+    assert bench.selected_sources(args, bench.default_scenes()) == [('tum', str(shared))]
 
 
 def test_final_global_ba_is_counted_and_keeps_the_trajectory(seq, frames):

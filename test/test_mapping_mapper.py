@@ -7,6 +7,7 @@ import torch
 
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
 from mmdslam_ros.evaluation.image_metrics import psnr
+from mmdslam_ros.geometry import so3_exp
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper
@@ -82,11 +83,8 @@ def test_refine_all_trains_the_keyframes_the_window_left_behind(seq):
 
 
 def _rigid(deg, axis, t):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    a = np.radians(deg)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     G = np.eye(4)
-    G[:3, :3] = np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+    G[:3, :3] = so3_exp(np.radians(deg) * np.asarray(axis, float) / np.linalg.norm(axis))
     G[:3, 3] = t
     return G
 

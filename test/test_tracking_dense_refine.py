@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
-from mmdslam_ros.geometry import se3_exp, se3_inverse
+from mmdslam_ros.geometry import rotation_angle_deg, se3_exp, se3_inverse
 from mmdslam_ros.tracking import dense_refine
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
@@ -21,8 +21,7 @@ def room():
 
 def _rel_error(T_a, T_b):
     d = se3_inverse(T_a) @ T_b
-    angle = np.degrees(np.arccos(np.clip(0.5 * (np.trace(d[:3, :3]) - 1), -1, 1)))
-    return np.linalg.norm(d[:3, 3]), angle
+    return np.linalg.norm(d[:3, 3]), rotation_angle_deg(d[:3, :3])[0]
 
 
 def test_icp_recovers_the_relative_pose_of_two_depth_frames(room):
@@ -58,15 +57,12 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
         # Error of each keyframe-to-keyframe motion against the ground truth's.
         return np.array([_rel_error(se3_inverse(a.T_wc) @ b.T_wc, se3_inverse(ga) @ gb)
                          for a, b, ga, gb in zip(kfs, kfs[1:], G, G[1:])])
-    tracked = step_errors()
     rng = np.random.default_rng(0)
     for k in kfs[1:]:                                 # the first keyframe is the gauge
         k.T_wc = k.T_wc @ se3_exp(np.r_[rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
     before = step_errors()
     report = dense_refine.refine_keyframes(tracker.map, tracker.camera, CFG)
     after = step_errors()
-    print('median step error: tracked', np.median(tracked, 0), 'perturbed',
-          np.median(before, 0), 'refined', np.median(after, 0))
     assert report['ok'] and report['edges'] >= len(kfs) and report['rejected'] == 0
     assert report['final_cost'] < report['initial_cost']
     # Measured: 7.1 mm / 0.41 deg per step after the noise, 4.4 mm / 0.17 deg refined (the

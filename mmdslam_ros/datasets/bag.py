@@ -424,7 +424,7 @@ class BagSequence(FrameSequence):
                 raise DatasetError(self.path, f'topic {topic!r} image is {image.shape[1]}x'
                                    f'{image.shape[0]}, camera_info says {size[1]}x{size[0]}')
         if self._undistort is not None:
-            color, depth = self._undistort.color(color), self._undistort.depth(depth)
+            color, depth = self._undistort.images(color, depth)
         return color, depth
 
     def close(self) -> None:

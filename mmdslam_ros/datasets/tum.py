@@ -254,5 +254,5 @@ class TUMSequence(FrameSequence):
     def _images(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         color, depth = super()._images(i)
         if self._undistort is not None:
-            color, depth = self._undistort.color(color), self._undistort.depth(depth)
+            color, depth = self._undistort.images(color, depth)
         return color, depth

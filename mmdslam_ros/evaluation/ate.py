@@ -84,15 +84,23 @@ def ate_rmse(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray
         stamps=est_stamps[idx_est])
 
 
-def ate_from_files(gt_path, est_path, max_dt: float = 0.02, align: bool = True) -> ATEResult:
-    """Compute the ATE between two TUM trajectory files (see `ate_rmse`)."""
-    gt_stamps, gt_poses = read_tum_trajectory(gt_path)
-    est_stamps, est_poses = read_tum_trajectory(est_path)
-    for name, path, stamps in (('ground truth', gt_path, gt_stamps),
-                               ('estimate', est_path, est_stamps)):
+def read_trajectories(gt_path, est_path) -> tuple[tuple, tuple]:
+    """Read ((gt stamps, poses), (est stamps, poses)) from two TUM trajectory files.
+
+    Raises:
+        ValueError: a file holds no poses (OSError: it cannot be read).
+    """
+    gt, est = read_tum_trajectory(gt_path), read_tum_trajectory(est_path)
+    for name, path, (stamps, _) in (('ground truth', gt_path, gt), ('estimate', est_path, est)):
         if len(stamps) == 0:
             raise ValueError(f'{path}: {name} trajectory holds no poses')
-    return ate_rmse(gt_stamps, gt_poses, est_stamps, est_poses, max_dt=max_dt, align=align)
+    return gt, est
+
+
+def ate_from_files(gt_path, est_path, max_dt: float = 0.02, align: bool = True) -> ATEResult:
+    """Compute the ATE between two TUM trajectory files (see `ate_rmse`)."""
+    gt, est = read_trajectories(gt_path, est_path)
+    return ate_rmse(*gt, *est, max_dt=max_dt, align=align)
 
 
 def _association_failure(gt_stamps, est_stamps, n_matched: int, max_dt: float) -> str:

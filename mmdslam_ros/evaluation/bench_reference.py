@@ -36,37 +36,15 @@ INSTALL_HINT = 'pip install open3d-cpu==0.20.0 (on Debian also apt install libus
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare the benchmark's options."""
-    parser.add_argument('--scenes', nargs='*', default=None, choices=bt.synthetic_scenes(),
-                        help='synthetic scenes (default: ' + ' '.join(bt.SCENES)
-                             + '; none with --scenes alone)')
-    parser.add_argument('--tum', nargs='*', default=None, metavar='PATH',
-                        help='TUM-format folders (default: the shared 7-Scenes piece when '
-                             'present; none with --tum alone)')
+    """Declare the benchmark's options (the sequences as in `bench tracking`)."""
+    bt.add_sequence_arguments(parser, list(bt.SCENES))
     parser.add_argument('--methods', nargs='+', default=list(METHODS), choices=METHODS)
-    parser.add_argument('--frames', type=int, default=0,
-                        help='frames per synthetic scene (0 = the scene\'s own length)')
-    parser.add_argument('--max-frames', type=int, default=0,
-                        help='use only the first N frames of each TUM folder (0 = all)')
     parser.add_argument('--voxel', type=float, default=0.01,
                         help='TSDF voxel size (m) of the tsdf method')
     parser.add_argument('--depth-max', type=float, default=4.0,
                         help='depth beyond this (m) is ignored by both methods')
-    parser.add_argument('--width', type=int, default=640)
-    parser.add_argument('--height', type=int, default=480)
-    parser.add_argument('--seed', type=int, default=0, help='seed of the synthetic scenes')
     parser.add_argument('--out', type=Path, default=None,
                         help='write <out>/<sequence>-<method>/trajectory.txt (TUM format)')
-    parser.add_argument('--no-noise', action='store_true',
-                        help='exact synthetic sensor data')
-    parser.add_argument('--realistic', action=argparse.BooleanOptionalAction, default=None,
-                        help='realistic-sensor mode of the synthetic scenes')
-
-
-def _images(o3d, frame, depth_max: float):
-    depth = np.where(np.isfinite(frame.depth) & (frame.depth < depth_max), frame.depth, 0.0)
-    return (o3d.geometry.Image(np.ascontiguousarray(frame.color)),
-            o3d.geometry.Image(depth.astype(np.float32)))
 
 
 def odometry(o3d, frames: list, camera, depth_max: float = 4.0) -> tuple[np.ndarray, int]:
@@ -77,10 +55,10 @@ def odometry(o3d, frames: list, camera, depth_max: float = 4.0) -> tuple[np.ndar
     term = o3d.pipelines.odometry.RGBDOdometryJacobianFromHybridTerm()
 
     def rgbd(frame):
-        color, depth = _images(o3d, frame, depth_max)
         return o3d.geometry.RGBDImage.create_from_color_and_depth(
-            color, depth, depth_scale=1.0, depth_trunc=depth_max,
-            convert_rgb_to_intensity=True)
+            o3d.geometry.Image(np.ascontiguousarray(frame.color)),
+            o3d.geometry.Image(np.ascontiguousarray(frame.depth)), depth_scale=1.0,
+            depth_trunc=depth_max, convert_rgb_to_intensity=True)
 
     poses = [np.eye(4)]
     failed = 0
@@ -114,9 +92,8 @@ def tsdf_tracking(o3d, frames: list, camera, voxel: float = 0.01,
     T = np.eye(4)
     poses, failed = [], 0
     for i, frame in enumerate(frames):
-        depth = np.where(np.isfinite(frame.depth) & (frame.depth < depth_max),
-                         frame.depth, 0.0).astype(np.float32)
-        frame_in.set_data_from_image('depth', o3d.t.geometry.Image(depth))
+        frame_in.set_data_from_image(
+            'depth', o3d.t.geometry.Image(np.ascontiguousarray(frame.depth)))
         # Float depth integrates with float colour only (Open3D's type rule).
         frame_in.set_data_from_image('color', o3d.t.geometry.Image(
             np.ascontiguousarray(frame.color, dtype=np.float32) / 255.0))
@@ -136,29 +113,22 @@ def tsdf_tracking(o3d, frames: list, camera, voxel: float = 0.01,
     return np.array(poses), failed
 
 
-def run_method(o3d, method: str, frames: list, camera, args) -> dict:
-    """Run one method on loaded frames; return a result row (ATE / RPE as bench tracking)."""
-    from mmdslam_ros.evaluation.ate import ate_rmse
-    from mmdslam_ros.evaluation.rpe import rpe
+def run_method(o3d, method: str, frames: list, camera, args) -> tuple[dict, np.ndarray]:
+    """Run one method on loaded frames; return (result row, poses [N, 4, 4]).
 
+    The row's ATE / RPE are those of `bench tracking` (`trajectory_errors`).
+    """
     t0 = time.perf_counter()
     if method == 'odometry':
         poses, failed = odometry(o3d, frames, camera, args.depth_max)
     else:
         poses, failed = tsdf_tracking(o3d, frames, camera, args.voxel, args.depth_max)
     elapsed = time.perf_counter() - t0
-    stamps = np.array([f.stamp for f in frames])
     row = {'method': method, 'frames': len(frames), 'failed': failed,
-           'fps': len(frames) / max(elapsed, 1e-9), 'poses': poses}
-    gt_stamps, gt_poses = bt._ground_truth(frames)
-    if len(gt_stamps) >= 3:
-        try:
-            row['ate_cm'] = 100.0 * ate_rmse(gt_stamps, gt_poses, stamps, poses).rmse
-            rel = rpe(gt_stamps, gt_poses, stamps, poses, delta_s=bt.RPE_DELTA_S)
-            row['rpe_t_cm'], row['rpe_r_deg'] = 100.0 * rel.trans_rmse, rel.rot_rmse_deg
-        except ValueError as exc:
-            print(f'bench reference: {method}: no ATE / RPE: {exc}', file=sys.stderr)
-    return row
+           'fps': len(frames) / max(elapsed, 1e-9)}
+    stamps = np.array([f.stamp for f in frames])
+    row.update(bt.trajectory_errors(frames, stamps, poses, f'bench reference: {method}'))
+    return row, poses
 
 
 def _import_open3d():
@@ -183,20 +153,18 @@ def run(args: argparse.Namespace) -> int:
         print('bench reference: --frames and --max-frames must be >= 0, --voxel > 0',
               file=sys.stderr)
         return 2
-    scenes = list(bt.SCENES) if args.scenes is None else args.scenes
-    tum = bt.default_tum() if args.tum is None else args.tum
-    if not scenes and not tum:
+    chosen = bt.selected_sources(args, list(bt.SCENES))
+    if not chosen:
         print('bench reference: nothing to run (no --scenes, no --tum)', file=sys.stderr)
         return 2
     from mmdslam_ros.datasets.sources import open_source
     try:
-        opened = [open_source(p) for p in tum]
+        # Synthetic scenes run whole (--frames sets their length); TUM up to --max-frames.
+        sequences = [(bt._synthetic(what, args), 0) if kind == 'synthetic'
+                     else (open_source(what), args.max_frames) for kind, what in chosen]
     except (OSError, ValueError) as exc:
         print(f'bench reference: cannot open a --tum folder: {exc}', file=sys.stderr)
         return 2
-    # Synthetic scenes run whole (--frames sets their length); TUM folders up to --max-frames.
-    sequences = [(bt._synthetic(s, args), 0) for s in scenes] + [(o, args.max_frames)
-                                                                 for o in opened]
     print(f'bench reference: Open3D {o3d.__version__}, methods {" ".join(args.methods)}',
           flush=True)
     rows = []
@@ -207,9 +175,8 @@ def run(args: argparse.Namespace) -> int:
             print(f'bench reference: {name}: fewer than 2 frames', file=sys.stderr)
             continue
         for method in args.methods:
-            row = {'sequence': name,
-                   **run_method(o3d, method, frames, seq.camera, args)}
-            poses = row.pop('poses')
+            row, poses = run_method(o3d, method, frames, seq.camera, args)
+            row = {'sequence': name, **row}
             rows.append(row)
             print(format_table([row], COLUMNS), flush=True)
             if args.out is not None:

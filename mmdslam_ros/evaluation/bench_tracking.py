@@ -81,11 +81,11 @@ def default_tum() -> list[str]:
     return []
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Declare the benchmark's options."""
+def add_sequence_arguments(parser: argparse.ArgumentParser, scenes: list) -> None:
+    """Declare the sequence options shared with `bench reference`; `scenes`: the default."""
     parser.add_argument('--scenes', nargs='*', default=None, choices=synthetic_scenes(),
                         help='synthetic scenes to run (default: '
-                             f'{" ".join(default_scenes())}; none with --scenes alone)')
+                             f'{" ".join(scenes)}; none with --scenes alone)')
     parser.add_argument('--frames', type=int, default=0,
                         help='frames per synthetic scene (0 = the scene\'s own length: 300, '
                              f'{LOOP_SCENE} all its laps)')
@@ -104,6 +104,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              '--tum alone')
     parser.add_argument('--max-frames', type=int, default=0,
                         help='use only the first N frames of each TUM folder (0 = all)')
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the benchmark's options."""
+    add_sequence_arguments(parser, default_scenes())
     parser.add_argument('--lines', choices=('both', 'on', 'off'), default='both')
     parser.add_argument('--runs', type=int, default=1,
                         help='repeat every run N times; print median and spread (min-max)')
@@ -184,6 +189,34 @@ def _ground_truth(frames: list) -> tuple[np.ndarray, np.ndarray]:
     return (np.array([s for s, _ in gt]), np.array([T for _, T in gt]).reshape(-1, 4, 4))
 
 
+def trajectory_errors(frames: list, stamps: np.ndarray, poses: np.ndarray,
+                      label: str) -> dict:
+    """Return ATE (cm) and RPE over RPE_DELTA_S of poses against the frames' ground truth.
+
+    Keys ate_cm, ate_matched, rpe_t_cm, rpe_r_deg, rpe_pairs; a metric that cannot be
+    computed is left out and `label: no ATE/RPE: why` printed on stderr.
+    """
+    from mmdslam_ros.evaluation.ate import ate_rmse
+    from mmdslam_ros.evaluation.rpe import rpe
+
+    out = {}
+    gt_stamps, gt_poses = _ground_truth(frames)
+    if len(gt_stamps) < 3 or len(stamps) < 3:
+        return out
+    try:
+        ate = ate_rmse(gt_stamps, gt_poses, stamps, poses)
+        out.update(ate_cm=100.0 * ate.rmse, ate_matched=ate.n_matched)
+    except ValueError as exc:
+        print(f'{label}: no ATE: {exc}', file=sys.stderr)
+    try:
+        rel = rpe(gt_stamps, gt_poses, stamps, poses, delta_s=RPE_DELTA_S)
+        out.update(rpe_t_cm=100.0 * rel.trans_rmse, rpe_r_deg=rel.rot_rmse_deg,
+                   rpe_pairs=rel.n_pairs)
+    except ValueError as exc:
+        print(f'{label}: no RPE: {exc}', file=sys.stderr)
+    return out
+
+
 def run_sequence(name: str, camera, frames: list, use_lines: bool,
                  config: TrackerConfig | None = None, seed: int | None = None,
                  final_ba: bool = False) -> tuple[dict, tuple]:
@@ -198,9 +231,6 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool,
         seed: fix the random generators first (deterministic runs).
         final_ba: call `Tracker.optimize_global()` after the last frame, when it exists.
     """
-    from mmdslam_ros.evaluation.ate import ate_rmse
-    from mmdslam_ros.evaluation.rpe import rpe
-
     cfg = config if config is not None else TrackerConfig(use_lines=use_lines)
     if seed is not None:
         seed_everything(seed)
@@ -227,21 +257,7 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool,
            'keyframes': stats['keyframes'], 'ba_runs': stats['ba_runs'],
            'ba_ms': stats['mean_ba_ms'], 'warnings': len(caught)}
     row.update({k: stats[k] for k in STAT_KEYS if k in stats})
-    gt_stamps, gt_poses = _ground_truth(frames)
-    if len(gt_stamps) >= 3 and len(stamps) >= 3:
-        try:
-            ate = ate_rmse(gt_stamps, gt_poses, stamps, poses)
-            row['ate_cm'] = 100.0 * ate.rmse
-            row['ate_matched'] = ate.n_matched
-        except ValueError as exc:
-            print(f'bench tracking: {name}: no ATE: {exc}', file=sys.stderr)
-        try:
-            rel = rpe(gt_stamps, gt_poses, stamps, poses, delta_s=RPE_DELTA_S)
-            row['rpe_t_cm'] = 100.0 * rel.trans_rmse
-            row['rpe_r_deg'] = rel.rot_rmse_deg
-            row['rpe_pairs'] = rel.n_pairs
-        except ValueError as exc:
-            print(f'bench tracking: {name}: no RPE: {exc}', file=sys.stderr)
+    row.update(trajectory_errors(frames, stamps, poses, f'bench tracking: {name}'))
     # Frames without a pose (lost or skipped) are not in the ATE: say how many.
     row['untracked'] = len(frames) - len(stamps)
     return row, (stamps, poses)
@@ -307,8 +323,9 @@ def format_rows(rows: list[dict]) -> str:
     return format_table([display_row(r) for r in rows], COLUMNS)
 
 
-def _sources(args) -> list[tuple[str, str]]:
-    scenes = default_scenes() if args.scenes is None else args.scenes
+def selected_sources(args, scenes_default: list) -> list[tuple[str, str]]:
+    """Return [('synthetic', scene) | ('tum', folder)] chosen by `add_sequence_arguments`."""
+    scenes = scenes_default if args.scenes is None else args.scenes
     tum = default_tum() if args.tum is None else args.tum
     return [('synthetic', s) for s in scenes] + [('tum', p) for p in tum]
 
@@ -339,7 +356,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f'bench tracking: {exc}', file=sys.stderr)
         return 2
-    sources = _sources(args)
+    sources = selected_sources(args, default_scenes())
     if not sources:
         print('bench tracking: nothing to run (no --scenes, no --tum)', file=sys.stderr)
         return 2

@@ -28,15 +28,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Evaluate the trajectories named in `args`; return the exit status."""
-    from mmdslam_ros.evaluation.ate import ate_from_files
+    from mmdslam_ros.evaluation.ate import ate_rmse, piecewise_ate, read_trajectories
 
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter('always')
-            result = ate_from_files(args.gt, args.est, max_dt=args.max_dt,
-                                    align=not args.no_align)
+            gt, est = read_trajectories(args.gt, args.est)
+            result = ate_rmse(*gt, *est, max_dt=args.max_dt, align=not args.no_align)
         for w in caught:
             print(f'mmdslam eval: warning: {w.message}', file=sys.stderr)
+        pieces = (piecewise_ate(*gt, *est, args.split_at, max_dt=args.max_dt,
+                                align=not args.no_align) if args.split_at else None)
     except (OSError, ValueError) as exc:
         print(f'mmdslam eval: error: {exc}', file=sys.stderr)
         return 1
@@ -49,9 +51,8 @@ def run(args: argparse.Namespace) -> int:
     print(f'  max     {result.max * 100:9.3f} cm')
     print(f'  matched {result.n_matched} of {result.n_estimated} estimated poses '
           f'({result.n_gt} ground-truth poses)')
-    if args.split_at:
-        if _print_pieces(args) != 0:
-            return 1
+    if pieces is not None:
+        _print_pieces(*pieces)
     try:
         if args.json:
             from mmdslam_ros.evaluation.report import write_results_json
@@ -73,24 +74,10 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_pieces(args: argparse.Namespace) -> int:
-    from mmdslam_ros.evaluation.ate import piecewise_ate
-    from mmdslam_ros.evaluation.trajectory import read_tum_trajectory
-
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore')     # the whole-trajectory run printed them
-            gt = read_tum_trajectory(args.gt)
-            est = read_tum_trajectory(args.est)
-        pieces, pooled = piecewise_ate(*gt, *est, args.split_at, max_dt=args.max_dt,
-                                       align=not args.no_align)
-    except (OSError, ValueError) as exc:
-        print(f'mmdslam eval: error: {exc}', file=sys.stderr)
-        return 1
+def _print_pieces(pieces: list, pooled: float) -> None:
     print('ATE per ground-truth piece, each aligned on its own (not the protocol\'s ATE):')
     for i, (lo, hi, r) in enumerate(pieces, 1):
         print(f'  piece {i}  {lo:.3f}-{hi:.3f} s  {r.n_matched:5d} frames  '
               f'rmse {r.rmse * 100:8.3f} cm')
     print(f'  pooled  rmse {pooled * 100:8.3f} cm over '
           f'{sum(r.n_matched for _, _, r in pieces)} frames')
-    return 0

@@ -121,8 +121,7 @@ def gap_report(depths: list[np.ndarray], camera: Camera, trajectories: dict[str,
         rel = [np.linalg.inv(poses[i + gap]) @ poses[i] for i in first]
         residuals[name] = np.array([pair_residual(depths[i], depths[i + gap], T, camera,
                                                   stride) for i, T in zip(first, rel)])
-        angles[name] = (rotation_angle_deg(np.array([T[:3, :3] for T in rel]))
-                        if len(rel) else np.zeros(0))
+        angles[name] = rotation_angle_deg(np.reshape(rel, (-1, 4, 4))[:, :3, :3])
     ref = angles[reference]
     den = float(np.sum(ref * ref))
     ratio = {name: (float(np.sum(a * ref)) / den if den > 0 else float('nan'))

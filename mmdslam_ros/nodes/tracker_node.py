@@ -331,7 +331,7 @@ class TrackerNode(Node):
         undistort = self._undistorter_for(camera, info)
         if undistort is not None:
             # Tracking and mapping model a pinhole camera: the images of K without D.
-            color, depth = undistort.color(color), undistort.depth(depth)
+            color, depth = undistort.images(color, depth)
         return RGBDFrame(stamp=ns * 1e-9, color=color, depth=depth, camera=camera,
                          index=self.counts['frames_tracked'])
 
