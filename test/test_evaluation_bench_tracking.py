@@ -95,6 +95,24 @@ def test_cli_runs_print_median_and_spread_and_write_json(tmp_path, capsys):
                                                                          abs=1e-3)
 
 
+def test_stride_runs_every_kth_frame_against_its_own_ground_truth(tmp_path, capsys):
+    out = tmp_path / 'bench'
+    rc = cli.main(['bench', 'tracking', '--scenes', 'lowtex_lines', '--tum', '--frames', '90',
+                   '--width', '320', '--height', '240', '--lines', 'off', '--deterministic',
+                   '--stride', '3', '--out', str(out)])
+    assert rc == 0
+    assert 'lowtex_lines-stride3' in capsys.readouterr().out
+    stamps, poses = read_tum_trajectory(out / 'lowtex_lines-stride3-nolines' / 'trajectory.txt')
+    full = SyntheticSequence(noisy(SyntheticConfig('lowtex_lines', 320, 240, 90)))
+    np.testing.assert_allclose(stamps, full.stamps[::3])
+    # the camera moves three frames' way between two tracked frames, and is followed
+    step = np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1)
+    true_step = np.linalg.norm(np.diff(full.gt_poses[::3, :3, 3], axis=0), axis=1)
+    np.testing.assert_allclose(step, true_step, atol=0.01)
+    summary, = json.loads((out / 'results.json').read_text())['summary']
+    assert summary['frames'] == 30 and summary['ate_cm'] < 1.0
+
+
 def test_summary_of_runs_is_median_with_min_max():
     ates = [0.31, 0.39, 0.40, 0.41, 0.57]
     rows = [{'sequence': 'room', 'lines': 'on', 'ate_cm': a, 'frames': 300, 'tracked': 300,
@@ -121,7 +139,8 @@ def test_bad_options_are_one_line_errors(capsys):
                          (['--set', 'no_such_field=1'], 'no_such_field'),
                          (['--set', 'local_mapping_thread=maybe'], 'local_mapping_thread'),
                          (['--set', 'use_lines=false'], '--lines'),
-                         (['--frames', '-3'], '--frames')):
+                         (['--frames', '-3'], '--frames'),
+                         (['--stride', '0'], '--stride')):
         rc = cli.main(['bench', 'tracking', *SMALL, *argv])
         err = capsys.readouterr().err
         assert rc == 2, argv

@@ -117,3 +117,18 @@ def test_rotation_angle_is_accurate_near_zero_and_half_turn():
         axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
         R = so3_exp(np.radians(angle) * axis)
         assert rotation_angle_deg(R)[0] == pytest.approx(angle, rel=1e-6)
+
+
+def test_a_low_frame_rate_pairs_each_frame_with_the_nearest_one_a_second_later():
+    # 7.5 Hz (every fourth frame of 30 Hz): no frame lies exactly 1 s after another;
+    # each pairs with the nearest one (7 or 8 frames on), as TUM's evaluate_rpe does.
+    stamps, gt = random_trajectory(300, seed=9)
+    est = perturbed(gt, seed=10)
+    sub = slice(None, None, 4)
+    res = rpe(stamps[sub], gt[sub], stamps[sub], est[sub], delta_s=1.0)
+    t = stamps[sub]
+    assert res.n_pairs == int(np.sum(t + 1.0 <= t[-1] + 1e-9)) > 60
+    # with the 30 Hz tolerance alone there would be no pair at all
+    with pytest.raises(ValueError, match='no pair'):
+        rpe(stamps[sub], gt[sub], stamps[sub], est[sub], delta_s=1.0, delta_tol=0.02)
+    assert res.trans_rmse > 0.005

@@ -149,9 +149,9 @@ def run(args: argparse.Namespace) -> int:
         print(f'bench reference: Open3D is not available ({problem}); {INSTALL_HINT}',
               file=sys.stderr)
         return 2
-    if args.frames < 0 or args.max_frames < 0 or args.voxel <= 0:
-        print('bench reference: --frames and --max-frames must be >= 0, --voxel > 0',
-              file=sys.stderr)
+    if args.frames < 0 or args.max_frames < 0 or args.voxel <= 0 or args.stride < 1:
+        print('bench reference: --frames and --max-frames must be >= 0, --voxel > 0, '
+              '--stride >= 1', file=sys.stderr)
         return 2
     chosen = bt.selected_sources(args, list(bt.SCENES))
     if not chosen:
@@ -169,8 +169,8 @@ def run(args: argparse.Namespace) -> int:
           flush=True)
     rows = []
     for seq, limit in sequences:
-        frames = bt._load_frames(seq, limit)
-        name = sequence_name(seq)
+        frames = bt._load_frames(seq, limit, args.stride)
+        name = bt.strided_name(sequence_name(seq), args.stride)
         if len(frames) < 2:
             print(f'bench reference: {name}: fewer than 2 frames', file=sys.stderr)
             continue

@@ -104,6 +104,9 @@ def add_sequence_arguments(parser: argparse.ArgumentParser, scenes: list) -> Non
                              '--tum alone')
     parser.add_argument('--max-frames', type=int, default=0,
                         help='use only the first N frames of each TUM folder (0 = all)')
+    parser.add_argument('--stride', type=int, default=1,
+                        help='use every K-th frame of each sequence: a camera K times '
+                             'faster (rows are named <sequence>-strideK)')
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -170,17 +173,23 @@ def _synthetic(scene: str, args):
     return synthetic.SyntheticSequence(cfg)
 
 
-def _load_frames(seq, limit: int = 0) -> list:
+def _load_frames(seq, limit: int = 0, stride: int = 1) -> list:
+    """Return frames 0, stride, 2 stride, ... of seq's first `limit` (0 = all)."""
     n = len(seq) if limit <= 0 else min(limit, len(seq))
     frames = []
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')  # readers warn per skipped frame; we print one line
-        for i in range(n):
+        for i in range(0, n, stride):
             try:
                 frames.append(seq[i])
             except (OSError, ValueError) as exc:
                 print(f'bench tracking: skipping frame {i}: {exc}', file=sys.stderr)
     return frames
+
+
+def strided_name(name: str, stride: int) -> str:
+    """Return a sequence's row name: `name`, or `name-strideK` for every K-th frame."""
+    return name if stride == 1 else f'{name}-stride{stride}'
 
 
 def _ground_truth(frames: list) -> tuple[np.ndarray, np.ndarray]:
@@ -335,6 +344,8 @@ def _check_args(args) -> str:
         return f'--runs must be >= 1, got {args.runs}'
     if args.frames < 0 or args.max_frames < 0:
         return '--frames and --max-frames must be >= 0'
+    if args.stride < 1:
+        return f'--stride must be >= 1, got {args.stride}'
     if args.width < 8 or args.height < 8:
         return f'image size {args.width}x{args.height} too small (min 8x8)'
     return ''
@@ -378,11 +389,11 @@ def run(args: argparse.Namespace) -> int:
     for kind, what in sources:
         if kind == 'synthetic':
             seq = _synthetic(what, args)
-            frames = _load_frames(seq)
+            frames = _load_frames(seq, 0, args.stride)
         else:
             seq = opened.pop(0)
-            frames = _load_frames(seq, args.max_frames)
-        name = sequence_name(seq)
+            frames = _load_frames(seq, args.max_frames, args.stride)
+        name = strided_name(sequence_name(seq), args.stride)
         if not frames:
             print(f'bench tracking: {name}: no frames', file=sys.stderr)
             continue

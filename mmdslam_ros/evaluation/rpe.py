@@ -61,7 +61,9 @@ def rpe(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,
         delta_s: interval of a pair (seconds).
         max_dt: largest stamp difference accepted when associating (seconds).
         delta_tol: largest deviation of a pair's interval from `delta_s` (seconds);
-            None uses `max_dt`, so the partner must be the frame at t_i + delta_s.
+            None uses `max_dt` or half the median frame interval, whichever is larger
+            (at 30 Hz the partner must be the frame at t_i + delta_s; at 7.5 Hz, where
+            no frame lies exactly a second later, the nearest one is taken).
 
     Returns:
         The RPEResult over every pair.
@@ -72,8 +74,7 @@ def rpe(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,
     """
     if not (np.isfinite(delta_s) and delta_s > 0):
         raise ValueError(f'rpe: delta_s must be positive and finite, got {delta_s}')
-    delta_tol = max_dt if delta_tol is None else delta_tol
-    if not 0 <= delta_tol < delta_s:
+    if delta_tol is not None and not 0 <= delta_tol < delta_s:
         raise ValueError(f'rpe: delta_tol must be in [0, delta_s), got {delta_tol}')
     gt_stamps, gt_poses, est_stamps, est_poses = as_trajectories(
         'rpe', gt_stamps, gt_poses, est_stamps, est_poses)
@@ -81,6 +82,8 @@ def rpe(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,
     order = np.argsort(est_stamps[idx_est], kind='stable')
     idx_gt, idx_est = idx_gt[order], idx_est[order]
     t = est_stamps[idx_est]
+    if delta_tol is None:
+        delta_tol = min(max(max_dt, 0.5 * _median_interval(t)), 0.5 * delta_s)
     G, P = gt_poses[idx_gt], est_poses[idx_est]
     i, j = _pairs(t, delta_s, delta_tol)
     if len(i) == 0:
@@ -98,6 +101,13 @@ def rpe(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray,
         rot_rmse_deg=float(np.sqrt(np.mean(re ** 2))), rot_mean_deg=float(np.mean(re)),
         rot_median_deg=float(np.median(re)), rot_max_deg=float(np.max(re)),
         n_pairs=int(len(i)), delta_s=float(delta_s), trans_errors=te, rot_errors_deg=re)
+
+
+def _median_interval(t: np.ndarray) -> float:
+    """Return the median positive step of sorted stamps t (0 for fewer than two)."""
+    steps = np.diff(t)
+    steps = steps[steps > 0]
+    return float(np.median(steps)) if len(steps) else 0.0
 
 
 def _pairs(t: np.ndarray, delta_s: float, delta_tol: float) -> tuple[np.ndarray, np.ndarray]:
