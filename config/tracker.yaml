@@ -80,6 +80,7 @@ tracker:
     color_shift_x: 0.0                    # 'fixed': colour principal point shift (px at 640)
     color_shift_y: 0.0                    # 'fixed': ... vertical (px at 640)
     use_loop_closing: true                # detect loops, correct them, then run global BA
+    vocabulary_path: ''                   # ORB vocabulary .npz from train_vocabulary ('' = shipped)
     loop_min_gap: 15                      # candidates are at least this many keyframes older
     loop_min_score: 0.02                  # least bag-of-words similarity of a candidate
     loop_candidates: 3                    # best-scoring places verified per keyframe

@@ -19,6 +19,7 @@ from mmdslam_ros.evaluation.ate import ate_rmse
 from mmdslam_ros.geometry import se3_exp, se3_inverse
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.features import FeatureExtractor, clean_depth
+from mmdslam_ros.tracking.loop_closing import load_vocabulary
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary
 from mmdslam_ros.tracking.tracker import Tracker
 
@@ -149,3 +150,33 @@ def test_place_recognition_finds_the_revisited_view(seq):
     assert max(found, key=found.get) == 0
     # Views of other walls (50 degrees and more away) score clearly lower.
     assert max(v for i, v in found.items() if i >= 20) < 0.75 * found[0]
+
+
+def test_vocabulary_path_loads_a_trained_vocabulary_and_a_bad_one_is_named(seq, tmp_path):
+    shipped = Vocabulary.load()
+    small = Vocabulary(shipped.words[:300].copy(), shipped.idf[:300].copy())
+    path = tmp_path / 'mine.npz'
+    small.save(path)
+    assert len(load_vocabulary(TrackerConfig())) == len(shipped)
+    mine = load_vocabulary(TrackerConfig(vocabulary_path=str(path)))
+    assert len(mine) == 300 and np.array_equal(mine.words, small.words)
+    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,
+                                                vocabulary_path=str(path)))
+    try:
+        assert len(tracker._loop.vocab) == 300
+    finally:
+        tracker.close()
+    garbage = tmp_path / 'garbage.npz'
+    garbage.write_bytes(b'not a vocabulary')
+    for bad, needle in ((tmp_path / 'missing.npz', 'not found'), (garbage, 'not an ORB')):
+        with pytest.raises((OSError, ValueError), match=needle):
+            load_vocabulary(TrackerConfig(vocabulary_path=str(bad)))
+        # the tracker keeps tracking without loop closing and says why
+        with pytest.warns(RuntimeWarning, match=f'loop closing disabled.*{bad.name}'):
+            tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,
+                                                        vocabulary_path=str(bad)))
+        try:
+            assert tracker._loop is None
+            assert tracker.track(seq[0]) is not None
+        finally:
+            tracker.close()

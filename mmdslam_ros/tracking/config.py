@@ -71,6 +71,7 @@ class TrackerConfig:
     color_shift_y: float = 0.0          # 'fixed': ... vertical (px at 640)
     # Loop closing and global BA (tracking/loop_closing.py, global_ba.py; LOOP owns this block)
     use_loop_closing: bool = True       # detect loops, correct them, then run global BA
+    vocabulary_path: str = ''           # ORB vocabulary .npz from train_vocabulary ('' = shipped)
     loop_min_gap: int = 15              # candidates are at least this many keyframes older
     loop_min_score: float = 0.02        # least bag-of-words similarity of a candidate
     loop_candidates: int = 3            # best-scoring places verified per keyframe

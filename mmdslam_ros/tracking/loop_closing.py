@@ -32,6 +32,7 @@ import queue
 import threading
 import time
 import warnings
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -56,6 +57,19 @@ _FUSE_MAX_HAMMING = 50    # ORB distance accepted when fusing duplicated points
 _FUSE_DEPTH_TOL = 0.05    # relative depth agreement of a fused point with its keypoint
 
 
+def load_vocabulary(cfg: TrackerConfig) -> Vocabulary:
+    """Load `cfg.vocabulary_path`, or the shipped vocabulary when it is empty."""
+    if not cfg.vocabulary_path:
+        return Vocabulary.load()
+    try:
+        return Vocabulary.load(Path(cfg.vocabulary_path).expanduser())
+    except (KeyError, OSError, ValueError) as exc:
+        if isinstance(exc, FileNotFoundError):
+            raise
+        raise ValueError(f'vocabulary_path {cfg.vocabulary_path}: not an ORB vocabulary '
+                         f'written by train_vocabulary ({exc})') from exc
+
+
 class LoopCloser:
     """Detect and close loops over the keyframes that local mapping has processed."""
 
@@ -67,15 +81,20 @@ class LoopCloser:
             map_: the tracker's map; camera: its intrinsics; cfg: tracker configuration.
             ba_lock: serialises the local map optimisations (LocalMapper.ba_lock).
             global_lock: serialises global BAs (LocalMapper.global_lock).
-            vocabulary: ORB vocabulary (default: the shipped one).
+            vocabulary: ORB vocabulary (default: `cfg.vocabulary_path`, else the shipped
+                one).
             publish: callable() that publishes the corrected keyframe poses.
+
+        Raises:
+            FileNotFoundError: the vocabulary file does not exist (the message names it).
+            ValueError: the file is not a vocabulary (the message names it).
         """
         self.map = map_
         self.camera = camera
         self.cfg = cfg
         self.ba_lock = ba_lock
         self.global_lock = global_lock
-        self.vocab = vocabulary if vocabulary is not None else Vocabulary.load()
+        self.vocab = vocabulary if vocabulary is not None else load_vocabulary(cfg)
         self.db = KeyframeDatabase()
         self.publish = publish
         self.counts = {'loops_detected': 0, 'loops_accepted': 0, 'loops_rejected': 0,
