@@ -19,7 +19,6 @@ from mmdslam_ros.evaluation.ate import ate_rmse
 from mmdslam_ros.geometry import se3_exp, se3_inverse
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.features import FeatureExtractor, clean_depth
-from mmdslam_ros.tracking.loop_closing import load_vocabulary
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary
 from mmdslam_ros.tracking.tracker import Tracker
 
@@ -157,20 +156,20 @@ def test_vocabulary_path_loads_a_trained_vocabulary_and_a_bad_one_is_named(seq, 
     small = Vocabulary(shipped.words[:300].copy(), shipped.idf[:300].copy())
     path = tmp_path / 'mine.npz'
     small.save(path)
-    assert len(load_vocabulary(TrackerConfig())) == len(shipped)
-    mine = load_vocabulary(TrackerConfig(vocabulary_path=str(path)))
-    assert len(mine) == 300 and np.array_equal(mine.words, small.words)
     tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,
                                                 vocabulary_path=str(path)))
     try:
-        assert len(tracker._loop.vocab) == 300
+        assert np.array_equal(tracker._loop.vocab.words, small.words)
     finally:
         tracker.close()
     garbage = tmp_path / 'garbage.npz'
     garbage.write_bytes(b'not a vocabulary')
-    for bad, needle in ((tmp_path / 'missing.npz', 'not found'), (garbage, 'not an ORB')):
+    array = tmp_path / 'array.npy'
+    np.save(array, shipped.words)
+    for bad, needle in ((tmp_path / 'missing.npz', 'not found'), (garbage, 'not an ORB'),
+                        (array, 'not an ORB')):
         with pytest.raises((OSError, ValueError), match=needle):
-            load_vocabulary(TrackerConfig(vocabulary_path=str(bad)))
+            Vocabulary.load(bad)
         # the tracker keeps tracking without loop closing and says why
         with pytest.warns(RuntimeWarning, match=f'loop closing disabled.*{bad.name}'):
             tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,

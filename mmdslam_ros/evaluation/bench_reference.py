@@ -25,7 +25,6 @@ from pathlib import Path
 
 import numpy as np
 
-from mmdslam_ros.datasets.sequence import sequence_name
 from mmdslam_ros.evaluation import bench_tracking as bt
 
 METHODS = ('odometry', 'tsdf')
@@ -149,28 +148,24 @@ def run(args: argparse.Namespace) -> int:
         print(f'bench reference: Open3D is not available ({problem}); {INSTALL_HINT}',
               file=sys.stderr)
         return 2
-    if args.frames < 0 or args.max_frames < 0 or args.voxel <= 0 or args.stride < 1:
-        print('bench reference: --frames and --max-frames must be >= 0, --voxel > 0, '
-              '--stride >= 1', file=sys.stderr)
+    problem = bt.sequence_arguments_problem(args) or (
+        f'--voxel must be > 0, got {args.voxel}' if args.voxel <= 0 else '')
+    if problem:
+        print(f'bench reference: {problem}', file=sys.stderr)
         return 2
-    chosen = bt.selected_sources(args, list(bt.SCENES))
-    if not chosen:
-        print('bench reference: nothing to run (no --scenes, no --tum)', file=sys.stderr)
-        return 2
-    from mmdslam_ros.datasets.sources import open_source
     try:
-        # Synthetic scenes run whole (--frames sets their length); TUM up to --max-frames.
-        sequences = [(bt._synthetic(what, args), 0) if kind == 'synthetic'
-                     else (open_source(what), args.max_frames) for kind, what in chosen]
-    except (OSError, ValueError) as exc:
-        print(f'bench reference: cannot open a --tum folder: {exc}', file=sys.stderr)
+        sequences = bt.open_sequences(args, list(bt.SCENES))
+    except ValueError as exc:
+        print(f'bench reference: {exc}', file=sys.stderr)
+        return 2
+    if not sequences:
+        print('bench reference: nothing to run (no --scenes, no --tum)', file=sys.stderr)
         return 2
     print(f'bench reference: Open3D {o3d.__version__}, methods {" ".join(args.methods)}',
           flush=True)
     rows = []
     for seq, limit in sequences:
-        frames = bt._load_frames(seq, limit, args.stride)
-        name = bt.strided_name(sequence_name(seq), args.stride)
+        name, frames = bt.sequence_frames(seq, limit, args.stride)
         if len(frames) < 2:
             print(f'bench reference: {name}: fewer than 2 frames', file=sys.stderr)
             continue

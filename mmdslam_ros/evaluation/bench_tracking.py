@@ -187,9 +187,11 @@ def _load_frames(seq, limit: int = 0, stride: int = 1) -> list:
     return frames
 
 
-def strided_name(name: str, stride: int) -> str:
-    """Return a sequence's row name: `name`, or `name-strideK` for every K-th frame."""
-    return name if stride == 1 else f'{name}-stride{stride}'
+def sequence_frames(seq, limit: int, stride: int) -> tuple[str, list]:
+    """Return (row name, frames) of an opened sequence: its first `limit` frames (0 = all),
+    every `stride`-th; a strided row is named `<sequence>-strideK`."""
+    name = sequence_name(seq)
+    return (name if stride == 1 else f'{name}-stride{stride}'), _load_frames(seq, limit, stride)
 
 
 def _ground_truth(frames: list) -> tuple[np.ndarray, np.ndarray]:
@@ -339,9 +341,31 @@ def selected_sources(args, scenes_default: list) -> list[tuple[str, str]]:
     return [('synthetic', s) for s in scenes] + [('tum', p) for p in tum]
 
 
-def _check_args(args) -> str:
-    if args.runs < 1:
-        return f'--runs must be >= 1, got {args.runs}'
+def open_sequences(args, scenes_default: list) -> list[tuple]:
+    """Open the sequences `add_sequence_arguments` chose: [(sequence, frame limit)].
+
+    Synthetic scenes run whole (`--frames` sets their length), TUM folders up to
+    `--max-frames`. Every folder is opened first, so a wrong path fails at once.
+
+    Raises:
+        ValueError: a folder cannot be opened (the message names it).
+    """
+    from mmdslam_ros.datasets.sources import open_source
+
+    chosen = selected_sources(args, scenes_default)
+    folders = {}
+    for kind, what in chosen:
+        if kind == 'tum':
+            try:
+                folders[what] = open_source(what)
+            except (OSError, ValueError) as exc:
+                raise ValueError(f'cannot open {what}: {exc}') from None
+    return [(folders[what], args.max_frames) if kind == 'tum' else (_synthetic(what, args), 0)
+            for kind, what in chosen]
+
+
+def sequence_arguments_problem(args) -> str:
+    """Return what is wrong with the options of `add_sequence_arguments` ('' if nothing)."""
     if args.frames < 0 or args.max_frames < 0:
         return '--frames and --max-frames must be >= 0'
     if args.stride < 1:
@@ -349,6 +373,12 @@ def _check_args(args) -> str:
     if args.width < 8 or args.height < 8:
         return f'image size {args.width}x{args.height} too small (min 8x8)'
     return ''
+
+
+def _check_args(args) -> str:
+    if args.runs < 1:
+        return f'--runs must be >= 1, got {args.runs}'
+    return sequence_arguments_problem(args)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -367,33 +397,21 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f'bench tracking: {exc}', file=sys.stderr)
         return 2
-    sources = selected_sources(args, default_scenes())
-    if not sources:
+    try:
+        sequences = open_sequences(args, default_scenes())
+    except ValueError as exc:
+        print(f'bench tracking: {exc}', file=sys.stderr)
+        return 2
+    if not sequences:
         print('bench tracking: nothing to run (no --scenes, no --tum)', file=sys.stderr)
         return 2
     mode = ('deterministic (inline local mapping, fixed seeds)' if args.deterministic
             else 'local mapping on its own thread')
     print(f'bench tracking: {mode}; {args.runs} run(s) per row'
           + (f'; overrides {" ".join(args.set)}' if args.set else ''), flush=True)
-    # Open the folders first: a wrong path fails at once, not after the synthetic scenes.
-    opened = []
-    for kind, what in sources:
-        if kind == 'tum':
-            from mmdslam_ros.datasets.sources import open_source
-            try:
-                opened.append(open_source(what))
-            except (OSError, ValueError) as exc:
-                print(f'bench tracking: cannot open {what}: {exc}', file=sys.stderr)
-                return 2
     rows, summaries = [], []
-    for kind, what in sources:
-        if kind == 'synthetic':
-            seq = _synthetic(what, args)
-            frames = _load_frames(seq, 0, args.stride)
-        else:
-            seq = opened.pop(0)
-            frames = _load_frames(seq, args.max_frames, args.stride)
-        name = strided_name(sequence_name(seq), args.stride)
+    for seq, limit in sequences:
+        name, frames = sequence_frames(seq, limit, args.stride)
         if not frames:
             print(f'bench tracking: {name}: no frames', file=sys.stderr)
             continue

@@ -35,10 +35,10 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter('always')
             gt, est = read_trajectories(args.gt, args.est)
             result = ate_rmse(*gt, *est, max_dt=args.max_dt, align=not args.no_align)
+            pieces = (piecewise_ate(*gt, *est, args.split_at, max_dt=args.max_dt,
+                                    align=not args.no_align) if args.split_at else None)
         for w in caught:
             print(f'mmdslam eval: warning: {w.message}', file=sys.stderr)
-        pieces = (piecewise_ate(*gt, *est, args.split_at, max_dt=args.max_dt,
-                                align=not args.no_align) if args.split_at else None)
     except (OSError, ValueError) as exc:
         print(f'mmdslam eval: error: {exc}', file=sys.stderr)
         return 1

@@ -205,7 +205,6 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None
         ej.append(a + 1)
         Z.append(se3_inverse(T[a]) @ T[a + 1])
         info.append(odo)
-    for a in range(n - 1):
         for b in range(a + 1, min(n, a + 1 + cfg.dense_gaps)):
             T_ab = se3_inverse(T[a]) @ T[b]
             found = align(surfaces[a], surfaces[b], T_ab)

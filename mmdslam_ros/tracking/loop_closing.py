@@ -32,7 +32,6 @@ import queue
 import threading
 import time
 import warnings
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -55,19 +54,6 @@ from mmdslam_ros.tracking.pose_graph import PoseGraph, isotropic_info, optimize_
 _COVIS_EDGE_MIN = 100     # shared points that make a covisibility edge (ORB-SLAM's value)
 _FUSE_MAX_HAMMING = 50    # ORB distance accepted when fusing duplicated points
 _FUSE_DEPTH_TOL = 0.05    # relative depth agreement of a fused point with its keypoint
-
-
-def load_vocabulary(cfg: TrackerConfig) -> Vocabulary:
-    """Load `cfg.vocabulary_path`, or the shipped vocabulary when it is empty."""
-    if not cfg.vocabulary_path:
-        return Vocabulary.load()
-    try:
-        return Vocabulary.load(Path(cfg.vocabulary_path).expanduser())
-    except (KeyError, OSError, ValueError) as exc:
-        if isinstance(exc, FileNotFoundError):
-            raise
-        raise ValueError(f'vocabulary_path {cfg.vocabulary_path}: not an ORB vocabulary '
-                         f'written by train_vocabulary ({exc})') from exc
 
 
 class LoopCloser:
@@ -94,7 +80,10 @@ class LoopCloser:
         self.cfg = cfg
         self.ba_lock = ba_lock
         self.global_lock = global_lock
-        self.vocab = vocabulary if vocabulary is not None else load_vocabulary(cfg)
+        if vocabulary is None:
+            vocabulary = (Vocabulary.load(cfg.vocabulary_path) if cfg.vocabulary_path
+                          else Vocabulary.load())
+        self.vocab = vocabulary
         self.db = KeyframeDatabase()
         self.publish = publish
         self.counts = {'loops_detected': 0, 'loops_accepted': 0, 'loops_rejected': 0,

@@ -47,13 +47,18 @@ class Vocabulary:
 
         Raises:
             FileNotFoundError: with the command that rebuilds it, if the file is missing.
+            ValueError: the file is not a vocabulary written by `save` (names the file).
         """
-        path = Path(path)
+        path = Path(path).expanduser()
         if not path.is_file():
             raise FileNotFoundError(f'ORB vocabulary {path} not found; rebuild it with '
                                     '`python -m mmdslam_ros.tracking.train_vocabulary`')
-        with np.load(path) as data:
-            return Vocabulary(data['words'], data['idf'])
+        try:
+            with np.load(path) as data:
+                return Vocabulary(data['words'], data['idf'])
+        except (KeyError, OSError, TypeError, ValueError) as exc:
+            raise ValueError(f'{path}: not an ORB vocabulary written by train_vocabulary '
+                             f'({exc})') from None
 
     def save(self, path: str | Path) -> None:
         """Write the words and weights as a compressed .npz."""
