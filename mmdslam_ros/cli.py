@@ -52,6 +52,15 @@ def build_parser(selected: tuple = ()) -> argparse.ArgumentParser:
     return parser
 
 
+def command_words(argv) -> tuple:
+    """Return the subcommand words of `argv` (e.g. `('bench', 'tracking')`).
+
+    They pick the one module `build_parser` imports, so `build_parser(command_words(argv))`
+    parses `argv` exactly as `main` does, without running anything (test/test_readme.py).
+    """
+    return tuple(a for a in argv if not a.startswith('-'))[:2]
+
+
 def _add_module_arguments(module: str, parser: argparse.ArgumentParser) -> None:
     # Only the chosen subcommand is imported: `mmdslam eval` must not pay for torch.
     try:
@@ -75,7 +84,7 @@ def _one_blas_thread(words: tuple, argv: list) -> None:
 def main(argv=None) -> int:
     """Run the `mmdslam` command line."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    words = tuple(a for a in argv if not a.startswith('-'))[:2]
+    words = command_words(argv)
     _one_blas_thread(words, argv)
     args = build_parser(words).parse_args(argv)
     if getattr(args, '_import_error', None):
