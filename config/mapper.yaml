@@ -38,6 +38,7 @@ mapper:
     atlanta_snap_deg: 5.0                 # guide to an Atlanta direction only within this angle
     dir_stable_only: true                 # direction loss on Stable lines/surfaces only (typed)
     dir_segment_deg: 10.0                 # take the nearest segment only within this angle of u
+    dir_surfaces: true                    # eq. 18 also on surface normals (Atlanta directions)
     structural_visible_only: true         # shape/direction losses over the view's Gaussians only
     densify_interval: 100                 # iterations between clone/split/prune/merge
     densify_start: 50                     # first iteration with density control

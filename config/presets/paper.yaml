@@ -19,6 +19,11 @@ mapper:
     dir_stable_only: false
     dir_segment_deg: 90.0
     atlanta_snap_deg: 90.0
+    # Eq. 18 sums over the line Gaussians only (package: surface normals too).
+    dir_surfaces: false
+    # Eqs. 17-18 average over every line / surface Gaussian (K) and every line Gaussian
+    # (H), not only those the training view sees (package: the view's only).
+    structural_visible_only: false
     # One initialisation in every ablation row: Weak spheres at the seeds, as 3DGS
     # (package: flat discs on planar depth in the Multi-Meta rows only).
     init_discs: false

@@ -53,6 +53,9 @@ class MapperConfig:
     atlanta_snap_deg: float = 5.0        # guide to an Atlanta direction only within this angle
     dir_stable_only: bool = True         # direction loss on Stable lines/surfaces only (typed)
     dir_segment_deg: float = 10.0        # take the nearest segment only within this angle of u
+    # Our addition to eq. 18, which guides line Gaussians only: surface normals are guided
+    # to the Atlanta directions too (the paper preset turns it off).
+    dir_surfaces: bool = True            # eq. 18 also on surface normals (Atlanta directions)
     structural_visible_only: bool = True  # shape/direction losses over the view's Gaussians only
     # --- density control (3DGS) ---
     densify_interval: int = 100          # iterations between clone/split/prune/merge

@@ -589,7 +589,7 @@ class Mapper:
             guided = (m.states == STABLE) if cfg.dir_stable_only else torch.ones_like(
                 m.types, dtype=torch.bool)
             lines = torch.nonzero(guided & (m.types == LINE))[:, 0]
-            surfs = torch.nonzero(guided & (m.types == SURFACE))[:, 0]
+            surfs = torch.nonzero(guided & (m.types == SURFACE) & cfg.dir_surfaces)[:, 0]
             with torch.no_grad():
                 ax_l, ax_s = m.dominant_axes(lines), m.dominant_axes(surfs)
             t_l, ok_l = _chunked_reference(m.means.detach()[lines], ax_l, seg_t, atl,
