@@ -364,15 +364,29 @@ class TrackerNode(Node):
                 self.publish_keyframe_path()
 
     def publish_keyframe_path(self) -> None:
-        """Publish every keyframe pose (after BA) stamped with its keyframe's stamp."""
-        poses = self.tracker.keyframe_poses()
-        ids = sorted(i for i in poses if i in self._sent_kf_ids)
-        if not ids:
+        """Publish every sent keyframe's pose (after BA) by keyframe id (`keyframe_topics`)."""
+        sent = {i: p for i, p in self.keyframe_poses().items() if i in self._sent_kf_ids}
+        if not sent:
             return
-        self.pub_kf_path.publish(messages.path_msg([poses[i][0] for i in ids],
-                                                   [poses[i][1] for i in ids],
-                                                   self.node_cfg.world_frame))
+        self.pub_kf_path.publish(messages.keyframe_path_msg(sent, self.node_cfg.world_frame))
         self.counts['kf_paths_sent'] += 1
+
+    def keyframe_poses(self) -> dict:
+        """Return {keyframe id: (stamp, T_wc)} of the tracker's keyframes ({} before a frame)."""
+        return self.tracker.keyframe_poses() if self.tracker is not None else {}
+
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return the stamps [N] and poses T_wc [N, 4, 4] of every tracked frame."""
+        if self.tracker is None:
+            return np.zeros(0), np.zeros((0, 4, 4))
+        return self.tracker.trajectory()
+
+    def close_tracker(self) -> bool:
+        """Stop the tracker's back-end threads (no frame comes any more); False if none ran."""
+        if self.tracker is None:
+            return False
+        self.tracker.close()
+        return True
 
     def _correct_odom(self) -> None:
         # BA moved the latest frame: that jump goes into map -> odom (REP 105), odom -> base

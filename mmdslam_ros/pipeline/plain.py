@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 import warnings
 
+from mmdslam_ros.mapping.schedule import KeyframeTraining
 from mmdslam_ros.pipeline.outputs import write_outputs
 from mmdslam_ros.progress import Progress
 
@@ -36,6 +37,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
     n = len(sequence) if max_frames is None else min(len(sequence), int(max_frames))
     tracker = Tracker(sequence.camera, tracker_cfg)
     mapper = _make_mapper(mapper_cfg, device) if use_mapper else None
+    training = KeyframeTraining(mapper_cfg) if use_mapper else None
     timing = {'track_s': 0.0, 'train_s': 0.0, 'iterations': 0}
     kf_stamps: list[float] = []
     states: dict[str, int] = {}
@@ -54,7 +56,8 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
             kf_stamps.append(kf.stamp)
             if mapper is not None:
                 mapper.add_keyframe(kf)
-                _train(mapper, mapper_cfg.iterations_per_keyframe, timing)
+                training.keyframe_added()
+                _train(mapper, training, timing)
         corrections = tracker.pop_pose_corrections()
         if corrections and mapper is not None:
             mapper.update_poses(corrections)
@@ -68,7 +71,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
             mapper.update_poses({i: T for i, (_, T) in final.items()})
             # The map moves with its keyframes; the training the correction re-owed to
             # the moved keyframes (MapperConfig.refit_move_m) is spent here.
-            _train(mapper, 0, timing)
+            _train(mapper, training, timing)
     wall = time.perf_counter() - t_start
     stamps, poses = tracker.trajectory()
     return write_outputs(out_dir, sequence, n, stamps, poses, kf_stamps, mapper,
@@ -77,11 +80,17 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
                           'states': states, 'tracker_stats': dict(tracker.stats), **timing})
 
 
-def final_global_ba(tracker) -> dict | None:
-    """Run `tracker.optimize_global()` once; return its report (None without keyframes)."""
+def final_global_ba(tracker, optimize=None) -> dict | None:
+    """Run global BA once after the last frame; return its report (None without keyframes).
+
+    Args:
+        tracker: a `Tracker`, or a `TrackerNode` (both have `keyframe_poses()`).
+        optimize: what runs it (default `tracker.optimize_global`; the node pipeline
+            passes `TrackerNode.optimize`, which also publishes the moved keyframes).
+    """
     if not tracker.keyframe_poses():
         return None
-    report = tracker.optimize_global()
+    report = (optimize or tracker.optimize_global)()
     return {k: v for k, v in report.items() if isinstance(v, (int, float, str, bool))}
 
 
@@ -90,15 +99,7 @@ def _make_mapper(mapper_cfg, device):
     return Mapper(mapper_cfg, device=device)
 
 
-def _train(mapper, iterations: int, timing: dict) -> None:
-    if mapper.config.keyframe_budget_s > 0:
-        # Wall-clock budget per keyframe (mapping/schedule.py): train until it is spent.
-        t0 = time.perf_counter()
-        iterations = mapper.train_for(float('inf'))
-    elif iterations <= 0:
-        return
-    else:
-        t0 = time.perf_counter()
-        mapper.train(iterations)
-    timing['train_s'] += time.perf_counter() - t0
-    timing['iterations'] += iterations
+def _train(mapper, training, timing: dict) -> None:
+    # Pay at once all the keyframes owe: the mapper node's rule, without its chunks.
+    training.train(mapper)
+    timing.update(train_s=training.train_s, iterations=training.iterations)

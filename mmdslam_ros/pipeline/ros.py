@@ -17,8 +17,10 @@ import time
 import warnings
 from pathlib import Path
 
+from mmdslam_ros.mapping.schedule import KeyframeTraining
 from mmdslam_ros.pipeline.in_process import InProcessSlam
 from mmdslam_ros.pipeline.outputs import write_outputs
+from mmdslam_ros.pipeline.plain import final_global_ba
 from mmdslam_ros.progress import Progress, is_terminal
 
 
@@ -76,8 +78,9 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
     n_frames = len(sequence)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    # A wall-clock budget per keyframe (mapping/schedule.py) replaces the iteration count.
-    per_kf = 0 if mapper_cfg.keyframe_budget_s > 0 else int(mapper_cfg.iterations_per_keyframe)
+    # What the mapper node trains by: the keyframes' debt in iterations (none to wait for
+    # on a wall-clock budget, which the node's `budget_left` tells).
+    training = KeyframeTraining(mapper_cfg)
     end = time.monotonic() + timeout_s
     with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
                        with_mapper=False) as slam:
@@ -94,9 +97,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             t_start = time.perf_counter()
             replayer = slam.replay(bag_path, rate)
             t_last = _wait_tracked(tn, mp, replayer, n_frames, end, progress)
-            if tn.tracker is None:
+            if not tn.close_tracker():
                 raise RuntimeError('the tracker node received no frame (check the bag topics)')
-            tn.tracker.close()
             # Nothing tracks any more: the mapper's tail may use every core, and no new
             # keyframe comes, so it trains every keyframe alike (the early ones are owed most).
             if not mp.set_parameters({'torch_threads': os.cpu_count() or 1,
@@ -104,7 +106,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                 warnings.warn('the mapper did not take torch_threads / refine_all_keyframes '
                               'for its tail', stacklevel=2)
             t_gba = time.perf_counter()
-            global_ba = _final_global_ba(tn) if final_ba else None
+            global_ba = final_global_ba(tn, tn.optimize) if final_ba else None
             t_gba = time.perf_counter() - t_gba
             tn.publish_keyframe_path()     # the last local BA can end after the last frame
             n_kf = tn.counts['keyframes_sent']
@@ -113,7 +115,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                                  max(1.0, min(end - time.monotonic(), 30.0))):
                 warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} keyframe '
                               'bundles', stacklevel=2)
-            _wait_budget(mp, per_kf * n_kf, n_paths, end, progress,
+            _wait_budget(mp, training.iterations_for(n_kf), n_paths, end, progress,
                          resend=tn.publish_keyframe_path)
             t_budget = time.perf_counter()
             ply_path = mp.save_map()
@@ -123,10 +125,10 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             code = mp.stop()
         if code not in (0, None):
             warnings.warn(f'the mapper process exited with code {code}', stacklevel=2)
-        stamps, poses = tn.tracker.trajectory()
-        kf_stamps = [t for t, _ in tn.tracker.keyframe_poses().values()]
+        stamps, poses = tn.trajectory()
+        kf_stamps = [t for t, _ in tn.keyframe_poses().values()]
         state = tn.state()
-        tracker_stats = dict(tn.tracker.stats)
+        tracker_stats = state['tracker']
     mcounts = mstats.get('counts', {})
     iterations = int(mcounts.get('iterations', 0))
     tracking_wall = t_last - t_start
@@ -134,7 +136,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             'tracking_wall_s': tracking_wall,
             'system_fps_live': n_frames / tracking_wall if tracking_wall > 0 else None,
             'mapping_tail_s': max(0.0, t_budget - t_last),
-            'mapper_budget_iterations': per_kf * n_kf,
+            'mapper_budget_iterations': training.iterations_for(n_kf),
             'mapper_pid': mstats.get('pid'),
             'final_global_ba': global_ba,
             'mapper_exit_code': code,
@@ -240,10 +242,3 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
                       f'again {want["resent"]} time(s)', stacklevel=2)
     return want['resent']
 
-
-def _final_global_ba(tracker_node) -> dict | None:
-    """Run the tracker node's global BA once; return its report (None without keyframes)."""
-    if tracker_node.tracker is None or not tracker_node.tracker.keyframe_poses():
-        return None
-    report = tracker_node.optimize()
-    return {k: v for k, v in report.items() if isinstance(v, (int, float, str, bool))}
