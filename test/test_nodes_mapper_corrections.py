@@ -63,8 +63,8 @@ def test_a_path_correction_is_trained_before_the_path_counts_as_taken(node):
     node.mapper._move_keyframes = move
     shift = np.eye(4)
     shift[:3, 3] = [0.03, 0.0, -0.02]              # a loop closure moved both keyframes
-    node._on_path(messages.path_msg([seq[i].stamp for i in ids],
-                                    [shift @ seq[i].gt_pose for i in ids]))
+    node._on_path(messages.keyframe_path_msg({i: (seq[i].stamp, shift @ seq[i].gt_pose)
+                                              for i in ids}))
     done_while_owed = []
     end = time.monotonic() + 60.0
     while time.monotonic() < end:

@@ -2,7 +2,9 @@
 
 The paper trains its map beside the tracker on a GPU; on a CPU the mapper has to ration
 its time, or it falls ever further behind the tracker and leaves a long tail after the
-last frame. Two pure policies, kept apart from the mapper so they can be tested alone:
+last frame. Two pure policies, kept apart from the mapper so they can be tested alone,
+and the one rule (`KeyframeTraining`) by which the plain pipeline and the mapper node
+both decide how much to train (DESIGN §1, "one owner per job"):
 
 - `TrainBudget`: every keyframe grants `per_keyframe_s` seconds of training (wall clock).
   Time not yet spent is owed; what is owed never exceeds `max_lag_keyframes` keyframes'
@@ -17,8 +19,14 @@ last frame. Two pure policies, kept apart from the mapper so they can be tested 
   finest level, which then takes only the share `fine_share` of its iterations, the
   others a level above: a full-resolution step costs four times a half-resolution one
   and pays only for detail the half-resolution steps have left.
+- `KeyframeTraining`: what a keyframe owes, in seconds (`keyframe_budget_s` > 0: the
+  mapper's `TrainBudget` keeps the account) or in iterations (`iterations_per_keyframe`
+  each, counted here), and the training that pays it, in chunks or all at once.
 """
 from __future__ import annotations
+
+import math
+import time
 
 import numpy as np
 
@@ -108,3 +116,67 @@ def pyramid_scales(finest_scale: float, levels: int) -> list[float]:
 # How long a node's `Mapper.train_for` call runs before the node looks at its inputs
 # (new keyframes, pose corrections, save requests) again.
 CHUNK_S = 0.25
+
+
+class KeyframeTraining:
+    """The mapper's training budget: what its keyframes owe and the training that pays it.
+
+    One rule for both paths: `pipeline.plain` pays each keyframe's debt at once, the
+    mapper node in chunks between its inputs, and `pipeline.ros` waits for the total
+    `iterations_for(keyframes)`. On the wall-clock budget (`keyframe_budget_s` > 0) the
+    mapper's own `TrainBudget` holds the account (keyframes and pose corrections grant,
+    training spends); otherwise each keyframe owes `iterations_per_keyframe` iterations,
+    counted here. The mapper is passed in (any object with `train`, `train_for` and
+    `budget_done`, as `Mapper`), so the rule is testable without one.
+
+    Args:
+        config: the MapperConfig (`keyframe_budget_s`, `iterations_per_keyframe`).
+    """
+
+    def __init__(self, config):
+        self.timed = config.keyframe_budget_s > 0
+        self.per_keyframe = 0 if self.timed else int(config.iterations_per_keyframe)
+        self.owed_iterations = 0     # iteration budget only
+        self.iterations = 0          # trained in total
+        self.train_s = 0.0           # wall clock spent training
+
+    def iterations_for(self, keyframes: int) -> int:
+        """Return the iterations `keyframes` keyframes owe in all (0 on the wall-clock budget)."""
+        return self.per_keyframe * int(keyframes)
+
+    def keyframe_added(self) -> None:
+        """Book a new keyframe's debt (on the wall-clock budget the mapper books it)."""
+        self.owed_iterations += self.per_keyframe
+
+    def owed(self, mapper) -> int:
+        """Return the iterations owed, or 1 / 0 on the wall-clock budget (queued keyframes
+        and pose corrections count as owed)."""
+        if self.timed:
+            return 0 if mapper.budget_done() else 1
+        return self.owed_iterations
+
+    def train(self, mapper, chunk: int | None = None, max_s: float = math.inf,
+              idle: bool = False) -> int:
+        """Train what is owed, at most `chunk` iterations or `max_s` seconds; return the
+        iterations run.
+
+        With `idle`, train on beyond the debt (free time: a whole `chunk` of iterations,
+        or the whole `max_s`). The debt is booked before training: a step that fails is
+        not retried forever.
+        """
+        t0 = time.perf_counter()
+        if self.timed:
+            n = mapper.train_for(max_s, idle=idle)
+        else:
+            owed = self.owed_iterations
+            if owed > 0:
+                n = owed if chunk is None else min(int(chunk), owed)
+            else:
+                n = int(chunk) if idle and chunk is not None else 0
+            if n <= 0:
+                return 0
+            self.owed_iterations = max(0, owed - n)
+            mapper.train(n)
+        self.train_s += time.perf_counter() - t0
+        self.iterations += n
+        return n

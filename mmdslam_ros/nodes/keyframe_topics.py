@@ -1,21 +1,26 @@
 """The keyframe bundle: a `Keyframe` as standard messages, and its reassembly (DESIGN §4).
 
-A keyframe travels as six messages, every one stamped with the keyframe's stamp, which
-is the bundle's key (integer nanoseconds):
+A keyframe travels as six messages, every one stamped with the keyframe's stamp, by
+which its parts are put together (integer nanoseconds):
 
 - `keyframe/color` sensor_msgs/Image rgb8, `keyframe/depth` sensor_msgs/Image 32FC1
   (metres, 0 = invalid) and `keyframe/camera_info` sensor_msgs/CameraInfo; these three
   are in the keyframe's camera frame, so their header.frame_id is `keyframe_<id>`: the
-  one place the keyframe id travels, readable with `ros2 topic echo`.
+  keyframe's id, readable with `ros2 topic echo` (the three must agree).
 - `keyframe/pose` geometry_msgs/PoseStamped, T_wc in frame `map`.
 - `keyframe/points` sensor_msgs/PointCloud2 in `map` with fields x, y, z (float32),
   rgb (float32, packed as PCL) and id (uint32, the map point id).
 - `keyframe/lines` sensor_msgs/PointCloud2 in `map` with fields x, y, z, id: two
   consecutive points per segment (start, end), id the map line id.
 
-`keyframe/path` (nav_msgs/Path of all keyframe poses after bundle adjustment, each pose
-stamped with its keyframe's stamp) is not part of a bundle; the mapper matches its
-stamps to the keyframes it holds.
+`keyframe/path` (nav_msgs/Path of all keyframe poses after bundle adjustment, in the
+Path's frame) is not part of a bundle. It is keyed by keyframe id, as the plain pipeline
+hands `Tracker.pop_pose_corrections()` to `Mapper.update_poses`: each PoseStamped names
+its keyframe in its header.frame_id (`keyframe_<id>`, as the camera-frame parts above)
+and carries the keyframe's stamp. The mapper moves keyframe <id> when that stamp is the
+one its bundle had; a pose of a keyframe it does not hold (or of a keyframe of the same id
+from before a tracker `~/reset`) is skipped. Tools that draw a Path (RViz) use the Path's
+own frame and are unaffected.
 
 All bundle topics and `keyframe/path` are reliable and transient-local with a deep
 history (`bundle_qos_depth`), so a mapper started late still receives every keyframe.

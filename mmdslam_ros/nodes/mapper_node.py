@@ -3,9 +3,12 @@
 Bundle parts are collected by stamp (`keyframe_topics.BundleAssembler`); only whole
 keyframes reach the `Mapper` core (paper §III-B), a bundle with a part missing after
 `bundle_timeout_s` is warned about, counted and dropped. `keyframe/path` moves the
-keyframes after the tracker's bundle adjustment. A worker thread adds keyframes, applies
-pose corrections and trains: `iterations_per_keyframe` iterations per new keyframe, and
-on when idle if `train_when_idle`. It renders the latest keyframe's view to `~/render`
+keyframes after the tracker's bundle adjustment, keyframe by id (`keyframe_topics`), as
+the plain pipeline does. A worker thread adds keyframes, applies pose corrections and
+trains what they owe by the rule the plain pipeline follows too
+(`schedule.KeyframeTraining`: `keyframe_budget_s` or `iterations_per_keyframe` per
+keyframe), in chunks, and on when idle if `train_when_idle`. The keyframe records
+themselves live in the `Mapper` core only. It renders the latest keyframe's view to `~/render`
 at `render_rate_hz`. `~/save_map` writes the PLY; so does shutdown (Ctrl-C loses nothing).
 `~/load_map` replaces the Gaussians by a PLY that `~/save_map` wrote (`map_file`) to go on
 training; a file that is not one is refused with the reason and the map is left as it was.
@@ -70,8 +73,10 @@ class MapperNode(Node):
         self.mapper = Mapper(self.mapper_cfg)
         self.mapper.refine_all_keyframes = cfg.refine_all_keyframes
         self.counts = collections.Counter()
-        self.keyframes: dict[int, Keyframe] = {}       # id -> latest record (for renders)
-        self._stamp_to_id: dict[int, int] = {}
+        self.training = schedule.KeyframeTraining(self.mapper_cfg)
+        self._stamps: dict[int, int] = {}     # keyframe id -> its bundle's stamp (ns)
+        # What ~/render shows: the latest keyframe's view (id, stamp s, camera, T_wc).
+        self._view: tuple | None = None
         self._lock = threading.Condition()
         self._train_lock = threading.Lock()
         # Callers other than the worker waiting for _train_lock (save, load): the worker
@@ -83,16 +88,13 @@ class MapperNode(Node):
         self._want_threads: int | None = cfg.torch_threads or None
         self._new_kfs: collections.deque = collections.deque()
         self._path: PathMsg | None = None
-        self._budget = 0
         self._busy = False
         # A path taken by the worker but not applied yet: until the step that applies it
         # has booked the training it re-owes (`budget_left`), it still counts as pending.
         self._path_in_step = False
         self._stop = False
-        self.train_time_s = 0.0
         self._last_render = 0.0
         self._last_stats = 0.0
-        self._latest_id: int | None = None
         self._diag_prev: tuple | None = None   # (node clock s, stats) at the last report
 
         qos = bundle_qos(cfg.bundle_qos_depth)
@@ -144,8 +146,8 @@ class MapperNode(Node):
     def _work(self) -> None:
         while True:
             with self._lock:
-                idle = not self.keyframes or (self._owed() <= 0
-                                              and not self.node_cfg.train_when_idle)
+                idle = not self._stamps or (self._owed() <= 0
+                                            and not self.node_cfg.train_when_idle)
                 if not self._new_kfs and self._path is None and idle and not self._stop:
                     self._lock.wait(0.2)
                 while self._lock_waiters and not self._stop:
@@ -203,14 +205,10 @@ class MapperNode(Node):
                     self.warnings.warn('keyframe_rejected', f'mapper rejected keyframe '
                                        f'{kf.id}: {exc}')
                     continue
-                self.keyframes[kf.id] = kf
-                self._stamp_to_id[int(round(kf.stamp * 1e9))] = kf.id
-                self._latest_id = kf.id
-                self._budget += self.mapper_cfg.iterations_per_keyframe
-                self.counts['keyframes_added'] += 1
+                self._added(kf)
             if path is not None:
                 self._apply_path(path)
-            if not self.keyframes:
+            if not self._stamps:
                 return
             if self._owed() > 0 or self.node_cfg.train_when_idle:
                 self._train_chunk()
@@ -221,40 +219,35 @@ class MapperNode(Node):
             self._last_render = now
             self.publish_render()
 
+    def _added(self, kf: Keyframe) -> None:
+        """Book a keyframe the core has taken: its debt, its stamp, the render's view."""
+        self._stamps[kf.id] = int(round(kf.stamp * 1e9))
+        self._view = (kf.id, kf.stamp, kf.camera, kf.T_wc)
+        self.training.keyframe_added()
+        self.counts['keyframes_added'] += 1
+
     def _owed(self) -> int:
-        """Training still owed: iterations (iteration budget), or 1 / 0 on the mapper's
-        wall-clock budget (queued keyframes and pose corrections count as owed)."""
-        if self.mapper_cfg.keyframe_budget_s > 0:
-            return 0 if self.mapper.budget_done() else 1
-        return self._budget
+        """Return the training still owed (`schedule.KeyframeTraining.owed`)."""
+        return self.training.owed(self.mapper)
 
     def _train_chunk(self) -> None:
-        # Caller holds `_train_lock`. The budget is spent before training: a step that
-        # fails must not be retried forever.
-        if self.mapper_cfg.keyframe_budget_s > 0:
-            # Wall-clock budget per keyframe with bounded lag (mapping/schedule.py).
-            t0 = time.perf_counter()
-            n = self.mapper.train_for(schedule.CHUNK_S, idle=self.node_cfg.train_when_idle)
-            self.train_time_s += time.perf_counter() - t0
-            self.counts['iterations'] += n
-            return
-        n = self.node_cfg.train_chunk
-        if self._budget > 0:
-            n = min(n, self._budget)
-        self._budget = max(0, self._budget - n)
-        t0 = time.perf_counter()
-        self.mapper.train(n)
-        self.train_time_s += time.perf_counter() - t0
-        self.counts['iterations'] += n
+        # Caller holds `_train_lock`; a chunk returns to the worker to look at its inputs.
+        self.counts['iterations'] += self.training.train(
+            self.mapper, chunk=self.node_cfg.train_chunk, max_s=schedule.CHUNK_S,
+            idle=self.node_cfg.train_when_idle)
 
     def _apply_path(self, msg: PathMsg) -> None:
-        stamps, poses = messages.path_to_arrays(msg)
-        updates = {self._stamp_to_id[int(s)]: T for s, T in zip(stamps, poses)
-                   if int(s) in self._stamp_to_id}
+        try:
+            poses = messages.keyframe_path_poses(msg)
+        except ValueError as exc:
+            self.warnings.warn('bad_path', f'keyframe/path ignored: {exc}')
+            return
+        # By id; the stamp tells a keyframe from one of the same id before a tracker reset.
+        updates = {i: T for i, (ns, T) in poses.items() if self._stamps.get(i) == ns}
         if updates:
             self.mapper.update_poses(updates)
-            for kf_id, T in updates.items():
-                self.keyframes[kf_id].T_wc = T
+            if self._view is not None and self._view[0] in updates:
+                self._view = (*self._view[:3], updates[self._view[0]])
             self.counts['pose_updates'] += 1
 
     def wait_idle(self, timeout_s: float) -> bool:
@@ -271,13 +264,13 @@ class MapperNode(Node):
     # --- output --------------------------------------------------------------------------------
     def publish_render(self) -> None:
         """Render the latest keyframe's view and publish it on ~/render (rgb8)."""
-        if self._latest_id is None:
+        if self._view is None:
             return
-        kf = self.keyframes[self._latest_id]
+        kf_id, stamp, camera, T_wc = self._view
         with self._train_lock:
-            color, _, _ = self.mapper.render(kf.camera, kf.T_wc)
-        msg = messages.color_image_msg(np.asarray(color), kf.stamp,
-                                       messages.keyframe_frame_id(kf.id))
+            color, _, _ = self.mapper.render(camera, T_wc)
+        msg = messages.color_image_msg(np.asarray(color), stamp,
+                                       messages.keyframe_frame_id(kf_id))
         publish_unless_shutting_down(self, self.pub_render, msg)
         self.counts['renders'] += 1
 
@@ -289,9 +282,9 @@ class MapperNode(Node):
                    'bundles': {'completed': a.completed, 'timed_out': a.timed_out,
                                'malformed': a.malformed, 'duplicate_part': a.duplicate_part,
                                'late_part': a.late_part, 'pending': self.assembler.pending()},
-                   'its_per_s': (self.counts['iterations'] / self.train_time_s
-                                 if self.train_time_s > 0 else 0.0),
-                   'train_s': self.train_time_s,
+                   'its_per_s': (self.counts['iterations'] / self.training.train_s
+                                 if self.training.train_s > 0 else 0.0),
+                   'train_s': self.training.train_s,
                    'budget_left': self._owed(),
                    'path_pending': self._path is not None or self._path_in_step,
                    'pid': os.getpid()}
@@ -388,9 +381,8 @@ class MapperNode(Node):
         try:
             for kf in pending:
                 self.mapper.add_keyframe(kf)
-                self.keyframes[kf.id] = kf
-                self.counts['keyframes_added'] += 1
-            if self.node_cfg.save_on_shutdown and self.keyframes:
+                self._added(kf)
+            if self.node_cfg.save_on_shutdown and self._stamps:
                 path = self.save_map()
                 self.get_logger().info(f'map saved to {path}')
         except Exception as exc:  # noqa: BLE001 - report, then finish shutting down

@@ -13,7 +13,9 @@ back (a small cv_bridge plus the rest):
   MarkerArray of the 3D line map;
 - TransformStamped (TF), rosgraph_msgs/Clock, diagnostic_msgs/DiagnosticArray;
 - a `Keyframe` <-> its six bundle messages (`keyframe_to_messages`,
-  `messages_to_keyframe`; the topic layout is described in `keyframe_topics`).
+  `messages_to_keyframe`), and keyframe poses by id <-> `keyframe/path`
+  (`keyframe_path_msg`, `keyframe_path_poses`); the topic layout is described in
+  `keyframe_topics`.
 
 Standard types only, so every topic is introspectable with any ROS tool. Only message
 packages are imported here, never rclpy itself.
@@ -416,6 +418,7 @@ def markers_to_lines(msg: MarkerArray) -> np.ndarray:
 
 # --- keyframe bundle ------------------------------------------------------------------
 PARTS = ('color', 'depth', 'camera_info', 'pose', 'points', 'lines')
+CAMERA_PARTS = ('color', 'depth', 'camera_info')   # in the keyframe's frame: carry its id
 FRAME_PREFIX = 'keyframe_'
 
 
@@ -481,7 +484,10 @@ def messages_to_keyframe(parts: dict) -> Keyframe:
     stamps = {p: stamp_to_ns(parts[p].header.stamp) for p in PARTS}
     if len(set(stamps.values())) != 1:
         raise ValueError(f'keyframe bundle parts have different stamps: {stamps}')
-    kf_id = keyframe_id_from_frame(parts['color'].header.frame_id)
+    ids = {p: keyframe_id_from_frame(parts[p].header.frame_id) for p in CAMERA_PARTS}
+    if len(set(ids.values())) != 1:
+        raise ValueError(f'keyframe bundle parts name different keyframes: {ids}')
+    kf_id = ids['color']
     color = _image_array(parts['color'], 'rgb8')
     depth = _image_array(parts['depth'], '32FC1')
     camera = camera_info_to_camera(parts['camera_info'])
@@ -506,3 +512,29 @@ def messages_to_keyframe(parts: dict) -> Keyframe:
                   else np.arange(len(lines_w))),
         lines_w=lines_w,
     )
+
+
+def keyframe_path_msg(poses: dict, frame_id: str = 'map') -> Path:
+    """Return the keyframe/path of {keyframe id: (stamp s, T_wc [4, 4])}, ids ascending.
+
+    The poses are in the Path's `frame_id`. Each PoseStamped is stamped with its
+    keyframe's stamp and names its keyframe in its header.frame_id (`keyframe_<id>`, the
+    keyframe's camera frame, as in the bundle): a correction reaches the keyframe by id.
+    """
+    ids = sorted(poses)
+    msg = path_msg([poses[i][0] for i in ids], [poses[i][1] for i in ids], frame_id)
+    for kf_id, pose in zip(ids, msg.poses):
+        pose.header.frame_id = keyframe_frame_id(kf_id)
+    return msg
+
+
+def keyframe_path_poses(msg: Path) -> dict[int, tuple[int, np.ndarray]]:
+    """Return {keyframe id: (stamp ns, T_wc [4, 4])} of a keyframe/path.
+
+    Raises:
+        ValueError: a pose that names no keyframe (frame_id not `keyframe_<id>`: a Path
+            of another kind) or has an invalid quaternion.
+    """
+    ids = [keyframe_id_from_frame(p.header.frame_id) for p in msg.poses]
+    stamps, poses = path_to_arrays(msg)
+    return {kf_id: (int(ns), T) for kf_id, ns, T in zip(ids, stamps, poses)}
