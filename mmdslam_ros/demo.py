@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from mmdslam_ros.datasets.bag import write_bag
     from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
     from mmdslam_ros.mapping.config import MapperConfig
-    from mmdslam_ros.pipeline.outputs import summary_text
+    from mmdslam_ros.pipeline.outputs import RunStopped, summary_text
     from mmdslam_ros.pipeline.ros import run_ros
     from mmdslam_ros.tracking.config import TrackerConfig
 
@@ -68,6 +68,9 @@ def run(args: argparse.Namespace) -> int:
                                          iterations_per_keyframe=args.iterations_per_keyframe)
     try:
         res = run_ros(bag, TrackerConfig(), mapper_cfg, out, sequence=seq, rate=args.rate)
+    except RunStopped as stop:      # what the run had is saved; its line says what
+        print(stop.line('mmdslam demo'), file=sys.stderr)
+        return stop.exit_code
     except (RuntimeError, TimeoutError, ValueError) as exc:
         print(f'mmdslam demo: {exc}', file=sys.stderr)
         return 1

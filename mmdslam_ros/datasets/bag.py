@@ -21,9 +21,8 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.datasets.images import decode_image, encode_image
-from mmdslam_ros.datasets.sequence import FrameSequence, FrameSkipped, sequence_name
+from mmdslam_ros.datasets.sequence import FrameSequence, readable_frames, sequence_name
 from mmdslam_ros.datasets.tum import associate, interpolate_poses
-from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat
 from mmdslam_ros.progress import is_terminal
 from mmdslam_ros.undistortion import undistorter_for
@@ -179,11 +178,7 @@ def _write_frames(writer, store, make: _MessageFactory, seq, frames, depth_encod
     }
     last_ns = None
     written = 0
-    for i in frames:
-        try:
-            frame: RGBDFrame = seq[i]
-        except FrameSkipped:
-            continue            # the reader warned and counted it
+    for i, frame in readable_frames(seq, frames):     # skipped frames: the reader warned
         cam = frame.camera
         if frame.color.shape != (cam.height, cam.width, 3) or frame.depth.shape != (
                 cam.height, cam.width):

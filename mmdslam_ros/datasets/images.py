@@ -164,7 +164,46 @@ def read_camera_yaml(path: str | Path) -> tuple[Camera, float | None]:
         scale = float(data['depth_scale']) if 'depth_scale' in data else None
     except (TypeError, ValueError) as exc:
         raise DatasetError(path, f'camera file has a non-numeric value: {exc}') from None
+    check_camera(camera, path, scale)
     return camera, scale
+
+
+def camera_problem(camera: Camera, depth_scale: float | None = None) -> tuple[str, str] | None:
+    """Return (field, what is wrong) of the first impossible intrinsic; None if all hold.
+
+    A zero or negative focal length, a principal point off the image or a non-positive
+    depth scale does not fail where it is read: tracking later stops on a singular
+    matrix or NaN scales that name nothing (issue 25). Checked: fx, fy > 0, width and
+    height > 0, 0 <= cx <= width, 0 <= cy <= height, depth_scale > 0, all finite.
+    """
+    for name in ('fx', 'fy'):
+        value = getattr(camera, name)
+        if not (np.isfinite(value) and value > 0):
+            return name, f'is {value}; a focal length must be a positive number of pixels'
+    for name in ('width', 'height'):
+        if getattr(camera, name) <= 0:
+            return name, f'is {getattr(camera, name)}; the image size must be positive'
+    for name, size in (('cx', 'width'), ('cy', 'height')):
+        value, limit = getattr(camera, name), getattr(camera, size)
+        if not (np.isfinite(value) and 0 <= value <= limit):
+            return name, (f'is {value}; the principal point must lie inside the image '
+                          f'(0..{limit}, the {size})')
+    if depth_scale is not None and not (np.isfinite(depth_scale) and depth_scale > 0):
+        return 'depth_scale', f'is {depth_scale}; it must be a positive number per metre'
+    return None
+
+
+def check_camera(camera: Camera, path: str | Path, depth_scale: float | None = None,
+                 fields: dict | None = None) -> None:
+    """Raise DatasetError naming `path` and the field if `camera_problem` finds one.
+
+    Args:
+        fields: how the file names each field, where it differs (e.g. {'fx': 'K[0][0]'}).
+    """
+    problem = camera_problem(camera, depth_scale)
+    if problem is not None:
+        name, what = problem
+        raise DatasetError(path, f'camera field {(fields or {}).get(name, name)} {what}')
 
 
 def read_camera_distortion(path: str | Path) -> np.ndarray | None:

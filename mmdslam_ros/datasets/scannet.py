@@ -15,7 +15,12 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
-from mmdslam_ros.datasets.images import check_frame_sizes, read_color, read_depth_png
+from mmdslam_ros.datasets.images import (
+    check_camera,
+    check_frame_sizes,
+    read_color,
+    read_depth_png,
+)
 from mmdslam_ros.datasets.replica import fill_gaps, numbered_map
 from mmdslam_ros.datasets.sequence import FrameSequence
 
@@ -95,9 +100,12 @@ class ScanNetSequence(FrameSequence):
             warnings.warn(f'{self.path / "pose"}: {self.invalid_poses} of {len(pose_files)} '
                           'poses are invalid (-inf/nan); those frames have no ground truth',
                           stacklevel=2)
-        K = _read_matrix(self.path / 'intrinsic' / 'intrinsic_depth.txt')[:3, :3]
+        k_file = self.path / 'intrinsic' / 'intrinsic_depth.txt'
+        K = _read_matrix(k_file)[:3, :3]
         width, height = _depth_size(self._depth_files, strict)
         self.camera = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
+        check_camera(self.camera, k_file, fields={'fx': 'K[0][0] (fx)', 'fy': 'K[1][1] (fy)',
+                                                  'cx': 'K[0][2] (cx)', 'cy': 'K[1][2] (cy)'})
         self.depth_scale = float(depth_scale)
         self.stamps = np.arange(counts[0], dtype=np.float64) / float(fps)
         self._skip_unreadable(strict)

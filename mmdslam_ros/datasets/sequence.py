@@ -155,11 +155,30 @@ class FrameSequence:
         return RGBDFrame(float(self.stamps[i]), color, depth, self.camera, self.gt_pose(i), i)
 
     def __iter__(self):
-        for i in range(len(self)):
-            try:
-                yield self[i]
-            except FrameSkipped:
-                continue
+        for _, frame in readable_frames(self):
+            yield frame
+
+
+def readable_frames(seq, indices=None):
+    """Yield (i, seq[i]) for each i of `indices` (default all), stepping over skipped frames.
+
+    The one place a frame found unreadable only when decoded is left out (issue 25): the
+    reader has warned and recorded it in `seq.skipped` (FrameSkipped); a strict reader's
+    DatasetError goes through. Every path (iteration, bag writing, the plain pipeline)
+    reads frames through here.
+    """
+    for i in (range(len(seq)) if indices is None else indices):
+        try:
+            frame = seq[i]
+        except FrameSkipped:
+            continue
+        yield i, frame
+
+
+def skipped_list(seq) -> list[dict]:
+    """Return the frames `seq` left out as [{frame, file, reason}] (results.json)."""
+    return [{'frame': s.frame, 'file': s.path, 'reason': s.reason}
+            for s in getattr(seq, 'skipped', None) or []]
 
 
 def sequence_name(seq) -> str:

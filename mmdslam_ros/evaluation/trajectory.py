@@ -87,11 +87,16 @@ def write_tum_trajectory(path, stamps: np.ndarray, poses: np.ndarray) -> None:
         raise ValueError(f'write_tum_trajectory: non-finite stamp or pose at index {bad[0]}')
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    lines = ['# timestamp tx ty tz qx qy qz qw']
-    for stamp, T in zip(stamps, poses):
-        row = pose_to_tum(T)
-        lines.append(f'{stamp:.6f} ' + ' '.join(f'{v:.12g}' for v in row))
+    lines = [TUM_HEADER] + [tum_line(stamp, T) for stamp, T in zip(stamps, poses)]
     path.write_text('\n'.join(lines) + '\n', encoding='utf-8')
+
+
+TUM_HEADER = '# timestamp tx ty tz qx qy qz qw'
+
+
+def tum_line(stamp: float, T: np.ndarray) -> str:
+    """Return one TUM trajectory line (no newline) of a stamp and a T_wc [4, 4]."""
+    return f'{stamp:.6f} ' + ' '.join(f'{v:.12g}' for v in pose_to_tum(T))
 
 
 def associate(stamps_a: np.ndarray, stamps_b: np.ndarray,

@@ -6,10 +6,7 @@ tracker never loads the mapping core.
 from __future__ import annotations
 
 import argparse
-import collections
 import sys
-import threading
-import time
 from pathlib import Path
 
 import rclpy
@@ -20,6 +17,8 @@ from rclpy.qos import (
     QoSReliabilityPolicy,
     qos_profile_sensor_data,
 )
+
+from mmdslam_ros.input_warnings import WarningCounters  # noqa: F401 - nodes import it here
 
 
 def reliable_qos(depth: int) -> QoSProfile:
@@ -45,33 +44,6 @@ def sensor_qos(depth: int) -> QoSProfile:
     return QoSProfile(history=QoSHistoryPolicy.KEEP_LAST, depth=int(depth),
                       reliability=qos_profile_sensor_data.reliability,
                       durability=qos_profile_sensor_data.durability)
-
-
-class WarningCounters:
-    """Count problems by kind and log each kind at most once per period."""
-
-    def __init__(self, logger, period_s: float):
-        self.counts: dict[str, int] = collections.Counter()
-        self._logger = logger
-        self.period_s = period_s
-        self._last: dict[str, float] = {}
-        self._lock = threading.Lock()
-
-    def warn(self, kind: str, text: str) -> None:
-        """Count one `kind` problem; log `text` with the count unless logged recently."""
-        with self._lock:
-            self.counts[kind] += 1
-            n = self.counts[kind]
-            now = time.monotonic()
-            if now - self._last.get(kind, -1e9) < self.period_s:
-                return
-            self._last[kind] = now
-        self._logger.warning(f'{text} [{kind}: {n} so far]')
-
-    def snapshot(self) -> dict:
-        """Return a copy of the counters."""
-        with self._lock:
-            return dict(self.counts)
 
 
 def add_node_arguments(parser: argparse.ArgumentParser, node_name: str) -> None:

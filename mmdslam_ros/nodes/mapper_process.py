@@ -28,6 +28,17 @@ from mmdslam_ros.nodes.common import reliable_qos
 NODE_NAME = 'mapper'
 
 
+class MapperDied(RuntimeError):
+    """The mapper process exited before it was stopped; `code` is its exit status."""
+
+    def __init__(self, code: int, log_tail: str):
+        how = (f'was killed by {signal.Signals(-code).name}' if code < 0 and
+               -code in signal.valid_signals() else f'exited with code {code}')
+        super().__init__(f'the mapper process {how}: {log_tail}')
+        self.code = code
+        self.how = how
+
+
 class MapperProcess:
     """Start, watch and stop a mapper node process.
 
@@ -80,7 +91,10 @@ class MapperProcess:
         self.proc = subprocess.Popen(
             [sys.executable, '-m', 'mmdslam_ros.nodes.mapper_node', '--ros-args',
              '--params-file', str(params)],
-            env=env, stdout=self._log, stderr=subprocess.STDOUT)
+            env=env, stdout=self._log, stderr=subprocess.STDOUT,
+            # Its own session: Ctrl-C on the terminal reaches the parent only, which saves
+            # the map over ~/save_map before it stops the child (issue 25).
+            start_new_session=True)
 
     def stats(self) -> dict | None:
         """Return the latest ~/stats message (None before the first)."""
@@ -97,10 +111,13 @@ class MapperProcess:
             return self._n_stats
 
     def check_alive(self) -> None:
-        """Raise RuntimeError with the log's tail if the process has exited."""
+        """Raise MapperDied with the log's tail if the process has exited."""
         if self.proc is not None and self.proc.poll() is not None:
-            raise RuntimeError(f'the mapper process exited with code {self.proc.returncode}: '
-                               f'{self.log_tail()}')
+            raise MapperDied(self.proc.returncode, self.log_tail())
+
+    def alive(self) -> bool:
+        """Return whether the process was started and has not exited."""
+        return self.proc is not None and self.proc.poll() is None
 
     def log_tail(self, n: int = 2000) -> str:
         """Return the last `n` characters of mapper.log."""

@@ -52,6 +52,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mmdslam_ros.frame import RGBDFrame
+from mmdslam_ros.input_warnings import stamp_not_after, track_result_warning
 from mmdslam_ros.nodes import diagnostics, messages, params
 from mmdslam_ros.nodes.common import (
     WarningCounters,
@@ -209,9 +210,8 @@ class TrackerNode(Node):
                 continue
             with self._lock:
                 if self._last_stamp_ns is not None and ns <= self._last_stamp_ns:
-                    self.warnings.warn('stamp_backwards',
-                                       f'frame stamp {ns * 1e-9:.6f} is not after the last '
-                                       f'one {self._last_stamp_ns * 1e-9:.6f}; dropped')
+                    self.warnings.warn(*stamp_not_after(ns * 1e-9, self._last_stamp_ns * 1e-9),
+                                       stamp=ns * 1e-9)
                     continue
                 self._last_stamp_ns = ns
                 self.counts['frames_in'] += 1
@@ -285,10 +285,9 @@ class TrackerNode(Node):
         self.track_time_s += result.time_ms / 1e3
         self.last_state = result.state
         self._last_message = result.message
-        if result.state == 'skipped':
-            self.warnings.warn('frames_skipped', f'tracker skipped a frame: {result.message}')
-        elif result.state == 'lost':
-            self.warnings.warn('tracking_lost', f'tracking lost: {result.message}')
+        problem = track_result_warning(result)
+        if problem is not None:
+            self.warnings.warn(*problem, stamp=frame.stamp)
         self._publish_keyframes()
         self._publish_frame(frame.stamp, result)
         if t_in is not None:

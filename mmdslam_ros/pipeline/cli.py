@@ -1,19 +1,44 @@
 """`mmdslam run`: options, parameter files, and the choice of plain or node pipeline.
 
 `--no-ros` runs `plain.run_slam` (the cores in this process, no DDS); otherwise the
-input is converted to a bag where needed and `ros.run_ros` replays it through the nodes.
+input is converted to a bag where needed and `ros.run_ros` replays it through the nodes,
+on a DDS domain of its own (`ros.choose_domain`).
+
+When things go wrong (issue 25) the output folder is checked before any work, and a
+run that fails or is interrupted writes what it has and ends with one line saying what
+was saved and one of the exit codes of `outputs.EXIT_CODES`:
+
+    0    ok
+    1    failed: an error stopped the run (an unreadable frame with --strict, a
+         tracker error, a timeout); trajectory so far, map, results.json written
+    2    refused before any work: bad options, input or camera file, output folder
+    3    the mapper failed; tracking went on, the whole trajectory is written, the map
+         as last saved (if ever)
+    130  interrupted (SIGINT, Ctrl-C); trajectory so far, current map, results.json
+    143  terminated (SIGTERM); as 130
 """
 from __future__ import annotations
 
 import argparse
-import os
+import signal
 import sys
 import time
 from pathlib import Path
 
-from mmdslam_ros.pipeline.outputs import summary_text
+from mmdslam_ros.pipeline.outputs import (
+    EXIT_FAILED,
+    EXIT_OK,
+    EXIT_USAGE,
+    OutputDirError,
+    RunStopped,
+    Terminated,
+    prepare_output_dir,
+    save_stopped_run,
+    stop_status,
+    summary_text,
+)
 from mmdslam_ros.pipeline.plain import run_slam
-from mmdslam_ros.pipeline.ros import ensure_bag, run_ros
+from mmdslam_ros.pipeline.ros import choose_domain, ensure_bag, run_ros
 
 
 def _load_configs(tracker_params: str | None, mapper_params: str | None):
@@ -50,36 +75,82 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--no-progress', action='store_true',
                         help='no progress reports (bars on a terminal, else a line every 5 s)')
     parser.add_argument('--strict', action='store_true',
-                        help='stop at the first unreadable frame (default: skip it, warn, count)')
+                        help='stop at the first unreadable frame (default: skip it, warn, count '
+                        'and list it in results.json)')
     parser.add_argument('--no-final-ba', action='store_true',
                         help='skip the global bundle adjustment after the last frame')
+    parser.add_argument('--domain-id', type=int, default=None,
+                        help='DDS domain of the nodes (ROS path; default: ROS_DOMAIN_ID if set, '
+                        'else a free one of this machine)')
+    parser.add_argument('--autosave-s', type=float, default=120.0,
+                        help='ROS path: the mapper saves map.ply this often (s) during the run, '
+                        'so a mapper that dies leaves its last map; 0: only at the end')
 
 
 def run(args: argparse.Namespace) -> int:
-    """Run `mmdslam run`."""
+    """Run `mmdslam run`; return one of `outputs.EXIT_CODES`."""
+    try:
+        out = prepare_output_dir(args.out)
+    except OutputDirError as exc:
+        print(f'mmdslam run: {exc}', file=sys.stderr)
+        return EXIT_USAGE
+    previous = _sigterm_raises()
+    try:
+        return _run(args, out)
+    except RunStopped as stop:
+        print(stop.line(), file=sys.stderr)
+        return stop.exit_code
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run(args: argparse.Namespace, out: Path) -> int:
     from mmdslam_ros.datasets.sources import open_source
     try:
         tracker_cfg, mapper_cfg = _load_configs(args.tracker_params, args.mapper_params)
-        if args.no_ros:
-            seq = open_source(args.src, strict=args.strict)
-            res = run_slam(seq, tracker_cfg, mapper_cfg, args.out, max_frames=args.frames,
-                           use_mapper=not args.no_mapper, progress=not args.no_progress,
-                           final_ba=not args.no_final_ba)
-        else:
-            if args.no_mapper:
-                print('mmdslam run: --no-mapper applies to --no-ros only', file=sys.stderr)
-                return 2
-            os.makedirs(args.out, exist_ok=True)
-            t0 = time.perf_counter()
-            bag = ensure_bag(args.src, Path(args.out), args.frames, not args.no_progress,
-                             strict=args.strict)
-            timings = {'input_bag': time.perf_counter() - t0}
-            seq = open_source(bag, strict=args.strict)
-            res = run_ros(bag, tracker_cfg, mapper_cfg, args.out, sequence=seq,
-                          rate=args.rate, progress=not args.no_progress,
-                          final_ba=not args.no_final_ba, timings=timings)
-    except (ValueError, FileNotFoundError, TimeoutError, RuntimeError) as exc:
+        if not args.no_ros and args.no_mapper:
+            raise ValueError('--no-mapper applies to --no-ros only')
+        domain = None if args.no_ros else choose_domain(args.domain_id)
+        seq = open_source(args.src, strict=args.strict)
+    except (ValueError, FileNotFoundError) as exc:
         print(f'mmdslam run: {exc}', file=sys.stderr)
-        return 1
-    print(summary_text(res, args.out))
-    return 0
+        return EXIT_USAGE
+    if args.no_ros:
+        res = run_slam(seq, tracker_cfg, mapper_cfg, out, max_frames=args.frames,
+                       use_mapper=not args.no_mapper, progress=not args.no_progress,
+                       final_ba=not args.no_final_ba)
+    else:
+        print(f'mmdslam run: DDS domain {domain.id} ({domain.how})', file=sys.stderr)
+        t0 = time.perf_counter()
+        try:
+            bag = ensure_bag(args.src, out, args.frames, not args.no_progress,
+                             strict=args.strict, sequence=seq)
+        except (ValueError, KeyboardInterrupt) as exc:
+            # Stopped while converting: nothing tracked yet, but say why in results.json.
+            status, reason, code = stop_status(exc)
+            raise save_stopped_run(out, status, reason, code, seq, len(seq), None, [],
+                                   {'mode': 'ros-nodes-mapper-process',
+                                    'ros_domain_id': domain.id}) from exc
+        timings = {'input_bag': time.perf_counter() - t0}
+        bag_seq = open_source(bag, strict=args.strict)
+        res = run_ros(bag, tracker_cfg, mapper_cfg, out, sequence=bag_seq,
+                      rate=args.rate, progress=not args.no_progress,
+                      final_ba=not args.no_final_ba, timings=timings,
+                      autosave_s=args.autosave_s, input_sequence=seq,
+                      domain_id=domain.id)
+    print(summary_text(res, out))
+    return EXIT_OK if res.get('status', 'ok') == 'ok' else EXIT_FAILED
+
+
+def _sigterm_raises():
+    """Make SIGTERM raise `Terminated` (a KeyboardInterrupt) so it saves as Ctrl-C does.
+
+    Returns the previous handler, or None where handlers cannot be set (not the main thread).
+    """
+    def on_term(signum, frame):
+        raise Terminated()
+    try:
+        return signal.signal(signal.SIGTERM, on_term)
+    except ValueError:
+        return None

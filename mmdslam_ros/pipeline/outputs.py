@@ -9,9 +9,16 @@
 
 Outputs in DIR: trajectory.txt (TUM, every tracked frame), map.ply, results.json,
 trajectory.png and renders.png (render | ground truth pairs).
+
+A run never loses its work (DESIGN §1, issue 25): `prepare_output_dir` refuses a folder
+it cannot write before any work, `TrajectoryLog` writes trajectory.txt as frames are
+tracked, and `save_stopped_run` writes what exists when a run fails or is interrupted
+(trajectory, map, results.json with "status" and "reason") and returns the `RunStopped`
+that `mmdslam run` turns into one line and one of the EXIT_CODES.
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -31,15 +38,12 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
         mapper_stats: the mapper's statistics when `mapper` is such a loaded copy.
     """
     from mmdslam_ros.datasets.sequence import sequence_name
-    from mmdslam_ros.evaluation.report import plot_trajectory, write_results_json
-    from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
+    from mmdslam_ros.evaluation.report import write_results_json
 
     t_eval = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    stamps = np.asarray(stamps, dtype=np.float64)
-    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
-    write_tum_trajectory(out / 'trajectory.txt', stamps, poses)
+    stamps, poses = _write_trajectory(out, stamps, poses)
     results = {'mode': info.get('mode'), 'sequence': sequence_name(sequence),
                'frames': n_frames,
                'frames_tracked': int(len(stamps)), 'keyframes': int(len(kf_stamps)),
@@ -52,20 +56,9 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
                'mapper_iterations': info.get('iterations', 0)}
     results.update({k: v for k, v in info.items()
                     if k not in results and k not in ('track_s', 'train_s', 'iterations')})
+    results.setdefault('status', 'ok')
     gt_stamps, gt_poses, gt_index = _ground_truth(sequence, n_frames)
-    ate = None
-    if len(gt_stamps) >= 3 and len(stamps) >= 3:
-        from mmdslam_ros.evaluation.ate import ate_rmse
-        try:
-            ate = ate_rmse(gt_stamps, gt_poses, stamps, poses)
-            results['ate'] = ate.summary()
-            results['ate_rmse_m'] = ate.rmse
-            plot_trajectory(ate.gt_positions, ate.aligned_positions, out / 'trajectory.png',
-                            title='trajectory (top view)', ate_m=ate.rmse)
-        except ValueError as exc:
-            results['ate_error'] = str(exc)
-    else:
-        results['ate_error'] = 'no ground truth' if len(gt_stamps) < 3 else 'too few poses'
+    ate = _ate(results, out, gt_stamps, gt_poses, stamps, poses)
     if mapper is not None:
         if map_ply is None:
             if hasattr(mapper, 'apply_pending'):
@@ -86,6 +79,36 @@ def write_outputs(out_dir, sequence, n_frames: int, stamps, poses, kf_stamps, ma
         results['timings_s']['evaluation'] = time.perf_counter() - t_eval
     write_results_json(out / 'results.json', results)
     return results
+
+
+def _write_trajectory(out: Path, stamps, poses) -> tuple[np.ndarray, np.ndarray]:
+    """Replace out/trajectory.txt (atomically) by `stamps`, `poses`; return them as arrays."""
+    from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
+    stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    tmp = out / 'trajectory.txt.tmp'
+    write_tum_trajectory(tmp, stamps, poses)
+    os.replace(tmp, out / 'trajectory.txt')
+    return stamps, poses
+
+
+def _ate(results: dict, out: Path, gt_stamps, gt_poses, stamps, poses):
+    """Put the ATE (or why there is none) in `results`, plot it; return it or None."""
+    from mmdslam_ros.evaluation.report import plot_trajectory
+    if len(gt_stamps) < 3 or len(stamps) < 3:
+        results['ate_error'] = 'no ground truth' if len(gt_stamps) < 3 else 'too few poses'
+        return None
+    from mmdslam_ros.evaluation.ate import ate_rmse
+    try:
+        ate = ate_rmse(gt_stamps, gt_poses, stamps, poses)
+    except ValueError as exc:
+        results['ate_error'] = str(exc)
+        return None
+    results['ate'] = ate.summary()
+    results['ate_rmse_m'] = ate.rmse
+    plot_trajectory(ate.gt_positions, ate.aligned_positions, out / 'trajectory.png',
+                    title='trajectory (top view)', ate_m=ate.rmse)
+    return ate
 
 
 def _pairs(gt_stamps, gt_poses, stamps, poses):
@@ -147,3 +170,182 @@ def _tail_goal(budget_iterations) -> str:
     if budget_iterations:
         return f'to {budget_iterations} iterations'
     return 'to the keyframes\' wall-clock budget (keyframe_budget_s)'
+
+
+# --- when a run does not end well (issue 25) ---------------------------------------------
+EXIT_OK = 0             # the run finished; every output written
+EXIT_FAILED = 1         # the run stopped on an error (bad frame with --strict, tracker, timeout)
+EXIT_USAGE = 2          # refused before any work: options, input or output folder
+EXIT_MAPPER = 3         # the mapper failed; the tracker's outputs are complete
+EXIT_INTERRUPTED = 130  # SIGINT (Ctrl-C)
+EXIT_TERMINATED = 143   # SIGTERM
+EXIT_CODES = {EXIT_OK: 'ok', EXIT_FAILED: 'failed', EXIT_USAGE: 'refused before any work',
+              EXIT_MAPPER: 'the mapper failed', EXIT_INTERRUPTED: 'interrupted (SIGINT)',
+              EXIT_TERMINATED: 'terminated (SIGTERM)'}
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C so the same saving path runs."""
+
+
+class OutputDirError(ValueError):
+    """The output folder cannot be used; the message names it and says why."""
+
+
+class RunStopped(RuntimeError):
+    """A run ended early or in part; what it had is on disk.
+
+    Attributes:
+        status: 'failed' or 'interrupted' (results.json's "status").
+        reason: why, in words.
+        exit_code: one of EXIT_CODES.
+        saved: names of the files written, with what they hold.
+        results: the results dict written to results.json.
+    """
+
+    def __init__(self, status: str, reason: str, exit_code: int, saved: list[str],
+                 results: dict, out_dir):
+        super().__init__(f'{status}: {reason}')
+        self.status, self.reason, self.exit_code = status, reason, exit_code
+        self.saved, self.results, self.out_dir = saved, results, Path(out_dir)
+
+    def line(self, prog: str = 'mmdslam run') -> str:
+        """Return the one line `prog` prints: what happened and what was saved."""
+        saved = ', '.join(self.saved) if self.saved else 'nothing'
+        return f'{prog}: {self.status}: {self.reason}; saved {saved} in {self.out_dir}'
+
+
+def prepare_output_dir(path) -> Path:
+    """Create the output folder and check it can be written; return it.
+
+    Done before any work, so a run never tracks a whole sequence to fail at its first
+    write (issue 25).
+
+    Raises:
+        OutputDirError: `path` is a file, cannot be created, or cannot be written.
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise OutputDirError(f'{out}: is a file, not a folder; give --out a folder')
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputDirError(f'{out}: cannot create the output folder: '
+                             f'{exc.strerror or exc}') from None
+    probe = out / f'.mmdslam_write_test_{os.getpid()}'
+    try:
+        probe.write_bytes(b'ok')
+        probe.unlink()
+    except OSError as exc:
+        raise OutputDirError(f'{out}: cannot write in the output folder: '
+                             f'{exc.strerror or exc}') from None
+    return out
+
+
+class TrajectoryLog:
+    """trajectory.txt written as the run goes: one TUM line per tracked frame, flushed.
+
+    It holds each frame's pose as tracked; the end of the run (or `save_stopped_run`)
+    replaces the file by the trajectory after bundle adjustment. A run killed outright
+    still leaves these lines.
+    """
+
+    def __init__(self, path):
+        from mmdslam_ros.evaluation.trajectory import TUM_HEADER
+        self.path = Path(path)
+        self.count = 0
+        self._file = open(self.path, 'w', encoding='utf-8')
+        self._file.write(TUM_HEADER + '\n')
+        self._file.flush()
+
+    def add(self, stamp: float, T_wc) -> None:  # noqa: N803 - the package's pose name
+        """Append one tracked frame's pose."""
+        from mmdslam_ros.evaluation.trajectory import tum_line
+        if self._file is None or not np.all(np.isfinite(T_wc)):
+            return
+        self._file.write(tum_line(float(stamp), np.asarray(T_wc, dtype=np.float64)) + '\n')
+        self._file.flush()
+        self.count += 1
+
+    def extend(self, stamps, poses) -> None:
+        """Append the frames of a whole trajectory beyond those already written."""
+        for stamp, T in zip(stamps[self.count:], poses[self.count:]):
+            self.add(stamp, T)
+
+    def close(self) -> None:
+        """Close the file (idempotent)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def stop_status(exc: BaseException) -> tuple[str, str, int]:
+    """Return (status, reason, exit code) of the exception that stopped a run."""
+    if isinstance(exc, Terminated):
+        return 'interrupted', 'terminated (SIGTERM)', EXIT_TERMINATED
+    if isinstance(exc, KeyboardInterrupt):
+        return 'interrupted', 'interrupted (SIGINT)', EXIT_INTERRUPTED
+    from mmdslam_ros.datasets.errors import DatasetError
+    if isinstance(exc, (DatasetError, TimeoutError)):
+        return 'failed', str(exc), EXIT_FAILED     # these messages name what failed
+    return 'failed', f'{type(exc).__name__}: {exc}', EXIT_FAILED
+
+
+def save_stopped_run(out_dir, status: str, reason: str, exit_code: int, sequence,
+                     n_frames: int, trajectory, kf_stamps, info: dict, mapper=None,
+                     map_ply: Path | None = None) -> RunStopped:
+    """Write what a stopped run has and return the RunStopped that says so.
+
+    Args:
+        trajectory: (stamps, poses) from the tracker, or None when it has none to give
+            (the poses `TrajectoryLog` wrote stay then).
+        mapper: a live in-process Mapper to save as map.ply; else `map_ply`, the map
+            another process saved now; else a map.ply saved earlier in the run is kept.
+        info: results of the run so far (mode, frames, warnings, skipped frames...).
+    """
+    from mmdslam_ros.datasets.sequence import sequence_name
+    from mmdslam_ros.evaluation.report import write_results_json
+    out = Path(out_dir)
+    results = {'status': status, 'reason': reason, 'exit_code': exit_code,
+               'mode': info.get('mode'), 'sequence': sequence_name(sequence),
+               'frames': n_frames}
+    results.update({k: v for k, v in info.items() if k not in results})
+    saved = []
+    path = out / 'trajectory.txt'
+    if trajectory is not None and len(trajectory[0]):
+        stamps, poses = _write_trajectory(out, *trajectory)
+        saved.append(f'trajectory.txt ({len(stamps)} poses)')
+    else:
+        stamps, poses = _read_poses(path)
+        if len(stamps):
+            saved.append(f'trajectory.txt ({len(stamps)} poses as tracked)')
+    results['frames_tracked'] = int(len(stamps))
+    results['keyframes'] = int(len(kf_stamps))
+    gt_stamps, gt_poses, _ = _ground_truth(sequence, n_frames)
+    _ate(results, out, gt_stamps, gt_poses, stamps, poses)
+    if mapper is not None:
+        try:
+            if hasattr(mapper, 'apply_pending'):
+                mapper.apply_pending()
+            map_ply = mapper.save_ply(out / 'map.ply')
+        except Exception as exc:  # noqa: BLE001 - the rest is saved all the same
+            results['map_error'] = f'saving the map failed: {exc!r}'
+    if map_ply is not None:
+        results['map_ply'] = str(map_ply)
+        saved.append('map.ply')
+    elif (out / 'map.ply').is_file():
+        age = time.time() - (out / 'map.ply').stat().st_mtime
+        results['map_ply'] = str(out / 'map.ply')
+        results['map_saved_s_ago'] = age
+        saved.append(f'map.ply (last saved {age:.0f} s ago)')
+    write_results_json(out / 'results.json', results)
+    saved.append('results.json')
+    return RunStopped(status, reason, exit_code, saved, results, out)
+
+
+def _read_poses(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    from mmdslam_ros.evaluation.trajectory import read_tum_trajectory
+    try:
+        return read_tum_trajectory(path)
+    except (OSError, ValueError):
+        return np.zeros(0), np.zeros((0, 4, 4))

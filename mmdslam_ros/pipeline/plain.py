@@ -8,12 +8,25 @@ moves every keyframe once more, the mapper takes the new poses, and
 """
 from __future__ import annotations
 
+import logging
 import time
 import warnings
 
+from mmdslam_ros.datasets.sequence import readable_frames, skipped_list
+from mmdslam_ros.input_warnings import WarningCounters, stamp_not_after, track_result_warning
 from mmdslam_ros.mapping.schedule import KeyframeTraining
-from mmdslam_ros.pipeline.outputs import write_outputs
+from mmdslam_ros.nodes.node_configs import TrackerNodeConfig
+from mmdslam_ros.pipeline.outputs import (
+    EXIT_MAPPER,
+    TrajectoryLog,
+    prepare_output_dir,
+    save_stopped_run,
+    stop_status,
+    write_outputs,
+)
 from mmdslam_ros.progress import Progress
+
+_LOG = logging.getLogger('mmdslam_ros.run')
 
 
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
@@ -21,19 +34,31 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
              final_ba: bool = True) -> dict:
     """Run tracker and mapper on `sequence` without ROS; write and return the results.
 
+    Nothing is lost when the run does not end well (issue 25): trajectory.txt grows as
+    frames are tracked; a frame that cannot be decoded is skipped (`readable_frames`)
+    and listed; an error or an interrupt writes the trajectory so far, the map and
+    results.json with the reason, then raises `RunStopped`; a mapper that fails stops
+    mapping only, tracking goes on to the end (RunStopped with EXIT_MAPPER).
+
     Args:
         sequence: len, [i] -> RGBDFrame, .camera (any dataset reader).
         tracker_cfg: TrackerConfig.
         mapper_cfg: MapperConfig.
-        out_dir: results folder.
+        out_dir: results folder (created; refused with OutputDirError before any work
+            when it cannot be written).
         max_frames: use the first N frames only.
         use_mapper: False to track only (no map.ply, no render metrics).
         progress: show progress (a bar on a terminal, else a line every few seconds).
         device: torch device of the mapper (None: its config decides).
         final_ba: run the tracker's global BA after the last frame.
+
+    Raises:
+        OutputDirError: `out_dir` cannot be written (nothing was done).
+        RunStopped: the run failed or was interrupted; what it had is on disk.
     """
     from mmdslam_ros.tracking.tracker import Tracker
 
+    out = prepare_output_dir(out_dir)
     n = len(sequence) if max_frames is None else min(len(sequence), int(max_frames))
     tracker = Tracker(sequence.camera, tracker_cfg)
     mapper = _make_mapper(mapper_cfg, device) if use_mapper else None
@@ -41,43 +66,93 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
     timing = {'track_s': 0.0, 'train_s': 0.0, 'iterations': 0}
     kf_stamps: list[float] = []
     states: dict[str, int] = {}
+    # The tracker node's counters and texts (input_warnings), so both paths warn alike.
+    warn = WarningCounters(_LOG, TrackerNodeConfig().warn_period_s)
+    log = TrajectoryLog(out / 'trajectory.txt')
+    mapper_failure = None
     bar = Progress(n, 'tracking + mapping', 'frame', enabled=progress)
     t_start = time.perf_counter()
-    for i in range(n):
-        bar.update(i)
-        frame = sequence[i]
-        t0 = time.perf_counter()
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore')
-            result = tracker.track(frame)
-        timing['track_s'] += time.perf_counter() - t0
-        states[result.state] = states.get(result.state, 0) + 1
-        for kf in tracker.pop_keyframes():
-            kf_stamps.append(kf.stamp)
-            if mapper is not None:
-                mapper.add_keyframe(kf)
-                training.keyframe_added()
-                _train(mapper, training, timing)
-        corrections = tracker.pop_pose_corrections()
-        if corrections and mapper is not None:
-            mapper.update_poses(corrections)
-    bar.update(n)
-    bar.close()
-    tracker.close()
-    global_ba = final_global_ba(tracker) if final_ba else None
-    if mapper is not None:
-        final = tracker.keyframe_poses()
-        if final:
-            mapper.update_poses({i: T for i, (_, T) in final.items()})
-            # The map moves with its keyframes; the training the correction re-owed to
-            # the moved keyframes (MapperConfig.refit_move_m) is spent here.
-            _train(mapper, training, timing)
-    wall = time.perf_counter() - t_start
-    stamps, poses = tracker.trajectory()
-    return write_outputs(out_dir, sequence, n, stamps, poses, kf_stamps, mapper,
-                         {'mode': 'plain-python', 'frames': n, 'wall_s': wall,
-                          'final_global_ba': global_ba,
-                          'states': states, 'tracker_stats': dict(tracker.stats), **timing})
+
+    def info() -> dict:
+        return {'mode': 'plain-python', 'frames': n, 'wall_s': time.perf_counter() - t_start,
+                'states': states, 'tracker_stats': dict(tracker.stats),
+                **input_report(sequence, warn), **timing}
+    i, last_stamp = -1, None
+    try:
+        for i, frame in readable_frames(sequence, range(n)):
+            bar.update(i)
+            if last_stamp is not None and not frame.stamp > last_stamp:
+                warn.warn(*stamp_not_after(frame.stamp, last_stamp), stamp=frame.stamp)
+                continue
+            last_stamp = frame.stamp
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter('ignore')     # its problems come back in `result`
+                result = tracker.track(frame)
+            timing['track_s'] += time.perf_counter() - t0
+            states[result.state] = states.get(result.state, 0) + 1
+            problem = track_result_warning(result)
+            if problem is not None:
+                warn.warn(*problem, stamp=frame.stamp)
+            else:
+                log.add(result.stamp, result.T_wc)
+            for kf in tracker.pop_keyframes():
+                kf_stamps.append(kf.stamp)
+                if mapper is not None:
+                    try:
+                        mapper.add_keyframe(kf)
+                        training.keyframe_added()
+                        _train(mapper, training, timing)
+                    except Exception as exc:  # noqa: BLE001 - a mapper failure is not the tracker's
+                        mapper, mapper_failure = None, _mapper_failed(exc, kf.id)
+            corrections = tracker.pop_pose_corrections()
+            if corrections and mapper is not None:
+                mapper.update_poses(corrections)
+        i = n
+        bar.update(n)
+        bar.close()
+        tracker.close()
+        global_ba = final_global_ba(tracker) if final_ba else None
+        if mapper is not None:
+            final = tracker.keyframe_poses()
+            if final:
+                try:
+                    mapper.update_poses({i: T for i, (_, T) in final.items()})
+                    # The map moves with its keyframes; the training the correction
+                    # re-owed to the moved keyframes (MapperConfig.refit_move_m) is spent here.
+                    _train(mapper, training, timing)
+                except Exception as exc:  # noqa: BLE001 - as above
+                    mapper, mapper_failure = None, _mapper_failed(exc, None)
+        log.close()
+        if mapper_failure is None:
+            stamps, poses = tracker.trajectory()
+            return write_outputs(out, sequence, n, stamps, poses, kf_stamps, mapper,
+                                 {**info(), 'final_global_ba': global_ba})
+    except BaseException as exc:
+        bar.close()
+        log.close()
+        status, reason, code = stop_status(exc)
+        where = f' after {i + 1} of {n} frames' if 0 <= i < n else ''
+        raise save_stopped_run(out, status, reason + where, code, sequence, n,
+                               tracker.trajectory(), kf_stamps, info(), mapper) from exc
+    finally:
+        tracker.close()
+    raise save_stopped_run(out, 'failed', mapper_failure, EXIT_MAPPER, sequence, n,
+                           tracker.trajectory(), kf_stamps,
+                           {**info(), 'final_global_ba': global_ba})
+
+
+def input_report(sequence, warn) -> dict:
+    """Return what results.json says of the input: frames skipped, dropped and warned of."""
+    return {'frames_skipped': len(getattr(sequence, 'skipped', None) or []),
+            'skipped_frames': skipped_list(sequence),
+            'tracker_warnings': warn.snapshot(), 'warning_events': warn.events_snapshot()}
+
+
+def _mapper_failed(exc: Exception, kf_id) -> str:
+    where = f' on keyframe {kf_id}' if kf_id is not None else ' after the last frame'
+    _LOG.error(f'the mapper failed{where}: {exc!r}; mapping stops, tracking goes on')
+    return f'the mapper failed{where}: {type(exc).__name__}: {exc} (tracking went on)'
 
 
 def final_global_ba(tracker, optimize=None) -> dict | None:

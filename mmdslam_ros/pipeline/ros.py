@@ -8,37 +8,134 @@ loaded here for the renders of `outputs.write_outputs`. After the last frame the
 tracker node runs global bundle adjustment once (`TrackerNode.optimize`, as `~/optimize`
 does) and sends the moved keyframes before the mapper's top-up. `ensure_bag` converts a
 dataset folder to a bag first.
+
+Nothing is lost when a run does not end well (issue 25): trajectory.txt grows as frames
+are tracked; the mapper saves map.ply every `autosave_s`; an error or an interrupt saves
+the current map over ~/save_map, the trajectory so far and results.json with the reason
+(`outputs.save_stopped_run`); a mapper process that dies is not the tracker's end:
+tracking goes on to the last frame and the run ends with EXIT_MAPPER. `choose_domain`
+gives each run a DDS domain of its own, so two runs on one machine never meet.
 """
 from __future__ import annotations
 
 import os
+import random
+import socket
 import sys
+import tempfile
 import time
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 from mmdslam_ros.mapping.schedule import KeyframeTraining
 from mmdslam_ros.pipeline.in_process import InProcessSlam
-from mmdslam_ros.pipeline.outputs import write_outputs
-from mmdslam_ros.pipeline.plain import final_global_ba
+from mmdslam_ros.pipeline.outputs import (
+    EXIT_MAPPER,
+    TrajectoryLog,
+    prepare_output_dir,
+    save_stopped_run,
+    stop_status,
+    write_outputs,
+)
+from mmdslam_ros.pipeline.plain import final_global_ba, input_report
 from mmdslam_ros.progress import Progress, is_terminal
 
 
 def ensure_bag(src: str | Path, work_dir: Path, max_frames: int | None = None,
-               progress: bool = True, strict: bool = False) -> Path:
+               progress: bool = True, strict: bool = False, sequence=None) -> Path:
     """Return a bag of `src`, converting it to MCAP under `work_dir` where needed.
 
     A bag is used as it is unless `max_frames` asks for its first frames only. The
     conversion's progress bar is drawn on a terminal only.
+
+    Args:
+        sequence: `src` already opened (its `skipped` then lists the frames the
+            conversion left out, for results.json).
     """
     from mmdslam_ros.datasets.bag import write_bag
     from mmdslam_ros.datasets.sources import detect_kind, open_source
     if detect_kind(src) == 'bag' and max_frames is None:
         return Path(src)
     bag = Path(work_dir) / 'input_bag'
-    write_bag(open_source(src, strict=strict), bag, storage='mcap', max_frames=max_frames,
+    write_bag(sequence if sequence is not None else open_source(src, strict=strict), bag,
+              storage='mcap', max_frames=max_frames,
               progress=progress and is_terminal(sys.stderr), overwrite=True)
     return bag
+
+
+class Domain(NamedTuple):
+    """The DDS domain a run uses, how it was chosen, and the lock that holds it."""
+
+    id: int
+    how: str
+    lock: object = None
+
+
+def choose_domain(requested: int | None = None) -> Domain:
+    """Pick the DDS domain of a ROS-path run and set ROS_DOMAIN_ID to it.
+
+    `requested` (--domain-id) wins, then a ROS_DOMAIN_ID the user exported; else a domain
+    that no process of this machine uses: its lock file (tempdir/mmdslam_dds_domain_N.lock,
+    held while this process lives) is free and its first participant's discovery port
+    (7410 + 250 N, the RTPS well-known port) is not bound. Two runs at once then never
+    see each other's frames, keyframes or services (issue 25).
+
+    Raises:
+        ValueError: `requested` or ROS_DOMAIN_ID is not a valid domain id (0-232).
+    """
+    if requested is not None:
+        domain = Domain(_valid_domain(requested, '--domain-id'), 'from --domain-id')
+    elif os.environ.get('ROS_DOMAIN_ID', '').strip():
+        domain = Domain(_valid_domain(os.environ['ROS_DOMAIN_ID'], 'ROS_DOMAIN_ID'),
+                        'from ROS_DOMAIN_ID')
+    else:
+        domain = _free_domain()
+    if domain.lock is None and _port_bound(domain.id):
+        warnings.warn(f'DDS domain {domain.id} ({domain.how}) already has participants on this '
+                      'machine; another run there would cross this one\'s topics', stacklevel=2)
+    os.environ['ROS_DOMAIN_ID'] = str(domain.id)
+    return domain
+
+
+def _valid_domain(value, what: str) -> int:
+    try:
+        domain = int(value)
+    except (TypeError, ValueError):
+        raise ValueError(f'{what} {value!r} is not a DDS domain id (0-232)') from None
+    if not 0 <= domain <= 232:
+        raise ValueError(f'{what} {domain} is not a DDS domain id (0-232)')
+    return domain
+
+
+def _free_domain() -> Domain:
+    import fcntl
+    candidates = list(range(1, 102))        # 0 is everyone's default; > 101 clash on Linux
+    random.shuffle(candidates)
+    for domain in candidates:
+        lock = open(Path(tempfile.gettempdir()) / f'mmdslam_dds_domain_{domain}.lock', 'a')
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        if _port_bound(domain):
+            lock.close()
+            continue
+        return Domain(domain, 'a free one; --domain-id or ROS_DOMAIN_ID choose it', lock)
+    raise ValueError('no free DDS domain on this machine (1-101 all in use); pass --domain-id')
+
+
+def _port_bound(domain: int) -> bool:
+    """Return whether participant 0's unicast discovery port of `domain` is taken."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind(('0.0.0.0', 7410 + 250 * domain))
+        return False
+    except OSError:
+        return True
+    finally:
+        probe.close()
 
 
 def _tracker_node_values(out_dir: Path) -> dict:
@@ -54,7 +151,9 @@ def _torch_threads() -> int:
 
 def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
-            progress: bool = True, final_ba: bool = True, timings: dict | None = None) -> dict:
+            progress: bool = True, final_ba: bool = True, timings: dict | None = None,
+            autosave_s: float = 120.0, input_sequence=None,
+            domain_id: int | None = None) -> dict:
     """Replay a bag through the tracker here and the mapper node in a child process.
 
     The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
@@ -68,20 +167,34 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
     start -> map saved). `timings_s` splits the whole command: the given `timings` (the
     bag conversion), mapper_start, live, final_global_ba, mapping_tail, save_map and
     evaluation (`write_outputs`).
+
+    Args:
+        autosave_s: the mapper saves map.ply this often while frames are tracked (0: no),
+            the map a run keeps when the mapper process dies.
+        input_sequence: the dataset the bag was converted from (its skipped frames go
+            into results.json); None: `sequence`.
+        domain_id: the DDS domain (`choose_domain`), recorded in results.json.
+
+    Raises:
+        OutputDirError: `out_dir` cannot be written (nothing was done).
+        RunStopped: the run failed, was interrupted, or its mapper died; what it had
+            is on disk.
     """
     from mmdslam_ros.datasets.sources import open_source
     from mmdslam_ros.mapping.mapper import Mapper
-    from mmdslam_ros.nodes.mapper_process import MapperProcess
+    from mmdslam_ros.nodes.mapper_process import MapperDied, MapperProcess
 
+    out_dir = prepare_output_dir(out_dir)
     if sequence is None:
         sequence = open_source(bag_path)
     n_frames = len(sequence)
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     # What the mapper node trains by: the keyframes' debt in iterations (none to wait for
     # on a wall-clock budget, which the node's `budget_left` tells).
     training = KeyframeTraining(mapper_cfg)
     end = time.monotonic() + timeout_s
+    log = TrajectoryLog(out_dir / 'trajectory.txt')
+    died = None                 # MapperDied: the mapper process exited on its own
+    global_ba = None
     with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
                        with_mapper=False) as slam:
         tn = slam.tracker_node
@@ -90,62 +203,97 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                             'save_on_shutdown': False, 'render_rate_hz': 0.0,
                             'stats_period_s': 0.2, 'torch_threads': _torch_threads()},
                            out_dir)
+        base = {'mode': 'ros-nodes-mapper-process', 'frames': n_frames,
+                'ros_domain_id': domain_id}
+
+        def so_far() -> dict:
+            return {**base, 'tracker_counts': dict(tn.counts),
+                    **input_report(input_sequence or sequence, tn.warnings)}
+        replayer = None
         try:
             t_boot = time.perf_counter()
             mp.start()
             mp.wait_ready(min(180.0, timeout_s))     # importing torch takes a while
             t_start = time.perf_counter()
             replayer = slam.replay(bag_path, rate)
-            t_last = _wait_tracked(tn, mp, replayer, n_frames, end, progress)
+            t_last, died = _wait_tracked(tn, mp, replayer, n_frames, end, progress, log,
+                                         autosave_s)
             if not tn.close_tracker():
                 raise RuntimeError('the tracker node received no frame (check the bag topics)')
-            # Nothing tracks any more: the mapper's tail may use every core, and no new
-            # keyframe comes, so it trains every keyframe alike (the early ones are owed most).
-            if not mp.set_parameters({'torch_threads': os.cpu_count() or 1,
-                                      'refine_all_keyframes': True}):
-                warnings.warn('the mapper did not take torch_threads / refine_all_keyframes '
-                              'for its tail', stacklevel=2)
-            t_gba = time.perf_counter()
-            global_ba = final_global_ba(tn, tn.optimize) if final_ba else None
-            t_gba = time.perf_counter() - t_gba
-            tn.publish_keyframe_path()     # the last local BA can end after the last frame
-            n_kf = tn.counts['keyframes_sent']
-            n_paths = tn.counts['kf_paths_sent']
-            if not mp.wait_stats(lambda s: _bundles_settled(s) >= n_kf,
-                                 max(1.0, min(end - time.monotonic(), 30.0))):
-                warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} keyframe '
-                              'bundles', stacklevel=2)
-            _wait_budget(mp, training.iterations_for(n_kf), n_paths, end, progress,
-                         resend=tn.publish_keyframe_path)
-            t_budget = time.perf_counter()
-            ply_path = mp.save_map()
-            t_done = time.perf_counter()
-            mstats = mp.next_stats() or {}
+            try:
+                if died is not None:
+                    raise died
+                # Nothing tracks any more: the mapper's tail may use every core, and no new
+                # keyframe comes, so it trains every keyframe alike (the early ones are owed
+                # most).
+                if not mp.set_parameters({'torch_threads': os.cpu_count() or 1,
+                                          'refine_all_keyframes': True}):
+                    warnings.warn('the mapper did not take torch_threads / '
+                                  'refine_all_keyframes for its tail', stacklevel=2)
+                t_gba = time.perf_counter()
+                global_ba = final_global_ba(tn, tn.optimize) if final_ba else None
+                t_gba = time.perf_counter() - t_gba
+                tn.publish_keyframe_path()     # the last local BA can end after the last frame
+                n_kf = tn.counts['keyframes_sent']
+                n_paths = tn.counts['kf_paths_sent']
+                if not mp.wait_stats(lambda s: _bundles_settled(s) >= n_kf,
+                                     max(1.0, min(end - time.monotonic(), 30.0))):
+                    warnings.warn(f'mapper added {mp.count("keyframes_added")} of {n_kf} '
+                                  'keyframe bundles', stacklevel=2)
+                _wait_budget(mp, training.iterations_for(n_kf), n_paths, end, progress,
+                             resend=tn.publish_keyframe_path)
+                t_budget = time.perf_counter()
+                ply_path = mp.save_map()
+                t_done = time.perf_counter()
+                mstats = mp.next_stats() or {}
+            except MapperDied as exc:
+                # Not the tracker's end: its trajectory gets the final BA all the same.
+                died = exc
+                if final_ba and global_ba is None:
+                    global_ba = final_global_ba(tn, tn.optimize)
+        except BaseException as exc:
+            log.close()
+            if replayer is not None:
+                replayer.done = True          # no more frames while what exists is saved
+            status, reason, code = stop_status(exc)
+            if isinstance(exc, MapperDied):
+                reason = f'{exc.how} before tracking began (see mapper.log)'
+            else:
+                reason += f' after {tn.counts["frames_tracked"]} of {n_frames} frames tracked'
+            ply = _save_map_if_alive(mp)
+            raise save_stopped_run(out_dir, status, reason, code, sequence, n_frames,
+                                   tn.trajectory(), _kf_stamps(tn), so_far(),
+                                   map_ply=ply) from exc
         finally:
             code = mp.stop()
-        if code not in (0, None):
+        log.close()
+        if code not in (0, None) and died is None:
             warnings.warn(f'the mapper process exited with code {code}', stacklevel=2)
         stamps, poses = tn.trajectory()
-        kf_stamps = [t for t, _ in tn.keyframe_poses().values()]
+        kf_stamps = _kf_stamps(tn)
         state = tn.state()
         tracker_stats = state['tracker']
+        partial = {**so_far(), 'final_global_ba': global_ba, 'mapper_exit_code': code,
+                   'tracker_warnings': state['warnings'], 'sync': state['sync'],
+                   'track_s': tn.track_time_s, 'tracker_stats': tracker_stats}
+    if died is not None:
+        raise save_stopped_run(out_dir, 'failed', f'{died.how} (see mapper.log); tracking '
+                               'went on to the last frame', EXIT_MAPPER, sequence, n_frames,
+                               (stamps, poses), kf_stamps,
+                               {**partial, 'mapper_exit_code': died.code})
     mcounts = mstats.get('counts', {})
     iterations = int(mcounts.get('iterations', 0))
     tracking_wall = t_last - t_start
-    info = {'mode': 'ros-nodes-mapper-process', 'frames': n_frames, 'wall_s': t_done - t_start,
+    info = {**partial, 'wall_s': t_done - t_start,
             'tracking_wall_s': tracking_wall,
             'system_fps_live': n_frames / tracking_wall if tracking_wall > 0 else None,
             'mapping_tail_s': max(0.0, t_budget - t_last),
             'mapper_budget_iterations': training.iterations_for(n_kf),
             'mapper_pid': mstats.get('pid'),
-            'final_global_ba': global_ba,
-            'mapper_exit_code': code,
             'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
-            'tracker_warnings': state['warnings'], 'mapper_warnings': mstats.get('warnings'),
-            'bundle_counters': mstats.get('bundles'), 'sync': state['sync'],
-            'tracker_counts': state['counts'], 'track_s': tn.track_time_s,
+            'mapper_warnings': mstats.get('warnings'),
+            'bundle_counters': mstats.get('bundles'),
             'train_s': mstats.get('train_s'), 'iterations': iterations,
-            'tracker_stats': tracker_stats,
             'timings_s': {'mapper_start': t_start - t_boot, 'live': tracking_wall,
                           'final_global_ba': t_gba, 'mapping_tail': max(0.0, t_budget - t_last),
                           'save_map': t_done - t_budget}}
@@ -157,21 +305,51 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
         mapper = Mapper.from_ply(ply_path, mapper_cfg)
         return write_outputs(out_dir, sequence, n_frames, stamps, poses, kf_stamps, mapper,
                              info, map_ply=ply_path, mapper_stats=mstats.get('mapper'))
+    except Exception as exc:
+        # The evaluation failed: the trajectory and the map the mapper saved still stand.
+        status, reason, code = stop_status(exc)
+        raise save_stopped_run(out_dir, status, f'evaluation failed: {reason}', code,
+                               sequence, n_frames, (stamps, poses), kf_stamps, info,
+                               map_ply=ply_path) from exc
     finally:
         torch.set_num_threads(threads)
 
 
+def _kf_stamps(tracker_node) -> list[float]:
+    return [t for t, _ in tracker_node.keyframe_poses().values()]
+
+
+def _save_map_if_alive(mp) -> Path | None:
+    """Save the map over ~/save_map if the mapper process still runs; None otherwise."""
+    if not mp.alive():
+        return None
+    try:
+        return mp.save_map(timeout_s=30.0)
+    except (RuntimeError, KeyboardInterrupt) as exc:    # a second Ctrl-C gives up the map
+        warnings.warn(f'the map could not be saved: {exc}', stacklevel=2)
+        return None
+
+
 def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
-                  progress: bool) -> float:
-    """Wait until the bag is replayed and tracked; return when the last frame was tracked.
+                  progress: bool, log: TrajectoryLog | None = None,
+                  autosave_s: float = 0.0):
+    """Wait until the bag is replayed and tracked.
+
+    Meanwhile the trajectory grows in `log` (once a second) and the mapper saves its map
+    every `autosave_s`. A mapper process that dies is reported and tracking goes on.
+
+    Returns:
+        (when the last frame was tracked, MapperDied or None).
 
     Raises:
         TimeoutError: tracking did not finish by `end` (monotonic).
-        RuntimeError: the mapper process died.
     """
+    from mmdslam_ros.nodes.mapper_process import MapperDied
     bar = Progress(n_frames, 'replay -> tracker (+ mapper process)', 'frame', progress)
     last_n, t_last = 0, time.perf_counter()
     idle_since = None
+    died = None
+    t_log = t_save = time.monotonic()
     try:
         while True:
             n = tracker_node.counts['frames_tracked']
@@ -183,13 +361,28 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
                 # Idle for a second after the last publish: nothing is left in flight.
                 idle_since = idle_since or time.monotonic()
                 if time.monotonic() - idle_since > 1.0:
-                    return t_last
+                    return t_last, died
             else:
                 idle_since = None
             if time.monotonic() > end:
                 raise TimeoutError(f'replay/tracking did not finish in time ({n} of '
                                    f'{n_frames} frames tracked)')
-            mp.check_alive()
+            now = time.monotonic()
+            if log is not None and now - t_log > 1.0:
+                log.extend(*tracker_node.trajectory())
+                t_log = now
+            if died is None:
+                try:
+                    mp.check_alive()
+                    if autosave_s > 0 and now - t_save > autosave_s:
+                        t_save = now
+                        mp.save_map()
+                except MapperDied as exc:
+                    died = exc
+                    print(f'mmdslam run: {exc.how} (see mapper.log); tracking goes on',
+                          file=sys.stderr)
+                except RuntimeError as exc:
+                    warnings.warn(f'autosave of the map failed: {exc}', stacklevel=2)
             time.sleep(0.05)
     finally:
         bar.close()
@@ -241,4 +434,3 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
         warnings.warn(f'the mapper had not taken every keyframe path; the latest was sent '
                       f'again {want["resent"]} time(s)', stacklevel=2)
     return want['resent']
-
