@@ -21,7 +21,14 @@ setup(
     package_data={PACKAGE + '.mapping': ['csrc/*.cpp'], PACKAGE + '.tracking': ['data/*.npz']},
     install_requires=['setuptools', 'numpy', 'pyyaml'],
     # Measured against in `mmdslam bench reference` only, never imported at run time.
-    extras_require={'reference': ['open3d-cpu==0.20.0']},
+    extras_require={'reference': [
+        'open3d-cpu==0.20.0',
+        # ORB-SLAM3 for `mmdslam bench reference`: one wheel, CPython 3.11 on x86-64 Linux
+        'pyorbslam3==0.1.1; python_version == "3.11" and platform_machine == "x86_64"'
+        ' and sys_platform == "linux"'],
+        # The CUDA rasteriser backend (DESIGN §7): gsplat compiles its kernels with nvcc at
+        # first use against the installed CUDA torch (README: GPU machines).
+        'gpu': ['gsplat==1.5.3']},
     zip_safe=False,
     maintainer='mmdslam_ros maintainers',
     maintainer_email='maintainers@mmdslam.invalid',

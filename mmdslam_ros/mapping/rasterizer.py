@@ -8,13 +8,14 @@ The mapper calls `render` and never knows which backend ran it:
   torch reference.
 - 'gsplat': `gsplat.rasterization` on CUDA when gsplat is installed (`raster_gsplat`).
 - 'auto': gsplat for CUDA tensors if importable, else cpp for CPU tensors if it builds,
-  else torch.
+  else torch (on CUDA with one warning: the reference is correct but slow).
 
 Pixel convention: the centre of pixel (u, v) is at integer (u, v), as in OpenCV and in
 `Camera` (cx = (W - 1) / 2 for a centred principal point).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,12 +57,30 @@ def available_backends() -> list[str]:
     return names
 
 
-def _resolve_backend(backend: str, device: torch.device) -> str:
+_warned_cuda_fallback = False
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    """Return the backend that renders tensors on `device` for `backend` ('auto' or a name).
+
+    'auto' on CUDA without gsplat falls back to the torch reference, with one warning per
+    process: it is correct but far slower (`pip install .[gpu]`, README).
+
+    Raises:
+        ValueError: an unknown backend, or 'cpp' for tensors not on the CPU.
+        RuntimeError: a named backend that cannot run here, saying why.
+    """
+    global _warned_cuda_fallback
     if backend == 'auto':
         if device.type == 'cuda' and raster_gsplat.is_available():
             return 'gsplat'
         if device.type == 'cpu' and raster_cpp.is_available():
             return 'cpp'
+        if device.type == 'cuda' and not _warned_cuda_fallback:
+            _warned_cuda_fallback = True
+            warnings.warn('gsplat is not installed (or failed to import): rendering on CUDA '
+                          'with the torch reference rasteriser, which is much slower; '
+                          "install the 'gpu' extra for gsplat", RuntimeWarning, stacklevel=3)
         return 'torch'
     if backend not in BACKENDS:
         raise ValueError(f"unknown rasteriser backend {backend!r}; choose one of "
@@ -72,7 +91,10 @@ def _resolve_backend(backend: str, device: torch.device) -> str:
     if backend == 'cpp' and not raster_cpp.is_available():
         raise RuntimeError(f'the cpp rasteriser backend is not available: {raster_cpp.why()}')
     if backend == 'gsplat' and not raster_gsplat.is_available():
-        raise RuntimeError('the gsplat backend needs CUDA and the gsplat package')
+        missing = ('the gsplat package (or it failed to import)' if torch.cuda.is_available()
+                   else 'CUDA, and this machine has none')
+        raise RuntimeError(f'the gsplat backend needs CUDA and the gsplat package: missing '
+                           f'{missing}')
     return backend
 
 
@@ -134,7 +156,7 @@ def render(means: Tensor,      # [N, 3] world
         background = torch.zeros(3, dtype=dtype, device=device)
     background = torch.as_tensor(background, dtype=dtype, device=device)
 
-    name = _resolve_backend(backend, device)
+    name = resolve_backend(backend, device)
     if name == 'gsplat':
         return RenderOutput(**raster_gsplat.render_gsplat(
             means, quats, scales, opacities, colors, camera, T_wc, sh_degree, background,
