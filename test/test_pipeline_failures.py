@@ -349,6 +349,20 @@ def test_sigint_saves_trajectory_map_and_results(clean, tmp_path, mapper_params,
     assert f'trajectory.txt ({n} poses), map.ply, results.json in {out}' in line
 
 
+def test_sigterm_saves_as_sigint_does(clean, tmp_path):
+    out = tmp_path / 'out'
+    proc = _start(clean, out, '--no-ros', '--no-mapper')
+    _wait_poses(proc, out, 5)
+    proc.send_signal(signal.SIGTERM)
+    text = _finish(proc)
+    assert proc.returncode == outputs.EXIT_TERMINATED, text[-3000:]
+    res = _results(out)
+    assert res['status'] == 'interrupted' and res['reason'].startswith('terminated (SIGTERM)')
+    assert 5 <= res['frames_tracked'] < N
+    assert len(_poses(out / 'trajectory.txt')) == res['frames_tracked']
+    assert 'saved trajectory.txt' in _last_line(text) and not (out / 'map.ply').exists()
+
+
 def _mapper_pid(proc):
     for task in Path(f'/proc/{proc.pid}/task').iterdir():
         for pid in (task / 'children').read_text().split():
@@ -382,3 +396,54 @@ def test_killed_mapper_process_keeps_tracking_and_the_last_map(clean, tmp_path,
     line = _last_line(text)
     assert 'killed by SIGKILL' in line and f'trajectory.txt ({N} poses)' in line
     assert 'map.ply (last saved' in line
+
+
+def test_save_map_is_asked_again_when_unanswered(tmp_path):
+    from mmdslam_ros.pipeline import ros
+
+    class Mapper:
+        calls = 0
+
+        def save_map(self, timeout_s):
+            self.calls += 1
+            if self.calls == 1:
+                raise RuntimeError(f'/mapper/save_map gave no answer in {timeout_s:.0f} s')
+            return tmp_path / 'map.ply'
+    mp = Mapper()
+    with pytest.warns(UserWarning, match='asking again'):
+        assert ros._save_map(mp, 1.0) == tmp_path / 'map.ply'
+    assert mp.calls == 2
+
+    class Failing(Mapper):
+        def save_map(self, timeout_s):
+            self.calls += 1
+            raise RuntimeError('/mapper/save_map answered /other/map.ply, not an existing ...')
+    with pytest.raises(RuntimeError, match='answered /other/map.ply'):
+        ros._save_map(Failing(), 1.0)      # a wrong reply is an error, never retried
+
+
+def test_save_map_reply_must_name_this_runs_map(tmp_path):
+    pytest.importorskip('rclpy')
+    from types import SimpleNamespace
+
+    from mmdslam_ros.nodes.mapper_process import MapperProcess
+
+    def process(reply):
+        class Client:
+            def wait_for_service(self, timeout_sec):
+                return True
+
+            def call_async(self, request):
+                return SimpleNamespace(done=lambda: True,
+                                       result=lambda: SimpleNamespace(success=True,
+                                                                      message=str(reply)))
+        mp = MapperProcess.__new__(MapperProcess)     # no node: only the service reply
+        mp.proc, mp._save, mp.values = None, Client(), {'output_dir': str(tmp_path / 'A')}
+        return mp
+    (tmp_path / 'A').mkdir()
+    (tmp_path / 'B').mkdir()
+    for run in 'AB':
+        (tmp_path / run / 'map.ply').write_bytes(b'ply\n')
+    assert process(tmp_path / 'A' / 'map.ply').save_map() == tmp_path / 'A' / 'map.ply'
+    with pytest.raises(RuntimeError, match=r'answered .*/B/map.ply, not an existing .*/A/'):
+        process(tmp_path / 'B' / 'map.ply').save_map()     # another run's mapper answered

@@ -243,7 +243,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                 _wait_budget(mp, training.iterations_for(n_kf), n_paths, end, progress,
                              resend=tn.publish_keyframe_path)
                 t_budget = time.perf_counter()
-                ply_path = mp.save_map()
+                ply_path = _save_map(mp)
                 t_done = time.perf_counter()
                 mstats = mp.next_stats() or {}
             except MapperDied as exc:
@@ -317,6 +317,22 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
 
 def _kf_stamps(tracker_node) -> list[float]:
     return [t for t, _ in tracker_node.keyframe_poses().values()]
+
+
+def _save_map(mp, timeout_s: float = 90.0) -> Path:
+    """Call ~/save_map, once more if the first call got no answer in `timeout_s`.
+
+    Saving is idempotent. Two runs at once on two cores once left the first call
+    unanswered for 60 s, and the next call, made while the failed run was saving, came
+    back at once.
+    """
+    try:
+        return mp.save_map(timeout_s=timeout_s)
+    except RuntimeError as exc:
+        if 'gave no answer' not in str(exc):
+            raise
+        warnings.warn(f'{exc}; asking again', stacklevel=2)
+        return mp.save_map(timeout_s=timeout_s)
 
 
 def _save_map_if_alive(mp) -> Path | None:
