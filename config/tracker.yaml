@@ -30,17 +30,13 @@ tracker:
     bundle_qos_depth: 100                 # keyframes kept for late mappers (transient local)
     output_dir: 'results/tracker'         # where ~/save_map writes trajectory and lines
     diagnostics_period_s: 1.0             # /diagnostics period (s, node clock; 0 = off)
-    # --- tracker core (TrackerConfig) ---
+    # --- tracker core (TrackerConfig): FeatureConfig ---
     use_lines: true                       # PLFC switch (Table III): line detection + residuals
     n_features: 1000                      # ORB features kept per frame
     scale_factor: 1.2                     # ORB pyramid scale between levels
     n_levels: 8                           # ORB pyramid levels
     fast_threshold: 12                    # FAST corner threshold (lower = more candidates)
     grid_cell: 40                         # cell size (px at 640 wide) for spreading features
-    bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
-    depth_sigma: 0.0015
-    depth_min: 0.1                        # nearest usable depth (m)
-    depth_max: 8.0                        # farthest usable depth (m)
     depth_edge_radius: 4.0                # keypoint depth: median of this window (px at 640)
     depth_edge_jump: 0.04                 # ... refused (2D row only) above this relative jump
     min_line_length: 25.0                 # shortest kept line segment (px at 640 wide)
@@ -48,9 +44,7 @@ tracker:
     line_samples: 16                      # depth samples along a segment for its 3D fit
     line_min_valid: 0.6                   # fraction of the segment whose depth must fit the line
     line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)
-    line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
-    line_2d_sigma: 0.35                   # std of endpoint-to-line distances (px, eq. 3): subpixel
-    line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
+    # --- tracker core (TrackerConfig): MatchingConfig ---
     match_radius_coarse: 15.0             # projection search radius after a motion prediction
     match_radius_fine: 4.0                # projection search radius after the first pose fit
     match_max_hamming: 60                 # largest ORB Hamming distance accepted
@@ -59,13 +53,29 @@ tracker:
     line_ratio: 0.9                       # best / second-best ratio for LBD matches
     line_max_angle_deg: 10.0              # largest angle between a predicted and detected line
     line_max_dist: 15.0                   # largest distance of a detected line to the prediction
+    # --- tracker core (TrackerConfig): TrackingConfig ---
+    depth_min: 0.1                        # nearest usable depth (m)
+    depth_max: 8.0                        # farthest usable depth (m)
     min_inliers: 20                       # fewer pose inliers than this means tracking is lost
     min_features: 30                      # fewer ORB features than this skips the frame
     min_valid_depth: 0.01                 # fraction of valid depth pixels below which frame skips
+    reloc_keyframes: 8                    # candidate keyframes tried when relocalising
+    reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation
+    color_registration: 'off'             # 'off', 'auto' (estimated on the first frame), 'fixed'
+    color_scale: 1.0                      # 'fixed': colour focal length / given focal length
+    color_shift_x: 0.0                    # 'fixed': colour principal point shift (px at 640)
+    color_shift_y: 0.0                    # 'fixed': ... vertical (px at 640)
+    # --- tracker core (TrackerConfig): KeyframeConfig ---
     kf_ratio: 0.85                        # new keyframe when tracked < ratio x reference's
     kf_max_frames: 10                     # new keyframe at least every this many frames
     kf_min_frames: 2                      # no new keyframe within this many frames of the last
     kf_line_ratio: 0.4                    # new keyframe when tracked lines < ratio x reference's
+    # --- tracker core (TrackerConfig): BAConfig ---
+    bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
+    depth_sigma: 0.0015
+    line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
+    line_2d_sigma: 0.35                   # std of endpoint-to-line distances (px, eq. 3): subpixel
+    line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
     local_window: 10                      # keyframes optimised in local BA (and most fixed)
     ba_iterations: 5                      # LM iterations of local BA
     pose_iterations: 3                    # LM iterations per pose-only round
@@ -73,12 +83,10 @@ tracker:
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     ba_child_process: true
-    reloc_keyframes: 8                    # candidate keyframes tried when relocalising
-    reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation
-    color_registration: 'off'             # 'off', 'auto' (estimated on the first frame), 'fixed'
-    color_scale: 1.0                      # 'fixed': colour focal length / given focal length
-    color_shift_x: 0.0                    # 'fixed': colour principal point shift (px at 640)
-    color_shift_y: 0.0                    # 'fixed': ... vertical (px at 640)
+    global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
+    pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
+    pose_graph_iterations: 20             # LM iterations of the loop pose graph
+    # --- tracker core (TrackerConfig): LoopConfig ---
     use_loop_closing: true                # detect loops, correct them, then run global BA
     vocabulary_path: ''                   # ORB vocabulary .npz from train_vocabulary ('' = shipped)
     loop_min_gap: 15                      # candidates are at least this many keyframes older
@@ -89,10 +97,8 @@ tracker:
     loop_min_inliers: 40                  # PnP + depth inliers that accept a loop
     loop_fuse_radius: 4.0                 # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: true                  # global BA after each corrected loop
-    global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
-    pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
-    pose_graph_iterations: 20             # LM iterations of the loop pose graph
-    dense_gaps: 2
+    # --- tracker core (TrackerConfig): DenseConfig ---
+    dense_gaps: 2                         # ICP edges to the next this many keyframes (0 = off)
     dense_sigma_m: 0.003                  # std of an ICP edge: translation (m)
     dense_sigma_deg: 0.15                 # ... rotation (degrees)
     dense_odometry_sigma_m: 0.0025        # std of a BA relative pose: translation (m)

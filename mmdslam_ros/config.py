@@ -15,29 +15,81 @@ import yaml
 C = TypeVar('C')
 
 
+def config_sections(cls: type) -> list[type]:
+    """Return `cls` and the section dataclasses it groups its fields in, recursively.
+
+    A config may group its fields by component (a field whose default is itself a config
+    dataclass, as `TrackerConfig.features`). Parameter names stay flat: a section's
+    fields keep their own names, unique over the whole config, so a ROS parameter, a
+    YAML key or a `--set NAME=VALUE` reaches its section by name alone.
+    """
+    out = [cls]
+    for f in dataclasses.fields(cls):
+        section = _section_type(cls, f)
+        if section is not None:
+            out += config_sections(section)
+    return out
+
+
+def _section_type(cls: type, f: dataclasses.Field) -> type | None:
+    if f.default_factory is not dataclasses.MISSING:
+        default = f.default_factory()
+        return type(default) if dataclasses.is_dataclass(default) else None
+    return None
+
+
+def config_fields(cls: type) -> list[dataclasses.Field]:
+    """Return the scalar fields of a config dataclass, those of its sections inline."""
+    return [f for c in config_sections(cls) for f in dataclasses.fields(c)
+            if _section_type(c, f) is None]
+
+
 def config_to_dict(cfg) -> dict:
-    """Return the fields of a config dataclass as a plain dict."""
-    return dataclasses.asdict(cfg)
+    """Return the scalar fields of a config dataclass as a flat dict (sections inline)."""
+    out = {}
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        if _section_type(type(cfg), f) is not None:
+            out.update(config_to_dict(value))
+        else:
+            out[f.name] = value
+    return out
 
 
 def config_from_dict(cls: Type[C], values: dict, strict: bool = True) -> C:
-    """Build `cls` from a dict, converting values to the fields' default types.
+    """Build `cls` from a flat dict, converting values to the fields' default types.
 
     Raises:
         ValueError: on an unknown key (when `strict`) or a value of the wrong kind.
     """
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = set(values) - set(fields)
+    defaults = config_to_dict(cls())
+    unknown = set(values) - set(defaults)
     if unknown and strict:
         raise ValueError(f'{cls.__name__}: unknown parameter(s) {sorted(unknown)}; '
-                         f'known: {sorted(fields)}')
+                         f'known: {sorted(defaults)}')
+    flat = {name: _coerce(cls.__name__, name, value, defaults[name])
+            for name, value in values.items() if name in defaults}
+    return _build(cls, flat)
+
+
+def _build(cls: Type[C], flat: dict) -> C:
     kwargs = {}
-    for name, value in values.items():
-        if name not in fields:
-            continue
-        default = getattr(cls(), name)
-        kwargs[name] = _coerce(cls.__name__, name, value, default)
+    for f in dataclasses.fields(cls):
+        section = _section_type(cls, f)
+        if section is not None:
+            kwargs[f.name] = _build(section, flat)
+        elif f.name in flat:
+            kwargs[f.name] = flat[f.name]
     return cls(**kwargs)
+
+
+def config_replace(cfg: C, **values) -> C:
+    """Return `cfg` with the fields named (flat, as in `config_to_dict`) changed.
+
+    Raises:
+        ValueError: an unknown name or a value of the wrong kind (the message names it).
+    """
+    return config_from_dict(type(cfg), {**config_to_dict(cfg), **values})
 
 
 def _coerce(owner: str, name: str, value: Any, default: Any) -> Any:

@@ -1,10 +1,9 @@
 """config/tracker.yaml and config/mapper.yaml mirror the config dataclasses exactly."""
-import dataclasses
 from pathlib import Path
 
 import pytest
 
-from mmdslam_ros.config import config_from_dict, load_yaml_section
+from mmdslam_ros.config import config_fields, config_from_dict, config_to_dict, load_yaml_section
 
 CONFIG = Path(__file__).resolve().parents[1] / 'config'
 
@@ -24,7 +23,7 @@ def test_yaml_equals_dataclass_defaults_both_ways(node):
     values = load_yaml_section(CONFIG / f'{node}.yaml', node)
     expected = {}
     for cls in _classes(node):
-        for name, default in dataclasses.asdict(cls()).items():
+        for name, default in config_to_dict(cls()).items():
             assert name not in expected, f'{name} declared by two configs of the {node}'
             expected[name] = default
     assert set(values) - set(expected) == set(), 'keys in the YAML but in no dataclass'
@@ -34,5 +33,5 @@ def test_yaml_equals_dataclass_defaults_both_ways(node):
         assert type(values[name]) is type(default), name
         assert values[name] == default, name
     for cls in _classes(node):
-        own = {k: v for k, v in values.items() if k in {f.name for f in dataclasses.fields(cls)}}
+        own = {k: v for k, v in values.items() if k in {f.name for f in config_fields(cls)}}
         assert config_from_dict(cls, own) == cls()

@@ -8,12 +8,12 @@ nodes publish. Where `launch` is importable (a ROS install) the files are also l
 """
 import argparse
 import ast
-import dataclasses
 import re
 from pathlib import Path
 
 import pytest
 
+from mmdslam_ros.config import config_fields, config_to_dict
 from mmdslam_ros.datasets.bag import TopicNames
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.nodes.node_configs import MapperNodeConfig, TrackerNodeConfig
@@ -24,14 +24,14 @@ LAUNCH = ROOT / 'launch'
 FILES = ('slam.launch.py', 'realsense.launch.py', 'bag.launch.py')
 NODE_FIELDS = {
     'tracker': {f.name: f for c in (TrackerNodeConfig, TrackerConfig)
-                for f in dataclasses.fields(c)},
+                for f in config_fields(c)},
     'mapper': {f.name: f for c in (MapperNodeConfig, MapperConfig)
-               for f in dataclasses.fields(c)},
+               for f in config_fields(c)},
 }
-NODE_DEFAULTS = {'tracker': {**dataclasses.asdict(TrackerNodeConfig()),
-                             **dataclasses.asdict(TrackerConfig())},
-                 'mapper': {**dataclasses.asdict(MapperNodeConfig()),
-                            **dataclasses.asdict(MapperConfig())}}
+NODE_DEFAULTS = {'tracker': {**config_to_dict(TrackerNodeConfig()),
+                             **config_to_dict(TrackerConfig())},
+                 'mapper': {**config_to_dict(MapperNodeConfig()),
+                            **config_to_dict(MapperConfig())}}
 
 
 def _tree(name):

@@ -18,7 +18,7 @@ from mmdslam_ros.tracking.tracker import Tracker
 def problem():
     """The arguments of one real global BA solve (a tracked synthetic map)."""
     seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, 30)))
-    cfg = TrackerConfig(local_mapping_thread=False, use_loop_closing=False)
+    cfg = TrackerConfig().replace(local_mapping_thread=False, use_loop_closing=False)
     tracker = Tracker(seq.camera, cfg)
     for i in range(len(seq)):
         tracker.track(seq[i])
@@ -31,7 +31,7 @@ def problem():
     mp = pytest.MonkeyPatch()
     mp.setattr(ba_process, 'solve', capture)
     try:
-        global_ba.global_bundle_adjust(tracker.map, seq.camera, cfg)
+        global_ba.global_bundle_adjust(tracker.map, seq.camera, cfg.ba)
     finally:
         mp.undo()
     assert len(captured) == 1
@@ -115,8 +115,8 @@ def test_threaded_local_mapping_uses_the_child_and_inline_does_not(monkeypatch):
     seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, 25)))
     for threaded in (True, False):
         calls.clear()
-        tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=threaded,
-                                                    use_loop_closing=False))
+        tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=threaded,
+                                                              use_loop_closing=False))
         for i in range(len(seq)):
             tracker.track(seq[i])
         tracker.close()

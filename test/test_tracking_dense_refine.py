@@ -10,7 +10,7 @@ from mmdslam_ros.tracking import dense_refine
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
-CFG = TrackerConfig(local_mapping_thread=False, use_loop_closing=False, dense_gaps=2)
+CFG = TrackerConfig().replace(local_mapping_thread=False, use_loop_closing=False, dense_gaps=2)
 
 
 @pytest.fixture(scope='module')
@@ -61,7 +61,7 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
     for k in kfs[1:]:                                 # the first keyframe is the gauge
         k.T_wc = k.T_wc @ se3_exp(np.r_[rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
     before = step_errors()
-    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, CFG)
+    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, CFG.dense, CFG.ba)
     after = step_errors()
     assert report['ok'] and report['edges'] >= len(kfs) and report['rejected'] == 0
     assert report['final_cost'] < report['initial_cost']
@@ -73,16 +73,14 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
 
 
 def test_optimize_global_runs_the_refinement_only_when_switched_on(room):
-    from dataclasses import replace
-
     from mmdslam_ros.tracking.landmarks import Map
     camera, frames = room
-    report = dense_refine.refine_keyframes(Map(), camera, CFG)
+    report = dense_refine.refine_keyframes(Map(), camera, CFG.dense, CFG.ba)
     assert not report['ok'] and 'fewer than 3 keyframes' in report['message']
-    assert TrackerConfig().dense_gaps == 2          # on by default (see the config)
+    assert TrackerConfig().dense.dense_gaps == 2          # on by default (see the config)
     moved = {}
     for gaps in (0, 2):
-        tracker = Tracker(camera, replace(CFG, dense_gaps=gaps))
+        tracker = Tracker(camera, CFG.replace(dense_gaps=gaps))
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')
             for f in frames[:24]:

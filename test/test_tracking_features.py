@@ -6,7 +6,7 @@ import pytest
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.geometry import se3_inverse, transform_points
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import FeatureConfig
 from mmdslam_ros.tracking.features import (
     FeatureExtractor,
     clean_depth,
@@ -30,7 +30,7 @@ def frames(seq):
 
 @pytest.fixture(scope='module')
 def extractor(seq):
-    return FeatureExtractor(seq.camera, TrackerConfig())
+    return FeatureExtractor(seq.camera, FeatureConfig())
 
 
 def _extract(extractor, frame):
@@ -91,7 +91,7 @@ def test_grid_spread_takes_every_cell_before_second_best():
 
 def test_orb_features_cover_more_cells_than_strongest_first(seq, frames):
     # a budget below what the detector finds, so that choosing matters
-    extractor = FeatureExtractor(seq.camera, TrackerConfig(n_features=250))
+    extractor = FeatureExtractor(seq.camera, FeatureConfig(n_features=250))
     gray = cv2.cvtColor(frames[0].color, cv2.COLOR_RGB2GRAY)
     pts = _extract(extractor, frames[0]).points
     kps = extractor._orb.detect(gray, None)
@@ -204,7 +204,7 @@ def test_short_and_depthless_lines_are_dropped():
     img = np.full((H, W), 60, np.uint8)
     cv2.line(img, (40, 60), (280, 60), 220, 3)      # 240 px: kept
     cv2.line(img, (40, 180), (52, 180), 220, 3)     # 12 px: too short
-    ex = FeatureExtractor(cam, TrackerConfig(min_line_length=40.0))
+    ex = FeatureExtractor(cam, FeatureConfig(min_line_length=40.0))
     seg = ex.detect_segments(img)
     assert len(seg) >= 1
     assert np.all(np.hypot(seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]) >= 20.0)

@@ -46,8 +46,8 @@ def test_sparse_pose_landmark_block_gives_the_dense_solution(monkeypatch):
 @pytest.fixture(scope='module')
 def tracked():
     seq = SyntheticSequence(noisy(SyntheticConfig('office_boxes', 320, 240, 50)))
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,
-                                                use_loop_closing=False))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False,
+                                                          use_loop_closing=False))
     for i in range(len(seq)):
         tracker.track(seq[i])
     yield seq, tracker
@@ -89,7 +89,7 @@ def test_optimize_global_repairs_a_disturbed_map(tracked):
 
 def test_optimize_global_on_an_empty_map_reports_why():
     seq = SyntheticSequence(SyntheticConfig('atlanta_room', 160, 120, 1))
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
     report = tracker.optimize_global()
     assert not report['ok'] and 'keyframes' in report['message']
     tracker.close()

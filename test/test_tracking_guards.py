@@ -17,11 +17,11 @@ import pytest
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_exp, se3_inverse, transform_points
 from mmdslam_ros.tracking.ba_problem import PoseObservations, orient_observations, refine_pose
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.features import LineFeatures, PointFeatures
 
 CAM = Camera(256.0, 256.0, 159.5, 119.5, 320, 240)
-CFG = TrackerConfig()
+CFG = BAConfig()
 # world-to-camera truth, and the prediction the fit starts from (4 cm, ~1.7 deg off)
 T_TRUE = se3_exp(np.array([0.05, -0.02, 0.1, 0.02, -0.03, 0.01]))
 T_START = se3_exp(np.array([0.03, -0.02, 0.02, 0.02, 0.015, -0.01])) @ T_TRUE

@@ -17,7 +17,7 @@ from mmdslam_ros.datasets.synthetic import (
 )
 from mmdslam_ros.evaluation.ate import ate_rmse
 from mmdslam_ros.geometry import se3_exp, se3_inverse
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import FeatureConfig, TrackerConfig
 from mmdslam_ros.tracking.features import FeatureExtractor, clean_depth
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary
 from mmdslam_ros.tracking.tracker import Tracker
@@ -68,7 +68,7 @@ def seq():
 
 @pytest.fixture(scope='module')
 def looped_run(seq):
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
     before_loop, loop_frame, cut_kf = None, None, None
     for i in range(N_FRAMES):
         snapshot = tracker.trajectory()
@@ -93,7 +93,7 @@ def test_loop_is_detected_verified_and_corrected(seq, looped_run):
     assert ate_before > 0.02
     assert ate_after < 0.4 * ate_before
     assert _ate(seq, stamps, poses) < 0.012
-    loop = tracker._loop.loops[0]
+    loop = tracker.backend.loop_closer.loops[0]
     # The loop joins the end of the turn to its start, across the injected cut.
     assert loop['candidate'] < cut_kf < loop['keyframe']
     # The correction found is the injected one (6 cm / 3 deg, less what tracking undid).
@@ -116,7 +116,7 @@ def test_fusion_left_no_dead_landmark_observed(looped_run):
 
 def test_verification_rejects_a_place_that_does_not_match(seq, looped_run):
     tracker = looped_run[0]
-    loop_closer = tracker._loop
+    loop_closer = tracker.backend.loop_closer
     last = tracker.map.keyframes[max(tracker.map.keyframes)]
     # The keyframe looking most nearly the opposite way sees other walls.
     headings = {i: kf.T_wc[:3, 2] for i, kf in tracker.map.keyframes.items()}
@@ -128,13 +128,13 @@ def test_verification_rejects_a_place_that_does_not_match(seq, looped_run):
     T_cw, n_inliers = found
     # The verified pose is the last keyframe's pose in the (corrected) old map.
     assert np.linalg.norm(se3_inverse(T_cw)[:3, 3] - last.T_wc[:3, 3]) < 0.03
-    assert n_inliers >= tracker.cfg.loop_min_inliers
+    assert n_inliers >= tracker.cfg.loop.loop_min_inliers
 
 
 def test_place_recognition_finds_the_revisited_view(seq):
     vocab = Vocabulary.load()
     assert len(vocab) >= 256
-    ext = FeatureExtractor(seq.camera, TrackerConfig(use_lines=False))
+    ext = FeatureExtractor(seq.camera, FeatureConfig(use_lines=False))
     db = KeyframeDatabase()
 
     def bow(i):
@@ -156,10 +156,10 @@ def test_vocabulary_path_loads_a_trained_vocabulary_and_a_bad_one_is_named(seq, 
     small = Vocabulary(shipped.words[:300].copy(), shipped.idf[:300].copy())
     path = tmp_path / 'mine.npz'
     small.save(path)
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,
-                                                vocabulary_path=str(path)))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False,
+                                                          vocabulary_path=str(path)))
     try:
-        assert np.array_equal(tracker._loop.vocab.words, small.words)
+        assert np.array_equal(tracker.backend.loop_closer.vocab.words, small.words)
     finally:
         tracker.close()
     garbage = tmp_path / 'garbage.npz'
@@ -172,10 +172,10 @@ def test_vocabulary_path_loads_a_trained_vocabulary_and_a_bad_one_is_named(seq, 
             Vocabulary.load(bad)
         # the tracker keeps tracking without loop closing and says why
         with pytest.warns(RuntimeWarning, match=f'loop closing disabled.*{bad.name}'):
-            tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False,
-                                                        vocabulary_path=str(bad)))
+            tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False,
+                                                                  vocabulary_path=str(bad)))
         try:
-            assert tracker._loop is None
+            assert tracker.backend.loop_closer is None
             assert tracker.track(seq[0]) is not None
         finally:
             tracker.close()

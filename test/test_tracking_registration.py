@@ -35,7 +35,7 @@ def boxes():
 
 
 def _ate(camera, frames, **overrides):
-    cfg = TrackerConfig(local_mapping_thread=False, use_loop_closing=False, **overrides)
+    cfg = TrackerConfig().replace(local_mapping_thread=False, use_loop_closing=False, **overrides)
     tracker = Tracker(camera, cfg)
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
@@ -70,7 +70,7 @@ def test_tracker_tracks_in_the_registered_colour_camera(boxes):
     kf = tracker.pop_keyframes()[0]
     assert kf.camera == camera
     cfg = tracker.cfg
-    want = clean_depth(unregistered[0].depth, cfg.depth_min, cfg.depth_max)
+    want = clean_depth(unregistered[0].depth, cfg.tracking.depth_min, cfg.tracking.depth_max)
     assert np.array_equal(kf.depth, want)
     assert not np.array_equal(want, register_depth(want, tracker.color_model, camera))
 
@@ -84,8 +84,8 @@ def _boxes_frame(camera, seed=0):
 
 def test_auto_registration_estimates_the_colour_camera_on_the_first_frame(boxes):
     camera = boxes[0]
-    tracker = Tracker(camera, TrackerConfig(local_mapping_thread=False, use_loop_closing=False,
-                                            color_registration='auto'))
+    tracker = Tracker(camera, TrackerConfig().replace(
+        local_mapping_thread=False, use_loop_closing=False, color_registration='auto'))
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         tracker.track(_boxes_frame(camera))
@@ -96,8 +96,8 @@ def test_auto_registration_estimates_the_colour_camera_on_the_first_frame(boxes)
     assert c.fx == pytest.approx(m.scale * camera.fx) and c.cx == pytest.approx(camera.cx + m.tx)
     assert tracker.stats['frames'] == 1
     # A registered sensor stays at the identity: the tracker keeps the given camera.
-    same = Tracker(camera, TrackerConfig(local_mapping_thread=False, use_loop_closing=False,
-                                         color_registration='auto'))
+    same = Tracker(camera, TrackerConfig().replace(
+        local_mapping_thread=False, use_loop_closing=False, color_registration='auto'))
     f = boxes[1][0]
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
@@ -109,6 +109,6 @@ def test_auto_registration_estimates_the_colour_camera_on_the_first_frame(boxes)
 def test_bad_registration_settings_are_refused_by_name(boxes):
     camera = boxes[0]
     with pytest.raises(ValueError, match='color_registration'):
-        Tracker(camera, TrackerConfig(color_registration='yes'))
+        Tracker(camera, TrackerConfig().replace(color_registration='yes'))
     with pytest.raises(ValueError, match='color_scale'):
-        Tracker(camera, TrackerConfig(color_registration='fixed', color_scale=0.0))
+        Tracker(camera, TrackerConfig().replace(color_registration='fixed', color_scale=0.0))

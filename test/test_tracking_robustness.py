@@ -24,7 +24,7 @@ SEVEN_SCENES = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
 
 def _run(camera, frames, **overrides):
     """Track `frames` inline; return (ATE result, per-frame results, tracker)."""
-    cfg = TrackerConfig(local_mapping_thread=False, **overrides)
+    cfg = TrackerConfig().replace(local_mapping_thread=False, **overrides)
     tracker = Tracker(camera, cfg)
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')  # skips and stale frames are checked by counters

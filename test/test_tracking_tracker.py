@@ -29,7 +29,7 @@ def frames(seq):
 
 
 def _run(camera, frames, **overrides):
-    cfg = TrackerConfig(local_mapping_thread=False, **overrides)
+    cfg = TrackerConfig().replace(local_mapping_thread=False, **overrides)
     tracker = Tracker(camera, cfg)
     results = [tracker.track(f) for f in frames]
     return tracker, results
@@ -128,7 +128,7 @@ def test_pose_corrections_after_ba(lines_on):
 
 
 def test_bad_frames_are_skipped_with_a_message(seq, frames):
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         blank = tracker.track(replace(frames[0], depth=np.zeros_like(frames[0].depth)))
@@ -152,7 +152,7 @@ def test_bad_frames_are_skipped_with_a_message(seq, frames):
 
 
 def test_recovers_after_a_gap_without_restarting_the_map(seq, frames):
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=False))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
     for f in frames[:21]:
         tracker.track(f)
     n_kf = len(tracker.keyframe_poses())
@@ -176,7 +176,8 @@ def test_relocalise_finds_the_pose_from_keyframes_alone(seq, frames, lines_on):
     tracker = lines_on[0]
     gray = cv2.cvtColor(frames[45].color, cv2.COLOR_RGB2GRAY)
     feats = tracker.extractor.extract(gray, clean_depth(frames[45].depth, 0.1, 8.0))
-    found = relocalise(tracker.map, feats, seq.camera, tracker.cfg)
+    found = relocalise(tracker.map, feats, seq.camera, tracker.cfg.tracking,
+                       tracker.cfg.matching)
     assert found is not None
     kf_id, T_cw = found
     assert kf_id in tracker.keyframe_poses()
@@ -185,17 +186,17 @@ def test_relocalise_finds_the_pose_from_keyframes_alone(seq, frames, lines_on):
 
 
 def test_local_mapping_thread_matches_inline_mode(seq, frames):
-    tracker = Tracker(seq.camera, TrackerConfig(local_mapping_thread=True))
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=True))
     results = [tracker.track(f) for f in frames[:30]]
     tracker.close()
-    assert tracker._mapper._thread is None  # stopped
+    assert tracker.backend.local_mapper._thread is None  # stopped
     assert all(r.state in ('initialised', 'ok') for r in results)
     assert tracker.stats['ba_runs'] >= 1
     stamps, poses = tracker.trajectory()
     assert len(stamps) == 30 and poses.shape == (30, 4, 4)
     inline, inline_results = _run(seq.camera, frames[:30])
     inline.close()
-    assert inline._mapper._thread is None  # inline mode never started one
+    assert inline.backend.local_mapper._thread is None  # inline mode never started one
     assert all(r.state in ('initialised', 'ok') for r in inline_results)
     ate_thread, ate_inline = _ate(seq, tracker).rmse, _ate(seq, inline).rmse
     assert ate_thread < 0.015 and ate_inline < 0.015

@@ -70,7 +70,8 @@ def test_undistorting_a_distorted_frame_gives_back_the_pinhole_frame(room):
 
 
 def _ate(camera, frames):
-    tracker = Tracker(camera, TrackerConfig(local_mapping_thread=False, use_loop_closing=False))
+    tracker = Tracker(camera, TrackerConfig().replace(local_mapping_thread=False,
+                                                      use_loop_closing=False))
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         for f in frames:

@@ -145,7 +145,7 @@ def track_sequence(frames, camera, tracker_cfg) -> dict:
         the tracked frames (after BA), keyframe stamps and frame indices, and states.
     """
     from mmdslam_ros.tracking.tracker import Tracker
-    tracker = Tracker(camera, replace(tracker_cfg, local_mapping_thread=False))
+    tracker = Tracker(camera, tracker_cfg.replace(local_mapping_thread=False))
     events, kf_index, states = [], [], {}
     for i, frame in enumerate(frames):
         with warnings.catch_warnings():
@@ -476,13 +476,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def tracker_config(path: str | None):
     """Return TrackerConfig from a tracker parameter file's core fields (or defaults)."""
-    import dataclasses
-
-    from mmdslam_ros.config import config_from_dict, load_yaml_section
+    from mmdslam_ros.config import config_fields, config_from_dict, load_yaml_section
     from mmdslam_ros.tracking.config import TrackerConfig
     if not path:
         return TrackerConfig()
-    names = {f.name for f in dataclasses.fields(TrackerConfig)}
+    names = {f.name for f in config_fields(TrackerConfig)}
     values = load_yaml_section(path, 'tracker')
     return config_from_dict(TrackerConfig, {k: v for k, v in values.items() if k in names})
 

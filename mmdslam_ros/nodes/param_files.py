@@ -13,11 +13,17 @@ import io
 import tokenize
 from pathlib import Path
 
+from mmdslam_ros.config import config_sections, config_to_dict
 from mmdslam_ros.nodes.node_configs import MapperNodeConfig, TrackerNodeConfig
 
 
 def field_comments(cls: type) -> dict[str, str]:
-    """Return field name -> trailing `# comment` of a dataclass's source (or '')."""
+    """Return field name -> trailing `# comment` of a config's source (or ''), sections too."""
+    return {name: comment for c in config_sections(cls) for name, comment in
+            _own_comments(c).items()}
+
+
+def _own_comments(cls: type) -> dict[str, str]:
     comments = {f.name: '' for f in dataclasses.fields(cls)}
     try:
         source = inspect.getsource(cls)
@@ -61,13 +67,19 @@ def parameter_file_text(section: str, blocks: list[tuple[type, str]], title: str
              '# regenerate with: python -m mmdslam_ros.nodes.params',
              f'{section}:', '  ros__parameters:']
     for cls, heading in blocks:
-        lines.append(f'    # --- {heading} ---')
-        comments = field_comments(cls)
-        for name, value in dataclasses.asdict(cls()).items():
-            line = f'    {name}: {_yaml_scalar(value)}'
-            if comments.get(name):
-                line = line.ljust(40) + '  # ' + comments[name]
-            lines.append(line)
+        values = config_to_dict(cls())
+        for part in config_sections(cls):    # a grouped config: one heading per section
+            own = [f.name for f in dataclasses.fields(part) if f.name in values]
+            if not own:
+                continue
+            title = heading if part is cls else f'{heading}: {part.__name__}'
+            lines.append(f'    # --- {title} ---')
+            comments = _own_comments(part)
+            for name in own:
+                line = f'    {name}: {_yaml_scalar(values[name])}'
+                if comments.get(name):
+                    line = line.ljust(40) + '  # ' + comments[name]
+                lines.append(line)
     return '\n'.join(lines) + '\n'
 
 

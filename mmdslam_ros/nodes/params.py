@@ -8,12 +8,11 @@ dataclass itself refuses (its `__post_init__`), each with a reason naming the fi
 """
 from __future__ import annotations
 
-import dataclasses
 from typing import Callable, Type, TypeVar
 
 from rcl_interfaces.msg import ParameterDescriptor, ParameterType, SetParametersResult
 
-from mmdslam_ros.config import config_from_dict
+from mmdslam_ros.config import config_fields, config_from_dict, config_to_dict
 from mmdslam_ros.nodes.param_files import field_comments
 
 C = TypeVar('C')
@@ -37,11 +36,11 @@ def declare_config(node, cls: Type[C], overrides: dict | None = None) -> C:
         cls: a frozen dataclass of scalar fields (bool / int / float / str).
         overrides: defaults to use instead of the dataclass's (e.g. from a YAML file).
     """
-    defaults = dataclasses.asdict(cls())
-    defaults.update(overrides or {})
+    own = config_to_dict(cls())
+    defaults = {**own, **(overrides or {})}
     comments = field_comments(cls)
     for name, default in defaults.items():
-        kind = _base_type(getattr(cls(), name))
+        kind = _base_type(own[name])
         descriptor = ParameterDescriptor(name=name, type=_ROS_TYPES[kind],
                                          description=comments.get(name, ''))
         node.declare_parameter(name, kind(default), descriptor)
@@ -50,7 +49,7 @@ def declare_config(node, cls: Type[C], overrides: dict | None = None) -> C:
 
 def check_config(cfg, ranges: dict | None = None) -> None:
     """Raise ValueError naming the first field of `cfg` that `check_value` refuses."""
-    for name, value in dataclasses.asdict(cfg).items():
+    for name, value in config_to_dict(cfg).items():
         reason = check_value(type(cfg), name, value, ranges)
         if reason:
             raise ValueError(f'parameter {reason}')
@@ -58,13 +57,13 @@ def check_config(cfg, ranges: dict | None = None) -> None:
 
 def read_config(node, cls: Type[C]) -> C:
     """Build `cls` from the node's current parameter values."""
-    values = {f.name: node.get_parameter(f.name).value for f in dataclasses.fields(cls)}
+    values = {f.name: node.get_parameter(f.name).value for f in config_fields(cls)}
     return config_from_dict(cls, values)
 
 
 def check_value(cls: type, name: str, value, ranges: dict | None = None) -> str | None:
     """Return why `value` is not acceptable for field `name` of `cls`, or None if it is."""
-    default = getattr(cls(), name)
+    default = config_to_dict(cls())[name]
     kind = _base_type(default)
     if kind is float and isinstance(value, int) and not isinstance(value, bool):
         value = float(value)
@@ -88,7 +87,7 @@ def validate_change(cls: type, current, changes: dict, ranges: dict | None = Non
         reason = check_value(cls, name, value, ranges)
         if reason:
             return None, reason
-    values = dataclasses.asdict(current)
+    values = config_to_dict(current)
     values.update(changes)
     try:
         return config_from_dict(cls, values), ''
@@ -114,7 +113,7 @@ def add_validation(node, classes: list[type], ranges: dict | None = None,
     """
     for cls in classes:
         check_config(read_config(node, cls), ranges)
-    owners = {f.name: cls for cls in classes for f in dataclasses.fields(cls)}
+    owners = {f.name: cls for cls in classes for f in config_fields(cls)}
 
     def callback(params) -> SetParametersResult:
         grouped: dict = {}

@@ -50,13 +50,11 @@ def _load_configs(tracker_params: str | None, mapper_params: str | None):
 
 def _load_core(cls, path, section):
     # A node's YAML holds its node parameters too; keep only the core's fields.
-    import dataclasses
-
-    from mmdslam_ros.config import config_from_dict, load_yaml_section
+    from mmdslam_ros.config import config_fields, config_from_dict, load_yaml_section
     if not path:
         return cls()
     values = load_yaml_section(path, section)
-    names = {f.name for f in dataclasses.fields(cls)}
+    names = {f.name for f in config_fields(cls)}
     return config_from_dict(cls, {k: v for k, v in values.items() if k in names})
 
 

@@ -99,10 +99,10 @@ class InProcessSlam:
 
 def node_parameters(core_cfg, **node_values) -> list:
     """Return rclpy Parameters of a core config's fields plus node parameter values."""
-    import dataclasses
-
     from rclpy.parameter import Parameter
-    values = dataclasses.asdict(core_cfg)
+
+    from mmdslam_ros.config import config_to_dict
+    values = config_to_dict(core_cfg)
     values.update(node_values)
     return [Parameter(k, value=v) for k, v in values.items()]
 

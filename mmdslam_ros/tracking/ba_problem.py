@@ -16,7 +16,7 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import transform_points
 from mmdslam_ros.tracking import factors
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.features import LineFeatures, PointFeatures
 from mmdslam_ros.tracking.optimizer import (
     LandmarkGroup,
@@ -139,7 +139,7 @@ def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf, row_scale=None):
     return evaluate
 
 
-def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
+def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
                 L_P=None, L_Q=None) -> list[ResidualBlock]:
     """Return the line 2D (eq. 3) and line 3D (eqs. 4-6) blocks; order: [2d, 3d].
 
@@ -178,7 +178,7 @@ def line_blocks(cam: Camera, cfg: TrackerConfig, pose_idx, seg, Bp, Bq, lm_idx=N
                           lm_idx=li, group=1, name='line_3d')]
 
 
-def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: TrackerConfig,
+def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BAConfig,
                 coarse: bool = False) -> tuple:
     """Fit one pose to its matched points and lines (motion-only BA with outlier rounds).
 
@@ -225,7 +225,7 @@ class BAObservations:
 
 def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
                         lines: np.ndarray, obs: BAObservations, cam: Camera,
-                        cfg: TrackerConfig, iterations: int | None = None) -> tuple:
+                        cfg: BAConfig, iterations: int | None = None) -> tuple:
     """Jointly refine keyframe poses, points and lines (eq. 7) with LM + Schur.
 
     Args:

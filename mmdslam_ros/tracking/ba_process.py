@@ -2,7 +2,7 @@
 
 Local BA (about 150 ms of CPU per keyframe at 640x480) is mostly small NumPy operations
 that keep the GIL; on a thread it stalls the tracking thread for as long as it runs. With
-`TrackerConfig.ba_child_process` (and local mapping on its own thread) the gathered
+`BAConfig.ba_child_process` (and local mapping on its own thread) the gathered
 problem is pickled to one child process per Python process
 (`python -m mmdslam_ros.tracking.ba_process`), solved there by the same
 `local_bundle_adjust`, and the result pickled back; the caller's thread waits on the pipe

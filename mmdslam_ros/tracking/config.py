@@ -1,16 +1,23 @@
 """Tracker configuration: every tunable of the point-line tracker (paper §III-A).
 
-One frozen dataclass of scalars (STYLE §2); `config/tracker.yaml` mirrors it.
+One frozen dataclass per component (STYLE §2), gathered in `TrackerConfig`; each part
+of the tracker receives only its own section (the extractor `features`, the back end
+`ba`, `loop` and `dense`, ...). Parameter names stay flat and unique: a field keeps the
+name it has as a ROS parameter, a key of `config/tracker.yaml` and a `--set NAME=VALUE`
+override, and `mmdslam_ros.config` maps those flat names to their sections
+(`config_from_dict`, `config_to_dict`, `TrackerConfig.replace`).
 Pixel radii are given for 640 px wide images and scaled with the image width.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+
+from mmdslam_ros.config import config_replace
 
 
 @dataclass(frozen=True)
-class TrackerConfig:
-    """Tunables of the point-line RGB-D tracker (defaults as ORB-SLAM3 / PLVS RGB-D)."""
+class FeatureConfig:
+    """ORB points and EDLines + LBD lines of one frame (tracking/features.py)."""
 
     use_lines: bool = True              # PLFC switch (Table III): line detection + residuals
     n_features: int = 1000              # ORB features kept per frame
@@ -18,14 +25,6 @@ class TrackerConfig:
     n_levels: int = 8                   # ORB pyramid levels
     fast_threshold: int = 12            # FAST corner threshold (lower = more candidates)
     grid_cell: int = 40                 # cell size (px at 640 wide) for spreading features
-    bf: float = 40.0                    # baseline x fx (px*m) for the virtual right coordinate
-    # Depth noise std at 1 m (m, grows with z^2), the information of the RGB-D row: Kinect
-    # v1's is 1.4 mm (Khoshelham & Elberink 2012), as in the synthetic sensor. 3 mm gave
-    # 2.03 / 0.125 / 0.140 / 0.216 cm ATE (7-Scenes / atlanta / office / lowtex, lines on,
-    # --deterministic), 1.5 mm gives 1.90 / 0.108 / 0.105 / 0.264 cm.
-    depth_sigma: float = 0.0015
-    depth_min: float = 0.1              # nearest usable depth (m)
-    depth_max: float = 8.0              # farthest usable depth (m)
     depth_edge_radius: float = 4.0      # keypoint depth: median of this window (px at 640)
     depth_edge_jump: float = 0.04       # ... refused (2D row only) above this relative jump
     min_line_length: float = 25.0       # shortest kept line segment (px at 640 wide)
@@ -33,9 +32,12 @@ class TrackerConfig:
     line_samples: int = 16              # depth samples along a segment for its 3D fit
     line_min_valid: float = 0.6         # fraction of the segment whose depth must fit the line
     line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
-    line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
-    line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
-    line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Matching by projection and descriptor (tracking/matching.py)."""
+
     match_radius_coarse: float = 15.0   # projection search radius after a motion prediction
     match_radius_fine: float = 4.0      # projection search radius after the first pose fit
     match_max_hamming: int = 60         # largest ORB Hamming distance accepted
@@ -44,22 +46,17 @@ class TrackerConfig:
     line_ratio: float = 0.9             # best / second-best ratio for LBD matches
     line_max_angle_deg: float = 10.0    # largest angle between a predicted and detected line
     line_max_dist: float = 15.0         # largest distance of a detected line to the prediction
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    """The frame tracker: input checks, loss, relocalisation, colour registration."""
+
+    depth_min: float = 0.1              # nearest usable depth (m)
+    depth_max: float = 8.0              # farthest usable depth (m)
     min_inliers: int = 20               # fewer pose inliers than this means tracking is lost
     min_features: int = 30              # fewer ORB features than this skips the frame
     min_valid_depth: float = 0.01       # fraction of valid depth pixels below which frame skips
-    kf_ratio: float = 0.85              # new keyframe when tracked < ratio x reference's
-    kf_max_frames: int = 10             # new keyframe at least every this many frames
-    kf_min_frames: int = 2              # no new keyframe within this many frames of the last
-    kf_line_ratio: float = 0.4          # new keyframe when tracked lines < ratio x reference's
-    local_window: int = 10              # keyframes optimised in local BA (and most fixed)
-    ba_iterations: int = 5              # LM iterations of local BA
-    pose_iterations: int = 3            # LM iterations per pose-only round
-    pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
-    cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
-    local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
-    # With local mapping on its thread: solve local and global BA in a child process
-    # (tracking/ba_process.py), so the solve never holds the tracking thread's GIL.
-    ba_child_process: bool = True
     reloc_keyframes: int = 8            # candidate keyframes tried when relocalising
     reloc_min_inliers: int = 30         # PnP inliers needed to accept a relocalisation
     # Colour/depth registration (mmdslam_ros/registration.py): depth of a sensor whose two
@@ -69,7 +66,49 @@ class TrackerConfig:
     color_scale: float = 1.0            # 'fixed': colour focal length / given focal length
     color_shift_x: float = 0.0          # 'fixed': colour principal point shift (px at 640)
     color_shift_y: float = 0.0          # 'fixed': ... vertical (px at 640)
-    # Loop closing and global BA (tracking/loop_closing.py, global_ba.py; LOOP owns this block)
+
+
+@dataclass(frozen=True)
+class KeyframeConfig:
+    """When the frame tracker makes a keyframe (ORB-SLAM's rules)."""
+
+    kf_ratio: float = 0.85              # new keyframe when tracked < ratio x reference's
+    kf_max_frames: int = 10             # new keyframe at least every this many frames
+    kf_min_frames: int = 2              # no new keyframe within this many frames of the last
+    kf_line_ratio: float = 0.4          # new keyframe when tracked lines < ratio x reference's
+
+
+@dataclass(frozen=True)
+class BAConfig:
+    """The error terms (eqs. 1-6) and every optimiser over them; local mapping."""
+
+    bf: float = 40.0                    # baseline x fx (px*m) for the virtual right coordinate
+    # Depth noise std at 1 m (m, grows with z^2), the information of the RGB-D row: Kinect
+    # v1's is 1.4 mm (Khoshelham & Elberink 2012), as in the synthetic sensor. 3 mm gave
+    # 2.03 / 0.125 / 0.140 / 0.216 cm ATE (7-Scenes / atlanta / office / lowtex, lines on,
+    # --deterministic), 1.5 mm gives 1.90 / 0.108 / 0.105 / 0.264 cm.
+    depth_sigma: float = 0.0015
+    line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
+    line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
+    line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
+    local_window: int = 10              # keyframes optimised in local BA (and most fixed)
+    ba_iterations: int = 5              # LM iterations of local BA
+    pose_iterations: int = 3            # LM iterations per pose-only round
+    pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
+    cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
+    local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
+    # With local mapping on its thread: solve local and global BA in a child process
+    # (tracking/ba_process.py), so the solve never holds the tracking thread's GIL.
+    ba_child_process: bool = True
+    global_ba_iterations: int = 10      # LM iterations of global BA (eq. 8)
+    pose_graph_backend: str = 'gtsam'   # 'gtsam' or 'lm' (own LM), see bench_graph
+    pose_graph_iterations: int = 20     # LM iterations of the loop pose graph
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Loop closing and the global BA after a loop (tracking/loop_closing.py)."""
+
     use_loop_closing: bool = True       # detect loops, correct them, then run global BA
     vocabulary_path: str = ''           # ORB vocabulary .npz from train_vocabulary ('' = shipped)
     loop_min_gap: int = 15              # candidates are at least this many keyframes older
@@ -80,18 +119,47 @@ class TrackerConfig:
     loop_min_inliers: int = 40          # PnP + depth inliers that accept a loop
     loop_fuse_radius: float = 4.0       # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: bool = True         # global BA after each corrected loop
-    global_ba_iterations: int = 10      # LM iterations of global BA (eq. 8)
-    pose_graph_backend: str = 'gtsam'   # 'gtsam' or 'lm' (own LM), see bench_graph
-    pose_graph_iterations: int = 20     # LM iterations of the loop pose graph
-    # Dense keyframe edges after global BA (tracking/dense_refine.py): point-to-plane ICP
-    # of each keyframe's depth onto its next dense_gaps keyframes (0 = off), in a pose
-    # graph with the BA's relative poses (their std below). 7-Scenes, `--final-ba`: 1.92
-    # -> 1.72 cm; the mapper moves each Gaussian with its keyframe and re-trains the
-    # moved keyframes (`mmdslam run`: README, "Dense keyframe edges").
-    dense_gaps: int = 2
+
+
+@dataclass(frozen=True)
+class DenseConfig:
+    """Dense keyframe edges after global BA (tracking/dense_refine.py).
+
+    Point-to-plane ICP of each keyframe's depth onto its next dense_gaps keyframes (0 =
+    off), in a pose graph with the BA's relative poses (their std below). 7-Scenes,
+    `--final-ba`: 1.92 -> 1.72 cm; the mapper moves each Gaussian with its keyframe and
+    re-trains the moved keyframes (`mmdslam run`: README, "Dense keyframe edges").
+    """
+
+    dense_gaps: int = 2                 # ICP edges to the next this many keyframes (0 = off)
     dense_sigma_m: float = 0.003            # std of an ICP edge: translation (m)
     dense_sigma_deg: float = 0.15           # ... rotation (degrees)
     dense_odometry_sigma_m: float = 0.0025  # std of a BA relative pose: translation (m)
     dense_odometry_sigma_deg: float = 0.15  # ... rotation (degrees)
     dense_max_step_m: float = 0.05      # an ICP edge this far from the BA's is dropped (m)
     dense_max_step_deg: float = 3.0     # ... or this far in rotation (degrees)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Tunables of the point-line RGB-D tracker (defaults as ORB-SLAM3 / PLVS RGB-D).
+
+    The frame tracker reads `features`, `matching`, `tracking`, `keyframes` and the error
+    model of `ba`; the back end (`tracking.backend.BackEnd`) reads `ba`, `loop`, `dense`.
+    """
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    keyframes: KeyframeConfig = field(default_factory=KeyframeConfig)
+    ba: BAConfig = field(default_factory=BAConfig)
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    dense: DenseConfig = field(default_factory=DenseConfig)
+
+    def replace(self, **values) -> TrackerConfig:
+        """Return a copy with fields changed by their flat names (e.g. use_lines=False).
+
+        Raises:
+            ValueError: an unknown name, or a value of the wrong kind (the message names it).
+        """
+        return config_replace(self, **values)

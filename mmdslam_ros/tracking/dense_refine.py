@@ -2,7 +2,7 @@
 
 Feature BA fixes each keyframe from a few hundred keypoints and segments; the relative
 motion of two keyframes a few frames apart is known far better from all of their depth.
-After global BA (`Tracker.optimize_global`: the ~/optimize service and the end of
+After global BA (`BackEnd.optimize_global`: the ~/optimize service and the end of
 `mmdslam run`) each keyframe is aligned to its next `dense_gaps` keyframes by
 point-to-plane ICP of its depth onto theirs (projective association, KinectFusion-style),
 and those alignments join the BA's own relative poses in one pose graph over all
@@ -33,7 +33,7 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import BAConfig, DenseConfig
 from mmdslam_ros.tracking.global_ba import move_landmarks, propagate_corrections
 from mmdslam_ros.tracking.landmarks import Map
 from mmdslam_ros.tracking.optimizer import ResidualBlock, optimize_pose
@@ -173,7 +173,8 @@ def _gather(map_: Map) -> tuple:
     return ids, T, depths, n_pts, n_lns
 
 
-def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None) -> dict:
+def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
+                     ba_lock=None) -> dict:
     """Add ICP edges between each keyframe and its next `cfg.dense_gaps` keyframes to a
     pose graph of the BA's relative poses, optimise it and move the map with it.
 
@@ -219,7 +220,7 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None
     fixed = np.zeros(n, bool)
     fixed[0] = True
     graph = PoseGraph(T, ei, ej, np.array(Z), np.array(info), fixed)
-    T_new, pg = optimize_pose_graph(graph, cfg.pose_graph_backend, cfg.pose_graph_iterations)
+    T_new, pg = optimize_pose_graph(graph, ba.pose_graph_backend, ba.pose_graph_iterations)
     report.update(initial_cost=pg['initial_cost'], final_cost=pg['final_cost'])
     lock = ba_lock if ba_lock is not None else contextlib.nullcontext()
     with lock, map_.lock:
@@ -239,7 +240,7 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock=None
     return report
 
 
-def _close(T: np.ndarray, T_ref: np.ndarray, cfg: TrackerConfig) -> bool:
+def _close(T: np.ndarray, T_ref: np.ndarray, cfg: DenseConfig) -> bool:
     d = se3_inverse(T_ref) @ T
     return bool(np.linalg.norm(d[:3, 3]) <= cfg.dense_max_step_m
                 and rotation_angle_deg(d[:3, :3])[0] <= cfg.dense_max_step_deg)

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import FeatureConfig
 
 
 @dataclass
@@ -174,7 +174,7 @@ def spread_over_grid(uv: np.ndarray, response: np.ndarray, cell: float, n_keep: 
 class FeatureExtractor:
     """Extract ORB points and EDLines+LBD lines from RGB-D frames of one camera."""
 
-    def __init__(self, camera: Camera, config: TrackerConfig = TrackerConfig()):
+    def __init__(self, camera: Camera, config: FeatureConfig = FeatureConfig()):
         """Create the detectors for `camera` images with the tunables of `config`."""
         self.camera = camera
         self.cfg = config

@@ -18,7 +18,7 @@ import numpy as np
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.tracking import ba_process
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.landmarks import Map, id_mask
 from mmdslam_ros.tracking.local_mapping import gather_observations, use_child_process
 
@@ -28,17 +28,17 @@ def _empty_report(n_kf: int, reason: str) -> dict:
             'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': reason}
 
 
-def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
+def global_bundle_adjust(map_: Map, camera: Camera, cfg: BAConfig,
                          iterations: int | None = None) -> dict:
     """Refine all keyframe poses, map points and map lines jointly (eq. 7, LM of eq. 8).
 
-    Only one global BA may run at a time (LocalMapper.global_lock); local BA and tracking
+    Only one global BA may run at a time (BackEnd.global_lock); local BA and tracking
     go on beside it, and a local BA that overlaps its write drops its own result.
 
     Args:
         map_: the tracker's map.
         camera: intrinsics of every keyframe.
-        cfg: tracker configuration (error-term weights, `global_ba_iterations`).
+        cfg: the BA section (error-term weights, `global_ba_iterations`).
         iterations: LM iterations; None uses `cfg.global_ba_iterations`.
 
     Returns:
@@ -53,7 +53,7 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: TrackerConfig,
             return _empty_report(len(kf_ids), 'fewer than two keyframes: nothing to optimise')
         kfs = [map_.keyframes[i] for i in kf_ids]
         pt_ids = map_.local_points(kf_ids)
-        ln_ids = map_.local_lines(kf_ids) if cfg.use_lines else np.zeros(0, np.int64)
+        ln_ids = map_.local_lines(kf_ids)   # none when lines are off
         if len(pt_ids) == 0:
             return _empty_report(len(kf_ids), 'the map has no points')
         old_T_wc = {k.id: k.T_wc.copy() for k in kfs}

@@ -101,8 +101,12 @@ class MapLines(_Table):
 
 
 @dataclass
-class KeyFrame:
-    """A keyframe of the tracker's map: its features and which landmark each one sees."""
+class MapKeyframe:
+    """A keyframe of the tracker's map: its features and which landmark each one sees.
+
+    Internal to tracking; what leaves it is the neutral record `mmdslam_ros.keyframe.
+    Keyframe` (pixels, pose and observed landmarks), made from this one by the tracker.
+    """
 
     id: int
     stamp: float
@@ -124,7 +128,7 @@ class Map:
     def __init__(self):
         self.lock = threading.RLock()
         self.epoch = 0  # bumped when loop closing or global BA move the whole map
-        self.keyframes: dict[int, KeyFrame] = {}
+        self.keyframes: dict[int, MapKeyframe] = {}
         self.points = MapPoints()
         self.lines = MapLines()
         self._next_kf = 0
@@ -136,13 +140,13 @@ class Map:
             self._next_kf += 1
             return kf_id
 
-    def add_keyframe(self, kf: KeyFrame) -> None:
+    def add_keyframe(self, kf: MapKeyframe) -> None:
         """Insert a keyframe and count its observations."""
         with self.lock:
             self.keyframes[kf.id] = kf
             self._count_observations(kf, +1)
 
-    def _count_observations(self, kf: KeyFrame, sign: int) -> None:
+    def _count_observations(self, kf: MapKeyframe, sign: int) -> None:
         pts = kf.point_lm[kf.point_lm >= 0]
         np.add.at(self.points._cols['n_obs'], pts, sign)
         lns = kf.line_lm[kf.line_lm >= 0]

@@ -7,7 +7,9 @@ where they should be visible, and runs local BA over the keyframe and its covisi
 neighbours (`local_window` keyframes free; others that see those landmarks, and the
 first keyframe, fixed), writing poses and landmarks back under the map lock and
 publishing the keyframe poses as corrections. The BA itself is solved in a child process
-(`ba_process`) when local mapping is threaded, so it does not hold the GIL.
+(`ba_process`) when local mapping is threaded, so it does not hold the GIL. The back end
+(`backend.BackEnd`) owns it, its lock and its correction queue, and passes each mapped
+keyframe on to loop closing.
 """
 from __future__ import annotations
 
@@ -22,11 +24,11 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.tracking import ba_process
 from mmdslam_ros.tracking.ba_problem import BAObservations, orient_observations
-from mmdslam_ros.tracking.config import TrackerConfig
-from mmdslam_ros.tracking.landmarks import KeyFrame, Map, id_mask
+from mmdslam_ros.tracking.config import BAConfig
+from mmdslam_ros.tracking.landmarks import Map, MapKeyframe, id_mask
 
 
-def create_landmarks(map_: Map, kf: KeyFrame, cfg: TrackerConfig) -> None:
+def create_landmarks(map_: Map, kf: MapKeyframe) -> None:
     """Create map points / lines for the keyframe's unmatched features that have depth."""
     pts = kf.features.points
     new = np.flatnonzero((kf.point_lm < 0) & (pts.depth > 0))
@@ -55,26 +57,28 @@ def create_landmarks(map_: Map, kf: KeyFrame, cfg: TrackerConfig) -> None:
 class LocalMapper:
     """Consume keyframes: cull landmarks and run local BA, on a thread or inline."""
 
-    def __init__(self, map_: Map, camera: Camera, cfg: TrackerConfig):
-        """Start the mapping thread if `cfg.local_mapping_thread`."""
+    def __init__(self, map_: Map, camera: Camera, cfg: BAConfig, ba_lock, threaded: bool,
+                 publish, then=None):
+        """Start the mapping thread if `threaded`.
+
+        Args:
+            map_: the tracker's map; camera: its intrinsics; cfg: the BA section.
+            ba_lock: serialises the optimisations that write the map (BackEnd.ba_lock).
+            threaded: process keyframes on a thread of its own (else inline in `submit`).
+            publish: callable({keyframe id: T_wc}) that queues the poses after a local BA.
+            then: callable(kf) for each keyframe once mapped (loop closing), or None.
+        """
         self.map = map_
         self.camera = camera
         self.cfg = cfg
         self.ba_runs = 0
         self.ba_ms_total = 0.0
-        self._corrections: dict[int, np.ndarray] | None = None
-        self._corr_lock = threading.Lock()
-        # Serialises the optimisations that write the map (local BA, loop correction,
-        # global BA); tracking never takes it, so it never waits for them.
-        self.ba_lock = threading.RLock()
-        # Serialises global BAs (after a loop, on request); they run beside local BA.
-        self.global_lock = threading.Lock()
-        self.on_processed = None   # callable(kf) after a keyframe was mapped (loop closing)
+        self.ba_lock = ba_lock
+        self._publish = publish
+        self._then = then
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
-        if use_child_process(cfg):
-            ba_process.start()      # it imports NumPy while the first frames are tracked
-        if cfg.local_mapping_thread:
+        if threaded:
             self._thread = threading.Thread(target=self._run, name='local_mapping', daemon=True)
             self._thread.start()
 
@@ -83,7 +87,7 @@ class LocalMapper:
         """Mean wall time of one local BA (ms)."""
         return self.ba_ms_total / self.ba_runs if self.ba_runs else 0.0
 
-    def submit(self, kf: KeyFrame) -> None:
+    def submit(self, kf: MapKeyframe) -> None:
         """Queue a keyframe (or process it now when running inline)."""
         if self._thread is None:
             self.process(kf)
@@ -96,19 +100,6 @@ class LocalMapper:
             self._queue.put(None)
             self._thread.join()
             self._thread = None
-
-    def publish_corrections(self) -> None:
-        """Snapshot every keyframe pose as the corrections the next pop returns."""
-        with self.map.lock:
-            snapshot = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
-        with self._corr_lock:
-            self._corrections = snapshot
-
-    def pop_corrections(self) -> dict[int, np.ndarray] | None:
-        """Return {keyframe id: T_wc} after the BAs since the last call, or None."""
-        with self._corr_lock:
-            out, self._corrections = self._corrections, None
-            return out
 
     def _run(self) -> None:
         while True:
@@ -125,14 +116,14 @@ class LocalMapper:
                 kf = nxt
             self._process_safely(kf)
 
-    def _process_safely(self, kf: KeyFrame) -> None:
+    def _process_safely(self, kf: MapKeyframe) -> None:
         try:
             self.process(kf)
         except Exception as exc:  # noqa: BLE001 - the thread must survive a failed BA
             warnings.warn(f'local mapping of keyframe {kf.id} failed: {exc!r}', RuntimeWarning,
                           stacklevel=2)
 
-    def process(self, kf: KeyFrame) -> None:
+    def process(self, kf: MapKeyframe) -> None:
         """Cull landmarks around `kf` and run local BA over its covisible window."""
         with self.ba_lock:
             self._cull(kf)
@@ -141,10 +132,10 @@ class LocalMapper:
                 self.ba_runs += 1
                 self.ba_ms_total += 1e3 * (time.perf_counter() - t0)
         kf.processed = True
-        if self.on_processed is not None:
-            self.on_processed(kf)
+        if self._then is not None:
+            self._then(kf)
 
-    def _cull(self, kf: KeyFrame) -> None:
+    def _cull(self, kf: MapKeyframe) -> None:
         with self.map.lock:
             pts = self.map.points
             recent = pts.alive & (pts.first_kf >= kf.id - 3) & (pts.first_kf < kf.id)
@@ -159,12 +150,12 @@ class LocalMapper:
                                                      self.cfg.cull_min_ratio)
             self.map.cull_lines(np.flatnonzero(bad_l))
 
-    def _local_ba(self, kf: KeyFrame) -> bool:
+    def _local_ba(self, kf: MapKeyframe) -> bool:
         cfg = self.cfg
         with self.map.lock:
             window = self.map.covisible(kf.id, cfg.local_window)
             pt_ids = self.map.local_points(window)
-            ln_ids = self.map.local_lines(window) if cfg.use_lines else np.zeros(0, np.int64)
+            ln_ids = self.map.local_lines(window)   # none when lines are off
             # Fixed keyframes anchor the window's landmarks; the ones sharing most suffice
             # and keep the problem from growing with the map.
             in_local = id_mask(pt_ids, len(self.map.points))
@@ -209,12 +200,11 @@ class LocalMapper:
             for pose_i in np.unique(ln_kf[~l_in]):
                 kfs[pose_i].line_lm[ln_feat[~l_in & (ln_kf == pose_i)]] = -1
             snapshot = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
-        with self._corr_lock:
-            self._corrections = snapshot
+        self._publish(snapshot)
         return True
 
 
-def use_child_process(cfg: TrackerConfig) -> bool:
+def use_child_process(cfg: BAConfig) -> bool:
     """Whether BA solves go to the child process: threaded local mapping and the switch."""
     return cfg.ba_child_process and cfg.local_mapping_thread
 

@@ -21,7 +21,7 @@ deterministic mode), as ORB-SLAM does:
 5. Global BA (eq. 7, `global_ba`) over everything, then new keyframe poses are
    published as corrections for the mapper.
 
-Steps 3-4 hold `LocalMapper.ba_lock` (local BA waits for them, a fraction of a second);
+Steps 3-4 hold `BackEnd.ba_lock` (local BA waits for them, a fraction of a second);
 global BA runs beside local BA. Tracking never waits for either: it only takes the map
 lock for short reads and writes, and carries a frame fitted while the map moved along
 with its reference keyframe.
@@ -40,13 +40,13 @@ import scipy.sparse
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse, transform_points
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import BAConfig, LoopConfig, MatchingConfig
 from mmdslam_ros.tracking.global_ba import (
     global_bundle_adjust,
     move_landmarks,
     propagate_corrections,
 )
-from mmdslam_ros.tracking.landmarks import KeyFrame, Map
+from mmdslam_ros.tracking.landmarks import Map, MapKeyframe
 from mmdslam_ros.tracking.matching import match_brute_force, match_by_projection, match_lines
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary, bow_score
 from mmdslam_ros.tracking.pose_graph import PoseGraph, isotropic_info, optimize_pose_graph
@@ -59,14 +59,19 @@ _FUSE_DEPTH_TOL = 0.05    # relative depth agreement of a fused point with its k
 class LoopCloser:
     """Detect and close loops over the keyframes that local mapping has processed."""
 
-    def __init__(self, map_: Map, camera: Camera, cfg: TrackerConfig, ba_lock, global_lock,
-                 vocabulary: Vocabulary | None = None, publish=None):
-        """Create the database; start the thread when `cfg.local_mapping_thread`.
+    def __init__(self, map_: Map, camera: Camera, cfg: LoopConfig, ba: BAConfig,
+                 matching: MatchingConfig, depth_min: float, ba_lock, global_lock,
+                 threaded: bool, vocabulary: Vocabulary | None = None, publish=None):
+        """Create the database; start the thread when `threaded`.
 
         Args:
-            map_: the tracker's map; camera: its intrinsics; cfg: tracker configuration.
-            ba_lock: serialises the local map optimisations (LocalMapper.ba_lock).
-            global_lock: serialises global BAs (LocalMapper.global_lock).
+            map_: the tracker's map; camera: its intrinsics; cfg: the loop section.
+            ba: the error model and optimisers (verification, pose graph, global BA).
+            matching: descriptor thresholds of verification and fusion.
+            depth_min: nearest usable depth (m) of a landmark projected when fusing.
+            ba_lock: serialises the local map optimisations (BackEnd.ba_lock).
+            global_lock: serialises global BAs (BackEnd.global_lock).
+            threaded: handle keyframes on a thread of its own (else inline in `submit`).
             vocabulary: ORB vocabulary (default: `cfg.vocabulary_path`, else the shipped
                 one).
             publish: callable() that publishes the corrected keyframe poses.
@@ -78,6 +83,9 @@ class LoopCloser:
         self.map = map_
         self.camera = camera
         self.cfg = cfg
+        self.ba = ba
+        self.matching = matching
+        self.depth_min = depth_min
         self.ba_lock = ba_lock
         self.global_lock = global_lock
         if vocabulary is None:
@@ -93,11 +101,11 @@ class LoopCloser:
         self._last_loop_kf = -(1 << 30)
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
-        if cfg.local_mapping_thread:
+        if threaded:
             self._thread = threading.Thread(target=self._run, name='loop_closing', daemon=True)
             self._thread.start()
 
-    def submit(self, kf: KeyFrame) -> None:
+    def submit(self, kf: MapKeyframe) -> None:
         """Queue a processed keyframe (or handle it now when running inline)."""
         if self._thread is None:
             self._process_safely(kf)
@@ -118,7 +126,7 @@ class LoopCloser:
                 return
             self._process_safely(kf)
 
-    def _process_safely(self, kf: KeyFrame) -> None:
+    def _process_safely(self, kf: MapKeyframe) -> None:
         try:
             self.process(kf)
         except Exception as exc:  # noqa: BLE001 - the thread must survive a failed loop
@@ -126,7 +134,7 @@ class LoopCloser:
                           stacklevel=2)
 
     # --- the pipeline ----------------------------------------------------------------------
-    def process(self, kf: KeyFrame) -> bool:
+    def process(self, kf: MapKeyframe) -> bool:
         """Add `kf` to the database; detect, verify and close a loop. True if closed."""
         bow = self.vocab.bow(kf.features.points.desc)
         try:
@@ -144,7 +152,7 @@ class LoopCloser:
             return True
         return False
 
-    def detect(self, kf: KeyFrame, bow: dict) -> list[int]:
+    def detect(self, kf: MapKeyframe, bow: dict) -> list[int]:
         """Return candidate keyframe ids that are consistent over recent keyframes."""
         cfg = self.cfg
         if kf.id - self._last_loop_kf < cfg.loop_min_gap:
@@ -167,7 +175,7 @@ class LoopCloser:
         self._groups = groups
         return consistent
 
-    def verify(self, kf: KeyFrame, cand: int) -> tuple | None:
+    def verify(self, kf: MapKeyframe, cand: int) -> tuple | None:
         """Return (T_cw of `kf` in the candidate's map, inliers) or None if unconfirmed."""
         cfg, cam = self.cfg, self.camera
         with self.map.lock:
@@ -176,7 +184,7 @@ class LoopCloser:
             P_w = self.map.points.pos[pt_ids].copy()
             desc = self.map.points.desc[pt_ids].copy()
         pts = kf.features.points
-        qa, tb = match_brute_force(pts.desc, desc, cfg.match_max_hamming, 0.8)
+        qa, tb = match_brute_force(pts.desc, desc, self.matching.match_max_hamming, 0.8)
         if len(qa) < cfg.loop_min_matches:
             return None
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
@@ -191,12 +199,12 @@ class LoopCloser:
         inl = np.ravel(inl)
         # The depth rows (eq. 2) confirm the PnP pose metrically, not only in the image.
         obs = PoseObservations.from_points(P_w[tb[inl]], pts, qa[inl])
-        T_cw, p_in, _ = refine_pose(T, obs, cam, cfg)
+        T_cw, p_in, _ = refine_pose(T, obs, cam, self.ba)
         if int(np.count_nonzero(p_in)) < cfg.loop_min_inliers or not np.isfinite(T_cw).all():
             return None
         return T_cw, int(np.count_nonzero(p_in))
 
-    def correct(self, kf: KeyFrame, cand: int, T_cw_loop: np.ndarray, n_inliers: int) -> None:
+    def correct(self, kf: MapKeyframe, cand: int, T_cw_loop: np.ndarray, n_inliers: int) -> None:
         """Close the loop kf -> cand: pose graph, landmark transfer, fusion, global BA."""
         t0 = time.perf_counter()
         cfg = self.cfg
@@ -204,8 +212,8 @@ class LoopCloser:
             with self.map.lock:
                 graph, ids, n_pts, n_lns = self._pose_graph(kf, cand, T_cw_loop, n_inliers)
                 T_old = graph.T_wc.copy()
-            T_new, report = optimize_pose_graph(graph, cfg.pose_graph_backend,
-                                                cfg.pose_graph_iterations)
+            T_new, report = optimize_pose_graph(graph, self.ba.pose_graph_backend,
+                                                self.ba.pose_graph_iterations)
             with self.map.lock:
                 corr = {i: T_new[n] @ se3_inverse(T_old[n]) for n, i in enumerate(ids)}
                 for n, i in enumerate(ids):
@@ -219,7 +227,7 @@ class LoopCloser:
         gba = None
         if cfg.loop_global_ba:
             with self.global_lock:
-                gba = global_bundle_adjust(self.map, self.camera, cfg)
+                gba = global_bundle_adjust(self.map, self.camera, self.ba)
             if gba['ok']:
                 self.counts['global_ba_count'] += 1
                 self.counts['global_ba_ms'] += gba['time_ms']
@@ -236,7 +244,7 @@ class LoopCloser:
             self.publish()
 
     # --- correction helpers (the caller holds the map lock) --------------------------------------
-    def _pose_graph(self, kf: KeyFrame, cand: int, T_cw_loop: np.ndarray, n_inliers: int
+    def _pose_graph(self, kf: MapKeyframe, cand: int, T_cw_loop: np.ndarray, n_inliers: int
                     ) -> tuple:
         ids = sorted(self.map.keyframes)
         index = {i: n for n, i in enumerate(ids)}
@@ -276,16 +284,16 @@ class LoopCloser:
                           fixed)
         return graph, ids, len(self.map.points), len(self.map.lines)
 
-    def _fuse(self, kf: KeyFrame, cand: int) -> tuple[int, int]:
+    def _fuse(self, kf: MapKeyframe, cand: int) -> tuple[int, int]:
         """Replace the landmarks duplicated around the loop by the old ones; return counts."""
-        cfg, cam = self.cfg, self.camera
+        cam = self.camera
         px = cam.width / 640.0
         cur_area = self.map.covisible(kf.id, 10)
         old_area = [k for k in self.map.covisible(cand, 10) if k not in cur_area]
         pts, lns = self.map.points, self.map.lines
         old_pts = np.setdiff1d(self.map.local_points(old_area), self.map.local_points(cur_area))
-        old_lns = (np.setdiff1d(self.map.local_lines(old_area), self.map.local_lines(cur_area))
-                   if cfg.use_lines else np.zeros(0, np.int64))
+        # No map lines when lines are off.
+        old_lns = np.setdiff1d(self.map.local_lines(old_area), self.map.local_lines(cur_area))
         remap_p = np.arange(len(pts))
         remap_l = np.arange(len(lns))
         n_p = n_l = 0
@@ -313,12 +321,12 @@ class LoopCloser:
             np.add.at(lns._cols['n_obs'], kf_.line_lm[kf_.line_lm >= 0], 1)
         return n_p, n_l
 
-    def _fuse_points(self, kf: KeyFrame, T_cw, old_pts, remap, px) -> int:
+    def _fuse_points(self, kf: MapKeyframe, T_cw, old_pts, remap, px) -> int:
         cam = self.camera
         if len(old_pts) == 0:
             return 0
         X = transform_points(T_cw, self.map.points.pos[old_pts])
-        front = np.flatnonzero(X[:, 2] > self.cfg.depth_min)
+        front = np.flatnonzero(X[:, 2] > self.depth_min)
         uv = cam.project(X[front])
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
             (uv[:, 1] < cam.height)
@@ -337,18 +345,18 @@ class LoopCloser:
         remap[existing[dup]] = old[dup]
         return int(np.count_nonzero(dup))
 
-    def _fuse_lines(self, kf: KeyFrame, T_cw, old_lns, remap, px) -> int:
-        cfg, cam = self.cfg, self.camera
+    def _fuse_lines(self, kf: MapKeyframe, T_cw, old_lns, remap, px) -> int:
+        m, cam = self.matching, self.camera
         lns = self.map.lines
         Pc, Qc = transform_points(T_cw, lns.P[old_lns]), transform_points(T_cw, lns.Q[old_lns])
-        front = np.flatnonzero((Pc[:, 2] > cfg.depth_min) & (Qc[:, 2] > cfg.depth_min))
+        front = np.flatnonzero((Pc[:, 2] > self.depth_min) & (Qc[:, 2] > self.depth_min))
         if len(front) == 0:
             return 0
         seg = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
         feats = kf.features.lines
         qi, ti, _ = match_lines(seg, lns.desc[old_lns[front]], feats.seg, feats.desc,
-                                cfg.line_max_angle_deg, cfg.loop_fuse_radius * px,
-                                cfg.line_max_hamming, cfg.line_ratio)
+                                m.line_max_angle_deg, self.cfg.loop_fuse_radius * px,
+                                m.line_max_hamming, m.line_ratio)
         old = old_lns[front[qi]]
         existing = kf.line_lm[ti]
         kf.line_lm[ti[existing < 0]] = old[existing < 0]

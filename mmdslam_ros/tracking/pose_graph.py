@@ -12,7 +12,7 @@ error e = Log(Z_ij⁻¹ T_wi⁻¹ T_wj) (twist [ρ, φ], as `geometry.se3_log`) 
 - `gtsam`: GTSAM's BetweenFactorPose3 graph with its LM (C++).
 
 `python -m mmdslam_ros.evaluation.bench_graph` measures both on the same problems; the
-faster one at equal cost is the default (`TrackerConfig.pose_graph_backend`).
+faster one at equal cost is the default (`BAConfig.pose_graph_backend`).
 """
 from __future__ import annotations
 

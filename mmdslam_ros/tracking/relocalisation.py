@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import MatchingConfig, TrackingConfig
 from mmdslam_ros.tracking.features import FrameFeatures
 from mmdslam_ros.tracking.landmarks import Map
 from mmdslam_ros.tracking.matching import match_brute_force
@@ -28,9 +28,11 @@ def candidate_keyframes(map_: Map, n: int) -> list[int]:
     return newest + spread[::-1]
 
 
-def relocalise(map_: Map, feats: FrameFeatures, camera: Camera, cfg: TrackerConfig
-               ) -> tuple[int, np.ndarray] | None:
+def relocalise(map_: Map, feats: FrameFeatures, camera: Camera, cfg: TrackingConfig,
+               matching: MatchingConfig) -> tuple[int, np.ndarray] | None:
     """Find the pose of a frame against the map's keyframes.
+
+    `cfg` gives the candidates and the inliers needed, `matching` the ORB distance.
 
     Returns:
         (keyframe id, T_cw [4, 4]) for the keyframe with the most PnP inliers, or None.
@@ -49,7 +51,7 @@ def relocalise(map_: Map, feats: FrameFeatures, camera: Camera, cfg: TrackerConf
     K = camera.K
     px = camera.width / 640.0
     for kf_id, desc, P_w in data:
-        qa, tb = match_brute_force(feats.points.desc, desc, cfg.match_max_hamming, 0.8)
+        qa, tb = match_brute_force(feats.points.desc, desc, matching.match_max_hamming, 0.8)
         if len(qa) < cfg.reloc_min_inliers:
             continue
         ok, rvec, tvec, inliers = cv2.solvePnPRansac(

@@ -4,9 +4,10 @@ Per frame: extract ORB points and EDLines+LBD lines, predict the pose with a con
 velocity model, match the local map (landmarks of the keyframes covisible with the
 reference keyframe) by projection, and refine the pose with the four error terms of
 eqs. 1-6 (point 2D / point RGB-D / line 2D / line 3D) under Huber with chi-square
-outlier rounds. Keyframes are decided ORB-SLAM-style and handed to local mapping
-(its own thread, or inline), which runs the local BA of eq. 7. When too few inliers
-remain the tracker is lost and relocalises against keyframes without a new map.
+outlier rounds. Keyframes are decided ORB-SLAM-style and handed to the back end
+(`backend.BackEnd`: local BA of eq. 7, loop closing, global BA, on its threads or
+inline), whose pose corrections the tracker passes on. When too few inliers remain the
+tracker is lost and relocalises against keyframes without a new map.
 
 Frames are stored relative to their reference keyframe, so BA corrections of the
 keyframes move the whole trajectory, as in ORB-SLAM.
@@ -30,18 +31,16 @@ from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
-from mmdslam_ros.tracking.config import TrackerConfig
-from mmdslam_ros.tracking.dense_refine import refine_keyframes
+from mmdslam_ros.tracking.backend import BackEnd
+from mmdslam_ros.tracking.config import TrackerConfig, TrackingConfig
 from mmdslam_ros.tracking.features import (
     FeatureExtractor,
     FrameFeatures,
     LineFeatures,
     clean_depth,
 )
-from mmdslam_ros.tracking.global_ba import global_bundle_adjust
-from mmdslam_ros.tracking.landmarks import KeyFrame, Map
-from mmdslam_ros.tracking.local_mapping import LocalMapper, create_landmarks
-from mmdslam_ros.tracking.loop_closing import LoopCloser
+from mmdslam_ros.tracking.landmarks import Map, MapKeyframe
+from mmdslam_ros.tracking.local_mapping import create_landmarks
 from mmdslam_ros.tracking.matching import line_candidates, match_by_projection, match_lines
 from mmdslam_ros.tracking.relocalisation import relocalise
 
@@ -90,7 +89,7 @@ class Tracker:
     """Track RGB-D frames of one camera against a point-line map."""
 
     def __init__(self, camera: Camera, config: TrackerConfig = TrackerConfig()):
-        """Create a tracker for `camera` images; local mapping starts if configured.
+        """Create a tracker for `camera` images; the back end's threads start if configured.
 
         Raises:
             ValueError: `config.color_registration` is not 'off', 'auto' or 'fixed'.
@@ -98,13 +97,13 @@ class Tracker:
         self.input_camera = camera
         self.cfg = config
         self.px = camera.width / 640.0
-        self.color_model, self._estimate_pending = self._initial_color_model(camera, config)
+        self.color_model, self._estimate_pending = self._initial_color_model(
+            camera, config.tracking)
         # Features are tracked in the colour image, so the tracker's camera is the colour
         # camera: the given one unless the sensor's two images are not registered.
         self.camera = self.color_model.color_camera(camera)
-        self.extractor = FeatureExtractor(self.camera, config)
-        self._mapper: LocalMapper | None = None
-        self._loop: LoopCloser | None = None
+        self.extractor = FeatureExtractor(self.camera, config.features)
+        self.backend: BackEnd | None = None
         self.reset()
 
     # --- lifecycle -----------------------------------------------------------------------
@@ -112,9 +111,10 @@ class Tracker:
         """Drop the map and trajectory; the next frame initialises a new map."""
         self.close()
         self.map = Map()
-        self._mapper = LocalMapper(self.map, self.camera, self.cfg)
-        self._loop = self._make_loop_closer()
-        self._own_gba = [0, 0.0]                    # optimize_global calls: count, ms
+        cfg = self.cfg
+        self.backend = BackEnd(self.map, self.camera, ba=cfg.ba, loop=cfg.loop,
+                               dense=cfg.dense, matching=cfg.matching,
+                               depth_min=cfg.tracking.depth_min)
         self._pred_ref = (0, None, np.eye(4))       # (map epoch, ref id, T_wc) at prediction
         self._initialised = False
         self._lost = False
@@ -135,7 +135,7 @@ class Tracker:
                       'stale_depth': 0}
 
     @staticmethod
-    def _initial_color_model(camera: Camera, cfg: TrackerConfig):
+    def _initial_color_model(camera: Camera, cfg: TrackingConfig):
         mode = cfg.color_registration
         if mode not in ('off', 'auto', 'fixed'):
             raise ValueError(f"TrackerConfig.color_registration is {mode!r}: expected 'off', "
@@ -165,56 +165,26 @@ class Tracker:
         stats = dict(self.stats)
         self.color_model = model
         self.camera = model.color_camera(self.input_camera)
-        self.extractor = FeatureExtractor(self.camera, self.cfg)
+        self.extractor = FeatureExtractor(self.camera, self.cfg.features)
         self.reset()
         self.stats.update(stats)
 
     def close(self) -> None:
-        """Stop the local-mapping and loop-closing threads (after their queued keyframes)."""
-        if self._mapper is not None:
-            self._mapper.close()
-        if self._loop is not None:
-            self._loop.close()
-        if self._mapper is not None:
+        """Stop the back end's threads (after their queued keyframes)."""
+        if self.backend is not None:
+            self.backend.close()
             self._after_mapping()
 
-    def _make_loop_closer(self) -> LoopCloser | None:
-        if not self.cfg.use_loop_closing:
-            return None
-        try:
-            loop = LoopCloser(self.map, self.camera, self.cfg, self._mapper.ba_lock,
-                              self._mapper.global_lock,
-                              publish=self._mapper.publish_corrections)
-        except (OSError, ValueError) as exc:
-            warnings.warn(f'loop closing disabled: {exc}', RuntimeWarning, stacklevel=3)
-            return None
-        self._mapper.on_processed = loop.submit
-        return loop
-
     def optimize_global(self) -> dict:
-        """Run global BA over all keyframes, points and lines now (blocking; eq. 7).
+        """Run global BA, then the dense keyframe edges, now (blocking; eq. 7).
 
-        Waits for a global BA already running (after a loop), not for tracking or local
-        BA. The new keyframe poses reach the mapper through `pop_pose_corrections`.
-
-        After it, with `dense_gaps` > 0, ICP edges between neighbouring keyframes refine
-        the keyframes in a pose graph (`tracking.dense_refine`).
+        The new keyframe poses reach the mapper through `pop_pose_corrections`.
 
         Returns:
-            The report of `global_ba.global_bundle_adjust` (ok, keyframes, points, lines,
-            iterations, initial_cost, final_cost, time_ms, message), with the dense
-            refinement's report under 'dense' (None when it did not run).
+            The report of `BackEnd.optimize_global` (ok, keyframes, points, lines,
+            iterations, initial_cost, final_cost, time_ms, message, dense).
         """
-        with self._mapper.global_lock:
-            report = global_bundle_adjust(self.map, self.camera, self.cfg)
-            # Dense depth edges between neighbouring keyframes (dense_refine.py).
-            dense = (refine_keyframes(self.map, self.camera, self.cfg, self._mapper.ba_lock)
-                     if report['ok'] and self.cfg.dense_gaps > 0 else None)
-        report['dense'] = dense
-        if report['ok']:
-            self._own_gba[0] += 1
-            self._own_gba[1] += report['time_ms'] + (dense['time_ms'] if dense else 0.0)
-            self._mapper.publish_corrections()
+        report = self.backend.optimize_global()
         self._after_mapping()
         return report
 
@@ -226,7 +196,7 @@ class Tracker:
 
     def pop_pose_corrections(self) -> dict[int, np.ndarray] | None:
         """Return {keyframe id: T_wc} of all keyframes after the BAs since the last call."""
-        return self._mapper.pop_corrections()
+        return self.backend.pop_corrections()
 
     def keyframe_poses(self) -> dict[int, tuple[float, np.ndarray]]:
         """Return {keyframe id: (stamp, T_wc)} of every keyframe."""
@@ -265,9 +235,10 @@ class Tracker:
         problem = self._check_frame(frame)
         if problem:
             return self._skip(frame, problem, t0)
-        depth = clean_depth(frame.depth, self.cfg.depth_min, self.cfg.depth_max)
+        tcfg = self.cfg.tracking
+        depth = clean_depth(frame.depth, tcfg.depth_min, tcfg.depth_max)
         valid = np.count_nonzero(depth) / depth.size
-        if valid < self.cfg.min_valid_depth:
+        if valid < tcfg.min_valid_depth:
             return self._skip(frame, f'frame {frame.index}: only {100 * valid:.1f}% of depth '
                                      'pixels are valid (NaN, zero or out of range)', t0)
         if self._estimate_pending and not self._initialised:
@@ -281,7 +252,7 @@ class Tracker:
         # thread while ORB and the point matching run here (see FeatureExtractor.extract).
         feats = self.extractor.extract(gray, depth)
         n_depth = int(np.count_nonzero(feats.points.depth > 0))
-        if len(feats.points) < self.cfg.min_features or n_depth < self.cfg.min_features // 2:
+        if len(feats.points) < tcfg.min_features or n_depth < tcfg.min_features // 2:
             return self._skip(frame, f'frame {frame.index}: too few features '
                                      f'({len(feats.points)} ORB, {n_depth} with depth)', t0)
         self._last_stamp = frame.stamp
@@ -366,7 +337,7 @@ class Tracker:
         self._last_rel = np.eye(4)
         self._velocity = np.eye(4)
         self._frames.append((frame.stamp, kf.id, np.eye(4)))
-        self._mapper.submit(kf)
+        self.backend.submit(kf)
         self._after_mapping()
         m = self.color_model
         note = ('' if m.is_identity else f'; depth registered to colour (focal x{m.scale:.3f}, '
@@ -377,12 +348,12 @@ class Tracker:
                            f'map initialised with {np.count_nonzero(kf.point_lm >= 0)} points '
                            f'and {np.count_nonzero(kf.line_lm >= 0)} lines' + note)
 
-    def _make_keyframe(self, frame, feats, depth, state: _FrameState, T_wc) -> KeyFrame:
-        kf = KeyFrame(self.map.new_keyframe_id(), frame.stamp, T_wc.copy(), feats,
+    def _make_keyframe(self, frame, feats, depth, state: _FrameState, T_wc) -> MapKeyframe:
+        kf = MapKeyframe(self.map.new_keyframe_id(), frame.stamp, T_wc.copy(), feats,
                       state.point_lm.copy(), state.line_lm.copy(), frame.color, depth,
                       self.camera)
         with self.map.lock:
-            create_landmarks(self.map, kf, self.cfg)
+            create_landmarks(self.map, kf)
             kf.n_tracked = int(np.count_nonzero(kf.point_lm >= 0))
             kf.n_tracked_lines = int(np.count_nonzero(kf.line_lm >= 0))
             self.map.add_keyframe(kf)
@@ -391,7 +362,7 @@ class Tracker:
         self._frames_since_kf = 0
         return kf
 
-    def _record(self, kf: KeyFrame) -> Keyframe:
+    def _record(self, kf: MapKeyframe) -> Keyframe:
         pid = kf.point_lm[kf.point_lm >= 0]
         lid = kf.line_lm[kf.line_lm >= 0]
         pts, lns = self.map.points, self.map.lines
@@ -407,7 +378,7 @@ class Tracker:
                         np.stack([lns.P[lid], lns.Q[lid]], axis=1).reshape(-1, 2, 3))
 
     def _need_keyframe(self, state: _FrameState) -> bool:
-        cfg = self.cfg
+        cfg = self.cfg.keyframes
         if self._stale or self._frames_since_kf < cfg.kf_min_frames:
             return False
         if self._frames_since_kf >= cfg.kf_max_frames:
@@ -420,7 +391,8 @@ class Tracker:
             ref_lines = ref.n_tracked_lines
         if state.n_points < cfg.kf_ratio * ref_tracked:
             return True
-        return cfg.use_lines and ref_lines >= 10 and state.n_lines < cfg.kf_line_ratio * ref_lines
+        return (self.cfg.features.use_lines and ref_lines >= 10
+                and state.n_lines < cfg.kf_line_ratio * ref_lines)
 
     def _accept(self, frame, feats, depth, state: _FrameState, label: str, t0) -> TrackResult:
         state.T_cw = orthonormalise(state.T_cw)
@@ -435,7 +407,7 @@ class Tracker:
             kf = self._make_keyframe(frame, feats, depth, state, T_wc)
             kf_id = kf.id
             self._ref_kf = kf.id
-            self._mapper.submit(kf)
+            self.backend.submit(kf)
         with self.map.lock:
             T_ref = self.map.keyframes[self._ref_kf].T_wc
         self._last_rel = orthonormalise(se3_inverse(T_ref) @ T_wc)
@@ -455,24 +427,18 @@ class Tracker:
         return orthonormalise(T_ref_now @ se3_inverse(T_ref_then) @ T_wc)
 
     def _after_mapping(self) -> None:
-        self.stats['ba_runs'] = self._mapper.ba_runs
-        self.stats['mean_ba_ms'] = self._mapper.mean_ba_ms
-        loop = self._loop.counts if self._loop is not None else {}
-        for key in ('loops_detected', 'loops_accepted', 'loops_rejected'):
-            self.stats[key] = loop.get(key, 0)
-        self.stats['global_ba_count'] = self._own_gba[0] + loop.get('global_ba_count', 0)
-        self.stats['global_ba_ms'] = self._own_gba[1] + loop.get('global_ba_ms', 0.0)
+        self.stats.update(self.backend.stats())
 
     # --- matching and pose fit ------------------------------------------------------------------
     def _track_local_map(self, feats: FrameFeatures, T_cw_pred: np.ndarray,
                          kf_ids: list[int] | None = None) -> _FrameState | None:
-        cfg = self.cfg
+        cfg = self.cfg.matching
         with self.map.lock:
-            kf_ids = kf_ids or self.map.covisible(self._ref_kf, cfg.local_window)
+            kf_ids = kf_ids or self.map.covisible(self._ref_kf, self.cfg.ba.local_window)
             pt_ids = self.map.local_points(kf_ids)
             P_w = self.map.points.pos[pt_ids]
             P_desc = self.map.points.desc[pt_ids]
-            if cfg.use_lines:
+            if self.cfg.features.use_lines:
                 ln_ids = self.map.local_lines(kf_ids)
                 L_P, L_Q = self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]
                 L_desc = self.map.lines.desc[ln_ids]
@@ -496,9 +462,10 @@ class Tracker:
 
     def _match_and_fit(self, feats, T_cw, pt_ids, P_w, P_desc, radius, lines=None,
                        coarse=False):
-        cfg, cam = self.cfg, self.camera
+        cfg, cam = self.cfg.matching, self.camera
+        min_inliers = self.cfg.tracking.min_inliers
         P_c = transform_points(T_cw, P_w)
-        front = P_c[:, 2] > cfg.depth_min
+        front = P_c[:, 2] > self.cfg.tracking.depth_min
         uv = np.full((len(P_c), 2), -1e6)
         uv[front] = cam.project(P_c[front])
         inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
@@ -507,7 +474,7 @@ class Tracker:
         qi, ti, _ = match_by_projection(uv[sel], P_desc[sel], feats.points.uv, feats.points.desc,
                                         radius, cfg.match_max_hamming, cfg.match_ratio)
         qi = sel[qi]
-        if len(qi) < cfg.min_inliers:
+        if len(qi) < min_inliers:
             return None
         obs = PoseObservations.from_points(P_w[qi], feats.points, ti)
         line_q = line_t = np.zeros(0, np.int64)
@@ -515,9 +482,9 @@ class Tracker:
             ln_ids, L_P, L_Q, L_desc = lines
             line_q, line_t = self._match_lines(T_cw, L_P, L_Q, L_desc, feats)
             obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
-        T_new, p_in, l_in = refine_pose(T_cw, obs, cam, cfg, coarse)
+        T_new, p_in, l_in = refine_pose(T_cw, obs, cam, self.cfg.ba, coarse)
         n_pts = int(np.count_nonzero(p_in))
-        if n_pts < cfg.min_inliers or not np.all(np.isfinite(T_new)):
+        if n_pts < min_inliers or not np.all(np.isfinite(T_new)):
             return None
         point_lm = np.full(len(feats.points), -1, np.int64)
         point_lm[ti[p_in]] = pt_ids[qi[p_in]]
@@ -529,11 +496,12 @@ class Tracker:
         return _FrameState(T_new, point_lm, line_lm, n_pts, int(np.count_nonzero(l_in)))
 
     def _match_lines(self, T_cw, L_P, L_Q, L_desc, feats: FrameFeatures):
-        cfg, cam = self.cfg, self.camera
+        cfg, cam = self.cfg.matching, self.camera
         if len(feats.lines) == 0 or len(L_P) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         Pc, Qc = transform_points(T_cw, L_P), transform_points(T_cw, L_Q)
-        front = np.flatnonzero((Pc[:, 2] > cfg.depth_min) & (Qc[:, 2] > cfg.depth_min))
+        z_min = self.cfg.tracking.depth_min
+        front = np.flatnonzero((Pc[:, 2] > z_min) & (Qc[:, 2] > z_min))
         if len(front) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         seg_pred = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
@@ -548,7 +516,7 @@ class Tracker:
     def _count_visibility(self, T_cw, pt_ids, P_w, state: _FrameState) -> None:
         cam = self.camera
         P_c = transform_points(T_cw, P_w)
-        front = P_c[:, 2] > self.cfg.depth_min
+        front = P_c[:, 2] > self.cfg.tracking.depth_min
         uv = np.full((len(P_c), 2), -1.0)
         uv[front] = cam.project(P_c[front])
         visible = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
@@ -560,12 +528,12 @@ class Tracker:
 
     # --- relocalisation -------------------------------------------------------------------------
     def _try_relocalise(self, frame, feats, depth, t0) -> TrackResult:
-        found = relocalise(self.map, feats, self.camera, self.cfg)
+        found = relocalise(self.map, feats, self.camera, self.cfg.tracking, self.cfg.matching)
         if found is not None:
             kf_id, T_cw = found
             state = self._track_local_map(feats, T_cw,
-                                          self.map.covisible(kf_id, self.cfg.local_window))
-            if state is not None and state.n_points >= self.cfg.reloc_min_inliers:
+                                          self.map.covisible(kf_id, self.cfg.ba.local_window))
+            if state is not None and state.n_points >= self.cfg.tracking.reloc_min_inliers:
                 self._lost = False
                 self._ref_kf = kf_id
                 self.stats['relocalised'] += 1

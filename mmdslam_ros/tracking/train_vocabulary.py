@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.datasets.synthetic import SCENES, SyntheticConfig, SyntheticSequence
-from mmdslam_ros.tracking.config import TrackerConfig
+from mmdslam_ros.tracking.config import FeatureConfig
 from mmdslam_ros.tracking.features import FeatureExtractor
 from mmdslam_ros.tracking.matching import hamming
 from mmdslam_ros.tracking.place_recognition import VOCABULARY_PATH, Vocabulary
@@ -32,7 +32,7 @@ def synthetic_descriptors(seeds=(0, 1, 2), frames_per_seed: int = 12, width: int
     for scene in SCENES:
         for seed in seeds:
             seq = SyntheticSequence(SyntheticConfig(scene, width, height, 600, seed=seed))
-            ext = FeatureExtractor(seq.camera, TrackerConfig(use_lines=False))
+            ext = FeatureExtractor(seq.camera, FeatureConfig(use_lines=False))
             for i in np.linspace(0, len(seq) - 1, frames_per_seed).astype(int):
                 f = seq[int(i)]
                 gray = cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY)
@@ -54,7 +54,7 @@ def image_descriptors(folder: Path, step: int = 10) -> list[np.ndarray]:
         if ext is None or ext.camera.width != img.shape[1]:
             from mmdslam_ros.datasets.synthetic import synthetic_camera  # noqa: PLC0415
             ext = FeatureExtractor(synthetic_camera(img.shape[1], img.shape[0]),
-                                   TrackerConfig(use_lines=False))
+                                   FeatureConfig(use_lines=False))
         out.append(ext.extract_points(img, np.zeros(img.shape, np.float32)).desc)
     return out
 
