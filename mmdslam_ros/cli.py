@@ -27,7 +27,7 @@ BENCHES = {
     'mapping': ('mmdslam_ros.evaluation.bench_mapping', 'mapper quality and speed'),
     'graph': ('mmdslam_ros.evaluation.bench_graph', 'pose graph and global BA: gtsam vs own LM'),
     'reference': ('mmdslam_ros.evaluation.bench_reference',
-                  "Open3D's RGB-D odometry and TSDF tracking on the same sequences"),
+                  'our tracker beside ORB-SLAM3 and Open3D on the same sequences'),
     'depth-consistency': ('mmdslam_ros.evaluation.depth_consistency',
                           'trajectories (ground truth too) checked against the depth images'),
 }

@@ -56,6 +56,16 @@ class ColorModel:
     _fx: float = 1.0
     _fy: float = 1.0
 
+    @property
+    def reference_focal(self) -> tuple[float, float]:
+        """Return (fx, fy) of the camera the model was estimated at: t is in its pixels."""
+        return self._fx, self._fy
+
+    @classmethod
+    def at_focal(cls, scale: float, tx: float, ty: float, fx: float, fy: float) -> ColorModel:
+        """Return the model (scale, tx, ty) estimated at a camera of focal lengths fx, fy."""
+        return cls(scale, tx, ty, _fx=fx, _fy=fy)
+
 
 def affine(model: ColorModel, camera: Camera, factor: float = 1.0) -> np.ndarray:
     """Return the 2x3 colour-from-depth pixel map at an image scaled by `factor`."""

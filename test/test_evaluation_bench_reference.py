@@ -1,20 +1,124 @@
-"""`mmdslam bench reference`: Open3D's trackers on the bench sequences, and its absence."""
+"""`mmdslam bench reference`: our tracker, ORB-SLAM3 and Open3D side by side; missing peers."""
+import json
 import sys
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from mmdslam_ros import cli
-from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.evaluation import bench_reference
+from mmdslam_ros.evaluation import orb_vocabulary as ov
 from mmdslam_ros.evaluation.ate import ate_rmse
 
+SMALL = ['--scenes', 'office_boxes', '--frames', '6', '--tum', '--width', '160',
+         '--height', '120']
 
-def test_without_open3d_the_command_names_the_install_and_exits_2(monkeypatch, capsys):
+
+def test_a_peer_asked_for_but_missing_names_its_install_and_exits_2(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, 'open3d', None)    # `import open3d` raises ImportError
-    assert cli.main(['bench', 'reference', '--scenes', 'atlanta_room', '--frames', '3']) == 2
-    err = capsys.readouterr().err
-    assert 'Open3D is not available' in err and 'open3d-cpu==0.20.0' in err
+    monkeypatch.setitem(sys.modules, 'pyorbslam3', None)
+    for method, needles in (('odometry', ('Open3D is not available', 'open3d-cpu==0.20.0')),
+                            ('orbslam3', ('ORB-SLAM3 is not available',
+                                          'pyorbslam3==0.1.1'))):
+        assert cli.main(['bench', 'reference', *SMALL, '--methods', method]) == 2
+        err = capsys.readouterr().err
+        assert all(n in err for n in needles) and 'Traceback' not in err
+
+
+def test_by_default_missing_peers_are_named_and_ours_still_runs(monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, 'open3d', None)
+    monkeypatch.setitem(sys.modules, 'pyorbslam3', None)
+    assert cli.main(['bench', 'reference', *SMALL]) == 0
+    captured = capsys.readouterr()
+    assert 'odometry and tsdf left out' in captured.err and 'open3d-cpu' in captured.err
+    assert 'orbslam3 left out' in captured.err
+    assert 'office_boxes  mmdslam' in captured.out
+    assert 'jump cm' in captured.out and 'target <= 3 cm' in captured.out
+
+
+def test_orbslam3_without_a_vocabulary_says_how_to_get_one(capsys):
+    if _orbslam3_missing():
+        pytest.skip('pyorbslam3 is not installed here (optional)')
+    assert cli.main(['bench', 'reference', *SMALL, '--methods', 'orbslam3']) == 2
+    assert '--orbslam3-vocabulary' in capsys.readouterr().err
+
+
+def _orbslam3_missing():
+    from mmdslam_ros.evaluation.orbslam3_ref import import_orbslam3
+    return import_orbslam3()[0] is None
+
+
+def _images(folder, n, seed=0):
+    import cv2
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (3, 3), 0)
+        cv2.imwrite(str(folder / f'{i:03d}.png'), img)
+
+
+def test_training_leaves_out_the_images_of_a_sequence_in_the_bench(tmp_path, capsys):
+    _images(tmp_path / 'data' / 'seq' / 'rgb', 3)            # the sequence evaluated
+    _images(tmp_path / 'data' / 'other', 2, seed=1)          # images not in the bench
+    seq = SimpleNamespace(path=tmp_path / 'data' / 'seq')
+    args = SimpleNamespace(orbslam3_vocabulary=None, orbslam3_train=[tmp_path / 'data'],
+                           orbslam3_max_images=50, out=tmp_path / 'out')
+    path, label, digests = bench_reference.prepare_vocabulary(args, [(seq, 0)])
+    record = json.loads(ov.record_path(path).read_text())
+    assert [p.split('/')[-2] for p in record['images']] == ['other', 'other']
+    assert '3 training images left out' in capsys.readouterr().out
+    assert 'trained here' in label and len(digests) == 2
+    # The vocabulary's record is checked when it is given back for the same sequence...
+    given = SimpleNamespace(orbslam3_vocabulary=path, orbslam3_train=None)
+    assert 'trained here on 2 images' in bench_reference.prepare_vocabulary(given,
+                                                                            [(seq, 0)])[1]
+    # ... and refused for a bench that evaluates the images it saw.
+    seen = SimpleNamespace(path=tmp_path / 'data' / 'other')
+    with pytest.raises(ValueError, match='trained on 2 images of a sequence in this bench'):
+        bench_reference.prepare_vocabulary(given, [(seen, 0)])
+    # A file without a record is taken and labelled so (the official ORBvoc.txt).
+    plain = tmp_path / 'ORBvoc.txt'
+    plain.write_text(path.read_text())
+    label = bench_reference.prepare_vocabulary(
+        SimpleNamespace(orbslam3_vocabulary=plain, orbslam3_train=None), [(seen, 0)])[1]
+    assert 'training images unknown' in label
+    only_seq = SimpleNamespace(orbslam3_vocabulary=None, out=None, orbslam3_max_images=50,
+                               orbslam3_train=[tmp_path / 'data' / 'seq'])
+    with pytest.raises(ValueError, match='no ORB-SLAM3 training image left'):
+        bench_reference.prepare_vocabulary(only_seq, [(seq, 0)])
+
+
+def test_orbslam3_row_beside_ours_and_refused_on_frames_its_vocabulary_saw(tmp_path,
+                                                                          capsys):
+    if _orbslam3_missing():
+        pytest.skip('pyorbslam3 is not installed here (optional)')
+    import cv2
+    # Training images: the very frames the bench will render for atlanta_room.
+    seq = SyntheticSequence(noisy(SyntheticConfig('atlanta_room', 320, 240, 6)))
+    (tmp_path / 'frames').mkdir()
+    for i in range(len(seq)):
+        cv2.imwrite(str(tmp_path / 'frames' / f'{i}.png'),
+                    cv2.cvtColor(seq[i].color, cv2.COLOR_RGB2BGR))
+    assert cli.main(['bench', 'reference', '--scenes', 'atlanta_room', 'office_boxes',
+                     '--frames', '6', '--tum', '--width', '320', '--height', '240',
+                     '--methods', 'mmdslam', 'orbslam3', '--orbslam3-train',
+                     str(tmp_path / 'frames'), '--out', str(tmp_path / 'out')]) == 0
+    captured = capsys.readouterr()
+    assert 'atlanta_room orbslam3: no row: its vocabulary was trained on 6 frames' \
+        in captured.err
+    table = captured.out.split('\n\n')[-1]
+    assert 'office_boxes  orbslam3' in table and 'office_boxes  mmdslam' in table
+    assert 'atlanta_room  mmdslam' in table and 'atlanta_room  orbslam3' not in table
+    assert 'orbslam3 vocabulary: trained here' in captured.out
+    rows = json.loads((tmp_path / 'out' / 'results.json').read_text())['rows']
+    ours, orb = (next(r for r in rows if r['sequence'] == 'office_boxes'
+                      and r['method'] == m) for m in ('mmdslam', 'orbslam3'))
+    assert orb['lost'] == 0 and orb['untracked'] == 0
+    assert ours['fps_x_orb3'] == pytest.approx(ours['fps'] / orb['fps'])
+    assert ours['ate_x_orb3'] == pytest.approx(ours['ate_cm'] / orb['ate_cm'])
+    assert orb['fps_x_orb3'] == pytest.approx(1.0)
 
 
 def _open3d():

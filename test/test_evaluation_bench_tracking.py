@@ -12,6 +12,7 @@ from mmdslam_ros.datasets.synthetic import SCENES as SYNTHETIC_SCENES
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.evaluation import bench_tracking as bench
 from mmdslam_ros.evaluation.ate import ate_from_files
+from mmdslam_ros.evaluation.jumps import frame_jumps
 from mmdslam_ros.evaluation.rpe import rpe
 from mmdslam_ros.evaluation.trajectory import read_tum_trajectory
 
@@ -52,6 +53,10 @@ def test_row_metrics_match_the_trajectory(seq, frames):
     assert row['rpe_t_cm'] == pytest.approx(100 * rel.trans_rmse)
     assert row['rpe_r_deg'] == pytest.approx(rel.rot_rmse_deg)
     assert row['rpe_pairs'] == N_FRAMES - 30
+    jumps = frame_jumps(seq.stamps, seq.gt_poses, stamps, poses)
+    assert row['jump_cm'] == pytest.approx(100 * jumps.max) and row['jump_at'] == jumps.at
+    assert 0 < row['jump_cm'] < 3 and bench.display_row(row)['jump_cm'] == \
+        format(row['jump_cm'], '.3g')
     assert 0 < row['ate_cm'] < 3 and 0 < row['rpe_t_cm'] < 5
 
 
@@ -191,3 +196,24 @@ def test_final_global_ba_is_counted_and_keeps_the_trajectory(seq, frames):
     assert len(stamps) == N_FRAMES and row['ate_cm'] < 3
     cells = bench.display_row(row)
     assert cells['global_ba_count'] == str(row['global_ba_count'])
+
+
+def test_the_default_run_ends_as_mmdslam_run_and_no_final_ba_turns_it_off(tmp_path, capsys):
+    parser = cli.build_parser(('bench', 'tracking'))
+    assert parser.parse_args(['bench', 'tracking']).final_ba is True
+    assert parser.parse_args(['bench', 'tracking', '--no-final-ba']).final_ba is False
+    summaries = {}
+    for flag in ([], ['--no-final-ba']):
+        out = tmp_path / ('off' if flag else 'on')
+        assert cli.main(['bench', 'tracking', *SMALL, '--lines', 'off', '--deterministic',
+                         '--out', str(out), *flag]) == 0
+        printed = capsys.readouterr().out
+        assert ('no final global BA' in printed) == bool(flag)
+        data = json.loads((out / 'results.json').read_text())
+        assert data['final_ba'] is (not flag)
+        summaries[bool(flag)] = data['summary'][0]
+    # The default run did the tracker's global BA (and the dense edges inside it) once;
+    # without it, none ran (no loop in 1.5 s) and the trajectory differs.
+    assert summaries[False]['global_ba_count'] == 1 and summaries[False]['global_ba_ms'] > 0
+    assert summaries[True]['global_ba_count'] == 0
+    assert summaries[False]['ate_cm'] != summaries[True]['ate_cm']

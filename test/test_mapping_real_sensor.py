@@ -10,8 +10,9 @@ from synthetic_inputs import boxes_pair, warp_color
 from mmdslam_ros import registration
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
 from mmdslam_ros.keyframe import Keyframe
+from mmdslam_ros.mapping.color_registration import mask_depth_edges
 from mmdslam_ros.mapping.config import MapperConfig
-from mmdslam_ros.mapping.mapper import Mapper, mask_depth_edges
+from mmdslam_ros.mapping.mapper import Mapper
 
 SHARED_7SCENES = (Path(__file__).resolve().parents[2] / 'shared' / 'data'
                   / '7scenes_redkitchen_0000_0299')

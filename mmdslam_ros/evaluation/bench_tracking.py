@@ -4,10 +4,15 @@ Runs the tracker core (no ROS) on the noisy synthetic scenes, the realistic-sens
 scene when the package has it, the shared 7-Scenes piece when it is present, and any
 TUM-format folder, with lines on and off (the PLFC ablation). Per run it prints: ATE RMSE
 (cm, over every tracked frame, SE(3)-aligned; "(N lost)" next to it when N frames have no
-pose), RPE over 1 s (translation cm, rotation deg, RMSE over all pairs), frames lost /
+pose), RPE over 1 s (translation cm, rotation deg, RMSE over all pairs), the largest jump
+between consecutive frames (|estimated − true motion|, cm; `evaluation.jumps`), frames lost /
 skipped, tracker FPS (frames / time spent in `track`), p95 frame time, keyframes, local
 BA runs and mean time, loops detected / accepted / rejected, global BA count and total
 time ('-' where the tracker does not report them).
+
+By default a run ends as `mmdslam run` ends: the tracker's final global BA and the dense
+keyframe edges (`Tracker.optimize_global`, after `close`, not counted in FPS), so the
+bench measures what users get; `--no-final-ba` measures the trajectory without them.
 
 Results vary from run to run when local mapping runs on its own thread (what a BA
 optimises depends on timing): `--runs N` repeats every run and prints the median and the
@@ -29,6 +34,8 @@ import numpy as np
 
 from mmdslam_ros.config import config_from_dict, config_to_dict
 from mmdslam_ros.datasets.sequence import sequence_name
+from mmdslam_ros.evaluation.jumps import TARGET_M as JUMP_TARGET_M
+from mmdslam_ros.evaluation.jumps import frame_jumps
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
 
@@ -39,13 +46,14 @@ RPE_DELTA_S = 1.0
 STAT_KEYS = ('loops_detected', 'loops_accepted', 'loops_rejected', 'global_ba_count',
              'global_ba_ms')
 COLUMNS = [('sequence', 'sequence'), ('lines', 'lines'), ('ate_cm', 'ATE cm'),
-           ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'),
+           ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'), ('jump_cm', 'jump cm'),
            ('frames', 'frames'), ('tracked', 'tracked'), ('lost', 'lost'),
            ('skipped', 'skipped'), ('fps', 'FPS'), ('p95_ms', 'p95 ms'),
            ('keyframes', 'KFs'), ('ba_runs', 'BA runs'), ('ba_ms', 'BA ms'),
            ('loops_detected', 'loops'), ('loops_accepted', 'acc'), ('loops_rejected', 'rej'),
            ('global_ba_count', 'GBA'), ('global_ba_ms', 'GBA ms')]
 NUMBER_FORMAT = '.3g'
+JUMP_TARGET_CM = 100 * JUMP_TARGET_M
 
 
 def synthetic_scenes() -> tuple:
@@ -117,9 +125,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--deterministic', action='store_true',
                         help='local mapping (and every tracker thread) inline, fixed seeds: '
                              'a repeatable run')
-    parser.add_argument('--final-ba', action='store_true',
-                        help='run the tracker\'s global BA after the last frame (as '
-                             '`mmdslam run` does) before measuring; not counted in FPS')
+    parser.add_argument('--final-ba', action=argparse.BooleanOptionalAction, default=True,
+                        help='end each run as `mmdslam run` does: the tracker\'s global BA '
+                             'and dense keyframe edges after the last frame, not counted in '
+                             'FPS (default: on; --no-final-ba measures without them)')
     parser.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                         help='override a TrackerConfig field in every run (repeatable), '
                              'e.g. --set use_loop_closing=false')
@@ -203,8 +212,10 @@ def trajectory_errors(frames: list, stamps: np.ndarray, poses: np.ndarray,
                       label: str) -> dict:
     """Return ATE (cm) and RPE over RPE_DELTA_S of poses against the frames' ground truth.
 
-    Keys ate_cm, ate_matched, rpe_t_cm, rpe_r_deg, rpe_pairs; a metric that cannot be
-    computed is left out and `label: no ATE/RPE: why` printed on stderr.
+    Keys ate_cm, ate_matched, rpe_t_cm, rpe_r_deg, rpe_pairs, jump_cm (the largest
+    |estimated − true motion| between consecutive frames), jump_at (its stamp),
+    jumps_over (frames over the 3 cm target); a metric that cannot be computed is left
+    out and `label: no ATE/RPE: why` printed on stderr.
     """
     from mmdslam_ros.evaluation.ate import ate_rmse
     from mmdslam_ros.evaluation.rpe import rpe
@@ -224,6 +235,10 @@ def trajectory_errors(frames: list, stamps: np.ndarray, poses: np.ndarray,
                    rpe_pairs=rel.n_pairs)
     except ValueError as exc:
         print(f'{label}: no RPE: {exc}', file=sys.stderr)
+    jumps = frame_jumps(gt_stamps, gt_poses, stamps, poses)
+    if len(jumps.jumps):
+        out.update(jump_cm=100.0 * jumps.max, jump_at=jumps.at,
+                   jumps_over=jumps.over(JUMP_TARGET_M))
     return out
 
 
@@ -239,8 +254,11 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool,
         use_lines: the PLFC switch (ignored when `config` is given).
         config: the tracker configuration (default: TrackerConfig().replace(use_lines=...)).
         seed: fix the random generators first (deterministic runs).
-        final_ba: call `Tracker.optimize_global()` after the last frame, when it exists.
+        final_ba: after the last frame, close the tracker and run its global BA and dense
+            edges, as `mmdslam run` does (`pipeline.plain.final_global_ba`).
     """
+    from mmdslam_ros.pipeline.plain import final_global_ba
+
     cfg = config if config is not None else TrackerConfig().replace(use_lines=use_lines)
     if seed is not None:
         seed_everything(seed)
@@ -252,9 +270,9 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool,
             t0 = time.perf_counter()
             tracker.track(frame)
             times.append(time.perf_counter() - t0)
-        if final_ba and hasattr(tracker, 'optimize_global'):
-            tracker.optimize_global()
         tracker.close()
+        if final_ba:
+            final_global_ba(tracker)
     stamps, poses = tracker.trajectory()
     # The tracker counts each result state once per frame (a fresh tracker, never reset).
     stats = tracker.stats
@@ -303,14 +321,14 @@ def _fmt(v) -> str:
     return format(float(v), NUMBER_FORMAT)
 
 
-def display_row(row: dict) -> dict:
+def display_row(row: dict, columns: list = COLUMNS) -> dict:
     """Return the printed cells of a result row (single run or `summarise_runs` output).
 
     A metric that varied over runs prints as 'median (min-max)'; the ATE cell carries
     '(N lost)' when N frames have no pose.
     """
     cells = {}
-    for key, _ in COLUMNS:
+    for key, _ in columns:
         v = row.get(key)
         if v is None or isinstance(v, str):
             cells[key] = v
@@ -406,6 +424,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     mode = ('deterministic (inline local mapping, fixed seeds)' if args.deterministic
             else 'local mapping on its own thread')
+    mode += ('; final global BA and dense edges as `mmdslam run`' if args.final_ba
+             else '; no final global BA (--no-final-ba)')
     print(f'bench tracking: {mode}; {args.runs} run(s) per row'
           + (f'; overrides {" ".join(args.set)}' if args.set else ''), flush=True)
     rows, summaries = [], []
@@ -437,11 +457,14 @@ def run(args: argparse.Namespace) -> int:
     if any(r.get('untracked', 0) for r in summaries):
         print('(N lost): N frames have no pose (lost or skipped); the ATE is the RMSE over '
               'the others')
-    print(f'RPE: RMSE over frame pairs {RPE_DELTA_S:g} s apart; GBA ms: total global BA time')
+    print(f'RPE: RMSE over frame pairs {RPE_DELTA_S:g} s apart; jump: largest |estimated - '
+          f'true motion| between consecutive frames (target <= {JUMP_TARGET_CM:g} cm); GBA ms: '
+          'total global BA time')
     if args.out is not None:
         write_results_json(args.out / 'results.json', {
             'benchmark': 'tracking', 'width': args.width, 'height': args.height,
             'noise': not args.no_noise, 'deterministic': args.deterministic,
+            'final_ba': args.final_ba,
             'runs_per_row': args.runs, 'overrides': list(args.set),
             'tracker': {('on' if k else 'off'): config_to_dict(c) for k, c in configs.items()},
             'runs': rows, 'summary': summaries})

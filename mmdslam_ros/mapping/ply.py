@@ -6,6 +6,10 @@ and extra floats that viewers ignore: mm_type, mm_state, mm_tss, mm_n (the fixed
 of Stable lines and surfaces). Scales are written as the effective (rendered) log-scales,
 so the file looks right in any viewer; loading rebuilds the free parameters from them.
 f_rest is channel-major (all R coefficients, then G, then B), as 3DGS writes it.
+
+A mapper's map (`save_map` / `load_map`) also keeps, as header comments, the colour model
+its keyframes were registered with and the keyframes' exposures, so a loaded map renders
+through the same colour camera and exposures as before.
 """
 from __future__ import annotations
 
@@ -15,6 +19,10 @@ import numpy as np
 import torch
 
 from mmdslam_ros.mapping.gaussians import NO_ANCHOR, STABLE, GaussianModel
+from mmdslam_ros.registration import ColorModel
+
+COLOR_MODEL_TAG = 'mmdslam_color_model'   # header comment: the map's colour camera
+EXPOSURE_TAG = 'mmdslam_exposure'         # header comment: one keyframe's stamp, exposure
 
 _TYPES = {'float': 'f4', 'float32': 'f4', 'double': 'f8', 'float64': 'f8', 'uchar': 'u1',
           'uint8': 'u1', 'char': 'i1', 'int8': 'i1', 'ushort': 'u2', 'uint16': 'u2',
@@ -180,3 +188,36 @@ def load_ply(path: str | Path, device: str | torch.device = 'cpu') -> GaussianMo
                          'or rotation')
     model.append({k_: t.to(device) for k_, t in rows.items()})
     return model
+
+
+def save_map(model: GaussianModel, path: str | Path, color_model: ColorModel,
+             stamps: np.ndarray, exposures: np.ndarray) -> Path:
+    """Write a mapper's map: the Gaussians, its colour model and keyframe exposures [K, 2, 3]."""
+    c = color_model
+    fx, fy = c.reference_focal
+    note = [f'{COLOR_MODEL_TAG} {c.scale!r} {c.tx!r} {c.ty!r} {fx!r} {fy!r}']
+    for stamp, e in zip(stamps, exposures):
+        note.append(' '.join([EXPOSURE_TAG, repr(float(stamp))]
+                             + [repr(float(x)) for x in e.reshape(-1)]))
+    return save_ply(model, path, comments=tuple(note))
+
+
+def load_map(path: str | Path, device: str | torch.device = 'cpu'):
+    """Read a map written by `save_map` (or any 3DGS PLY: identity colour model, no exposures).
+
+    Returns:
+        (GaussianModel, ColorModel, (stamps [K], exposures [K, 2, 3]) in time order).
+    """
+    model = load_ply(path, device)
+    color_model = ColorModel()
+    exposures = []
+    for line in read_ply_comments(path):
+        words = line.split()
+        if len(words) == 6 and words[0] == COLOR_MODEL_TAG:
+            color_model = ColorModel.at_focal(*map(float, words[1:]))
+        elif len(words) == 8 and words[0] == EXPOSURE_TAG:
+            exposures.append(tuple(map(float, words[1:])))
+    exposures.sort()
+    table = (np.array([e[0] for e in exposures]),
+             np.array([e[1:] for e in exposures]).reshape(-1, 2, 3))
+    return model, color_model, table
