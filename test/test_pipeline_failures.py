@@ -371,31 +371,47 @@ def _mapper_pid(proc):
     return None
 
 
+@pytest.mark.parametrize('stage', ['live', 'tail'])
 def test_killed_mapper_process_keeps_tracking_and_the_last_map(clean, tmp_path,
-                                                               mapper_params):
+                                                               mapper_params, stage):
     pytest.importorskip('rclpy')
     out = tmp_path / 'out'
-    proc = _start(clean, out, '--mapper-params', str(mapper_params), '--rate', '0.2',
-                  '--autosave-s', '1')
-    _wait_poses(proc, out, 2)
-    end = time.monotonic() + 30.0
-    while not (out / 'map.ply').is_file() and time.monotonic() < end:
-        time.sleep(0.05)        # the first autosave
+    if stage == 'live':     # killed while frames are tracked, after a first autosave
+        proc = _start(clean, out, '--mapper-params', str(mapper_params), '--rate', '0.2',
+                      '--autosave-s', '1')
+        _wait_poses(proc, out, 2)
+        end = time.monotonic() + 30.0
+        while not (out / 'map.ply').is_file() and time.monotonic() < end:
+            time.sleep(0.05)
+        assert (out / 'map.ply').is_file()
+    else:                   # killed in the mapping tail (a long one: 100 its / keyframe)
+        slow = tmp_path / 'slow.yaml'
+        slow.write_text('mapper:\n  ros__parameters:\n    keyframe_budget_s: 0.0\n'
+                        '    iterations_per_keyframe: 100\n')
+        proc = _start(clean, out, '--mapper-params', str(slow), '--rate', '0',
+                      '--autosave-s', '0')
+        _wait_poses(proc, out, N)
     pid = _mapper_pid(proc)
-    assert pid is not None and (out / 'map.ply').is_file()
+    assert pid is not None
     os.kill(pid, signal.SIGKILL)
     text = _finish(proc)
     assert proc.returncode == outputs.EXIT_MAPPER, text[-3000:]
     res = _results(out)
-    assert res['status'] == 'failed' and 'killed by SIGKILL' in res['reason']
+    assert res['status'] == 'failed'
+    assert 'the mapper process was killed by SIGKILL' in res['reason']
+    assert ('tracking went on to the last frame' if stage == 'live'
+            else 'after the last frame was tracked, in the mapping tail') in res['reason']
     assert res['mapper_exit_code'] == -signal.SIGKILL
     # Tracking went on to the last frame and the final BA ran.
     assert res['frames_tracked'] == N and len(_poses(out / 'trajectory.txt')) == N
     assert res['final_global_ba'] is not None and res['ate_rmse_m'] < 0.02
-    assert (out / 'map.ply').read_bytes()[:3] == b'ply' and 'map_saved_s_ago' in res
     line = _last_line(text)
     assert 'killed by SIGKILL' in line and f'trajectory.txt ({N} poses)' in line
-    assert 'map.ply (last saved' in line
+    if stage == 'live':
+        assert (out / 'map.ply').read_bytes()[:3] == b'ply' and 'map_saved_s_ago' in res
+        assert 'map.ply (last saved' in line
+    else:
+        assert not (out / 'map.ply').exists() and 'map.ply' not in line
 
 
 def test_save_map_is_asked_again_when_unanswered(tmp_path):

@@ -248,7 +248,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                 mstats = mp.next_stats() or {}
             except MapperDied as exc:
                 # Not the tracker's end: its trajectory gets the final BA all the same.
-                died = exc
+                died = died or exc
                 if final_ba and global_ba is None:
                     global_ba = final_global_ba(tn, tn.optimize)
         except BaseException as exc:
@@ -257,7 +257,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                 replayer.done = True          # no more frames while what exists is saved
             status, reason, code = stop_status(exc)
             if isinstance(exc, MapperDied):
-                reason = f'{exc.how} before tracking began (see mapper.log)'
+                reason = f'the mapper process {exc.how} before tracking began (see mapper.log)'
             else:
                 reason += f' after {tn.counts["frames_tracked"]} of {n_frames} frames tracked'
             ply = _save_map_if_alive(mp)
@@ -277,9 +277,9 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                    'tracker_warnings': state['warnings'], 'sync': state['sync'],
                    'track_s': tn.track_time_s, 'tracker_stats': tracker_stats}
     if died is not None:
-        raise save_stopped_run(out_dir, 'failed', f'{died.how} (see mapper.log); tracking '
-                               'went on to the last frame', EXIT_MAPPER, sequence, n_frames,
-                               (stamps, poses), kf_stamps,
+        raise save_stopped_run(out_dir, 'failed', f'the mapper process {died.how} '
+                               f'{_when(died, len(stamps))} (see mapper.log)', EXIT_MAPPER,
+                               sequence, n_frames, (stamps, poses), kf_stamps,
                                {**partial, 'mapper_exit_code': died.code})
     mcounts = mstats.get('counts', {})
     iterations = int(mcounts.get('iterations', 0))
@@ -317,6 +317,14 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
 
 def _kf_stamps(tracker_node) -> list[float]:
     return [t for t, _ in tracker_node.keyframe_poses().values()]
+
+
+def _when(died, tracked: int) -> str:
+    """Say when the mapper died: after how many tracked frames, or after the last."""
+    at = getattr(died, 'frames_tracked', tracked)     # set when it died while tracking
+    if at >= tracked:
+        return 'after the last frame was tracked, in the mapping tail'
+    return f'after {at} of {tracked} frames were tracked; tracking went on to the last frame'
 
 
 def _save_map(mp, timeout_s: float = 90.0) -> Path:
@@ -377,6 +385,8 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
                 # Idle for a second after the last publish: nothing is left in flight.
                 idle_since = idle_since or time.monotonic()
                 if time.monotonic() - idle_since > 1.0:
+                    if log is not None:
+                        log.extend(*tracker_node.trajectory())
                     return t_last, died
             else:
                 idle_since = None
@@ -395,7 +405,9 @@ def _wait_tracked(tracker_node, mp, replayer, n_frames: int, end: float,
                         mp.save_map()
                 except MapperDied as exc:
                     died = exc
-                    print(f'mmdslam run: {exc.how} (see mapper.log); tracking goes on',
+                    exc.frames_tracked = n
+                    print(f'mmdslam run: the mapper process {exc.how} (see mapper.log); '
+                          'tracking goes on',
                           file=sys.stderr)
                 except RuntimeError as exc:
                     warnings.warn(f'autosave of the map failed: {exc}', stacklevel=2)
