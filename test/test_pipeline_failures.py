@@ -116,6 +116,20 @@ def test_strict_stops_at_the_bad_frame_and_keeps_the_trajectory(folder, tmp_path
     assert line.startswith('mmdslam run: failed:') and f'trajectory.txt ({BAD} poses)' in line
 
 
+def test_strict_on_the_ros_path_stops_while_converting(folder, tmp_path, capsys):
+    pytest.importorskip('rosbags')
+    bad = _listed(folder, 'depth', BAD)
+    _text_file(bad)
+    out = tmp_path / 'out'
+    rc = main(['run', str(folder), '--out', str(out), '--strict', '--no-progress'])
+    assert rc == outputs.EXIT_FAILED
+    res = _results(out)
+    assert res['status'] == 'failed' and str(bad) in res['reason']
+    assert 'before tracking' in res['reason'] and res['ros_domain_id'] is not None
+    assert not (out / 'input_bag').exists()     # no half-written bag left behind
+    assert 'saved results.json' in capsys.readouterr().err
+
+
 # --- 2. the mapper fails (in-process: an exception; its own process: kill -9 below) --------
 def test_mapper_exception_stops_mapping_only(folder, tmp_path, monkeypatch):
     from mmdslam_ros.mapping.mapper import Mapper

@@ -127,6 +127,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
         except (ValueError, KeyboardInterrupt) as exc:
             # Stopped while converting: nothing tracked yet, but say why in results.json.
             status, reason, code = stop_status(exc)
+            reason += ' (while converting the input to a bag, before tracking)'
             raise save_stopped_run(out, status, reason, code, seq, len(seq), None, [],
                                    {'mode': 'ros-nodes-mapper-process',
                                     'ros_domain_id': domain.id}) from exc
