@@ -131,13 +131,35 @@ def load_yaml_section(path: str | Path, section: str) -> dict:
     return block['ros__parameters'] or {}
 
 
-def load_config(cls: Type[C], path: str | Path | None, section: str, **overrides) -> C:
-    """Build `cls` from a parameter file section (or defaults) plus keyword overrides."""
-    values = load_yaml_section(path, section) if path else {}
-    values.update(overrides)
-    return config_from_dict(cls, values)
+def load_core_config(cls: Type[C], path: str | Path | None, section: str) -> C:
+    """Build a core config from the `<section>` block of a node's parameter file.
+
+    A node's file holds its node parameters too (topics, QoS, ...): only the core's own
+    fields are read. Without a file, the defaults. The one loader of `mmdslam run
+    --tracker-params/--mapper-params` and `bench mapping --tracker-params`.
+
+    Raises:
+        ValueError: an unreadable file, no such block, or a value of the wrong kind.
+    """
+    if not path:
+        return cls()
+    names = set(config_to_dict(cls()))
+    values = load_yaml_section(path, section)
+    return config_from_dict(cls, {k: v for k, v in values.items() if k in names})
 
 
-def write_yaml_section(cfg, section: str) -> str:
-    """Render a config as a ROS 2 parameter file text."""
-    return yaml.safe_dump({section: {'ros__parameters': config_to_dict(cfg)}}, sort_keys=False)
+def parse_overrides(items) -> dict:
+    """Return {key: value text} of `KEY=VALUE` items (a bench's repeatable `--set`).
+
+    Values stay text; `config_from_dict` converts them to the fields' types.
+
+    Raises:
+        ValueError: an item without `=` or without a key (the message names it).
+    """
+    values = {}
+    for item in items or []:
+        key, sep, value = item.partition('=')
+        if not sep or not key.strip():
+            raise ValueError(f'--set {item!r}: expected KEY=VALUE')
+        values[key.strip()] = value.strip()
+    return values

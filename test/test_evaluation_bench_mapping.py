@@ -9,6 +9,7 @@ import pytest
 from mmdslam_ros.evaluation import bench_mapping as bm
 from mmdslam_ros.evaluation.render_eval import held_out_views, score_views
 from mmdslam_ros.mapping.config import MapperConfig
+from mmdslam_ros.tracking.config import TrackerConfig
 
 TINY = ['--scenes', 'atlanta_room@11', '--real', '--frames', '12', '--iterations', '24',
         '--refine', '4', '--train-scale', '0.25', '--jobs', '1', '--threads', '1',
@@ -25,7 +26,7 @@ def parse(argv):
 def prepared():
     """A small synthetic sequence tracked by the tracker core, with the oracle stream."""
     args = parse(TINY + ['--oracle'])
-    return args, bm.prepare('synthetic', 'atlanta_room@11', args, bm.tracker_config(None))
+    return args, bm.prepare('synthetic', 'atlanta_room@11', args, TrackerConfig())
 
 
 def test_default_bench_feeds_the_mapper_the_trackers_keyframes_and_poses(prepared):

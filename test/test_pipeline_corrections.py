@@ -1,12 +1,14 @@
 """One correction protocol: a pose correction for keyframe id k moves exactly keyframe k.
 
-Both paths are run on keyframes whose ids are not their positions (3, 7, 12): the plain
-pipeline (`run_slam`, the tracker's `{id: T_wc}` corrections straight to the mapper) and
-the mapper node (bundles and `keyframe/path` as the tracker node sends them, by id). Each
-Gaussian belongs to the keyframe that seeded it (`anchor`): only keyframe 7's move.
+Both paths are run on keyframes whose ids are not their positions (3, 7, 12): here the
+plain pipeline (`run_slam`, the tracker's `{id: T_wc}` corrections straight to the
+mapper); the mapper node (bundles and `keyframe/path` as the tracker node sends them, by
+id) in test_nodes_mapper_corrections, with these helpers. Each Gaussian belongs to the
+keyframe that seeded it (`anchor`): only keyframe 7's move.
 """
+import functools
+
 import numpy as np
-import pytest
 import torch
 
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
@@ -21,8 +23,9 @@ SHIFT = np.array([0.03, 0.0, -0.02])
 CFG = MapperConfig(keyframe_budget_s=0.0, iterations_per_keyframe=2)
 
 
-@pytest.fixture(scope='module')
-def seq():
+@functools.lru_cache(maxsize=1)
+def sequence():
+    """Return the 9-frame synthetic sequence the keyframes come from."""
     return SyntheticSequence(SyntheticConfig(width=160, height=120, n_frames=9, fps=10.0))
 
 
@@ -90,11 +93,11 @@ class _FakeTracker:
                 np.array([self.seq[i].gt_pose for i in range(n)]))
 
 
-def test_plain_pipeline_moves_exactly_the_keyframe_of_the_correction(seq, tmp_path,
-                                                                    monkeypatch):
+def test_plain_pipeline_moves_exactly_the_keyframe_of_the_correction(tmp_path, monkeypatch):
     from mmdslam_ros.mapping.mapper import Mapper
     from mmdslam_ros.pipeline import plain
     from mmdslam_ros.tracking import tracker as tracker_module
+    seq = sequence()
     monkeypatch.setattr(tracker_module, 'Tracker', lambda camera, cfg: _FakeTracker(seq))
     torch.set_num_threads(1)
     mapper = Mapper(CFG, device='cpu')
@@ -114,55 +117,3 @@ def test_plain_pipeline_moves_exactly_the_keyframe_of_the_correction(seq, tmp_pa
     assert list(calls[0]) == [MOVED]
     mapper.apply_pending()
     _assert_only_moved(mapper.model, before[0], MOVED)
-
-
-@pytest.fixture()
-def mapper_node():
-    pytest.importorskip('rclpy')
-    import rclpy
-
-    from mmdslam_ros.nodes.mapper_node import MapperNode
-    from mmdslam_ros.pipeline.in_process import node_parameters
-    torch.set_num_threads(1)
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx)
-    node = MapperNode('mapper_protocol', context=ctx, parameter_overrides=node_parameters(
-        CFG, output_dir='', train_when_idle=False, save_on_shutdown=False,
-        render_rate_hz=0.0))
-    try:
-        yield node
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown(context=ctx)
-
-
-def test_mapper_node_moves_exactly_the_keyframe_named_in_keyframe_path(seq, mapper_node):
-    from mmdslam_ros.nodes import messages
-    node = mapper_node
-    for kf_id in IDS:                      # the bundles as the tracker node sends them
-        for part, msg in messages.keyframe_to_messages(_keyframe(seq, kf_id)).items():
-            node._on_part(part, msg)
-    assert node.wait_idle(120.0) and node.counts['keyframes_added'] == 3
-    node.mapper.apply_pending()
-    means = node.mapper.model.means.detach().clone()
-    poses = {k: (float(seq[i].stamp), seq[i].gt_pose) for k, i in IDS.items()}
-
-    def send(path):
-        node._on_path(path)
-        assert node.wait_idle(60.0)
-        node.mapper.apply_pending()
-
-    # Keyframe 7's id with keyframe 3's stamp: a keyframe 7 of another tracker session
-    # (before a ~/reset), so neither 7 nor 3 moves.
-    send(messages.keyframe_path_msg({MOVED: (poses[3][0], _shifted(poses[MOVED][1]))}))
-    _assert_only_moved(node.mapper.model, means, None)
-    # A Path that names no keyframes is refused by name and moves nothing.
-    send(messages.path_msg([poses[MOVED][0]], [_shifted(poses[MOVED][1])]))
-    _assert_only_moved(node.mapper.model, means, None)
-    assert node.warnings.snapshot().get('bad_path') == 1
-    assert node.counts['pose_updates'] == 0
-    # The tracker node's whole path after a BA that moved keyframe 7 only.
-    moved = {**poses, MOVED: (poses[MOVED][0], _shifted(poses[MOVED][1]))}
-    send(messages.keyframe_path_msg(moved))
-    _assert_only_moved(node.mapper.model, means, MOVED)
-    assert node.counts['pose_updates'] == 1

@@ -232,11 +232,6 @@ def shipped_camera_file(name: str) -> Path:
         raise DatasetError(f'config/cameras/{name}.yaml', str(exc)) from None
 
 
-def shipped_camera(name: str) -> tuple[Camera, float | None]:
-    """Return the camera of `config/cameras/<name>.yaml` shipped with the package."""
-    return read_camera_yaml(shipped_camera_file(name))
-
-
 def check_frame_sizes(camera: Camera, color: np.ndarray, depth: np.ndarray,
                       color_file: Path, depth_file: Path) -> None:
     """Raise DatasetError naming the file whose image size differs from the camera's."""

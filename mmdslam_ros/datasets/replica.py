@@ -19,11 +19,6 @@ REPLICA_CAMERA = Camera(600.0, 600.0, 599.5, 339.5, 1200, 680)
 REPLICA_DEPTH_SCALE = 6553.5
 
 
-def numbered_files(folder: Path, pattern: str) -> list[Path]:
-    """List files whose name matches `pattern` (one integer group), in numeric order."""
-    return list(numbered_map(folder, pattern).values())
-
-
 def numbered_map(folder: Path, pattern: str) -> dict[int, Path]:
     """Map the frame number of each file matching `pattern` to its path, in numeric order."""
     regex = re.compile(pattern)

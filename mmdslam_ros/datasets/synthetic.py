@@ -177,16 +177,6 @@ class _Sinusoids:
         return np.sin(arg) @ self.amps
 
 
-def hand_held_trajectory(n_frames: int, fps: float, seed: int, speed: float = 1.0,
-                         yaw0: float = 0.0) -> np.ndarray:
-    """Return smooth hand-held-like poses T_wc [N, 4, 4] around the room centre.
-
-    Slow sinusoids give a look-around (yaw +-40 deg, pitch +-8 deg) and ~0.3 m sways;
-    2-4 Hz terms of a few mm / tenths of a degree imitate hand jitter.
-    """
-    return hand_held_poses(np.arange(n_frames) / fps, seed, speed, yaw0)
-
-
 def hand_held_poses(times: np.ndarray, seed: int, speed: float = 1.0,
                     yaw0: float = 0.0) -> np.ndarray:
     """Return the hand-held trajectory's poses T_wc [N, 4, 4] at `times` (s)."""

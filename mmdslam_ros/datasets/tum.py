@@ -178,11 +178,6 @@ def read_tum_trajectory(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return stamps, poses
 
 
-def freiburg_camera(folder: Path) -> tuple[Camera, float | None]:
-    """Pick the published freiburg1/2/3 intrinsics from a TUM folder name."""
-    return read_camera_yaml(freiburg_camera_file(folder))
-
-
 def freiburg_camera_file(folder: Path) -> Path:
     """Return the shipped camera file (intrinsics, distortion) of a TUM folder name."""
     match = re.search(r'freiburg([123])', folder.resolve().name)

@@ -343,13 +343,8 @@ def mean_over_seeds(runs: list[dict]) -> dict:
 # --- the bench ---------------------------------------------------------------------------
 def set_overrides(args) -> dict:
     """Return the --set KEY=VALUE overrides, checked against MapperConfig (ValueError)."""
-    from mmdslam_ros.config import config_from_dict
-    values = {}
-    for item in args.set or []:
-        key, sep, value = item.partition('=')
-        if not sep or not key:
-            raise ValueError(f'--set {item!r}: expected KEY=VALUE')
-        values[key.strip()] = value.strip()
+    from mmdslam_ros.config import config_from_dict, parse_overrides
+    values = parse_overrides(args.set)
     config_from_dict(MapperConfig, values)
     return values
 
@@ -474,17 +469,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--out', default=None, help='write results.json, PLYs and PNGs here')
 
 
-def tracker_config(path: str | None):
-    """Return TrackerConfig from a tracker parameter file's core fields (or defaults)."""
-    from mmdslam_ros.config import config_fields, config_from_dict, load_yaml_section
-    from mmdslam_ros.tracking.config import TrackerConfig
-    if not path:
-        return TrackerConfig()
-    names = {f.name for f in config_fields(TrackerConfig)}
-    values = load_yaml_section(path, 'tracker')
-    return config_from_dict(TrackerConfig, {k: v for k, v in values.items() if k in names})
-
-
 def _check_args(args) -> str | None:
     if args.iterations < 1 or args.frames < 2 or args.jobs < 1 or args.refine < 0:
         return '--iterations, --frames and --jobs must be positive, --refine not negative'
@@ -513,8 +497,10 @@ def run(args: argparse.Namespace) -> int:
     if problem:
         print(f'bench mapping: {problem}', file=sys.stderr)
         return 2
+    from mmdslam_ros.config import load_core_config
+    from mmdslam_ros.tracking.config import TrackerConfig
     try:
-        tracker_cfg = tracker_config(args.tracker_params)
+        tracker_cfg = load_core_config(TrackerConfig, args.tracker_params, 'tracker')
     except ValueError as exc:
         print(f'bench mapping: {exc}', file=sys.stderr)
         return 2

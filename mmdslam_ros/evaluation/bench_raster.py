@@ -199,13 +199,6 @@ def _format_row(r: dict) -> str:
             f"{r['kernel_threads']:>4d}")
 
 
-def print_table(rows: list[dict]) -> None:
-    """Print benchmark rows as a table."""
-    print(HEADER)
-    for r in rows:
-        print(_format_row(r))
-
-
 def _resolution(text: str) -> tuple[int, int]:
     try:
         w, h = text.lower().split('x')

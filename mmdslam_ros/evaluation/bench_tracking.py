@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmdslam_ros.config import config_from_dict, config_to_dict
+from mmdslam_ros.config import config_from_dict, config_to_dict, parse_overrides
 from mmdslam_ros.datasets.sequence import sequence_name
 from mmdslam_ros.evaluation.jumps import TARGET_M as JUMP_TARGET_M
 from mmdslam_ros.evaluation.jumps import frame_jumps
@@ -144,14 +144,9 @@ def tracker_config(overrides: list[str], use_lines: bool,
     Raises:
         ValueError: a malformed or unknown override (the message names it).
     """
-    values = {}
-    for item in overrides:
-        key, sep, value = item.partition('=')
-        if not sep or not key.strip():
-            raise ValueError(f'--set {item!r}: expected KEY=VALUE')
-        if key.strip() == 'use_lines':
-            raise ValueError('--set use_lines: choose lines with --lines on|off|both')
-        values[key.strip()] = value.strip()
+    values = parse_overrides(overrides)
+    if 'use_lines' in values:
+        raise ValueError('--set use_lines: choose lines with --lines on|off|both')
     values['use_lines'] = use_lines
     cfg = config_from_dict(TrackerConfig, values)
     if deterministic:

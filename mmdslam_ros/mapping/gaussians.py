@@ -24,8 +24,6 @@ edit helpers (`append`, `keep`) rebuild the tensors and carry the matching rows 
 """
 from __future__ import annotations
 
-import math
-
 import torch
 
 from mmdslam_ros.mapping.raster_torch import quat_to_rotmat
@@ -360,8 +358,3 @@ def log_scales_for(scales: torch.Tensor) -> torch.Tensor:
 def unit(v: torch.Tensor) -> torch.Tensor:
     """Normalise vectors [..., 3]."""
     return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-
-
-def circle_offsets(k: int) -> list[float]:
-    """Return k equally spaced angles in [0, 2 pi)."""
-    return [2 * math.pi * i / k for i in range(k)]

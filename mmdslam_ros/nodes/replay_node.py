@@ -230,17 +230,6 @@ class BagReplayer:
         self.clock_ns = int(ns)
         self._clock_wall = time.monotonic()
 
-    def publish_all(self) -> int:
-        """Publish the rest of the bag now, ignoring its timing and the gate."""
-        total = 0
-        rate, gate, self.rate, self.gate = self.rate, self.gate, 0.0, None
-        try:
-            while not self.done:
-                total += self.step()
-        finally:
-            self.rate, self.gate = rate, gate
-        return total
-
     def close(self) -> None:
         """Stop the timer and release the bag."""
         if getattr(self, '_timer', None) is not None:

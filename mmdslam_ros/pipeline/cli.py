@@ -42,20 +42,11 @@ from mmdslam_ros.pipeline.ros import choose_domain, ensure_bag, run_ros
 
 
 def _load_configs(tracker_params: str | None, mapper_params: str | None):
+    from mmdslam_ros.config import load_core_config
     from mmdslam_ros.mapping.config import MapperConfig
     from mmdslam_ros.tracking.config import TrackerConfig
-    return (_load_core(TrackerConfig, tracker_params, 'tracker'),
-            _load_core(MapperConfig, mapper_params, 'mapper'))
-
-
-def _load_core(cls, path, section):
-    # A node's YAML holds its node parameters too; keep only the core's fields.
-    from mmdslam_ros.config import config_fields, config_from_dict, load_yaml_section
-    if not path:
-        return cls()
-    values = load_yaml_section(path, section)
-    names = {f.name for f in config_fields(cls)}
-    return config_from_dict(cls, {k: v for k, v in values.items() if k in names})
+    return (load_core_config(TrackerConfig, tracker_params, 'tracker'),
+            load_core_config(MapperConfig, mapper_params, 'mapper'))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
