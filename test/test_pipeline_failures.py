@@ -341,6 +341,17 @@ def _last_line(text):
     return [ln for ln in text.splitlines() if ln.startswith('mmdslam run: ')][-1]
 
 
+def _interrupt(proc, out, sig, code):
+    """Send `sig` once 5 poses are on disk; check the exit code; return (output, results)."""
+    _wait_poses(proc, out, 5)
+    proc.send_signal(sig)
+    text = _finish(proc)
+    assert proc.returncode == code, text[-3000:]
+    res = _results(out)
+    assert res['status'] == 'interrupted'
+    return text, res
+
+
 @pytest.mark.parametrize('path', ['plain', 'ros'])
 def test_sigint_saves_trajectory_map_and_results(clean, tmp_path, mapper_params, path):
     if path == 'ros':
@@ -348,12 +359,8 @@ def test_sigint_saves_trajectory_map_and_results(clean, tmp_path, mapper_params,
     out = tmp_path / 'out'
     options = ['--no-ros'] if path == 'plain' else ['--rate', '0.2']
     proc = _start(clean, out, '--mapper-params', str(mapper_params), *options)
-    _wait_poses(proc, out, 5)
-    proc.send_signal(signal.SIGINT)
-    text = _finish(proc)
-    assert proc.returncode == outputs.EXIT_INTERRUPTED, text[-3000:]
-    res = _results(out)
-    assert res['status'] == 'interrupted' and res['reason'].startswith('interrupted (SIGINT)')
+    text, res = _interrupt(proc, out, signal.SIGINT, outputs.EXIT_INTERRUPTED)
+    assert res['reason'].startswith('interrupted (SIGINT)')
     n = res['frames_tracked']
     assert 5 <= n < N and len(_poses(out / 'trajectory.txt')) == n
     assert res['map_ply'] == str(out / 'map.ply')
@@ -366,12 +373,8 @@ def test_sigint_saves_trajectory_map_and_results(clean, tmp_path, mapper_params,
 def test_sigterm_saves_as_sigint_does(clean, tmp_path):
     out = tmp_path / 'out'
     proc = _start(clean, out, '--no-ros', '--no-mapper')
-    _wait_poses(proc, out, 5)
-    proc.send_signal(signal.SIGTERM)
-    text = _finish(proc)
-    assert proc.returncode == outputs.EXIT_TERMINATED, text[-3000:]
-    res = _results(out)
-    assert res['status'] == 'interrupted' and res['reason'].startswith('terminated (SIGTERM)')
+    text, res = _interrupt(proc, out, signal.SIGTERM, outputs.EXIT_TERMINATED)
+    assert res['reason'].startswith('terminated (SIGTERM)')
     assert 5 <= res['frames_tracked'] < N
     assert len(_poses(out / 'trajectory.txt')) == res['frames_tracked']
     assert 'saved trajectory.txt' in _last_line(text) and not (out / 'map.ply').exists()
