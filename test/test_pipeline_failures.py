@@ -480,3 +480,23 @@ def test_save_map_reply_must_name_this_runs_map(tmp_path):
     assert process(tmp_path / 'A' / 'map.ply').save_map() == tmp_path / 'A' / 'map.ply'
     with pytest.raises(RuntimeError, match=r'answered .*/B/map.ply, not an existing .*/A/'):
         process(tmp_path / 'B' / 'map.ply').save_map()     # another run's mapper answered
+
+
+def test_bag_camera_info_is_checked_when_read(tmp_path):
+    pytest.importorskip('rosbags')
+    from mmdslam_ros.datasets.bag import write_bag
+    seq = SyntheticSequence(SyntheticConfig(width=64, height=48, n_frames=3))
+    bad = dataclasses.replace(seq.camera, cx=500.0)
+
+    class OffCentre:        # the same frames with a principal point off the image
+        camera = bad
+
+        def __len__(self):
+            return len(seq)
+
+        def __getitem__(self, i):
+            return dataclasses.replace(seq[i], camera=bad)
+    write_bag(OffCentre(), tmp_path / 'bag', progress=False)
+    with pytest.raises(DatasetError, match=r'camera field /camera/color/camera_info K\[2\] '
+                                           r'\(cx\) is 500.0; the principal point'):
+        open_source(tmp_path / 'bag')

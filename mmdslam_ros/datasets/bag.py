@@ -20,7 +20,7 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.errors import DatasetError
-from mmdslam_ros.datasets.images import decode_image, encode_image
+from mmdslam_ros.datasets.images import check_camera, decode_image, encode_image
 from mmdslam_ros.datasets.sequence import FrameSequence, readable_frames, sequence_name
 from mmdslam_ros.datasets.tum import associate, interpolate_poses
 from mmdslam_ros.geometry import quat_to_rotation, rotation_to_quat
@@ -372,6 +372,11 @@ class BagSequence(FrameSequence):
             raise DatasetError(self.path, f'camera_info on {self.topics.camera_info!r} is '
                                f'empty (K={K.reshape(-1).tolist()}, {msg.width}x{msg.height})')
         camera = Camera(K[0, 0], K[1, 1], K[0, 2], K[1, 2], int(msg.width), int(msg.height))
+        topic = self.topics.camera_info
+        check_camera(camera, self.path, fields={
+            'fx': f'{topic} K[0] (fx)', 'fy': f'{topic} K[4] (fy)', 'cx': f'{topic} K[2] (cx)',
+            'cy': f'{topic} K[5] (cy)', 'width': f'{topic} width',
+            'height': f'{topic} height'})
         if np.any(np.asarray(msg.d) != 0):
             try:
                 self._undistort = undistorter_for(camera, msg.distortion_model, msg.d)
