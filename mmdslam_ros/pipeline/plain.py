@@ -107,7 +107,10 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
                         mapper, mapper_failure = None, _mapper_failed(exc, kf.id)
             corrections = tracker.pop_pose_corrections()
             if corrections and mapper is not None:
-                mapper.update_poses(corrections)
+                try:
+                    mapper.update_poses(corrections)
+                except Exception as exc:  # noqa: BLE001 - as above
+                    mapper, mapper_failure = None, _mapper_failed(exc, None, 'a pose correction')
         i = n
         bar.update(n)
         bar.close()
@@ -122,7 +125,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
                     # re-owed to the moved keyframes (MapperConfig.refit_move_m) is spent here.
                     _train(mapper, training, timing)
                 except Exception as exc:  # noqa: BLE001 - as above
-                    mapper, mapper_failure = None, _mapper_failed(exc, None)
+                    mapper, mapper_failure = None, _mapper_failed(exc, None, 'the last frame')
         log.close()
         if mapper_failure is None:
             stamps, poses = tracker.trajectory()
@@ -149,8 +152,8 @@ def input_report(sequence, warn) -> dict:
             'tracker_warnings': warn.snapshot(), 'warning_events': warn.events_snapshot()}
 
 
-def _mapper_failed(exc: Exception, kf_id) -> str:
-    where = f' on keyframe {kf_id}' if kf_id is not None else ' after the last frame'
+def _mapper_failed(exc: Exception, kf_id, after: str = '') -> str:
+    where = f' on keyframe {kf_id}' if kf_id is not None else f' after {after}'
     _LOG.error(f'the mapper failed{where}: {exc!r}; mapping stops, tracking goes on')
     return f'the mapper failed{where}: {type(exc).__name__}: {exc} (tracking went on)'
 
