@@ -55,6 +55,8 @@ def test_row_metrics_match_the_trajectory(seq, frames):
     assert row['rpe_pairs'] == N_FRAMES - 30
     jumps = frame_jumps(seq.stamps, seq.gt_poses, stamps, poses)
     assert row['jump_cm'] == pytest.approx(100 * jumps.max) and row['jump_at'] == jumps.at
+    worst = np.argmax(jumps.jumps)
+    assert row['jump_true_cm'] == pytest.approx(100 * jumps.true_motion[worst])
     assert 0 < row['jump_cm'] < 3 and bench.display_row(row)['jump_cm'] == \
         format(row['jump_cm'], '.3g')
     assert 0 < row['ate_cm'] < 3 and 0 < row['rpe_t_cm'] < 5

@@ -209,8 +209,9 @@ def trajectory_errors(frames: list, stamps: np.ndarray, poses: np.ndarray,
 
     Keys ate_cm, ate_matched, rpe_t_cm, rpe_r_deg, rpe_pairs, jump_cm (the largest
     |estimated − true motion| between consecutive frames), jump_at (its stamp),
-    jumps_over (frames over the 3 cm target); a metric that cannot be computed is left
-    out and `label: no ATE/RPE: why` printed on stderr.
+    jump_true_cm (the ground truth's motion over that pair), jumps_over (frames over
+    the 3 cm target); a metric that cannot be computed is left out and
+    `label: no ATE/RPE: why` printed on stderr.
     """
     from mmdslam_ros.evaluation.ate import ate_rmse
     from mmdslam_ros.evaluation.rpe import rpe
@@ -232,7 +233,11 @@ def trajectory_errors(frames: list, stamps: np.ndarray, poses: np.ndarray,
         print(f'{label}: no RPE: {exc}', file=sys.stderr)
     jumps = frame_jumps(gt_stamps, gt_poses, stamps, poses)
     if len(jumps.jumps):
+        # The true motion of the worst pair tells a tracker's jump from the ground
+        # truth's own (7-Scenes' KinectFusion poses step 3.6 cm in one frame at 4.07 s).
+        worst = int(np.argmax(jumps.jumps))
         out.update(jump_cm=100.0 * jumps.max, jump_at=jumps.at,
+                   jump_true_cm=100.0 * jumps.true_motion[worst],
                    jumps_over=jumps.over(JUMP_TARGET_M))
     return out
 
