@@ -307,7 +307,9 @@ def test_each_run_gets_a_free_domain_of_its_own(monkeypatch):
 
 
 # --- 2, 3. SIGINT and a killed mapper process, in a child `mmdslam run` ----------------------
-CHILD = ('import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); '
+# SIGUSR1 dumps every thread's stack, so a child that hangs says where (`_stuck`).
+CHILD = ('import faulthandler, signal, sys; signal.signal(signal.SIGINT, '
+         'signal.default_int_handler); faulthandler.register(signal.SIGUSR1, all_threads=True); '
          'from mmdslam_ros.cli import main; sys.exit(main(sys.argv[1:]))')
 
 
@@ -324,17 +326,23 @@ def _wait_poses(proc, out, n, timeout_s=120.0):
         if (out / 'trajectory.txt').is_file() and len(_poses(out / 'trajectory.txt')) >= n:
             return
         time.sleep(0.05)
-    proc.kill()
-    pytest.fail(f'no {n} poses in trajectory.txt: {proc.communicate()[0][-3000:]}')
+    _stuck(proc, f'no {n} poses in trajectory.txt after {timeout_s:.0f} s')
 
 
 def _finish(proc, timeout_s=120.0):
     try:
         text, _ = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        pytest.fail(f'the run did not end: {proc.communicate()[0][-3000:]}')
+        _stuck(proc, f'the run did not end {timeout_s:.0f} s after the signal')
     return text
+
+
+def _stuck(proc, what):
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        proc.kill()
+    pytest.fail(f'{what}; its output and stacks:\n{proc.communicate()[0][-8000:]}')
 
 
 def _last_line(text):
