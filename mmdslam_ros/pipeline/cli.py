@@ -23,6 +23,7 @@ import argparse
 import signal
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from mmdslam_ros.pipeline.outputs import (
@@ -84,12 +85,17 @@ def run(args: argparse.Namespace) -> int:
         print(f'mmdslam run: {exc}', file=sys.stderr)
         return EXIT_USAGE
     previous = _sigterm_raises()
+    # One line per warning (a skipped frame names its file), not Python's two with a
+    # line of our source.
+    format_warning = warnings.formatwarning
+    warnings.formatwarning = lambda message, *_, **__: f'mmdslam run: warning: {message}\n'
     try:
         return _run(args, out)
     except RunStopped as stop:
         print(stop.line(), file=sys.stderr)
         return stop.exit_code
     finally:
+        warnings.formatwarning = format_warning
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
 
