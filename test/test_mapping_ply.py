@@ -96,3 +96,23 @@ def test_bad_files_are_named(tmp_path):
         load_ply(tmp_path / 'ascii.ply')
     with pytest.raises(ValueError, match='cannot read'):
         load_ply(tmp_path / 'missing.ply')
+
+
+def test_failed_save_keeps_previous_map_whole(tmp_path, monkeypatch):
+    """A save that dies mid-write (kill, full disk) leaves the last map as it was."""
+    import mmdslam_ros.mapping.ply as ply
+
+    path = tmp_path / 'map.ply'
+    save_ply(crafted_model(n=30), path)
+    before = path.read_bytes()
+
+    def dying_chunks():
+        yield b'ply\nformat binary_little_endian 1.0\n'
+        raise OSError('No space left on device')
+
+    with pytest.raises(OSError, match='No space'):
+        ply.write_atomic(path, dying_chunks())
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ['map.ply']  # no temporary left behind
+    save_ply(crafted_model(n=40, seed=1), path)
+    assert len(read_ply_vertices(path)) == 40

@@ -13,6 +13,7 @@ through the same colour camera and exposures as before.
 """
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +75,24 @@ def save_ply(model: GaussianModel, path: str | Path, comments: tuple[str, ...] =
     header += [f'comment {c}' for c in comments if c and '\n' not in c]
     header += [f'element vertex {n}']
     header += [f'property float {name}' for name in names] + ['end_header']
-    with open(path, 'wb') as f:
-        f.write(('\n'.join(header) + '\n').encode('ascii'))
-        f.write(arr.tobytes())
+    write_atomic(path, (('\n'.join(header) + '\n').encode('ascii'), arr.tobytes()))
     return path
+
+
+def write_atomic(path: Path, chunks) -> None:
+    """Write `chunks` (bytes) to a temporary file beside `path`, then rename it over `path`.
+
+    A process killed or failing mid-save (the mapper node's autosave, a full disk) leaves the
+    previous file whole instead of a torn map; the rename is atomic on POSIX.
+    """
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
+    try:
+        with open(tmp, 'wb') as f:
+            for chunk in chunks:
+                f.write(chunk)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def read_ply_vertices(path: str | Path) -> np.ndarray:
