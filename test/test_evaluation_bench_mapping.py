@@ -5,6 +5,7 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from mmdslam_ros.evaluation import bench_mapping as bm
 from mmdslam_ros.evaluation.render_eval import held_out_views, score_views
@@ -258,6 +259,37 @@ def test_bench_rows_are_the_mean_over_seeds():
     assert parse(['--seeds', '3', '4', '5']).seeds == [3, 4, 5]
 
 
+def test_count_marks_record_the_map_over_time_without_changing_training(prepared):
+    _, prep = prepared
+    cfg = dataclasses.replace(MapperConfig(), train_scale=0.25, conversion_interval=5,
+                              densify_interval=5, densify_start=0, tss_n=1, tss_min_seen=0)
+    assert bm.count_marks(24, 4) == [6, 12, 18, 24] and bm.count_marks(24, 0) == []
+    history = []
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)     # bit-equal runs: no parallel float reductions
+    try:
+        marked, _ = bm.train_on_stream(cfg, prep.events, 24, marks=[6, 12, 18, 24], tail=4,
+                                       history=history)
+        plain, _ = bm.train_on_stream(cfg, prep.events, 24, tail=4)
+    finally:
+        torch.set_num_threads(threads)
+    # Same training: stopping at the marks changes no step.
+    assert torch.equal(marked.model.means, plain.model.means)
+    assert torch.equal(marked.model.types, plain.model.types)
+    assert [h['iteration'] for h in history] == [6, 12, 18, 24]
+    assert history[-1]['counts'] == plain.model.counts()
+    assert history[-1]['density'] == plain.stats()['density']
+    # The map evolved between the marks (promotions are counted as they happen).
+    assert history[-1]['density']['n_promoted'] > history[0]['density']['n_promoted'] >= 0
+    assert sum(v for k, v in history[-1]['counts'].items() if k.startswith('stable')) > 0
+    line = bm.format_history(history[:1])
+    c = history[0]['counts']
+    assert line == (f"6: {c['weak_point']}/{c['weak_line']}/{c['weak_surface']}|"
+                    f"{c['stable_point']}/{c['stable_line']}/{c['stable_surface']}")
+    mean = bm.mean_history([{'history': history}, {'history': history}])
+    assert mean == history
+
+
 def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(prepared):
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
@@ -293,6 +325,9 @@ def test_bench_run_prints_the_table_and_skips_missing_real_pieces(tmp_path, caps
     out = capsys.readouterr().out
     assert 'skipped' in out and bm.REAL_PIECES[0] in out
     assert 'psnr_track' in out and 'psnr_gt' in out and 'peak_rss_mb' in out
+    # Under each row: counts at the 6 marks, the evolution counters, PSNR in / out.
+    assert out.count('counts over time') == 3 and out.count(' 24: ') == 3
+    assert out.count('promoted ') == 3 and out.count('full-row mask') == 3
     import json
     res = json.loads((tmp_path / 'o' / 'results.json').read_text())
     assert [r['inputs'] for r in res['mapping']] == ['tracker'] * 3

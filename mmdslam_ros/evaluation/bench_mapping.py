@@ -236,15 +236,44 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def count_marks(iterations: int, n: int) -> list[int]:
+    """Return `n` iteration marks spread evenly up to `iterations` (the last one included)."""
+    return sorted({max(1, round(iterations * k / n)) for k in range(1, n + 1)}) if n > 0 else []
+
+
+def snapshot(mapper) -> dict:
+    """Return the map's type x state counts and the evolution counters now."""
+    return {'iteration': mapper.iteration, 'counts': mapper.model.counts(),
+            'density': {k: v for k, v in mapper.strategy_state.items() if k.startswith('n_')}}
+
+
+def train_marked(mapper, iterations: int, marks: list[int], history: list) -> None:
+    """`mapper.train(iterations)`, appending a `snapshot` to `history` at each mark passed.
+
+    `Mapper.train(a)` then `train(b)` runs the same steps as `train(a + b)` (each step
+    applies the queued input first), so stopping at the marks does not change training.
+    """
+    end = mapper.iteration + int(iterations)
+    while mapper.iteration < end:
+        nxt = min([m for m in marks if m > mapper.iteration] + [end])
+        before = mapper.iteration
+        mapper.train(nxt - before)
+        if mapper.iteration in marks:
+            history.append(snapshot(mapper))
+        if mapper.iteration == before:      # nothing to train (empty map): stop
+            break
+
+
 def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=None,
-                    tail: int = 0):
+                    tail: int = 0, marks: list[int] = (), history: list | None = None):
     """Feed a keyframe stream to a fresh mapper, training as the keyframes arrive.
 
     The iteration budget less `tail` is spread evenly over the keyframes (the last one
     takes the remainder); pose corrections are queued as the node would and applied
     before the next step. The last `tail` iterations come after the stream and train
     every keyframe alike (`Mapper.refine_all_keyframes`), as the mapper node's tail in `mmdslam
-    run`. Returns (mapper, training seconds).
+    run`. At each iteration of `marks` a `snapshot` is appended to `history`.
+    Returns (mapper, training seconds).
     """
     from mmdslam_ros.mapping.mapper import Mapper
     mapper = Mapper(cfg, device=device)
@@ -254,6 +283,7 @@ def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=Non
     per_kf = np.full(max(n_kf, 1), iterations // max(n_kf, 1))
     per_kf[-1] += iterations - per_kf.sum()
     k, train_s = 0, 0.0
+    history = [] if history is None else history
     for kfs, poses in events:
         for kf in kfs:
             mapper.add_keyframe(kf)
@@ -262,14 +292,14 @@ def train_on_stream(cfg: MapperConfig, events: list, iterations: int, device=Non
         if kfs:
             t0 = time.perf_counter()
             mapper.apply_pending()
-            mapper.train(int(per_kf[k:k + len(kfs)].sum()))
+            train_marked(mapper, int(per_kf[k:k + len(kfs)].sum()), marks, history)
             train_s += time.perf_counter() - t0
             k += len(kfs)
     mapper.apply_pending()        # corrections after the last step (final poses)
     if tail:
         t0 = time.perf_counter()
         mapper.refine_all_keyframes = True
-        mapper.train(tail)
+        train_marked(mapper, tail, marks, history)
         train_s += time.perf_counter() - t0
     return mapper, train_s
 
@@ -283,6 +313,7 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
             out (folder or None), keep (views to keep as renders).
     """
     from mmdslam_ros.evaluation.render_eval import score_views
+    from mmdslam_ros.evaluation.type_coverage import in_out_psnr, view_coverage
     from mmdslam_ros.mapping.presets import load_preset
     if opts.get('threads'):
         torch.set_num_threads(opts['threads'])
@@ -297,10 +328,16 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
                   device=opts['device'], backend=opts['backend'],
                   **({'train_scale': opts['train_scale']} if opts.get('train_scale') else {}))
     events = prep.oracle if inputs == 'oracle' else prep.events
+    history = []
     mapper, train_s = train_on_stream(cfg, events, iterations, opts['device'],
-                                      tail=round(iterations * opts.get('tail_share', 0.0)))
+                                      tail=round(iterations * opts.get('tail_share', 0.0)),
+                                      marks=count_marks(iterations, opts.get('marks', 0)),
+                                      history=history)
     stats = mapper.stats()
     scores = score_views(mapper, prep.views, keep=opts.get('keep', 0))
+    # Per view at the tracked pose: error map, valid pixels, this map's structure mask
+    # (type_coverage); bench_sequence also scores every row inside the full row's mask.
+    coverage = view_coverage(mapper, prep.views)
     if inputs == 'oracle':
         # Its input poses are ground truth: the pose it "tracked" is the aligned GT one.
         scores.update(psnr_track=scores['psnr_gt'], ssim_track=scores['ssim_gt'])
@@ -309,7 +346,9 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
            **{k: v for k, v in scores.items() if k != 'renders'},
            'its_per_s': stats['iterations'] / train_s if train_s else 0.0,
            'iterations': stats['iterations'], 'n_gaussians': stats['n_gaussians'],
-           'counts': stats['counts'], 'density': stats['density'],
+           'counts': stats['counts'], 'density': stats['density'], 'history': history,
+           **{f'{k}_own': v for k, v in in_out_psnr(coverage).items()},
+           'coverage': coverage,
            'keyframe_poses': {int(i): v.T_wc.copy() for i, v in mapper.views.items()},
            'peak_rss_mb': peak_rss_mb(), 'param_mb': stats['param_bytes'] / 2 ** 20}
     if mapper.device.type == 'cuda':
@@ -323,9 +362,75 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
     return res
 
 
+IN_OUT = ('psnr_in', 'psnr_out', 'psnr_all', 'structure_share')
+
+
+def _mean_or_none(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
+def score_in_full_mask(done: list[dict], tasks: list[tuple]) -> None:
+    """Add `<psnr_in ...>_full` to every run: its error inside / outside the structure mask
+    of the full method's map (same preset, seed and inputs), so that every row is scored
+    on the same pixels; then drop the per-view arrays."""
+    from mmdslam_ros.evaluation.type_coverage import in_out_psnr
+    full = {(t[0], t[4], t[5]): r for r, t in zip(done, tasks) if t[1] == ROWS[-1][0]}
+    for r, t in zip(done, tasks):
+        ref = full.get((t[0], t[4], t[5]))
+        if ref is not None:
+            masks = [c['structure'] for c in ref['coverage']]
+            r.update({f'{k}_full': v for k, v in in_out_psnr(r['coverage'], masks).items()})
+    for r in done:
+        r.pop('coverage', None)
+
+
+def mean_history(runs: list[dict]) -> list[dict]:
+    """Average the runs' count snapshots mark by mark (the marks are the same in every run)."""
+    out = []
+    for snaps in zip(*[r.get('history', []) for r in runs]):
+        out.append({'iteration': snaps[0]['iteration'],
+                    **{key: {k: int(round(np.mean([s[key][k] for s in snaps])))
+                             for k in snaps[0][key]} for key in ('counts', 'density')}})
+    return out
+
+
+def format_history(history: list[dict]) -> str:
+    """One line of counts over time: `it: weak P/L/S | stable P/L/S` per mark."""
+    def pls(c, state):
+        return '/'.join(str(c[f'{state}_{t}']) for t in ('point', 'line', 'surface'))
+    return ', '.join(f"{h['iteration']}: {pls(h['counts'], 'weak')}|"
+                     f"{pls(h['counts'], 'stable')}" for h in history)
+
+
+def format_density(d: dict) -> str:
+    """The evolution counters of one row in words."""
+    return (f"promoted {d['n_promoted']}, split {d['n_split']} (line {d['n_split_line']}, "
+            f"surface {d['n_split_surface']}), merged {d['n_merge']} (line pairs "
+            f"{d['n_merge_line']}, surface triples {d['n_merge_surface']}), cloned "
+            f"{d['n_clone']}, pruned {d['n_prune']}")
+
+
+def format_in_out(res: dict) -> str:
+    """PSNR inside / outside the line+surface pixels, own map's mask and the full row's."""
+    def f(v):
+        return '  -  ' if v is None else f'{v:5.2f}'
+    parts = []
+    for tag, name in (('own', 'own mask'), ('full', 'full-row mask')):
+        if f'psnr_in_{tag}' in res:
+            share = res[f'structure_share_{tag}']
+            parts.append(f"{name} ({100 * share:.0f}% of pixels): in {f(res[f'psnr_in_{tag}'])}"
+                         f" / out {f(res[f'psnr_out_{tag}'])}")
+    return 'PSNR line+surface ' + '; '.join(parts)
+
+
 def mean_over_seeds(runs: list[dict]) -> dict:
     """Average the numbers of one row's per-seed results; keep each seed's PSNR / SSIM."""
-    out = {k: v for k, v in runs[-1].items() if k != 'renders'}
+    out = {k: v for k, v in runs[-1].items() if k not in ('renders', 'coverage')}
+    for key in [f'{k}_{tag}' for k in IN_OUT for tag in ('own', 'full')]:
+        if key in out:
+            out[key] = _mean_or_none([r.get(key) for r in runs])
+    out['history'] = mean_history(runs)
     for key in ('psnr_track', 'ssim_track', 'psnr_gt', 'ssim_gt', 'its_per_s', 'param_mb'):
         out[key] = float(np.mean([r[key] for r in runs]))
     out['n_gaussians'] = int(round(np.mean([r['n_gaussians'] for r in runs])))
@@ -370,7 +475,8 @@ def run_opts(args) -> dict:
     """Return the options every run of the bench shares."""
     return {'iterations': args.iterations, 'refine': args.refine, 'tail_share': args.tail_share,
             'train_scale': args.train_scale, 'device': args.device, 'backend': args.backend,
-            'threads': args.threads, 'set': set_overrides(args), 'out': args.out, 'keep': 3}
+            'threads': args.threads, 'set': set_overrides(args), 'out': args.out, 'keep': 3,
+            'marks': args.marks}
 
 
 def bench_sequence(args, prep: Prepared, pool=None) -> list[dict]:
@@ -391,6 +497,7 @@ def bench_sequence(args, prep: Prepared, pool=None) -> list[dict]:
                                {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0})
                    for t in tasks]
         done = [f.result() for f in futures]
+    score_in_full_mask(done, tasks)
     results, strips = [], []
     for key in dict.fromkeys((t[0], t[1], t[5]) for t in tasks):
         runs = [r for r, t in zip(done, tasks) if (t[0], t[1], t[5]) == key]
@@ -404,6 +511,10 @@ def bench_sequence(args, prep: Prepared, pool=None) -> list[dict]:
               f"{res['its_per_s']:6.1f} it/s  N {res['n_gaussians']:6d}  "
               f"RSS {res['peak_rss_mb']:5.0f} MiB  stable P/L/S "
               f"{c['stable_point']}/{c['stable_line']}/{c['stable_surface']}", flush=True)
+        print(f"      counts over time (it: weak P/L/S|stable P/L/S): "
+              f"{format_history(res['history'])}", flush=True)
+        print(f"      {format_density(res['density'])}", flush=True)
+        print(f"      {format_in_out(res)}", flush=True)
     if args.out and strips:
         from mmdslam_ros.evaluation.report import image_strip
         folder = Path(args.out) / prep.name.replace('@', '_').replace('+', '_')
@@ -438,6 +549,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     # for the 3 test scenes on 2 cores shared with other jobs (--jobs 2, 1-7 it/s).
     parser.add_argument('--iterations', type=int, default=2100,
                         help='training iterations per run (same for every row)')
+    parser.add_argument('--marks', type=int, default=6,
+                        help='type x state counts and evolution counters are recorded at this '
+                             'many iterations, evenly spread (printed under each row)')
     parser.add_argument('--refine', type=int, default=100,
                         help='last iterations without density control or conversion')
     parser.add_argument('--tail-share', type=float, default=0.0,
@@ -470,8 +584,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _check_args(args) -> str | None:
-    if args.iterations < 1 or args.frames < 2 or args.jobs < 1 or args.refine < 0:
-        return '--iterations, --frames and --jobs must be positive, --refine not negative'
+    if (args.iterations < 1 or args.frames < 2 or args.jobs < 1 or args.refine < 0
+            or args.marks < 0):
+        return ('--iterations, --frames and --jobs must be positive, --refine and --marks '
+                'not negative')
     if not 0.0 <= args.tail_share < 1.0:
         return f'--tail-share must be in [0, 1), got {args.tail_share}'
     try:
@@ -548,7 +664,8 @@ def run(args: argparse.Namespace) -> int:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     cols = ['sequence', 'split', 'inputs', 'preset', 'row', 'psnr_track', 'ssim_track',
-            'psnr_gt', 'ssim_gt', 'psnr_std', 'its_per_s', 'n_gaussians', 'peak_rss_mb']
+            'psnr_gt', 'ssim_gt', 'psnr_std', 'psnr_in_full', 'psnr_out_full',
+            'structure_share_full', 'its_per_s', 'n_gaussians', 'peak_rss_mb']
     print()
     print(format_table(results, cols))
     if args.jobs == 1:

@@ -287,7 +287,11 @@ class DefaultStrategy:
         g.manual_seed(self.seed)
         return {'grad2d': None, 'count': None, 'scene_extent': float(scene_extent),
                 'generator': g, 'n_clone': 0, 'n_split': 0, 'n_prune': 0, 'n_merge': 0,
-                'n_promoted': 0}
+                'n_promoted': 0,
+                # Of n_split / n_merge: the typed ones (eq. 13 along a Stable line's axis,
+                # in a Stable surface's plane; line pairs, surface triples merged).
+                'n_split_line': 0, 'n_split_surface': 0, 'n_merge_line': 0,
+                'n_merge_surface': 0}
 
     def step_pre_backward(self, model: GaussianModel, info, state: dict, step: int) -> None:
         """Keep the gradient of the projected means for the densification statistics."""
@@ -408,6 +412,8 @@ class MultiMetaStrategy(DefaultStrategy):
         lines = idx[stable & (t == LINE)]
         surfs = idx[stable & (t == SURFACE)]
         rest = idx[~(stable & ((t == LINE) | (t == SURFACE)))]
+        state['n_split_line'] += int(lines.numel())
+        state['n_split_surface'] += int(surfs.numel())
         return _cat_rows([
             split_line_rows(model, lines, self.split_phi) if lines.numel() else None,
             split_surface_rows(model, surfs, self.split_phi) if surfs.numel() else None,
@@ -432,6 +438,7 @@ class MultiMetaStrategy(DefaultStrategy):
             model.remove(mask)
             model.append(merged)
             state['n_merge'] += int(groups.shape[0])
+            state['n_merge_line' if gtype == LINE else 'n_merge_surface'] += int(groups.shape[0])
 
 
 def strategy_from_config(cfg) -> DefaultStrategy:
