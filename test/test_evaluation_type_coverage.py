@@ -3,24 +3,13 @@ import math
 
 import numpy as np
 import torch
+from test_mapping_evolution import model_with
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.evaluation import type_coverage as tc
 from mmdslam_ros.evaluation.bench_mapping import format_density, score_in_full_mask
 from mmdslam_ros.mapping.evolution import MultiMetaStrategy, align_axis_quats
-from mmdslam_ros.mapping.gaussians import LINE, POINT, SURFACE, WEAK, GaussianModel
-
-LRS = {'means': 1e-3, 'quats': 1e-3, 'log_scales': 1e-3, 'opacity_logits': 1e-3,
-       'sh_dc': 1e-3, 'sh_rest': 1e-3}
-
-
-def model_with(means, scales, quats=None, opacity=0.99):
-    m = GaussianModel()
-    means = torch.as_tensor(means, dtype=torch.float32)
-    m.append(GaussianModel.new_rows(means, torch.as_tensor(scales, dtype=torch.float32),
-                                    torch.rand(means.shape[0], 3), opacity, quats))
-    m.create_optimizer(LRS)
-    return m
+from mmdslam_ros.mapping.gaussians import LINE, POINT, SURFACE, WEAK
 
 
 def test_type_weights_and_mask_on_a_line_beside_a_point():
@@ -28,7 +17,7 @@ def test_type_weights_and_mask_on_a_line_beside_a_point():
     # image, a point Gaussian on the right, nothing at the top-right corner.
     cam = Camera(40.0, 40.0, 19.5, 9.5, 40, 20)
     m = model_with([[-0.5, 0.0, 2.0], [0.5, 0.0, 2.0]], [[0.2, 0.05, 0.05], [0.1, 0.1, 0.1]],
-                   align_axis_quats(torch.tensor([[1.0, 0, 0], [1.0, 0, 0]])))
+                   align_axis_quats(torch.tensor([[1.0, 0, 0], [1.0, 0, 0]])), opacity=0.99)
     m.types[:] = torch.tensor([LINE, POINT])
     w = tc.type_weights(m, cam, np.eye(4), backend='torch')
     assert w.shape == (20, 40, 3)
