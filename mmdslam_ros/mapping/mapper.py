@@ -86,7 +86,7 @@ class Mapper:
         # Live, the window follows the camera (recent keyframes plus a few random older
         # ones); once no new keyframes come (the sequence ended, the robot stopped), the
         # early keyframes are the least trained, and training all alike raises the map's
-        # PSNR over the whole sequence (README, the 7-Scenes run). The mapper node's
+        # PSNR over the whole sequence (BENCHMARKS.md, System: the 7-Scenes run). The mapper node's
         # parameter of the same name sets it.
         self.refine_all_keyframes = False
         # Keyframe exposures read from a PLY (a map loaded without its keyframes).

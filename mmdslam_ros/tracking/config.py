@@ -128,7 +128,7 @@ class DenseConfig:
     Point-to-plane ICP of each keyframe's depth onto its next dense_gaps keyframes (0 =
     off), in a pose graph with the BA's relative poses (their std below). 7-Scenes,
     `--final-ba`: 1.92 -> 1.72 cm; the mapper moves each Gaussian with its keyframe and
-    re-trains the moved keyframes (`mmdslam run`: README, "Dense keyframe edges").
+    re-trains the moved keyframes (docs/design.md#tracking; BENCHMARKS.md).
     """
 
     dense_gaps: int = 2                 # ICP edges to the next this many keyframes (0 = off)
