@@ -2,6 +2,7 @@
 import numpy as np
 import pytest
 
+from mmdslam_ros.datasets.images import read_color
 from mmdslam_ros.evaluation import orb_vocabulary as ov
 
 
@@ -119,9 +120,13 @@ def test_training_from_images_writes_the_record(tmp_path):
     files = ov.image_files([folder])
     assert [f.name for f in files] == ['0.png', '1.png', '2.png']
     assert len(ov.spread(files, 2)) == 2
-    record = ov.train_from_images(files, tmp_path / 'v.txt')
+    (tmp_path / 'bad.png').write_bytes(b'not a png')
+    logged = []
+    record = ov.train_from_images(files + [tmp_path / 'bad.png'], tmp_path / 'v.txt',
+                                  log=logged.append)
     assert len(record['images']) == 3 and len(record['pixel_digests']) == 3
-    assert record['pixel_digests'][0] == ov.pixel_digest(ov.read_rgb(files[0]))
+    assert len(logged) == 1 and 'bad.png' in logged[0]   # skipped, named, no traceback
+    assert record['pixel_digests'][0] == ov.pixel_digest(read_color(files[0]))
     assert ov.record_path(tmp_path / 'v.txt').is_file()
     assert ov.TextVocabulary.read(tmp_path / 'v.txt').n_words == record['words']
     with pytest.raises(ValueError, match='nowhere'):

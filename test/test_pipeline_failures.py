@@ -261,8 +261,9 @@ def test_plain_path_warns_as_the_nodes(folder, tmp_path, caplog, make):
 def test_the_nodes_count_with_the_shared_source():
     pytest.importorskip('rclpy')
     from mmdslam_ros import input_warnings
-    from mmdslam_ros.nodes import common, tracker_node
-    assert common.WarningCounters is input_warnings.WarningCounters
+    from mmdslam_ros.nodes import mapper_node, tracker_node
+    assert tracker_node.WarningCounters is input_warnings.WarningCounters
+    assert mapper_node.WarningCounters is input_warnings.WarningCounters
     assert tracker_node.stamp_not_after is input_warnings.stamp_not_after
     assert tracker_node.track_result_warning is input_warnings.track_result_warning
 
@@ -280,6 +281,16 @@ def test_trajectory_log_is_on_disk_line_by_line(tmp_path):
     log.extend(np.arange(5.0), np.tile(np.eye(4), (5, 1, 1)))    # adds rows 3 and 4 only
     log.close()
     assert len(_poses(tmp_path / 'trajectory.txt')) == 5
+
+
+def test_trajectory_log_extend_writes_each_pose_once_after_a_non_finite_one(tmp_path):
+    log = outputs.TrajectoryLog(tmp_path / 'trajectory.txt')
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[1, 0, 3] = np.nan                       # refused, but handed over
+    log.extend(np.arange(3.0), poses[:3])         # writes rows 0 and 2
+    log.extend(np.arange(4.0), poses)             # adds row 3 only
+    log.close()
+    np.testing.assert_allclose(read_tum_trajectory(tmp_path / 'trajectory.txt')[0], [0, 2, 3])
 
 
 # --- 5. a DDS domain of its own -------------------------------------------------------------

@@ -38,6 +38,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mmdslam_ros.datasets.errors import DatasetError
+from mmdslam_ros.datasets.images import read_color
+from mmdslam_ros.tracking.matching import hamming
+
 K, LEVELS = 10, 6
 L1_NORM, TF_IDF = 0, 0           # DBoW2's ScoringType / WeightingType enum values
 IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg')
@@ -175,8 +179,7 @@ def check_text_file(path: str | Path) -> tuple[int, int]:
 
 def _hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Return the Hamming distances [len(a), len(b)] between uint8 descriptors [.., 32]."""
-    x = np.bitwise_xor(a.view(np.uint64)[:, None, :], b.view(np.uint64)[None, :, :])
-    return np.bitwise_count(x).sum(-1, dtype=np.int64)
+    return hamming(a[:, None], b[None])
 
 
 def _children(parent: np.ndarray) -> list[np.ndarray]:
@@ -307,12 +310,6 @@ def spread(files: list[Path], max_images: int = MAX_IMAGES) -> list[Path]:
     return [files[i] for i in np.linspace(0, len(files) - 1, max_images).astype(int)]
 
 
-def read_rgb(path: Path) -> np.ndarray | None:
-    """Return an image file as RGB uint8 [H, W, 3], or None if it cannot be decoded."""
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    return None if img is None else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
 def pixel_digest(rgb: np.ndarray) -> str:
     """Return a digest of an image's pixels (its size included), to spot a reused image."""
     rgb = np.ascontiguousarray(rgb, np.uint8)
@@ -340,9 +337,10 @@ def train_from_images(files: list[Path], out: Path, seed: int = 0,
     orb = orb_extractor()
     per_image, used, digests = [], [], []
     for path in files:
-        rgb = read_rgb(path)
-        if rgb is None:
-            log(f'orb vocabulary: skipping unreadable image {path}')
+        try:
+            rgb = read_color(path)
+        except DatasetError as exc:
+            log(f'orb vocabulary: skipping unreadable image ({exc})')
             continue
         per_image.append(descriptors(rgb, orb))
         used.append(str(path))

@@ -18,8 +18,6 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
-from mmdslam_ros.input_warnings import WarningCounters  # noqa: F401 - nodes import it here
-
 
 def reliable_qos(depth: int) -> QoSProfile:
     """Return a reliable, volatile, keep-last QoS of `depth`."""

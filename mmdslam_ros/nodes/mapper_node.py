@@ -37,13 +37,13 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
+from mmdslam_ros.input_warnings import WarningCounters
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping import schedule
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.mapper import Mapper
 from mmdslam_ros.nodes import diagnostics, keyframe_topics, messages, params
 from mmdslam_ros.nodes.common import (
-    WarningCounters,
     add_node_arguments,
     bundle_qos,
     publish_unless_shutting_down,

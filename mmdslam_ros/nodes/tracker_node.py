@@ -52,10 +52,9 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from mmdslam_ros.frame import RGBDFrame
-from mmdslam_ros.input_warnings import stamp_not_after, track_result_warning
+from mmdslam_ros.input_warnings import WarningCounters, stamp_not_after, track_result_warning
 from mmdslam_ros.nodes import diagnostics, messages, params
 from mmdslam_ros.nodes.common import (
-    WarningCounters,
     add_node_arguments,
     bundle_qos,
     publish_unless_shutting_down,

@@ -27,7 +27,6 @@ import warnings
 from pathlib import Path
 
 from mmdslam_ros.pipeline.outputs import (
-    EXIT_FAILED,
     EXIT_OK,
     EXIT_USAGE,
     OutputDirError,
@@ -136,7 +135,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
                       autosave_s=args.autosave_s, input_sequence=seq,
                       domain_id=domain.id)
     print(summary_text(res, out))
-    return EXIT_OK if res.get('status', 'ok') == 'ok' else EXIT_FAILED
+    return EXIT_OK      # a run that did not end well raised RunStopped instead
 
 
 def _sigterm_raises():

@@ -253,7 +253,8 @@ class TrajectoryLog:
     def __init__(self, path):
         from mmdslam_ros.evaluation.trajectory import TUM_HEADER
         self.path = Path(path)
-        self.count = 0
+        self.count = 0       # lines written
+        self._offered = 0    # poses handed over so far, written or not (non-finite)
         self._file = open(self.path, 'w', encoding='utf-8')
         self._file.write(TUM_HEADER + '\n')
         self._file.flush()
@@ -261,6 +262,7 @@ class TrajectoryLog:
     def add(self, stamp: float, T_wc) -> None:  # noqa: N803 - the package's pose name
         """Append one tracked frame's pose."""
         from mmdslam_ros.evaluation.trajectory import tum_line
+        self._offered += 1
         if self._file is None or not np.all(np.isfinite(T_wc)):
             return
         self._file.write(tum_line(float(stamp), np.asarray(T_wc, dtype=np.float64)) + '\n')
@@ -268,8 +270,8 @@ class TrajectoryLog:
         self.count += 1
 
     def extend(self, stamps, poses) -> None:
-        """Append the frames of a whole trajectory beyond those already written."""
-        for stamp, T in zip(stamps[self.count:], poses[self.count:]):
+        """Append the frames of a whole trajectory beyond those already handed over."""
+        for stamp, T in zip(stamps[self._offered:], poses[self._offered:]):
             self.add(stamp, T)
 
     def close(self) -> None:

@@ -147,8 +147,8 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
 
 def input_report(sequence, warn) -> dict:
     """Return what results.json says of the input: frames skipped, dropped and warned of."""
-    return {'frames_skipped': len(getattr(sequence, 'skipped', None) or []),
-            'skipped_frames': skipped_list(sequence),
+    skipped = skipped_list(sequence)
+    return {'frames_skipped': len(skipped), 'skipped_frames': skipped,
             'tracker_warnings': warn.snapshot(), 'warning_events': warn.events_snapshot()}
 
 
