@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from mmdslam_ros.datasets.images import read_color
+from mmdslam_ros.datasets.images import image_files, read_color
 from mmdslam_ros.evaluation import orb_vocabulary as ov
 
 
@@ -117,7 +117,7 @@ def test_training_from_images_writes_the_record(tmp_path):
         img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (3, 3), 0)
         cv2.imwrite(str(folder / f'{i}.png'), img)
         cv2.imwrite(str(folder / 'depth' / f'{i}.png'), img)   # left out: says 'depth'
-    files = ov.image_files([folder])
+    files = image_files([folder])
     assert [f.name for f in files] == ['0.png', '1.png', '2.png']
     assert len(ov.spread(files, 2)) == 2
     (tmp_path / 'bad.png').write_bytes(b'not a png')
@@ -130,4 +130,4 @@ def test_training_from_images_writes_the_record(tmp_path):
     assert ov.record_path(tmp_path / 'v.txt').is_file()
     assert ov.TextVocabulary.read(tmp_path / 'v.txt').n_words == record['words']
     with pytest.raises(ValueError, match='nowhere'):
-        ov.image_files([tmp_path / 'nowhere'])
+        image_files([tmp_path / 'nowhere'])

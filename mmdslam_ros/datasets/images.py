@@ -326,3 +326,23 @@ def encode_image(image: np.ndarray, encoding: str) -> tuple[int, bytes]:
         out = out.byteswap()
     out = np.ascontiguousarray(out)
     return out.shape[1] * out.itemsize * (3 if out.ndim == 3 else 1), out.tobytes()
+
+
+COLOR_IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg')
+
+
+def image_files(folders: list[Path]) -> list[Path]:
+    """Return the colour images under the folders: .png/.jpg files, found recursively,
+    whose path below the folder does not say 'depth'.
+
+    Raises:
+        ValueError: a folder does not exist (named).
+    """
+    files = []
+    for folder in folders:
+        if not Path(folder).is_dir():
+            raise ValueError(f'{folder}: not a folder of training images')
+        files += sorted(p for p in Path(folder).rglob('*')
+                        if p.suffix.lower() in COLOR_IMAGE_SUFFIXES
+                        and 'depth' not in p.relative_to(folder).as_posix().lower())
+    return files

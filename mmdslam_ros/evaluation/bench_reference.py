@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mmdslam_ros.datasets.images import image_files
 from mmdslam_ros.evaluation import bench_tracking as bt
 from mmdslam_ros.evaluation.orb_vocabulary import MAX_IMAGES as MAX_TRAIN_IMAGES
 
@@ -254,7 +255,7 @@ def prepare_vocabulary(args, sequences: list) -> tuple[Path, str, set]:
                              'them')
         return path, (f'given file {path}, trained here on {len(data["images"])} images, '
                       f'{data["words"]} words'), set(data.get('pixel_digests', []))
-    files = ov.image_files(args.orbslam3_train)
+    files = image_files(args.orbslam3_train)
     kept = [f for f in files if not _inside(f, folders)]
     if len(kept) < len(files):
         print(f'bench reference: {len(files) - len(kept)} training images left out: they '

@@ -39,12 +39,11 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.datasets.errors import DatasetError
-from mmdslam_ros.datasets.images import read_color
+from mmdslam_ros.datasets.images import image_files, read_color
 from mmdslam_ros.tracking.matching import hamming
 
 K, LEVELS = 10, 6
 L1_NORM, TF_IDF = 0, 0           # DBoW2's ScoringType / WeightingType enum values
-IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg')
 MAX_IMAGES = 200                 # evenly spaced over the named images: training in minutes
 
 
@@ -284,23 +283,6 @@ def orb_extractor():
     """Return OpenCV's ORB with ORB-SLAM3's TUM RGB-D extractor settings."""
     return cv2.ORB_create(nfeatures=1000, scaleFactor=1.2, nlevels=8, edgeThreshold=19,
                           fastThreshold=20)
-
-
-def image_files(folders: list[Path]) -> list[Path]:
-    """Return the colour images under the folders: .png/.jpg files, found recursively,
-    whose path below the folder does not say 'depth'.
-
-    Raises:
-        ValueError: a folder does not exist (named).
-    """
-    files = []
-    for folder in folders:
-        if not Path(folder).is_dir():
-            raise ValueError(f'{folder}: not a folder of training images')
-        files += sorted(p for p in Path(folder).rglob('*')
-                        if p.suffix.lower() in IMAGE_SUFFIXES
-                        and 'depth' not in p.relative_to(folder).as_posix().lower())
-    return files
 
 
 def spread(files: list[Path], max_images: int = MAX_IMAGES) -> list[Path]:

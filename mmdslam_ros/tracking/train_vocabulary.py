@@ -18,6 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mmdslam_ros.datasets.images import image_files
 from mmdslam_ros.datasets.synthetic import SCENES, SyntheticConfig, SyntheticSequence
 from mmdslam_ros.tracking.config import FeatureConfig
 from mmdslam_ros.tracking.features import FeatureExtractor
@@ -42,8 +43,7 @@ def synthetic_descriptors(seeds=(0, 1, 2), frames_per_seed: int = 12, width: int
 
 def image_descriptors(folder: Path, step: int = 10) -> list[np.ndarray]:
     """Return ORB descriptors per image of every `step`-th colour image under `folder`."""
-    paths = sorted(p for p in folder.rglob('*') if p.suffix.lower() in ('.png', '.jpg')
-                   and 'depth' not in p.as_posix().lower())[::step]
+    paths = image_files([folder])[::step]
     out = []
     ext = None
     for p in paths:
