@@ -182,7 +182,7 @@ def test_paper_preset_guides_line_gaussians_by_eq18(paper, seq):
     moved = {}
     for surfaces in (False, True):
         mapper, kf = _paper_mapper(paper, seq, **({'dir_surfaces': True} if surfaces else {}))
-        assert mapper.atlanta_frame is not None
+        assert mapper.lines.atlanta_frame is not None
         idx = _out_of_view(mapper, kf, [[0.3, 0.01, 0.01], [0.01, 0.3, 0.3]], [LINE, SURFACE],
                            quats=align_axis_quats(axes))
         before = mapper.model.params['quats'].detach()[idx].clone()

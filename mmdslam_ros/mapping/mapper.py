@@ -92,20 +92,6 @@ class Mapper:
         # Keyframe exposures read from a PLY (a map loaded without its keyframes).
         self._loaded_exposures: tuple[np.ndarray, np.ndarray] | None = None
 
-    @property
-    def color_model(self):
-        """The colour<->depth registration model the keyframes are trained with."""
-        return self.registration.model
-
-    @property
-    def atlanta_frame(self):
-        """The Atlanta frame estimated so far (or None)."""
-        return self.lines.atlanta_frame
-
-    def segments(self) -> np.ndarray:
-        """Return all known 3D line segments [M, 2, 3]."""
-        return self.lines.segments()
-
     # ----- input --------------------------------------------------------------------
     def add_keyframe(self, kf: Keyframe) -> None:
         """Queue a keyframe; it is validated now and added before the next iteration."""
@@ -165,7 +151,8 @@ class Mapper:
         cam_i, color_i, depth_i = resize(kf.color, depth_c, camera, cfg.init_scale)
         alpha = None
         if len(self.model) > 0:
-            alpha = self._render(cam_i, T).alpha.detach().cpu().numpy()
+            out = training.render_model(self.model, cam_i, T, cfg)
+            alpha = out.alpha.detach().cpu().numpy()
         pruned = seeding.seed_keyframe(self.model, kf, color_i, depth_i, cam_i, alpha, cfg,
                                        self._rng)
         self.n_cap_pruned += pruned
@@ -209,9 +196,6 @@ class Mapper:
     def color_camera(self, camera: Camera) -> Camera:
         """Return the colour camera the map is trained in for a sensor camera (registration)."""
         return self.registration.color_camera(camera)
-
-    def _render(self, camera: Camera, T_wc: np.ndarray):
-        return training.render_model(self.model, camera, T_wc, self.config)
 
     def train(self, iterations: int) -> dict:
         """Run `iterations` training steps (applying queued input between them).
@@ -334,7 +318,8 @@ class Mapper:
                 z = np.zeros((camera.height, camera.width), np.float32)
                 blank = np.zeros((camera.height, camera.width, 3), np.uint8)
                 return [blank.copy() for _ in stamps], z, z.copy()
-            out = self._render(self.color_camera(camera), np.asarray(T_wc, dtype=np.float64))
+            out = training.render_model(self.model, self.color_camera(camera),
+                                        np.asarray(T_wc, dtype=np.float64), self.config)
             exposures = [self.exposure_at(s) if s is not None else None for s in stamps]
         alpha = out.alpha.cpu().numpy().astype(np.float32)
         colors = []
@@ -353,7 +338,7 @@ class Mapper:
         with self._lock:
             m = self.model
             mem = sum(p.numel() * p.element_size() for p in m.params.values())
-            c = self.color_model
+            c = self.registration.model
             return {'n_gaussians': len(m), 'counts': m.counts(), 'iterations': self.iteration,
                     'its_per_s': self.iteration / self._train_time if self._train_time else 0.0,
                     'keyframes': len(self.views), 'last_loss': self._last.get('loss'),
@@ -374,7 +359,7 @@ class Mapper:
         """Write the map as a 3DGS PLY (with mm_type / mm_state); return the path."""
         stamps, values = self.exposures()
         with self._lock:
-            return ply.save_map(self.model, path, self.color_model, stamps, values)
+            return ply.save_map(self.model, path, self.registration.model, stamps, values)
 
     def load_ply(self, path: str | Path) -> None:
         """Replace the map by the Gaussians of a PLY file (keyframes are kept)."""

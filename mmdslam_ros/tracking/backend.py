@@ -106,11 +106,10 @@ class BackEnd:
             self.publish()
         return report
 
-    def publish(self, poses: dict[int, np.ndarray] | None = None) -> None:
-        """Make `poses` {keyframe id: T_wc} (default: every keyframe's now) the next pop."""
-        if poses is None:
-            with self.map.lock:
-                poses = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
+    def publish(self) -> None:
+        """Make every keyframe's pose now {keyframe id: T_wc} the next pop."""
+        with self.map.lock:
+            poses = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
         with self._corr_lock:
             self._corrections = poses
 

@@ -65,7 +65,7 @@ class LocalMapper:
             map_: the tracker's map; camera: its intrinsics; cfg: the BA section.
             ba_lock: serialises the optimisations that write the map (BackEnd.ba_lock).
             threaded: process keyframes on a thread of its own (else inline in `submit`).
-            publish: callable({keyframe id: T_wc}) that queues the poses after a local BA.
+            publish: callable() that queues every keyframe's pose after a local BA.
             then: callable(kf) for each keyframe once mapped (loop closing), or None.
         """
         self.map = map_
@@ -199,8 +199,7 @@ class LocalMapper:
                 kfs[pose_i].point_lm[pt_feat[~p_in & (pt_kf == pose_i)]] = -1
             for pose_i in np.unique(ln_kf[~l_in]):
                 kfs[pose_i].line_lm[ln_feat[~l_in & (ln_kf == pose_i)]] = -1
-            snapshot = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
-        self._publish(snapshot)
+            self._publish()     # every keyframe's pose, as this write left them
         return True
 
 
