@@ -111,3 +111,46 @@ def test_typed_split_and_merge_counters():
     assert state['n_split_line' if kept == LINE else 'n_split_surface'] == 1
     text = format_density(state)
     assert 'merged 2 (line pairs 1, surface triples 1)' in text
+
+
+def test_view_coverage_reuses_the_tracked_renders_of_score_views():
+    # bench mapping scores each held-out view (score_views) and then measures its
+    # coverage: the coverage must score the very renders score_views made, not
+    # rasterise the tracked pose a second time.
+    from mmdslam_ros.evaluation.render_eval import EvalView, score_views
+    from mmdslam_ros.mapping.config import MapperConfig
+    from mmdslam_ros.mapping.training import render_model
+    cam = Camera(40.0, 40.0, 19.5, 9.5, 40, 20)
+    m = model_with([[-0.5, 0.0, 2.0], [0.5, 0.0, 2.0]], [[0.2, 0.05, 0.05], [0.1, 0.1, 0.1]],
+                   align_axis_quats(torch.tensor([[1.0, 0, 0], [1.0, 0, 0]])), opacity=0.99)
+    m.types[:] = torch.tensor([LINE, POINT])
+    cfg = MapperConfig(backend='torch')
+
+    class Mapper:
+        model, config, calls = m, cfg, []
+
+        def color_camera(self, camera):
+            return camera
+
+        def render_exposures(self, camera, T_wc, stamps):
+            self.calls.append(T_wc)
+            with torch.no_grad():
+                out = render_model(m, camera, T_wc, cfg)
+            img = (out.color.clamp(0, 1) * 255).round().byte().numpy()
+            return [img for _ in stamps], None, None
+
+    rng = np.random.default_rng(0)
+    views = [EvalView(i, rng.integers(0, 255, (20, 40, 3), dtype=np.uint8),
+                      np.ones((20, 40), np.float32), cam, np.eye(4), np.eye(4), float(i))
+             for i in range(2)]
+    mapper = Mapper()
+    scores = score_views(mapper, views)
+    assert len(scores['track_colors']) == 2 and len(mapper.calls) == 4   # tracked + GT
+    reused = tc.view_coverage(mapper, views, scores['track_colors'])
+    assert len(mapper.calls) == 4                  # no second render of the tracked pose
+    again = tc.view_coverage(mapper, views)
+    assert len(mapper.calls) == 6
+    for a, b in zip(reused, again):
+        np.testing.assert_array_equal(a['error'], b['error'])
+        np.testing.assert_array_equal(a['structure'], b['structure'])
+    assert reused[0]['structure'].any()            # the line's pixels

@@ -337,7 +337,7 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
     scores = score_views(mapper, prep.views, keep=opts.get('keep', 0))
     # Per view at the tracked pose: error map, valid pixels, this map's structure mask
     # (type_coverage); bench_sequence also scores every row inside the full row's mask.
-    coverage = view_coverage(mapper, prep.views)
+    coverage = view_coverage(mapper, prep.views, scores.pop('track_colors'))
     if inputs == 'oracle':
         # Its input poses are ground truth: the pose it "tracked" is the aligned GT one.
         scores.update(psnr_track=scores['psnr_gt'], ssim_track=scores['ssim_gt'])

@@ -140,18 +140,20 @@ def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     Returns:
         psnr_track / ssim_track (tracked pose), psnr_gt / ssim_gt (aligned ground-truth
         pose), their per-frame lists, the same at the tracked pose without the exposure
-        (psnr_track_no_exposure, ssim_track_no_exposure), eval_frames, and `renders`:
-        [(render, image, label)].
+        (psnr_track_no_exposure, ssim_track_no_exposure), eval_frames, `renders`:
+        [(render, image, label)], and `track_colors`: each view's render at its tracked
+        pose (with exposure), for callers that score it further without rendering again.
     """
     from mmdslam_ros.evaluation.image_metrics import psnr, ssim
     per = {'psnr_track': [], 'ssim_track': [], 'psnr_gt': [], 'ssim_gt': [],
            'psnr_track_no_exposure': [], 'ssim_track_no_exposure': []}
-    renders = []
+    renders, track_colors = [], []
     for j, v in enumerate(views):
         mask = v.depth > 0
         # One rasterisation per pose; the exposure is applied to it afterwards.
         track, track_raw = mapper.render_exposures(v.camera, v.T_tracked, [v.stamp, None])[0]
         gt = mapper.render_exposures(v.camera, v.T_gt, [v.stamp])[0][0]
+        track_colors.append(track)
         for tag, color in (('track', track), ('gt', gt), ('track_no_exposure', track_raw)):
             p = psnr(color, v.color, mask=mask if mask.any() else None)
             per[f'psnr_{tag}'].append(float(p))
@@ -162,4 +164,5 @@ def score_views(mapper, views: list[EvalView], keep: int = 0) -> dict:
     out.update({f'{key}_per_frame': vals for key, vals in per.items()})
     out['eval_frames'] = [v.index for v in views]
     out['renders'] = renders
+    out['track_colors'] = track_colors
     return out

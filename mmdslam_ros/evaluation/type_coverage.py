@@ -71,13 +71,19 @@ def pooled_psnr(errors: list[np.ndarray], masks: list[np.ndarray],
     return math.inf if mse == 0 else -10.0 * math.log10(mse)
 
 
-def view_coverage(mapper, views: list) -> list[dict]:
-    """Render every held-out view at its tracked pose: per view, the squared error [H, W]
-    of the colour (through the map's exposure at the view's stamp), the valid-depth
-    pixels (as `render_eval.score_views` scores) and the structure mask of this map."""
+def view_coverage(mapper, views: list, colors: list | None = None) -> list[dict]:
+    """Per held-out view at its tracked pose: the squared error [H, W] of the colour
+    (through the map's exposure at the view's stamp), the valid-depth pixels (as
+    `render_eval.score_views` scores) and the structure mask of this map.
+
+    Args:
+        colors: the views' renders at the tracked pose where the caller has them
+            (`score_views`' `track_colors`); rendered here otherwise.
+    """
     out = []
-    for v in views:
-        color = mapper.render_exposures(v.camera, v.T_tracked, [v.stamp])[0][0]
+    for j, v in enumerate(views):
+        color = (colors[j] if colors is not None else
+                 mapper.render_exposures(v.camera, v.T_tracked, [v.stamp])[0][0])
         weights = type_weights(mapper.model, mapper.color_camera(v.camera), v.T_tracked,
                                mapper.config.backend)
         valid = v.depth > 0
