@@ -38,6 +38,8 @@ def test_a_planted_jump_is_found_with_its_size_and_stamp():
     result = frame_jumps(t, gt, t, est)
     assert result.max == pytest.approx(0.05, rel=1e-6)
     assert result.at in (t[17], t[18])        # into the bad frame and back out of it
+    worst = list(t[1:]).index(result.at)      # the true motion of that very pair
+    assert result.true_at == pytest.approx(result.true_motion[worst])
     assert result.over(TARGET_M) == 2 and result.over(0.06) == 0
     assert np.sum(result.jumps > 1e-9) == 2
 

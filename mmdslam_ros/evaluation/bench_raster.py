@@ -107,12 +107,12 @@ def bench_rasterizer(resolutions=((320, 240), (640, 480)), counts=(20000, 100000
                 def fwd_bwd():
                     out = render(**params, camera=camera, T_wc=T_wc, backend=backend)
                     (out.color.mean() + 0.1 * out.depth.mean()).backward()
-                    _sync(device)
+                    sync_device(device)
 
                 def fwd():
                     with torch.no_grad():
                         render(**base, camera=camera, T_wc=T_wc, backend=backend)
-                    _sync(device)
+                    sync_device(device)
 
                 # The torch reference compiles nothing; its slow large cases skip the warm-up.
                 warm = backend != 'torch'
@@ -183,7 +183,8 @@ def stage_breakdown(resolutions=((640, 480),), counts=(20000,), iters: int = 3,
     return rows
 
 
-def _sync(device: str) -> None:
+def sync_device(device: str) -> None:
+    """Wait for a CUDA device's queued work (timings), nothing on the CPU."""
     if device.startswith('cuda'):
         torch.cuda.synchronize()
 

@@ -233,11 +233,8 @@ def trajectory_errors(frames: list, stamps: np.ndarray, poses: np.ndarray,
         print(f'{label}: no RPE: {exc}', file=sys.stderr)
     jumps = frame_jumps(gt_stamps, gt_poses, stamps, poses)
     if len(jumps.jumps):
-        # The true motion of the worst pair tells a tracker's jump from the ground
-        # truth's own (7-Scenes' KinectFusion poses step 3.6 cm in one frame at 4.07 s).
-        worst = int(np.argmax(jumps.jumps))
         out.update(jump_cm=100.0 * jumps.max, jump_at=jumps.at,
-                   jump_true_cm=100.0 * jumps.true_motion[worst],
+                   jump_true_cm=100.0 * jumps.true_at,
                    jumps_over=jumps.over(JUMP_TARGET_M))
     return out
 

@@ -36,7 +36,7 @@ import torch
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.evaluation.bench_mapping import default_data_dir
-from mmdslam_ros.evaluation.bench_raster import BASE_CAMERA, room_scene
+from mmdslam_ros.evaluation.bench_raster import BASE_CAMERA, room_scene, sync_device
 from mmdslam_ros.evaluation.report import format_table
 from mmdslam_ros.mapping import rasterizer
 from mmdslam_ros.mapping.gaussians import rgb_to_sh_dc
@@ -168,15 +168,16 @@ def mapper_speed(n: int, backend: str, device: str | torch.device = 'cuda',
     cuda = device.type == 'cuda'
     if cuda:
         torch.cuda.reset_peak_memory_stats(device)
+    dev = str(device)
     row = {'gaussians': n, 'backend': backend}
     try:
         mapper.train(2)                    # warm-up: kernel builds, allocator
-        _sync(cuda)
+        sync_device(dev)
         t0, k = time.perf_counter(), 0
         while k < iterations and (k == 0 or time.perf_counter() - t0 < max_s):
             mapper.train(1)
             k += 1
-        _sync(cuda)
+        sync_device(dev)
         row['its_per_s'] = k / (time.perf_counter() - t0)
         row['iterations'] = k
     except torch.cuda.OutOfMemoryError:
@@ -185,11 +186,6 @@ def mapper_speed(n: int, backend: str, device: str | torch.device = 'cuda',
         row['gpu_mib'] = torch.cuda.max_memory_allocated(device) / 2 ** 20
     row['n_after'] = len(mapper.model)
     return row
-
-
-def _sync(cuda: bool) -> None:
-    if cuda:
-        torch.cuda.synchronize()
 
 
 class PeakGpuMemory:

@@ -36,6 +36,13 @@ class JumpResult:
         """Stamp of the frame that ends the largest jump (nan without pairs)."""
         return float(self.stamps[np.argmax(self.jumps)]) if len(self.jumps) else float('nan')
 
+    @property
+    def true_at(self) -> float:
+        """The true motion (metres) of the pair with the largest jump (nan without pairs):
+        it tells a tracker's jump from the ground truth's own (7-Scenes' KinectFusion poses
+        step 3.6 cm in one frame at 4.07 s)."""
+        return float(self.true_motion[np.argmax(self.jumps)]) if len(self.jumps) else float('nan')
+
     def over(self, limit: float = TARGET_M) -> int:
         """Return how many frames jump by more than `limit` metres."""
         return int(np.sum(self.jumps > limit))
