@@ -177,3 +177,20 @@ def test_the_command_prints_a_row_and_writes_the_trajectory(tmp_path, capsys):
     assert 'office_boxes  odometry' in out
     lines = (tmp_path / 'office_boxes-odometry' / 'trajectory.txt').read_text().splitlines()
     assert len([ln for ln in lines if ln and not ln.startswith('#')]) == 4
+
+
+def test_runs_repeat_each_method_and_print_the_median(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, 'open3d', None)
+    assert cli.main(['bench', 'reference', *SMALL, '--methods', 'mmdslam', '--runs', '0']) == 2
+    assert '--runs must be >= 1' in capsys.readouterr().err
+    assert cli.main(['bench', 'reference', *SMALL, '--methods', 'mmdslam', '--runs', '2',
+                     '--out', str(tmp_path)]) == 0
+    assert 'median over 2 runs' in capsys.readouterr().out
+    data = json.loads((tmp_path / 'results.json').read_text())
+    runs = data['runs']
+    assert [r['run'] for r in runs] == [0, 1] and len(data['rows']) == 1
+    summary = data['rows'][0]
+    assert summary['runs'] == 2 and summary['method'] == 'mmdslam'
+    ates = sorted(r['ate_cm'] for r in runs)
+    assert summary['ate_cm'] == pytest.approx(np.median(ates))
+    assert summary['ate_cm_min'] == pytest.approx(ates[0])

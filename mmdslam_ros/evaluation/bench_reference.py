@@ -76,6 +76,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         'sequence in the bench are left out')
     parser.add_argument('--orbslam3-max-images', type=int, default=MAX_TRAIN_IMAGES,
                         help='train on at most this many images, evenly spaced')
+    parser.add_argument('--runs', type=int, default=1,
+                        help='run every method N times per sequence; print the median and '
+                             'the spread (min-max)')
     parser.add_argument('--out', type=Path, default=None,
                         help='write <out>/<sequence>-<method>/trajectory.txt (TUM format), '
                              'results.json and a trained vocabulary')
@@ -177,6 +180,29 @@ def run_orbslam3(vocabulary: Path, frames: list, camera, log: Path | None):
     result = track_isolated(frames, camera, vocabulary, log=log)
     row = {'lost': result['lost'], 'fps': len(frames) / max(result['track_s'], 1e-9)}
     return row, (result['stamps'], result['poses'])
+
+
+def run_method(method: str, name: str, frames: list, camera, args, vocabulary, o3d,
+               folder: Path | None) -> tuple[dict, tuple]:
+    """Run one method once on loaded frames; return (row, (stamps [N], T_wc [N, 4, 4])).
+
+    Raises:
+        RuntimeError: the method gave no trajectory, or ORB-SLAM3's vocabulary was trained
+            on frames of this sequence.
+    """
+    from mmdslam_ros.evaluation.orb_vocabulary import pixel_digest
+    if method in OURS:
+        return run_ours(method, name, frames, camera)
+    if method == 'orbslam3':
+        seen = sum(pixel_digest(f.color) in vocabulary[2] for f in frames)
+        if seen:
+            raise RuntimeError(f'its vocabulary was trained on {seen} frames of this '
+                               'sequence')
+        log = None if folder is None else folder / 'orbslam3.log'
+        if log is not None:
+            log.parent.mkdir(parents=True, exist_ok=True)
+        return run_orbslam3(vocabulary[0], frames, camera, log)
+    return run_open3d(o3d, method, frames, camera, args)
 
 
 def _import_open3d():
@@ -289,6 +315,8 @@ def add_ratios(rows: list[dict]) -> None:
 
 def _problem(args) -> str:
     problem = bt.sequence_arguments_problem(args)
+    if not problem and args.runs < 1:
+        problem = f'--runs must be >= 1, got {args.runs}'
     if not problem and args.voxel <= 0:
         problem = f'--voxel must be > 0, got {args.voxel}'
     if not problem and args.orbslam3_max_images < 1:
@@ -300,7 +328,6 @@ def _problem(args) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run every method on every sequence and print one row per run."""
-    from mmdslam_ros.evaluation.orb_vocabulary import pixel_digest
     from mmdslam_ros.evaluation.report import format_table, write_results_json
     from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
 
@@ -323,7 +350,7 @@ def run(args: argparse.Namespace) -> int:
     o3d = modules.get('open3d')
     print(f'bench reference: methods {" ".join(methods)}'
           + (f'; Open3D {o3d.__version__}' if o3d is not None else ''), flush=True)
-    rows = []
+    rows, all_runs = [], []
     for seq, limit in sequences:
         name, frames = bt.sequence_frames(seq, limit, args.stride)
         if len(frames) < 2:
@@ -331,36 +358,33 @@ def run(args: argparse.Namespace) -> int:
             continue
         for method in methods:
             folder = None if args.out is None else args.out / f'{name}-{method}'
-            try:
-                if method in OURS:
-                    row, (est_stamps, poses) = run_ours(method, name, frames, seq.camera)
-                elif method == 'orbslam3':
-                    seen = sum(pixel_digest(f.color) in vocabulary[2] for f in frames)
-                    if seen:
-                        raise RuntimeError(f'its vocabulary was trained on {seen} frames '
-                                           'of this sequence')
-                    log = None if folder is None else folder / 'orbslam3.log'
-                    if log is not None:
-                        log.parent.mkdir(parents=True, exist_ok=True)
-                    row, (est_stamps, poses) = run_orbslam3(vocabulary[0], frames,
-                                                            seq.camera, log)
-                else:
-                    row, (est_stamps, poses) = run_open3d(o3d, method, frames, seq.camera,
-                                                          args)
-            except RuntimeError as exc:
-                print(f'bench reference: {name} {method}: no row: {exc}', file=sys.stderr)
+            runs = []
+            for k in range(args.runs):
+                try:
+                    row, (est_stamps, poses) = run_method(method, name, frames, seq.camera,
+                                                          args, vocabulary, o3d, folder)
+                except RuntimeError as exc:
+                    print(f'bench reference: {name} {method}: no row: {exc}',
+                          file=sys.stderr)
+                    break
+                row = {'sequence': name, 'method': method, 'frames': len(frames), **row,
+                       'untracked': len(frames) - len(est_stamps), 'run': k}
+                row.update(bt.trajectory_errors(frames, est_stamps, poses,
+                                                f'bench reference: {name} {method}'))
+                runs.append(row)
+                if folder is not None and len(est_stamps):
+                    write_tum_trajectory(folder / 'trajectory.txt', est_stamps, poses)
+            if not runs:
                 continue
-            row = {'sequence': name, 'method': method, 'frames': len(frames), **row,
-                   'untracked': len(frames) - len(est_stamps)}
-            row.update(bt.trajectory_errors(frames, est_stamps, poses,
-                                            f'bench reference: {name} {method}'))
-            rows.append(row)
-            print(format_table([bt.display_row(row, COLUMNS)], COLUMNS), flush=True)
-            if folder is not None and len(est_stamps):
-                write_tum_trajectory(folder / 'trajectory.txt', est_stamps, poses)
+            all_runs.extend(runs)
+            rows.append(bt.summarise_runs(runs) if len(runs) > 1 else runs[0])
+            print(format_table([bt.display_row(rows[-1], COLUMNS)], COLUMNS), flush=True)
         del frames
     add_ratios(rows)
     print()
+    if args.runs > 1:
+        print(f'median over {args.runs} runs of each method, (min-max) where the runs '
+              'differ; FPS/ORB3 and ATE/ORB3 divide the medians')
     print(format_table([bt.display_row(r, COLUMNS) for r in rows], COLUMNS))
     print(f'RPE: RMSE over frame pairs {bt.RPE_DELTA_S:g} s apart; jump: largest |estimated '
           f'- true motion| between consecutive frames (target <= {bt.JUMP_TARGET_CM:g} cm); '
@@ -371,6 +395,6 @@ def run(args: argparse.Namespace) -> int:
         print(f'orbslam3 vocabulary: {vocabulary[1]}')
     if args.out is not None:
         write_results_json(args.out / 'results.json', {
-            'benchmark': 'reference', 'methods': methods, 'rows': rows,
+            'benchmark': 'reference', 'methods': methods, 'rows': rows, 'runs': all_runs,
             'orbslam3_vocabulary': None if vocabulary is None else vocabulary[1]})
     return 0
