@@ -18,7 +18,8 @@ setup(
         ('share/' + PACKAGE + '/launch', glob('launch/*.launch.py')),
         ('share/' + PACKAGE + '/rviz', glob('rviz/*.rviz')),
     ],
-    package_data={PACKAGE + '.mapping': ['csrc/*.cpp'], PACKAGE + '.tracking': ['data/*.npz']},
+    package_data={PACKAGE + '.mapping': ['csrc/*.cpp'],
+                  PACKAGE + '.tracking': ['data/*.npz', 'csrc/*.cpp']},
     install_requires=['setuptools', 'numpy', 'pyyaml'],
     # Measured against in `mmdslam bench reference` only, never imported at run time.
     extras_require={'reference': [

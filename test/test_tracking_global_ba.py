@@ -17,30 +17,52 @@ sys.path.insert(0, str(Path(__file__).parent))
 from test_tracking_optimizer import ba_problem, perturbed_start  # noqa: E402
 
 
-def test_sparse_pose_landmark_block_gives_the_dense_solution(monkeypatch):
+def _use_w_form(monkeypatch, form):
+    """Make build_normal_equations hold W as `form`: dense, sparse, pairs (numpy) or cpp."""
+    if form == 'cpp':
+        if not optimizer.native.is_available():
+            pytest.skip(f'C++ kernels unavailable: {optimizer.native.why()}')
+        return
+    monkeypatch.setattr(optimizer.native, 'is_available', lambda: False)
+    if form in ('dense', 'sparse'):
+        monkeypatch.setattr(optimizer, '_MAX_PAIRS', -1)
+    if form == 'sparse':
+        monkeypatch.setattr(optimizer, '_DENSE_W_MAX', 0)
+
+
+@pytest.mark.parametrize('form', ['sparse', 'pairs', 'cpp'])
+def test_every_pose_landmark_block_form_gives_the_dense_solution(monkeypatch, form):
     rng = np.random.default_rng(7)
     poses, P, lines, blocks = ba_problem(rng, n_poses=6, n_points=80, n_lines=12,
                                          noise_px=1.0)
     fixed = np.zeros(len(poses), bool)
     fixed[0] = True
     start, P0, L0 = perturbed_start(rng, poses, P, lines, fixed)
-    eq_dense = optimizer.build_normal_equations(
-        start, fixed, [LandmarkGroup(P0), LandmarkGroup(L0)], blocks)
-    dense = bundle_adjust(start, fixed, [LandmarkGroup(P0), LandmarkGroup(L0)], blocks)
-    monkeypatch.setattr(optimizer, '_DENSE_W_MAX', 0)
-    eq_sparse = optimizer.build_normal_equations(
-        start, fixed, [LandmarkGroup(P0), LandmarkGroup(L0)], blocks)
-    assert all(optimizer.scipy.sparse.issparse(w) for w in eq_sparse.W)
-    for lam in (1e-4, 1.0):
-        a, b = solve_schur(eq_dense, lam), solve_schur(eq_sparse, lam)
-        np.testing.assert_allclose(a[0], b[0], rtol=1e-8, atol=1e-12)
-        for x, y in zip(a[1], b[1]):
+
+    def groups():
+        return [LandmarkGroup(P0), LandmarkGroup(L0)]
+    with monkeypatch.context() as m:
+        _use_w_form(m, 'dense')
+        eq_dense = optimizer.build_normal_equations(start, fixed, groups(), blocks)
+        assert all(isinstance(w, np.ndarray) for w in eq_dense.W)
+        dense = bundle_adjust(start, fixed, groups(), blocks)
+        ref = [solve_schur(eq_dense, lam) for lam in (1e-4, 1.0)]
+    _use_w_form(monkeypatch, form)
+    eq = optimizer.build_normal_equations(start, fixed, groups(), blocks)
+    if form == 'sparse':
+        assert all(optimizer.scipy.sparse.issparse(w) for w in eq.W)
+    else:
+        assert eq.W == [None, None] and all(c is not None for c in eq.coupling)
+    np.testing.assert_allclose(eq.Hpp, eq_dense.Hpp, rtol=1e-12, atol=1e-9)
+    for lam, (a0, a1) in zip((1e-4, 1.0), ref):
+        b0, b1 = solve_schur(eq, lam)
+        np.testing.assert_allclose(a0, b0, rtol=1e-8, atol=1e-12)
+        for x, y in zip(a1, b1):
             np.testing.assert_allclose(x, y, rtol=1e-8, atol=1e-12)
-        np.testing.assert_allclose(solve_dense(eq_sparse, lam)[0], b[0], rtol=1e-6,
-                                   atol=1e-10)
-    sparse = bundle_adjust(start, fixed, [LandmarkGroup(P0), LandmarkGroup(L0)], blocks)
-    np.testing.assert_allclose(sparse.poses_cw, dense.poses_cw, atol=1e-10)
-    assert sparse.cost_history[-1] == pytest.approx(dense.cost_history[-1], rel=1e-9)
+        np.testing.assert_allclose(solve_dense(eq, lam)[0], b0, rtol=1e-6, atol=1e-10)
+    other = bundle_adjust(start, fixed, groups(), blocks)
+    np.testing.assert_allclose(other.poses_cw, dense.poses_cw, atol=1e-10)
+    assert other.cost_history[-1] == pytest.approx(dense.cost_history[-1], rel=1e-9)
 
 
 @pytest.fixture(scope='module')

@@ -10,7 +10,9 @@ T_cw <- se3_exp(δ) @ T_cw, δ = [ρ, φ].
 Bundle adjustment eliminates the landmarks with a Schur complement: every residual ties
 one pose to at most one landmark, so the landmark block of the Hessian is block-diagonal
 and is inverted as a stack of d×d matrices; the reduced camera system is dense (local BA
-has a few tens of keyframes) and is solved by Cholesky.
+has a few tens of keyframes) and is solved by Cholesky. The landmarks' terms of it are
+summed over pairs of observations that share a landmark (`_Coupling`), and the
+per-observation blocks come from C++ kernels where they build (`native`; numpy otherwise).
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ import scipy.linalg
 import scipy.sparse
 
 from mmdslam_ros.geometry import se3_exp
+from mmdslam_ros.tracking import native
 from mmdslam_ros.tracking.robust import huber_weights, robust_cost
 
 # The evaluate callable of a residual block:
@@ -39,6 +42,10 @@ _COST_TOL = 1e-12  # stop when an accepted step lowers the cost by less than thi
 _POSE_STEP_TOL = 1e-5
 _POSE_COST_TOL = 1e-5
 _DENSE_W_MAX = 3_000_000  # entries of W above which the sparse form is faster (measured)
+# Landmark-sharing observation pairs up to which the Schur complement is summed pair by pair
+# (`_Coupling`); beyond (global BA: landmarks seen by tens of keyframes) the pair products
+# would take hundreds of MB, and the sparse products of W are used instead.
+_MAX_PAIRS = 400_000
 
 
 @dataclass
@@ -131,8 +138,20 @@ class NormalEquations:
     gp: np.ndarray  # [Kf, 6]
     Hll: list = field(default_factory=list)  # per group [Lf, d, d]
     gl: list = field(default_factory=list)  # per group [Lf, d]
-    # per group [6·Kf, d·Lf] pose-landmark block row (row 6k+i, column d·l+j)
+    # per group [6·Kf, d·Lf] pose-landmark block row (row 6k+i, column d·l+j), or None
+    # where `coupling` holds that block row as per-observation blocks instead
     W: list = field(default_factory=list)
+    # per group None or (_Coupling, B [n, 6, d]): W as the sum of one 6×d block per
+    # observation, B_o = J_pose,oᵀ Σ⁻¹ J_lm,o, at pose kp_o and landmark kl_o
+    coupling: list = field(default_factory=list)
+
+    def w_matrix(self, group: int):
+        """Return the pose-landmark block row W of a group as a matrix (sparse or dense)."""
+        if self.W[group] is not None:
+            return self.W[group]
+        structure, B = self.coupling[group]
+        return _sparse_w(([structure.kp], [structure.kl], [B]), len(self.Hpp),
+                         len(self.gl[group]), B.shape[2])
 
     def max_diagonal(self) -> float:
         """Return the largest diagonal entry of H (sets the scale of the damping)."""
@@ -149,6 +168,68 @@ def _summing_operator(rows: np.ndarray, cols: np.ndarray, shape) -> scipy.sparse
     Python loop or np.add.at; it is built once per problem and reused every iteration.
     """
     return scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=shape)
+
+
+class _Coupling:
+    """The observations tying free poses to free landmarks of one group, as Schur needs them.
+
+    Eliminating landmark l adds −B_o H_ll⁻¹ B_o'ᵀ to the reduced camera system at poses
+    (kp_o, kp_o') for every pair of its observations o, o' (W sums one B_o per
+    observation, and the product is bilinear). A landmark is seen by a few keyframes, so
+    summing over these pairs costs far less than building the dense [6·Kf, d·Lf] W (mostly
+    zeros) and multiplying with it. The C++ kernel walks the pairs landmark by landmark;
+    the numpy reference lists them all, so it serves problems up to _MAX_PAIRS pairs.
+    """
+
+    def __init__(self, kp: np.ndarray, kl: np.ndarray, Kf: int, Lf: int):
+        n = len(kp)
+        self.kp, self.kl, self.Kf = kp, kl, Kf
+        obs = np.arange(n)
+        self.to_pose = _summing_operator(kp, obs, (Kf, n))
+        self.to_lm = _summing_operator(kl, obs, (Lf, n))
+        # Observations grouped by landmark: those of l are order[start[l]:start[l + 1]].
+        self.order = np.argsort(kl, kind='stable')
+        self.start = np.searchsorted(kl[self.order], np.arange(Lf + 1))
+        self.counts = np.diff(self.start)
+        self._pairs = None
+
+    def n_pairs(self) -> int:
+        """Return how many ordered observation pairs share a landmark."""
+        return int(np.sum(self.counts.astype(np.int64) ** 2))
+
+    def pairs(self) -> tuple:
+        """Return (first [P], second [P], summing operator [Kf², P]) of all ordered pairs."""
+        if self._pairs is None:
+            counts = self.counts[self.counts > 0]
+            starts = self.start[:-1][self.counts > 0]
+            run_len = np.repeat(counts, counts)              # per grouped observation
+            first = np.repeat(np.arange(len(self.kp)), run_len)
+            within = np.arange(len(first)) - np.repeat(np.cumsum(run_len) - run_len, run_len)
+            second = np.repeat(np.repeat(starts, counts), run_len) + within
+            first, second = self.order[first], self.order[second]
+            Kf = self.Kf
+            op = _summing_operator(self.kp[first] * Kf + self.kp[second],
+                                   np.arange(len(first)), (Kf * Kf, len(first)))
+            self._pairs = (first, second, op)
+        return self._pairs
+
+    def schur_update(self, S: np.ndarray, b: np.ndarray, B: np.ndarray, Hinv: np.ndarray,
+                     gl: np.ndarray) -> None:
+        """S [6·Kf, 6·Kf] −= Σ_pairs B_o H⁻¹ B_o'ᵀ and b [6·Kf] += Σ_o B_o H⁻¹ g_l."""
+        if native.is_available():
+            native.schur_update(S, b, B, self.kp, self.start, self.order, Hinv, gl)
+            return
+        first, second, op = self.pairs()
+        Kf = self.Kf
+        Y = np.matmul(B, Hinv[self.kl])                      # [n, 6, d]
+        prods = np.matmul(Y[first], B[second].transpose(0, 2, 1))
+        S -= ((op @ prods.reshape(-1, 36)).reshape(Kf, Kf, 6, 6).transpose(0, 2, 1, 3)
+              .reshape(6 * Kf, 6 * Kf))
+        b += (self.to_pose @ np.matmul(Y, gl[self.kl][:, :, None])[:, :, 0]).reshape(-1)
+
+    def wt_times(self, B: np.ndarray, dp: np.ndarray) -> np.ndarray:
+        """Return Wᵀ Δ_poses [Lf, d]."""
+        return self.to_lm @ np.matmul(B.transpose(0, 2, 1), dp[self.kp][:, :, None])[:, :, 0]
 
 
 @dataclass
@@ -380,16 +461,30 @@ class _BAProblem:
             n = len(block)
             kp = self.pose_map[block.pose_idx]
             sel_p = np.flatnonzero(use & (kp >= 0))
-            ops = {'pose': _summing_operator(kp[sel_p], sel_p, (Kf, n))}
+            ops = {'pose': _summing_operator(kp[sel_p], sel_p, (Kf, n)), 'kp': kp}
             if block.lm_idx is not None:
                 Lf = len(self.free_lms[block.group])
                 kl = self.lm_maps[block.group][block.lm_idx]
+                ops['kl'] = kl
                 sel_l = np.flatnonzero(use & (kl >= 0))
                 sel_b = np.flatnonzero(use & (kl >= 0) & (kp >= 0))
                 ops['lm'] = _summing_operator(kl[sel_l], sel_l, (Lf, n))
                 pair = kp[sel_b] * Lf + kl[sel_b]
                 ops['pair'] = (sel_b, kp[sel_b], kl[sel_b], len(np.unique(pair)) == len(pair))
             self.ops.append(ops)
+        # Per group, the coupling observations of all its blocks in block order (the order
+        # normal_equations concatenates their B in), paired by landmark when few enough.
+        self.couplings = []
+        for gi, Lf in enumerate(len(f) for f in self.free_lms):
+            parts = [ops['pair'] for b, ops in zip(self.blocks, self.ops)
+                     if b.lm_idx is not None and b.group == gi]
+            kp = np.concatenate([p[1] for p in parts]) if parts else np.zeros(0, np.int64)
+            kl = np.concatenate([p[2] for p in parts]) if parts else np.zeros(0, np.int64)
+            coupling = _Coupling(kp, kl, Kf, Lf) if Kf and Lf else None
+            if coupling is not None and not native.is_available() and \
+                    coupling.n_pairs() > _MAX_PAIRS:
+                coupling = None
+            self.couplings.append(coupling)
 
     def normal_equations(self, lins, robust) -> NormalEquations:
         """Assemble the block normal equations at a linearisation (after `prepare`)."""
@@ -403,33 +498,30 @@ class _BAProblem:
         # on); above _DENSE_W_MAX entries W is assembled sparse instead.
         sparse_w = [Kf * len(f) * 6 * d > _DENSE_W_MAX for f, d in zip(self.free_lms, self.dims)]
         # Dense W is filled as [Kf, 6, Lf, d]: its [6·Kf, d·Lf] form is then a free view.
-        W = [([], [], []) if sp else np.zeros((Kf, 6, len(f), d))
-             for sp, f, d in zip(sparse_w, self.free_lms, self.dims)]
+        # Groups with a _Coupling collect their B blocks alone (the same list form).
+        W = [([], [], []) if sp or c is not None else np.zeros((Kf, 6, len(f), d))
+             for sp, c, f, d in zip(sparse_w, self.couplings, self.free_lms, self.dims)]
         for block, lin, use, ops in zip(self.blocks, lins, self.uses, self.ops):
             n = len(block)
             if n == 0:
                 continue
             w = _weights(block, lin, use, robust)
-            Jp = lin.J_pose
-            JpW = np.multiply(Jp.transpose(0, 2, 1), w[:, None, None],
-                              out=np.empty((n, 6, Jp.shape[1])))
-            # Per-observation blocks [[A, B], [Bᵀ, C]] as separate contiguous products: the
-            # summing operators then read them without copies.
-            Hpp += (ops['pose'] @ np.matmul(JpW, Jp).reshape(n, 36)).reshape(Kf, 6, 6)
-            gp += ops['pose'] @ np.matmul(JpW, lin.r[:, :, None])[:, :, 0]
-            if lin.J_lm is None:
-                continue
             gi = block.group
-            d = self.dims[gi]
-            Lf = len(self.free_lms[gi])
-            Jl = lin.J_lm
-            JlW = np.multiply(Jl.transpose(0, 2, 1), w[:, None, None],
-                              out=np.empty((n, d, Jl.shape[1])))
-            Hll[gi] += (ops['lm'] @ np.matmul(JlW, Jl).reshape(n, d * d)).reshape(Lf, d, d)
-            gl[gi] += ops['lm'] @ np.matmul(JlW, lin.r[:, :, None])[:, :, 0]
-            sel_b, kp_b, kl_b, unique = ops['pair']
-            B = np.matmul(JpW[sel_b], Jl[sel_b])
-            if sparse_w[gi]:
+            if native.is_available():
+                has_lm = lin.J_lm is not None
+                B = native.accumulate_block(
+                    lin.r, lin.J_pose, lin.J_lm, w, ops['kp'], ops.get('kl'), Hpp, gp,
+                    Hll[gi] if has_lm else None, gl[gi] if has_lm else None)
+                if not has_lm:
+                    continue
+                sel_b, kp_b, kl_b, unique = ops['pair']
+                B = B[sel_b]
+            else:
+                B = self._accumulate_numpy(block, lin, w, ops, Hpp, gp, Hll, gl)
+                if B is None:
+                    continue
+                sel_b, kp_b, kl_b, unique = ops['pair']
+            if sparse_w[gi] or self.couplings[gi] is not None:
                 W[gi][0].append(kp_b)
                 W[gi][1].append(kl_b)
                 W[gi][2].append(B)
@@ -437,9 +529,40 @@ class _BAProblem:
                 W[gi][kp_b, :, kl_b] += B
             else:
                 np.add.at(W[gi], (kp_b, slice(None), kl_b), B)
-        W = [_sparse_w(w, Kf, len(f), d) if sp else w.reshape(6 * Kf, len(f) * d)
-             for sp, w, f, d in zip(sparse_w, W, self.free_lms, self.dims)]
-        return NormalEquations(Hpp, gp, Hll, gl, W)
+        coupling = [None if c is None else
+                    (c, np.concatenate(w[2]) if w[2] else np.zeros((0, 6, d)))
+                    for c, w, d in zip(self.couplings, W, self.dims)]
+        W = [None if c is not None else
+             _sparse_w(w, Kf, len(f), d) if sp else w.reshape(6 * Kf, len(f) * d)
+             for c, sp, w, f, d in zip(self.couplings, sparse_w, W, self.free_lms, self.dims)]
+        return NormalEquations(Hpp, gp, Hll, gl, W, coupling)
+
+
+    def _accumulate_numpy(self, block, lin, w, ops, Hpp, gp, Hll, gl):
+        """Add one block's terms to Hpp, gp, Hll, gl; return its B [n_b, 6, d] or None.
+
+        The reference of `native.accumulate_block` (same sums, same observation order).
+        """
+        n, Kf = len(block), len(Hpp)
+        Jp = lin.J_pose
+        JpW = np.multiply(Jp.transpose(0, 2, 1), w[:, None, None],
+                          out=np.empty((n, 6, Jp.shape[1])))
+        # Per-observation blocks [[A, B], [Bᵀ, C]] as separate contiguous products: the
+        # summing operators then read them without copies.
+        Hpp += (ops['pose'] @ np.matmul(JpW, Jp).reshape(n, 36)).reshape(Kf, 6, 6)
+        gp += ops['pose'] @ np.matmul(JpW, lin.r[:, :, None])[:, :, 0]
+        if lin.J_lm is None:
+            return None
+        gi = block.group
+        d = self.dims[gi]
+        Lf = len(self.free_lms[gi])
+        Jl = lin.J_lm
+        JlW = np.multiply(Jl.transpose(0, 2, 1), w[:, None, None],
+                          out=np.empty((n, d, Jl.shape[1])))
+        Hll[gi] += (ops['lm'] @ np.matmul(JlW, Jl).reshape(n, d * d)).reshape(Lf, d, d)
+        gl[gi] += ops['lm'] @ np.matmul(JlW, lin.r[:, :, None])[:, :, 0]
+        sel_b = ops['pair'][0]
+        return np.matmul(JpW[sel_b], Jl[sel_b])
 
 
 def _sparse_w(parts, Kf: int, Lf: int, d: int) -> scipy.sparse.csr_matrix:
@@ -512,11 +635,15 @@ def solve_schur(eq: NormalEquations, lam: float):
     S = S.reshape(n, n)
     b = -eq.gp.reshape(n)
     inverses = []
-    for Hll, gl, W in zip(eq.Hll, eq.gl, eq.W):
+    couplings = eq.coupling or [None] * len(eq.gl)
+    for Hll, gl, W, coupling in zip(eq.Hll, eq.gl, eq.W, couplings):
         Lf, d = gl.shape
         Hinv = _inverse_blocks(Hll + lam * np.eye(d)) if Lf else Hll
         inverses.append(Hinv)
         if Kf == 0 or Lf == 0:
+            continue
+        if coupling is not None:
+            coupling[0].schur_update(S, b, coupling[1], Hinv, gl)
             continue
         # Y = W·Hll⁻¹, computed as (Hll⁻¹·Wᵀ)ᵀ since the blocks are symmetric.
         Y = (_block_diagonal(Hinv) @ W.T).T
@@ -532,12 +659,15 @@ def solve_schur(eq: NormalEquations, lam: float):
         dp = np.zeros(0)
     dp = dp.reshape(Kf, 6)
     dls = []
-    for Hinv, gl, W in zip(inverses, eq.gl, eq.W):
+    for Hinv, gl, W, coupling in zip(inverses, eq.gl, eq.W, couplings):
         Lf, d = gl.shape
         if Lf == 0:
             dls.append(np.zeros((0, d)))
             continue
-        rhs = -gl - np.asarray(W.T @ dp.reshape(-1)).reshape(Lf, d)
+        if coupling is not None:
+            rhs = -gl - coupling[0].wt_times(coupling[1], dp)
+        else:
+            rhs = -gl - np.asarray(W.T @ dp.reshape(-1)).reshape(Lf, d)
         dls.append(np.matmul(Hinv, rhs[:, :, None])[:, :, 0])
     return dp, dls
 
@@ -550,7 +680,8 @@ def solve_dense(eq: NormalEquations, lam: float):
     H = np.zeros((offsets[-1], offsets[-1]))
     H[:6 * Kf, :6 * Kf] = scipy.linalg.block_diag(*eq.Hpp) if Kf else 0.0
     g = np.concatenate([eq.gp.reshape(-1)] + [gl.reshape(-1) for gl in eq.gl])
-    for i, (Hll, W) in enumerate(zip(eq.Hll, eq.W)):
+    for i, Hll in enumerate(eq.Hll):
+        W = eq.w_matrix(i)
         W = W.toarray() if scipy.sparse.issparse(W) else W
         a, z = offsets[i + 1], offsets[i + 2]
         if z > a:

@@ -1,0 +1,171 @@
+"""Compiled hot loops of the tracker (paper eqs. 1-8): C++ kernels loaded with ctypes.
+
+The kernels in `csrc/` are plain C ABIs over raw float64 / int64 arrays, compiled once with
+g++ (-O3, -march=native) into a cache directory keyed by the sources, the flags and the
+CPU, as `mapping/raster_cpp.py` does for the rasteriser; no Python headers are needed and
+the build takes a few seconds at first use. Every kernel has a numpy reference in the
+module that calls it (the reference always works, and tests hold the two to each other):
+
+- `normal_equations.cpp`: the per-observation normal-equation blocks of BA and the Schur
+  complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`).
+
+Set MMDSLAM_TRACKING_CPP=0 to use the references, MMDSLAM_CACHE_DIR to move the build
+cache; without g++ or when the build fails, `is_available()` is False, `why()` says why,
+and the tracker runs on the references after one warning.
+"""
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+SOURCES = tuple(Path(__file__).with_name('csrc') / name for name in ('normal_equations.cpp',))
+# No FMA contraction: the kernels then round like the numpy references, term by term.
+FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
+_status = {'why': ''}
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+
+
+def _cpu_key() -> str:
+    # -march=native code must never load on a CPU lacking its instructions.
+    try:
+        lines = Path('/proc/cpuinfo').read_text(errors='replace').splitlines()
+    except OSError:
+        lines = []
+    found = {}
+    for line in lines:
+        key = line.split(':', 1)[0].strip()
+        if key in ('model name', 'flags', 'Features') and key not in found:
+            found[key] = line
+    return '\n'.join(found.values()) or platform.processor() + platform.machine()
+
+
+def _build() -> Path:
+    """Compile the kernels unless cached; return the shared library's path."""
+    src = b''.join(path.read_bytes() for path in SOURCES)
+    key = hashlib.sha256(src + ' '.join(FLAGS).encode() + _cpu_key().encode()).hexdigest()
+    root = os.environ.get('MMDSLAM_CACHE_DIR') or os.environ.get('XDG_CACHE_HOME')
+    base = Path(root) if root else Path.home() / '.cache'
+    lib = base / 'mmdslam_ros' / 'tracking_cpp' / key[:16] / 'mmdslam_tracking.so'
+    if lib.exists():
+        return lib
+    cxx = os.environ.get('CXX') or shutil.which('g++') or shutil.which('c++')
+    if cxx is None:
+        raise RuntimeError('no C++ compiler (g++) on PATH')
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    # Build to a temporary name and rename: a concurrent first use never sees half a file.
+    fd, tmp = tempfile.mkstemp(suffix='.so', dir=lib.parent)
+    os.close(fd)
+    try:
+        res = subprocess.run([cxx, *FLAGS, *map(str, SOURCES), '-o', tmp],
+                             capture_output=True, text=True, timeout=300)
+        if res.returncode != 0:
+            raise RuntimeError(f'{cxx} failed: {res.stderr.strip()[-2000:]}')
+        os.replace(tmp, lib)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return lib
+
+
+@functools.lru_cache(maxsize=1)
+def _library():
+    if os.environ.get('MMDSLAM_TRACKING_CPP', '1') == '0':
+        _status['why'] = 'switched off by MMDSLAM_TRACKING_CPP=0'
+        return None
+    try:
+        lib = ctypes.CDLL(str(_build()))
+    except Exception as exc:  # compiler missing, build error, unloadable library
+        _status['why'] = f'building the C++ tracking kernels failed: {exc}'
+        warnings.warn(f'C++ tracking kernels unavailable, using numpy: {_status["why"]}',
+                      RuntimeWarning, stacklevel=3)
+        return None
+    lib.ne_accumulate.restype = None
+    lib.ne_accumulate.argtypes = [_I, _I, _I] + [_P] * 11
+    lib.ne_schur.restype = ctypes.c_int
+    lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
+    _status['why'] = ''
+    return lib
+
+
+def is_available() -> bool:
+    """Return True when the C++ kernels are built (compiling them on the first call)."""
+    return _library() is not None
+
+
+def why() -> str:
+    """Return why the C++ kernels are unavailable ('' when they are available)."""
+    _library()
+    return _status['why']
+
+
+def _ptr(a: np.ndarray | None):
+    return None if a is None else a.ctypes.data
+
+
+def _f64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def _i64(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.int64)
+
+
+def accumulate_block(r, J_pose, J_lm, w, kp, kl, Hpp, gp, Hll, gl) -> np.ndarray:
+    """Add one block's normal-equation terms in place; return its coupling blocks B.
+
+    Args:
+        r: [n, m] residuals; J_pose: [n, m, 6]; J_lm: [n, m, d] or None.
+        w: [n] weights (0 = not used); kp: [n] free pose index or -1; kl: [n] free
+            landmark index or -1 (ignored without J_lm).
+        Hpp [Kf, 6, 6], gp [Kf, 6], Hll [Lf, d, d], gl [Lf, d]: C-contiguous float64,
+            added to.
+
+    Returns:
+        B [n, 6, d] = J_poseᵀ w J_lm where both are free (zeros elsewhere; [n, 6, 0] without
+        landmarks).
+    """
+    n, m = r.shape
+    if m > 8:
+        raise ValueError(f'accumulate_block takes residuals of at most 8 rows, got {m}')
+    d = 0 if J_lm is None else J_lm.shape[2]
+    B = np.zeros((n, 6, d))
+    r, J_pose, w = _f64(r), _f64(J_pose), _f64(w)
+    J_lm = None if J_lm is None else _f64(J_lm)
+    kp = _i64(kp)
+    kl = _i64(kl) if d else None
+    _library().ne_accumulate(n, m, d, _ptr(r), _ptr(J_pose), _ptr(J_lm), _ptr(w), _ptr(kp),
+                             _ptr(kl), _ptr(Hpp), _ptr(gp), _ptr(Hll), _ptr(gl), _ptr(B))
+    return B
+
+
+def schur_update(S, b, B, kp, start, obs, Hinv, gl) -> None:
+    """Subtract the landmarks' Schur terms from S and add theirs to b, in place.
+
+    S [6·Kf, 6·Kf] -= Σ_l Σ_(o,o') B_o H_l⁻¹ B_o'ᵀ and b [6·Kf] += Σ_o B_o H_l⁻¹ g_l.
+
+    Args:
+        S, b: C-contiguous float64 reduced camera system and right-hand side.
+        B: [n, 6, d] coupling blocks at free poses kp [n].
+        start, obs: the observations of landmark l are obs[start[l]:start[l + 1]].
+        Hinv: [Lf, d, d] inverted damped landmark blocks; gl: [Lf, d].
+    """
+    Lf, d = gl.shape
+    if not (S.flags.c_contiguous and b.flags.c_contiguous and S.dtype == b.dtype == np.float64):
+        raise ValueError('schur_update needs C-contiguous float64 S and b')
+    B, Hinv, gl = _f64(B), _f64(Hinv), _f64(gl)
+    kp, start, obs = _i64(kp), _i64(start), _i64(obs)
+    Y = np.empty_like(B)
+    if _library().ne_schur(Lf, d, len(S) // 6, _ptr(B), _ptr(kp), _ptr(start), _ptr(obs),
+                           _ptr(Hinv), _ptr(gl), _ptr(S), _ptr(b), _ptr(Y)):
+        raise ValueError(f'schur_update takes landmarks of dimension 3 or 6, got {d}')

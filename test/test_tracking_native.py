@@ -1,0 +1,115 @@
+"""The tracker's C++ kernels against their numpy references (tracking/native.py)."""
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mmdslam_ros.tracking import native, optimizer
+
+needs_cpp = pytest.mark.skipif(not native.is_available(),
+                               reason=f'C++ kernels unavailable: {native.why()}')
+
+
+class _Block:
+    def __init__(self, n, group):
+        self.group = group
+        self.n = n
+
+    def __len__(self):
+        return self.n
+
+
+def _random_block(rng, n, m, d, Kf, Lf):
+    r = rng.normal(size=(n, m))
+    Jp = rng.normal(size=(n, m, 6))
+    Jl = None if d == 0 else rng.normal(size=(n, m, d))
+    w = rng.uniform(0.1, 2.0, n)
+    use = rng.random(n) < 0.8
+    w[~use] = 0.0
+    kp = rng.integers(-1, Kf, n)          # -1: a fixed pose
+    kl = rng.integers(-1, Lf, n)          # -1: a fixed landmark
+    return r, Jp, Jl, w, use, kp, kl
+
+
+@needs_cpp
+@pytest.mark.parametrize('m, d', [(2, 3), (3, 3), (2, 6), (3, 0)])
+def test_accumulate_block_matches_numpy(m, d):
+    rng = np.random.default_rng(m * 10 + d)
+    n, Kf, Lf = 300, 4, 50
+    r, Jp, Jl, w, use, kp, kl = _random_block(rng, n, m, d, Kf, Lf)
+    # The numpy reference reads the problem's summing operators, built as `prepare` does.
+    problem = optimizer._BAProblem.__new__(optimizer._BAProblem)
+    problem.dims = [max(d, 1)]
+    problem.free_lms = [np.arange(Lf)]
+    sel_p = np.flatnonzero(use & (kp >= 0))
+    sel_l = np.flatnonzero(use & (kl >= 0))
+    sel_b = np.flatnonzero(use & (kl >= 0) & (kp >= 0))
+    ops = {'pose': optimizer._summing_operator(kp[sel_p], sel_p, (Kf, n)),
+           'lm': optimizer._summing_operator(kl[sel_l], sel_l, (Lf, n)),
+           'pair': (sel_b,)}
+    lin = optimizer._Linearization(r, Jp, Jl, np.zeros(n))
+    ref = [np.zeros((Kf, 6, 6)), np.zeros((Kf, 6)), [np.zeros((Lf, max(d, 1), max(d, 1)))],
+           [np.zeros((Lf, max(d, 1)))]]
+    B_ref = problem._accumulate_numpy(_Block(n, 0), lin, w, ops, *ref)
+    out = [np.zeros_like(ref[0]), np.zeros_like(ref[1]), np.zeros_like(ref[2][0]),
+           np.zeros_like(ref[3][0])]
+    B = native.accumulate_block(r, Jp, Jl, w, kp, kl if d else None, *out)
+    np.testing.assert_allclose(out[0], ref[0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[1], ref[1], rtol=1e-12, atol=1e-12)
+    if d == 0:
+        assert B_ref is None and B.shape == (n, 6, 0)
+        return
+    np.testing.assert_allclose(out[2], ref[2][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(out[3], ref[3][0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(B[sel_b], B_ref, rtol=1e-12, atol=1e-12)
+
+
+@needs_cpp
+@pytest.mark.parametrize('d', [3, 6])
+def test_schur_update_matches_numpy_pairs(monkeypatch, d):
+    rng = np.random.default_rng(d)
+    n, Kf, Lf = 400, 5, 60
+    kp = rng.integers(0, Kf, n)
+    kl = rng.integers(0, Lf, n)
+    kl[:3] = 7                            # one landmark seen three times from one pose
+    kp[:3] = 2
+    B = rng.normal(size=(n, 6, d))
+    A = rng.normal(size=(Lf, d, d))
+    Hinv = A @ A.transpose(0, 2, 1) + np.eye(d)
+    gl = rng.normal(size=(Lf, d))
+    coupling = optimizer._Coupling(kp, kl, Kf, Lf)
+    S0 = rng.normal(size=(6 * Kf, 6 * Kf))
+    b0 = rng.normal(size=6 * Kf)
+    S, b = S0.copy(), b0.copy()
+    coupling.schur_update(S, b, B, Hinv, gl)
+    monkeypatch.setattr(native, 'is_available', lambda: False)
+    S_ref, b_ref = S0.copy(), b0.copy()
+    coupling.schur_update(S_ref, b_ref, B, Hinv, gl)
+    # Both against the definition, landmark by landmark.
+    S_def, b_def = S0.copy(), b0.copy()
+    for o in range(n):
+        Y = B[o] @ Hinv[kl[o]]
+        b_def[6 * kp[o]:6 * kp[o] + 6] += Y @ gl[kl[o]]
+        for o2 in np.flatnonzero(kl == kl[o]):
+            S_def[6 * kp[o]:6 * kp[o] + 6, 6 * kp[o2]:6 * kp[o2] + 6] -= Y @ B[o2].T
+    for got in ((S, b), (S_ref, b_ref)):
+        np.testing.assert_allclose(got[0], S_def, rtol=1e-10, atol=1e-9)
+        np.testing.assert_allclose(got[1], b_def, rtol=1e-10, atol=1e-9)
+
+
+def test_switched_off_and_missing_compiler_fall_back_to_numpy(tmp_path):
+    code = ('import warnings, numpy as np\n'
+            'from mmdslam_ros.tracking import native\n'
+            'with warnings.catch_warnings(record=True) as w:\n'
+            '    warnings.simplefilter("always")\n'
+            '    print(native.is_available(), repr(native.why()), len(w))\n')
+    env = dict(os.environ, MMDSLAM_CACHE_DIR=str(tmp_path), MMDSLAM_TRACKING_CPP='0')
+    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.startswith('False') and 'MMDSLAM_TRACKING_CPP=0' in out
+    env.update(MMDSLAM_TRACKING_CPP='1', CXX=str(tmp_path / 'no-such-g++'))
+    out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.startswith('False') and 'failed' in out and out.strip().endswith('1')
