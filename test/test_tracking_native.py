@@ -113,3 +113,27 @@ def test_switched_off_and_missing_compiler_fall_back_to_numpy(tmp_path):
     out = subprocess.run([sys.executable, '-c', code], env=env, capture_output=True,
                          text=True, check=True).stdout
     assert out.startswith('False') and 'failed' in out and out.strip().endswith('1')
+
+
+@needs_cpp
+@pytest.mark.parametrize('radius', [4.0, 15.0, 'per-point'])
+def test_match_by_projection_grid_kernel_matches_the_kd_tree(monkeypatch, radius):
+    from mmdslam_ros.tracking import matching
+    rng = np.random.default_rng(3)
+    N, L = 600, 900
+    uv_feat = rng.uniform([0, 0], [640, 480], (N, 2))
+    uv_feat[:40] = uv_feat[0] + rng.normal(0, 2.0, (40, 2))   # > k keypoints in one radius
+    desc_feat = rng.integers(0, 256, (N, 32), dtype=np.uint8)
+    desc_feat[1:6] = desc_feat[0]                               # equal distances: ties
+    src = rng.integers(0, N, L)
+    uv_pred = uv_feat[src] + rng.normal(0, 3.0, (L, 2))
+    desc_map = desc_feat[src].copy()
+    flip = rng.integers(0, 32, (L, 6))                          # a few changed bytes each
+    desc_map[np.arange(L)[:, None], flip] ^= rng.integers(0, 256, (L, 6), dtype=np.uint8)
+    r = rng.uniform(2.0, 20.0, L) if radius == 'per-point' else radius
+    got = matching.match_by_projection(uv_pred, desc_map, uv_feat, desc_feat, r, 60, 0.9)
+    monkeypatch.setattr(native, 'is_available', lambda: False)
+    ref = matching.match_by_projection(uv_pred, desc_map, uv_feat, desc_feat, r, 60, 0.9)
+    assert len(ref[0]) > 100
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(a, b)

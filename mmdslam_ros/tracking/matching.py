@@ -2,7 +2,8 @@
 
 ORB points are matched by projection: each map point is compared only with keypoints
 near where the predicted pose projects it (a k-d tree gives the candidates, Hamming
-distances are computed for all candidates at once). LBD lines are matched against
+distances are computed for all candidates at once; the C++ kernel of `native` does the
+same from a grid of keypoint cells). LBD lines are matched against
 predicted segments with angle and distance checks. Brute-force matching (cv2) serves
 relocalisation, where no pose prediction exists.
 """
@@ -11,6 +12,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
+
+from mmdslam_ros.tracking import native
 
 
 def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -61,6 +64,11 @@ def match_by_projection(uv_pred: np.ndarray, desc_map: np.ndarray, uv_feat: np.n
     if L == 0 or N == 0:
         return empty
     radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (L,))
+    if tree is None and native.is_available():
+        qi, ti, dist = native.match_projection(uv_pred, desc_map, radius, uv_feat, desc_feat,
+                                               k, max_dist, ratio)
+        keep = resolve_conflicts(qi, ti, dist)
+        return qi[keep], ti[keep], dist[keep]
     tree = tree if tree is not None else cKDTree(uv_feat)
     k = min(k, N)
     d_px, idx = tree.query(uv_pred, k=k, distance_upper_bound=float(radius.max()))

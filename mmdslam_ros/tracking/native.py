@@ -7,7 +7,9 @@ the build takes a few seconds at first use. Every kernel has a numpy reference i
 module that calls it (the reference always works, and tests hold the two to each other):
 
 - `normal_equations.cpp`: the per-observation normal-equation blocks of BA and the Schur
-  complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`).
+  complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`);
+- `match_projection.cpp`: map points matched to keypoints around their projections, from
+  a grid of keypoint cells (reference: the k-d tree of `matching.match_by_projection`).
 
 Set MMDSLAM_TRACKING_CPP=0 to use the references, MMDSLAM_CACHE_DIR to move the build
 cache; without g++ or when the build fails, `is_available()` is False, `why()` says why,
@@ -28,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-SOURCES = tuple(Path(__file__).with_name('csrc') / name for name in ('normal_equations.cpp',))
+SOURCES = tuple(Path(__file__).with_name('csrc') / name
+                for name in ('normal_equations.cpp', 'match_projection.cpp'))
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
 _status = {'why': ''}
@@ -92,6 +95,9 @@ def _library():
         return None
     lib.ne_accumulate.restype = None
     lib.ne_accumulate.argtypes = [_I, _I, _I] + [_P] * 11
+    lib.match_projection.restype = _I
+    lib.match_projection.argtypes = [_I, _P, _P, _P, _I, _P, _P, _I, _I, ctypes.c_double,
+                                     _P, _P, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -169,3 +175,26 @@ def schur_update(S, b, B, kp, start, obs, Hinv, gl) -> None:
     if _library().ne_schur(Lf, d, len(S) // 6, _ptr(B), _ptr(kp), _ptr(start), _ptr(obs),
                            _ptr(Hinv), _ptr(gl), _ptr(S), _ptr(b), _ptr(Y)):
         raise ValueError(f'schur_update takes landmarks of dimension 3 or 6, got {d}')
+
+
+def match_projection(uv_pred, desc_map, radius, uv_feat, desc_feat, k: int, max_dist: int,
+                     ratio: float) -> tuple:
+    """Return (map indices [K], keypoint indices [K], Hamming distances [K]) before conflicts.
+
+    The accepted matches of `matching.match_by_projection` before `resolve_conflicts`: per
+    map point the best of its k nearest keypoints inside its radius, by descriptor
+    distance, if it is within max_dist and below ratio x the second best.
+    """
+    L = len(uv_pred)
+    uv_pred, radius, uv_feat = _f64(uv_pred), _f64(radius), _f64(uv_feat)
+    desc_map = np.ascontiguousarray(desc_map, dtype=np.uint8)
+    desc_feat = np.ascontiguousarray(desc_feat, dtype=np.uint8)
+    if desc_map.shape[1:] != (32,) or desc_feat.shape[1:] != (32,):
+        raise ValueError('match_projection takes 32-byte descriptors')
+    q, t, d = (np.empty(L, np.int64) for _ in range(3))
+    n = _library().match_projection(L, _ptr(uv_pred), _ptr(desc_map), _ptr(radius),
+                                    len(uv_feat), _ptr(uv_feat), _ptr(desc_feat), k,
+                                    max_dist, float(ratio), _ptr(q), _ptr(t), _ptr(d))
+    if n < 0:
+        raise ValueError(f'match_projection takes 1 <= k <= 64 candidates, got {k}')
+    return q[:n], t[:n], d[:n]
