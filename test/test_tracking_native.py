@@ -137,3 +137,66 @@ def test_match_by_projection_grid_kernel_matches_the_kd_tree(monkeypatch, radius
     assert len(ref[0]) > 100
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(a, b)
+
+
+def _factor_case(rng, n=200, K=3):
+    from mmdslam_ros.geometry import se3_exp
+    poses = np.stack([se3_exp(rng.normal(0, 0.1, 6)) for _ in range(K)])
+    pose_idx = rng.integers(0, K, n)
+    L = 150
+    lm_idx = rng.integers(0, L, n)
+    P = rng.uniform([-1, -1, 1], [1, 1, 4], (L, 3))
+    P[:5] = [0.0, 0.0, -2.0]                  # behind every camera: NaN rows
+    Q = P + rng.normal(0, 0.3, (L, 3))
+    return poses, pose_idx, P, np.hstack([P, Q]), lm_idx
+
+
+def _assert_same(got, ref):
+    for a, b in zip(got, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
+
+
+@needs_cpp
+@pytest.mark.parametrize('kind', ['point_2d', 'point_rgbd', 'point_rgbd_whitened',
+                                  'line_2d', 'line_3d'])
+def test_factor_kernels_match_the_numpy_factors(kind):
+    from mmdslam_ros.tracking import factors
+    rng = np.random.default_rng(len(kind))
+    poses, pose_idx, P, L, lm_idx = _factor_case(rng)
+    n, cam = len(pose_idx), (500.0, 510.0, 320.0, 240.0)
+    T = poses[pose_idx]
+    if kind.startswith('point'):
+        obs = rng.uniform(0, 600, (n, 3 if 'rgbd' in kind else 2))
+        scale = rng.uniform(0.5, 2.0, n) if 'whitened' in kind else None
+        fn = factors.point_rgbd if 'rgbd' in kind else factors.point_2d
+        ref = list(fn(T, P[lm_idx], obs, *cam, *((40.0,) if 'rgbd' in kind else ())))
+        if scale is not None:
+            for a in ref:
+                a[:, 2] = (a[:, 2] - a[:, 0]) * (scale if a.ndim == 2 else scale[:, None])
+        got = native.point_factor(poses, pose_idx, P, lm_idx, obs, *cam, 40.0, scale)
+        # Pose-only form: one pose, landmarks given row by row.
+        one = native.point_factor(poses[:1], None, P[lm_idx], None, obs, *cam, 40.0, scale,
+                                  with_landmarks=False)
+        ref_one = list(fn(poses[0], P[lm_idx], obs, *cam, *((40.0,) if 'rgbd' in kind else ())))
+        if scale is not None:
+            for a in ref_one:
+                a[:, 2] = (a[:, 2] - a[:, 0]) * (scale if a.ndim == 2 else scale[:, None])
+        _assert_same(one[:2], ref_one[:2])
+        assert one[2] is None
+    elif kind == 'line_2d':
+        seg = rng.uniform(0, 600, (n, 4))
+        coeffs = factors.line_coefficients(seg[:, :2], seg[:, 2:])
+        r, Jp, JP, JQ = factors.line_2d(T, L[lm_idx, :3], L[lm_idx, 3:], coeffs, *cam)
+        ref = (r, Jp, np.concatenate([JP, JQ], axis=2))
+        got = native.line_2d_factor(poses, pose_idx, L, lm_idx, coeffs, *cam)
+    else:
+        Bp = rng.uniform([-1, -1, 1], [1, 1, 4], (n, 3))
+        Bq = Bp + rng.normal(0, 0.3, (n, 3))
+        r, Jp, JP, JQ = factors.line_3d(T, L[lm_idx, :3], L[lm_idx, 3:], Bp, Bq, 0.5)
+        ref = (r, Jp, np.concatenate([JP, JQ], axis=2))
+        got = native.line_3d_factor(poses, pose_idx, L, lm_idx, Bp, Bq, 0.5, factors.LINE_3D_EPS)
+        Bq[7] = Bp[7]
+        with pytest.raises(ValueError, match='degenerate'):
+            native.line_3d_factor(poses, pose_idx, L, lm_idx, Bp, Bq, 0.5, 1e-3)
+    assert np.isnan(got[0]).any() == np.isnan(ref[0]).any()
+    _assert_same(got, ref)

@@ -15,7 +15,7 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import transform_points
-from mmdslam_ros.tracking import factors
+from mmdslam_ros.tracking import factors, native
 from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.features import LineFeatures, PointFeatures
 from mmdslam_ros.tracking.optimizer import (
@@ -123,11 +123,15 @@ def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf, row_scale=None):
     extra = () if bf is None else (bf,)
 
     def evaluate(poses, landmarks):
-        T = _pose_rows(poses, pose_idx)
-        P = P_fixed if lm_idx is None else landmarks[lm_idx]
         if len(obs) == 0:
             m = obs.shape[1] if obs.ndim == 2 else 2
             return np.zeros((0, m)), np.zeros((0, m, 6)), np.zeros((0, m, 3))
+        if native.is_available():
+            return native.point_factor(poses, pose_idx, P_fixed if lm_idx is None else
+                                       landmarks, lm_idx, obs, cam.fx, cam.fy, cam.cx, cam.cy,
+                                       bf or 0.0, row_scale, with_landmarks=lm_idx is not None)
+        T = _pose_rows(poses, pose_idx)
+        P = P_fixed if lm_idx is None else landmarks[lm_idx]
         r, J_pose, J_P = fn(T, P, obs, cam.fx, cam.fy, cam.cx, cam.cy, *extra)
         if row_scale is not None:
             # Whiten eq. 2 under its full covariance: u_r shares the keypoint error of u,
@@ -158,9 +162,16 @@ def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
     def wrap(r, J_pose, J_P, J_Q):
         return r, J_pose, (None if lm_idx is None else np.concatenate([J_P, J_Q], axis=2))
 
+    # Pose-only: the fixed endpoints as the [P, Q] rows the C++ factors read.
+    fixed_PQ = np.hstack([L_P, L_Q]) if lm_idx is None and n else None
+
     def eval_2d(poses, landmarks):
         if n == 0:
             return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
+        if native.is_available():
+            return native.line_2d_factor(poses, pi, fixed_PQ if lm_idx is None else landmarks,
+                                         lm_idx, coeffs, cam.fx, cam.fy, cam.cx, cam.cy,
+                                         with_landmarks=lm_idx is not None)
         P, Q = endpoints(landmarks)
         return wrap(*factors.line_2d(_pose_rows(poses, pi), P, Q, coeffs, cam.fx, cam.fy,
                                      cam.cx, cam.cy))
@@ -168,6 +179,10 @@ def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
     def eval_3d(poses, landmarks):
         if n == 0:
             return np.zeros((0, 2)), np.zeros((0, 2, 6)), np.zeros((0, 2, 6))
+        if native.is_available():
+            return native.line_3d_factor(poses, pi, fixed_PQ if lm_idx is None else landmarks,
+                                         lm_idx, Bp, Bq, cfg.line_omega, factors.LINE_3D_EPS,
+                                         with_landmarks=lm_idx is not None)
         P, Q = endpoints(landmarks)
         return wrap(*factors.line_3d(_pose_rows(poses, pi), P, Q, Bp, Bq, cfg.line_omega))
 

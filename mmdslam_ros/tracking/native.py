@@ -8,6 +8,8 @@ module that calls it (the reference always works, and tests hold the two to each
 
 - `normal_equations.cpp`: the per-observation normal-equation blocks of BA and the Schur
   complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`);
+- `factors.cpp`: the point and line residuals with their Jacobians (eqs. 1-6; reference:
+  the functions of `factors`);
 - `match_projection.cpp`: map points matched to keypoints around their projections, from
   a grid of keypoint cells (reference: the k-d tree of `matching.match_by_projection`).
 
@@ -31,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
-                for name in ('normal_equations.cpp', 'match_projection.cpp'))
+                for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp'))
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
 _status = {'why': ''}
@@ -98,6 +100,14 @@ def _library():
     lib.match_projection.restype = _I
     lib.match_projection.argtypes = [_I, _P, _P, _P, _I, _P, _P, _I, _I, ctypes.c_double,
                                      _P, _P, _P]
+    lib.factor_point.restype = None
+    lib.factor_point.argtypes = [_I, ctypes.c_int, _P, _P, _P, _P, _P] + \
+        [ctypes.c_double] * 5 + [_P] * 4
+    lib.factor_line_2d.restype = None
+    lib.factor_line_2d.argtypes = [_I, _P, _P, _P, _P, _P] + [ctypes.c_double] * 4 + [_P] * 3
+    lib.factor_line_3d.restype = _I
+    lib.factor_line_3d.argtypes = [_I, _P, _P, _P, _P, _P, _P, ctypes.c_double,
+                                   ctypes.c_double, _P, _P, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -198,3 +208,77 @@ def match_projection(uv_pred, desc_map, radius, uv_feat, desc_feat, k: int, max_
     if n < 0:
         raise ValueError(f'match_projection takes 1 <= k <= 64 candidates, got {k}')
     return q[:n], t[:n], d[:n]
+
+
+def _factor_inputs(poses, pose_idx, landmarks, lm_idx, n):
+    poses = _f64(poses).reshape(-1, 4, 4)
+    pose_idx = np.zeros(n, np.int64) if len(poses) == 1 and pose_idx is None else \
+        _i64(pose_idx)
+    return poses, pose_idx, _f64(landmarks), None if lm_idx is None else _i64(lm_idx)
+
+
+def point_factor(poses, pose_idx, P, lm_idx, obs, fx, fy, cx, cy, bf=0.0, row_scale=None,
+                 with_landmarks=True) -> tuple:
+    """Evaluate eq. 1 (obs [n, 2]) or eq. 2 (obs [n, 3] = [u, v, u - bf/d]).
+
+    Args:
+        poses: [K, 4, 4] T_cw; pose_idx: [n] pose of each observation (None with one pose).
+        P: [L, 3] points, row lm_idx[i] for observation i (lm_idx None: row i).
+        row_scale: [n] or None; eq. 2's third row becomes (r2 - r0) * row_scale, the
+            whitening of `ba_problem.point_blocks`.
+
+    Returns:
+        (r [n, m], J_pose [n, m, 6], J_P [n, m, 3] or None); as `factors.point_2d` /
+        `factors.point_rgbd`.
+    """
+    obs = _f64(obs)
+    n, m = obs.shape
+    poses, pose_idx, P, lm_idx = _factor_inputs(poses, pose_idx, P, lm_idx, n)
+    rs = None if row_scale is None else _f64(row_scale)
+    r, J_pose = np.empty((n, m)), np.empty((n, m, 6))
+    J_P = np.empty((n, m, 3)) if with_landmarks else None
+    _library().factor_point(n, int(m == 3), _ptr(poses), _ptr(pose_idx), _ptr(P), _ptr(lm_idx),
+                            _ptr(obs), fx, fy, cx, cy, bf, _ptr(rs), _ptr(r), _ptr(J_pose),
+                            _ptr(J_P))
+    return r, J_pose, J_P
+
+
+def line_2d_factor(poses, pose_idx, L, lm_idx, lines, fx, fy, cx, cy,
+                   with_landmarks=True) -> tuple:
+    """Evaluate eq. 3 for lines L [., 6] = [P, Q] observed as image lines [n, 3].
+
+    Returns:
+        (r [n, 2], J_pose [n, 2, 6], J_L [n, 2, 6] or None); J_L = [J_P, J_Q] of
+        `factors.line_2d`.
+    """
+    lines = _f64(lines)
+    n = len(lines)
+    poses, pose_idx, L, lm_idx = _factor_inputs(poses, pose_idx, L, lm_idx, n)
+    r, J_pose = np.empty((n, 2)), np.empty((n, 2, 6))
+    J_L = np.empty((n, 2, 6)) if with_landmarks else None
+    _library().factor_line_2d(n, _ptr(poses), _ptr(pose_idx), _ptr(L), _ptr(lm_idx),
+                              _ptr(lines), fx, fy, cx, cy, _ptr(r), _ptr(J_pose), _ptr(J_L))
+    return r, J_pose, J_L
+
+
+def line_3d_factor(poses, pose_idx, L, lm_idx, Bp, Bq, omega, eps,
+                   with_landmarks=True) -> tuple:
+    """Evaluate eqs. 4-6 for lines L [., 6] = [P, Q] against back-projections Bp, Bq [n, 3].
+
+    Returns:
+        (r [n, 2], J_pose [n, 2, 6], J_L [n, 2, 6] or None), as `factors.line_3d`.
+
+    Raises:
+        ValueError: a degenerate back-projected segment (Bp == Bq), as `factors.line_3d`.
+    """
+    Bp, Bq = _f64(Bp), _f64(Bq)
+    n = len(Bp)
+    poses, pose_idx, L, lm_idx = _factor_inputs(poses, pose_idx, L, lm_idx, n)
+    r, J_pose = np.empty((n, 2)), np.empty((n, 2, 6))
+    J_L = np.empty((n, 2, 6)) if with_landmarks else None
+    bad = _library().factor_line_3d(n, _ptr(poses), _ptr(pose_idx), _ptr(L), _ptr(lm_idx),
+                                    _ptr(Bp), _ptr(Bq), omega, eps, _ptr(r), _ptr(J_pose),
+                                    _ptr(J_L))
+    if bad:
+        raise ValueError('line_3d got degenerate back-projected segments (Bp == Bq)')
+    return r, J_pose, J_L
