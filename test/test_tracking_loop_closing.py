@@ -179,3 +179,26 @@ def test_vocabulary_path_loads_a_trained_vocabulary_and_a_bad_one_is_named(seq, 
             assert tracker.track(seq[0]) is not None
         finally:
             tracker.close()
+
+
+def test_database_scores_equal_bow_score_and_query_ranks_by_them():
+    from mmdslam_ros.tracking.place_recognition import bow_score
+    rng = np.random.default_rng(4)
+
+    def vector(n):
+        ids = rng.choice(1500, n, replace=False)
+        w = rng.random(n)
+        return dict(zip(ids.tolist(), (w / w.sum()).tolist()))
+    db = KeyframeDatabase()
+    stored = {k: vector(int(rng.integers(1, 700))) for k in range(40)}
+    stored[40] = {}                                  # a keyframe without words
+    for k, v in stored.items():
+        db.add(k, v)
+    q = vector(600)
+    got = db.scores(q, list(stored))
+    ref = [bow_score(q, v) for v in stored.values()]
+    np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-15)
+    top = db.query(q, 5, exclude={3})
+    expect = sorted(((s, k) for k, s in zip(stored, ref) if k != 3 and s > 0), reverse=True)
+    assert [k for k, _ in top] == [k for _, k in expect[:5]]
+    np.testing.assert_allclose([s for _, s in top], [s for s, _ in expect[:5]], rtol=1e-12)

@@ -200,3 +200,26 @@ def test_factor_kernels_match_the_numpy_factors(kind):
             native.line_3d_factor(poses, pose_idx, L, lm_idx, Bp, Bq, 0.5, 1e-3)
     assert np.isnan(got[0]).any() == np.isnan(ref[0]).any()
     _assert_same(got, ref)
+
+
+@needs_cpp
+def test_robust_depth_kernel_matches_numpy(monkeypatch):
+    from mmdslam_ros.tracking import features
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[:120, :160]
+    depth = (1.5 + 0.004 * xx + 0.002 * yy + rng.normal(0, 0.002, xx.shape)).astype(np.float32)
+    depth[:, 80:] += 1.0                                     # an edge: refused near it
+    depth[rng.random(depth.shape) < 0.2] = 0.0               # holes
+    depth[:30, :30] = 0.0                                    # no depth at all
+    depth[60:64, 100:104] = 2.0                              # flat: accepted
+    # Half-pixel positions too: the window's centre rounds half to even, as np.rint.
+    halves = np.floor(rng.uniform(10, 110, (50, 2))) + 0.5
+    uv = np.vstack([rng.uniform(-5, 165, (400, 2)) * [1, 0.75], halves,
+                    [[101.5, 61.5], [102.5, 62.5], [0.0, 0.0], [159.0, 119.0]]])
+    for radius, jump in ((4, 0.04), (2, 0.5), (1, 10.0)):
+        got = features.robust_depth(depth, uv, radius, jump)
+        with monkeypatch.context() as m:
+            m.setattr(native, 'is_available', lambda: False)
+            ref = features.robust_depth(depth, uv, radius, jump)
+        assert np.count_nonzero(ref) > 20 and np.count_nonzero(ref == 0) > 20
+        np.testing.assert_array_equal(got, ref)

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.tracking import native
 from mmdslam_ros.tracking.config import FeatureConfig
 
 
@@ -121,6 +122,8 @@ def robust_depth(depth: np.ndarray, uv: np.ndarray, radius: int = 2,
     """
     if radius <= 0 or len(uv) == 0:
         return sample_depth(depth, uv)
+    if depth.dtype == np.float32 and native.is_available():
+        return native.robust_depth(depth, uv, radius, max_jump)
     h, w = depth.shape
     offs = np.arange(-radius, radius + 1)
     u = np.rint(uv[:, 0]).astype(np.int64)
@@ -226,7 +229,7 @@ class FeatureExtractor:
         if desc is None or len(kps) == 0:
             return PointFeatures(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0),
                                  np.zeros(0), np.zeros((0, 32), np.uint8), np.zeros(0))
-        uv = np.array([k.pt for k in kps], dtype=np.float64)
+        uv = cv2.KeyPoint_convert(kps).astype(np.float64)
         response = np.array([k.response for k in kps])
         octave = np.array([k.octave for k in kps], dtype=np.int64)
         angle = np.array([k.angle for k in kps])

@@ -48,7 +48,7 @@ from mmdslam_ros.tracking.global_ba import (
 )
 from mmdslam_ros.tracking.landmarks import Map, MapKeyframe
 from mmdslam_ros.tracking.matching import match_brute_force, match_by_projection, match_lines
-from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary, bow_score
+from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary
 from mmdslam_ros.tracking.pose_graph import PoseGraph, isotropic_info, optimize_pose_graph
 
 _COVIS_EDGE_MIN = 100     # shared points that make a covisibility edge (ORB-SLAM's value)
@@ -160,9 +160,8 @@ class LoopCloser:
         with self.map.lock:
             neighbours = self.map.covisible(kf.id, 30)
         exclude = set(neighbours) | {i for i in self.db.vectors if i > kf.id - cfg.loop_min_gap}
-        close = [bow_score(bow, self.db.vectors[n]) for n in neighbours[1:11]
-                 if n in self.db.vectors]
-        min_score = max(cfg.loop_min_score, min(close) if close else 0.0)
+        close = self.db.scores(bow, [n for n in neighbours[1:11] if n in self.db.vectors])
+        min_score = max(cfg.loop_min_score, float(close.min()) if len(close) else 0.0)
         found = self.db.query(bow, cfg.loop_candidates, exclude, min_score)
         groups, consistent = [], []
         for cand, _ in found:

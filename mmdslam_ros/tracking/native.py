@@ -10,6 +10,8 @@ module that calls it (the reference always works, and tests hold the two to each
   complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`);
 - `factors.cpp`: the point and line residuals with their Jacobians (eqs. 1-6; reference:
   the functions of `factors`);
+- `robust_depth.cpp`: keypoint depths from their windows (reference:
+  `features.robust_depth`);
 - `match_projection.cpp`: map points matched to keypoints around their projections, from
   a grid of keypoint cells (reference: the k-d tree of `matching.match_by_projection`).
 
@@ -33,7 +35,8 @@ from pathlib import Path
 import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
-                for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp'))
+                for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
+                             'robust_depth.cpp'))
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
 _status = {'why': ''}
@@ -108,6 +111,8 @@ def _library():
     lib.factor_line_3d.restype = _I
     lib.factor_line_3d.argtypes = [_I, _P, _P, _P, _P, _P, _P, ctypes.c_double,
                                    ctypes.c_double, _P, _P, _P]
+    lib.robust_depth.restype = None
+    lib.robust_depth.argtypes = [_I, _I, _P, _I, _P, _I, ctypes.c_double, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -282,3 +287,15 @@ def line_3d_factor(poses, pose_idx, L, lm_idx, Bp, Bq, omega, eps,
     if bad:
         raise ValueError('line_3d got degenerate back-projected segments (Bp == Bq)')
     return r, J_pose, J_L
+
+
+def robust_depth(depth: np.ndarray, uv: np.ndarray, radius: int, max_jump: float) -> np.ndarray:
+    """Return `features.robust_depth(depth, uv, radius, max_jump)` [N] for float32 depth."""
+    if depth.dtype != np.float32 or depth.ndim != 2:
+        raise ValueError(f'robust_depth takes [H, W] float32 depth, got {depth.dtype}')
+    depth = np.ascontiguousarray(depth)
+    uv = _f64(uv)
+    out = np.empty(len(uv))
+    _library().robust_depth(depth.shape[0], depth.shape[1], _ptr(depth), len(uv), _ptr(uv),
+                            int(radius), float(max_jump), _ptr(out))
+    return out

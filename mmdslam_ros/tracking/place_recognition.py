@@ -95,6 +95,12 @@ def bow_score(a: dict[int, float], b: dict[int, float]) -> float:
     return 0.5 * shared
 
 
+def _as_arrays(vector: dict[int, float]) -> tuple:
+    """Return a bag-of-words vector as (word ids [n] int64, weights [n] float64)."""
+    return (np.fromiter(vector.keys(), np.int64, len(vector)),
+            np.fromiter(vector.values(), np.float64, len(vector)))
+
+
 class KeyframeDatabase:
     """Bag-of-words vectors of keyframes with an inverted index for queries."""
 
@@ -102,6 +108,8 @@ class KeyframeDatabase:
         """Start empty."""
         self.vectors: dict[int, dict[int, float]] = {}
         self._index: dict[int, set[int]] = defaultdict(set)
+        self._arrays: dict[int, tuple] = {}   # kf id -> (word ids [n], weights [n])
+        self._n_words = 0
 
     def __len__(self) -> int:
         return len(self.vectors)
@@ -112,12 +120,37 @@ class KeyframeDatabase:
         self.vectors[kf_id] = vector
         for w in vector:
             self._index[w].add(kf_id)
+        self._arrays[kf_id] = _as_arrays(vector)
+        if vector:
+            self._n_words = max(self._n_words, max(vector) + 1)
 
     def remove(self, kf_id: int) -> None:
         """Forget keyframe `kf_id` (no-op if absent)."""
         old = self.vectors.pop(kf_id, None)
+        self._arrays.pop(kf_id, None)
         for w in old or ():
             self._index[w].discard(kf_id)
+
+    def scores(self, vector: dict[int, float], kf_ids) -> np.ndarray:
+        """Return `bow_score(vector, ·)` [K] of the stored keyframes `kf_ids` at once.
+
+        With non-negative weights each shared word adds min(a_w, b_w) (`bow_score`'s
+        term), and min(0, b_w) = 0 for the words the query lacks: one pass over the
+        candidates' words against the query as a dense array, instead of a Python loop
+        over every shared word of every candidate (the cost of a query on a long map).
+        """
+        kf_ids = list(kf_ids)
+        if not kf_ids or not vector:
+            return np.zeros(len(kf_ids))
+        q_ids, q_w = _as_arrays(vector)
+        dense = np.zeros(max(self._n_words, int(q_ids.max()) + 1))
+        dense[q_ids] = q_w
+        parts = [self._arrays[k] for k in kf_ids]
+        sizes = np.array([len(p[0]) for p in parts])
+        ids = np.concatenate([p[0] for p in parts])
+        terms = np.minimum(dense[ids], np.concatenate([p[1] for p in parts]))
+        return np.bincount(np.repeat(np.arange(len(parts)), sizes), weights=terms,
+                           minlength=len(parts))
 
     def query(self, vector: dict[int, float], n: int, exclude=frozenset(),
               min_score: float = 0.0) -> list[tuple[int, float]]:
@@ -133,7 +166,8 @@ class KeyframeDatabase:
         for w in vector:
             shared |= self._index.get(w, set())
         shared -= set(exclude)
-        scored = [(bow_score(vector, self.vectors[k]), k) for k in shared]
-        scored = [(s, k) for s, k in scored if s >= min_score]
+        shared = sorted(shared)
+        scored = [(float(s), k) for s, k in zip(self.scores(vector, shared), shared)
+                  if s >= min_score]
         scored.sort(reverse=True)
         return [(k, s) for s, k in scored[:n]]

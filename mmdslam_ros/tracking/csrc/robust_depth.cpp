@@ -1,0 +1,38 @@
+// Keypoint depth from its neighbourhood, refused across a depth edge (features.robust_depth
+// is the numpy reference): the median of the valid pixels of the (2r+1)^2 window, 0 when
+// fewer than half are valid or (max - min) exceeds max_jump x median. C ABI.
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <vector>
+
+extern "C" {
+
+// depth [H, W] float32 metres (0 = invalid), uv [N, 2]; writes out [N] float64.
+void robust_depth(int64_t H, int64_t W, const float* depth, int64_t N, const double* uv,
+                  int64_t radius, double max_jump, double* out) {
+    const int64_t size = (2 * radius + 1) * (2 * radius + 1);
+    std::vector<double> vals(size);
+    for (int64_t i = 0; i < N; ++i) {
+        // np.rint rounds half to even, as nearbyint in the default rounding mode.
+        const int64_t u = int64_t(std::nearbyint(uv[2 * i]));
+        const int64_t v = int64_t(std::nearbyint(uv[2 * i + 1]));
+        int64_t n = 0;
+        for (int64_t y = v - radius; y <= v + radius; ++y) {
+            if (y < 0 || y >= H) continue;
+            for (int64_t x = u - radius; x <= u + radius; ++x) {
+                if (x < 0 || x >= W) continue;
+                const double d = depth[y * W + x];
+                if (d > 0) vals[n++] = d;
+            }
+        }
+        out[i] = 0.0;
+        if (2 * n < size) continue;
+        std::sort(vals.begin(), vals.begin() + n);
+        const int64_t last = n - 1;
+        const double med = 0.5 * (vals[last / 2] + vals[(last + 1) / 2]);
+        if (vals[last] - vals[0] <= max_jump * med) out[i] = med;
+    }
+}
+
+}  // extern "C"
