@@ -5,7 +5,8 @@
 // second or two. Worker threads take 16x16 tiles from a shared counter (std::thread, not
 // an OpenMP runtime, whose spinning workers would fight torch's own on a busy 2-core
 // machine); inside a tile, one pixel row at a time, each Gaussian of the depth-sorted list
-// is evaluated on the 16 pixels of the row at once (branch-free; `omp simd` vectorises it).
+// is evaluated on the 16 pixels of the row at once, branch-free, in explicit vectors (GCC
+// vector extensions: GCC 12 left the former `omp simd` loops scalar, 3-5x slower).
 // Per pixel the order of the list, and so the result, is that of the pixel-by-pixel loop
 // of raster_torch.blend_tiles (the reference); the tests hold the two together.
 #include <algorithm>
@@ -44,6 +45,81 @@ inline float vexp(float x) {
   return out;
 }
 inline double vexp(double x) { return std::exp(x); }
+
+// Vectors of S (256-bit: 8 floats or 4 doubles; 512-bit with AVX-512, one 16-pixel tile row
+// of floats) and their lane masks (-1 / 0 per lane). kTile is a multiple of every width.
+#ifdef __AVX512F__
+constexpr int kVecBytes = 64;
+#else
+constexpr int kVecBytes = 32;
+#endif
+template <typename S>
+struct Vec;
+template <>
+struct Vec<float> {
+  typedef float v __attribute__((vector_size(kVecBytes)));
+  typedef int32_t m __attribute__((vector_size(kVecBytes)));
+  typedef int32_t lane;
+};
+template <>
+struct Vec<double> {
+  typedef double v __attribute__((vector_size(kVecBytes)));
+  typedef int64_t m __attribute__((vector_size(kVecBytes)));
+  typedef int64_t lane;
+};
+template <typename S>
+constexpr int kW = kVecBytes / sizeof(S);
+
+template <typename T, typename P>
+inline T vload(const P* p) {
+  T v;
+  std::memcpy(&v, p, sizeof(T));
+  return v;
+}
+template <typename T, typename P>
+inline void vstore(P* p, const T& v) {
+  std::memcpy(p, &v, sizeof(T));
+}
+
+// vexp of every lane, bit for bit the scalar one: round-to-nearest by the 1.5 * 2^23
+// trick is nearbyint's default rounding for |x log2 e| < 2^22 (x is clamped to [-87, 88]).
+inline Vec<float>::v vexp(Vec<float>::v x) {
+  typedef Vec<float>::v vf;
+  typedef Vec<float>::m vi;
+  const vf zero = {};
+  x = x < -87.0f ? zero - 87.0f : x;
+  x = x > 88.0f ? zero + 88.0f : x;
+  const vf n = (x * 1.44269504088896341f + 12582912.0f) - 12582912.0f;
+  const vf r = (x - n * 0.693359375f) + n * 2.12194440e-4f;
+  vf p = zero + 1.9875691500e-4f;
+  p = p * r + 1.3981999507e-3f;
+  p = p * r + 8.3334519073e-3f;
+  p = p * r + 4.1665795894e-2f;
+  p = p * r + 1.6666665459e-1f;
+  p = p * r + 5.0000001201e-1f;
+  p = p * r * r + r + 1.0f;
+  // A cast between vectors of one size keeps the bits (GCC's vector extensions).
+  const vi bits = (vi)p + (__builtin_convertvector(n, vi) << 23);
+  return (vf)bits;
+}
+inline Vec<double>::v vexp(Vec<double>::v x) {
+  for (int i = 0; i < kW<double>; ++i) x[i] = std::exp(x[i]);
+  return x;
+}
+
+// Number of set lanes of a mask.
+template <typename M>
+inline int popcount(const M& m) {
+  int n = 0;
+  for (int i = 0; i < int(sizeof(M) / sizeof(m[0])); ++i) n += m[i] != 0;
+  return n;
+}
+template <typename V>
+inline auto hsum(const V& v) {
+  auto t = v[0];
+  for (int i = 1; i < int(sizeof(V) / sizeof(v[0])); ++i) t += v[i];
+  return t;
+}
 
 // Run body(state, tile) for every tile on n_threads threads, each with its own `State`.
 template <typename State, typename Body>
@@ -108,7 +184,7 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
   struct State {
     TileData<S> t;
     alignas(64) S T[kTile], r[kTile], g[kTile], b[kTile], d[kTile];
-    alignas(64) int32_t count[kTile], done[kTile];
+    alignas(64) typename Vec<S>::lane count[kTile], done[kTile];  // done: -1 / 0
   };
   for_each_tile<State>(n_tiles, n_threads, [&](State& st, int64_t ti) {
     TileData<S>& t = st.t;
@@ -117,8 +193,8 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
     S* g = st.g;
     S* b = st.b;
     S* d = st.d;
-    int32_t* count = st.count;
-    int32_t* done = st.done;
+    auto* count = st.count;
+    auto* done = st.done;
     const int64_t start = ranges[2 * ti], n = ranges[2 * ti + 1] - start;
     t.gather(gauss_ids + start, n, means2d, conics, colors, opac, depths);
     const int64_t xa = (ti % tiles_x) * kTile, y0 = (ti / tiles_x) * kTile;
@@ -129,7 +205,7 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         T[i] = 1;
         r[i] = g[i] = b[i] = d[i] = 0;
         count[i] = 0;
-        done[i] = i >= nx;  // pixels right of the image never blend
+        done[i] = i >= nx ? -1 : 0;  // pixels right of the image never blend
       }
       int active = nx;
       const S py = S(y);
@@ -138,27 +214,33 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         const S dx0 = t.mx[k] - xa_s, dy = t.my[k] - py;
         const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
         const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
-        const int32_t kk = static_cast<int32_t>(k + 1);
+        typedef typename Vec<S>::v vf;
+        typedef typename Vec<S>::m vm;
+        const typename Vec<S>::lane kk = k + 1;
+        const vf zero = {};
+        vf lane;
+        for (int i = 0; i < kW<S>; ++i) lane[i] = S(i);
         int stopped = 0;
-#pragma omp simd reduction(+ : stopped)
-        for (int i = 0; i < kTile; ++i) {
-          const S dx = dx0 - S(i);
-          const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-          const S raw = op * vexp(power);
-          const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
-          const bool valid = !done[i] && power <= S(0) && a >= S(kAlphaMin);
-          const S test_T = T[i] * (S(1) - a);
-          const bool stop = valid && test_T < S(kTMin);  // 3DGS stops before this one
-          const bool use = valid && !stop;
-          done[i] = done[i] || stop;
-          stopped += stop ? 1 : 0;
-          const S w = use ? a * T[i] : S(0);
-          r[i] += c0 * w;
-          g[i] += c1 * w;
-          b[i] += c2 * w;
-          d[i] += z * w;
-          T[i] = use ? test_T : T[i];
-          count[i] = use ? kk : count[i];
+        for (int i = 0; i < kTile; i += kW<S>) {
+          const vf dx = dx0 - (lane + S(i));
+          const vf power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+          const vf raw = op * vexp(power);
+          const vf a = raw < S(kAlphaMax) ? raw : zero + S(kAlphaMax);
+          const vm done_i = vload<vm>(done + i);
+          const vm valid = (done_i == 0) & (power <= S(0)) & (a >= S(kAlphaMin));
+          const vf T_i = vload<vf>(T + i);
+          const vf test_T = T_i * (S(1) - a);
+          const vm stop = valid & (test_T < S(kTMin));  // 3DGS stops before this one
+          const vm use = valid & ~stop;
+          vstore(done + i, done_i | stop);
+          stopped += popcount(stop);
+          const vf w = use ? a * T_i : zero;
+          vstore(r + i, vload<vf>(r + i) + c0 * w);
+          vstore(g + i, vload<vf>(g + i) + c1 * w);
+          vstore(b + i, vload<vf>(b + i) + c2 * w);
+          vstore(d + i, vload<vf>(d + i) + z * w);
+          vstore(T + i, use ? test_T : T_i);
+          vstore(count + i, use ? vm{} + kk : vload<vm>(count + i));
         }
         active -= stopped;
       }
@@ -170,7 +252,7 @@ void forward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         out_depth[p] = d[i];
         out_alpha[p] = S(1) - T[i];
         out_T[p] = T[i];
-        out_count[p] = count[i];
+        out_count[p] = static_cast<int32_t>(count[i]);
       }
     }
   });
@@ -200,7 +282,7 @@ struct RowGrads {
   alignas(64) S bg_term[kLanes], acc_r[kLanes], acc_g[kLanes], acc_b[kLanes], acc_d[kLanes];
   alignas(64) S last_a[kLanes], last_r[kLanes], last_g[kLanes], last_b[kLanes], last_d[kLanes];
   alignas(64) S lx[kLanes], ly[kLanes];   // lane offsets: column, row within the band
-  alignas(64) int32_t count[kLanes];
+  alignas(64) typename Vec<S>::lane count[kLanes];
 };
 
 template <typename S>
@@ -232,7 +314,7 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
       s.ly[i] = S(i / kTile);
     }
     for (int64_t y = y0; y < y0 + kTile && y < height; y += kRows) {
-      int32_t max_count = 0;
+      int64_t max_count = 0;
       for (int i = 0; i < kLanes; ++i) {
         const int64_t row = y + i / kTile, col = i % kTile;
         const bool inside = row < height && col < nx;
@@ -247,7 +329,7 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         s.acc_r[i] = s.acc_g[i] = s.acc_b[i] = s.acc_d[i] = 0;
         s.last_a[i] = s.last_r[i] = s.last_g[i] = s.last_b[i] = s.last_d[i] = 0;
         s.count[i] = inside ? counts[p] : 0;
-        max_count = std::max(max_count, s.count[i]);
+        max_count = std::max<int64_t>(max_count, s.count[i]);
       }
       // The band of rows y .. y + kRows - 1 as one test: centre and half height.
       const S py = S(y), half = S(0.5) * S(kRows - 1), band_y = py + half;
@@ -257,64 +339,74 @@ void backward(int64_t n_tiles, const int64_t* ranges, const int64_t* gauss_ids,
         const S dx0 = t.mx[k] - xa_s, dy0 = t.my[k] - py;
         const S ca = t.ca[k], cb = t.cb[k], cc = t.cc[k], op = t.op[k];
         const S c0 = t.c0[k], c1 = t.c1[k], c2 = t.c2[k], z = t.z[k];
-        const int32_t kk = static_cast<int32_t>(k);
-        S g0 = 0, g1 = 0, g2 = 0, g3 = 0, g4 = 0, g5 = 0, g6 = 0, g7 = 0, g8 = 0, g9 = 0;
-#pragma omp simd reduction(+ : g0, g1, g2, g3, g4, g5, g6, g7, g8, g9)
-        for (int i = 0; i < kLanes; ++i) {
-          const S dx = dx0 - s.lx[i];
-          const S dy = dy0 - s.ly[i];
-          const S power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
-          const S G = vexp(power);
-          const S raw = op * G;
-          const S a = raw < S(kAlphaMax) ? raw : S(kAlphaMax);
-          const bool valid = kk < s.count[i] && power <= S(0) && a >= S(kAlphaMin);
-          const S inv_one_minus = S(1) / (S(1) - a);
-          const S T = valid ? s.T[i] * inv_one_minus : s.T[i];  // in front of Gaussian k
-          const S w = valid ? a * T : S(0);
-          g5 += w * s.dC0[i];
-          g6 += w * s.dC1[i];
-          g7 += w * s.dC2[i];
-          g9 += w * s.dD[i];
+        typedef typename Vec<S>::v vf;
+        typedef typename Vec<S>::m vm;
+        const typename Vec<S>::lane kk = k;
+        const vf zero = {};
+        vf g0 = zero, g1 = zero, g2 = zero, g3 = zero, g4 = zero, g5 = zero, g6 = zero,
+           g7 = zero, g8 = zero, g9 = zero;
+        for (int i = 0; i < kLanes; i += kW<S>) {
+          const vf dx = dx0 - vload<vf>(s.lx + i);
+          const vf dy = dy0 - vload<vf>(s.ly + i);
+          const vf power = S(-0.5) * (ca * dx * dx + cc * dy * dy) - cb * dx * dy;
+          const vf G = vexp(power);
+          const vf raw = op * G;
+          const vf a = raw < S(kAlphaMax) ? raw : zero + S(kAlphaMax);
+          const vm valid = (kk < vload<vm>(s.count + i)) & (power <= S(0)) & (a >= S(kAlphaMin));
+          const vf inv_one_minus = S(1) / (S(1) - a);
+          const vf T_i = vload<vf>(s.T + i);
+          const vf T = valid ? T_i * inv_one_minus : T_i;  // in front of Gaussian k
+          const vf w = valid ? a * T : zero;
+          const vf dC0 = vload<vf>(s.dC0 + i), dC1 = vload<vf>(s.dC1 + i);
+          const vf dC2 = vload<vf>(s.dC2 + i), dD = vload<vf>(s.dD + i);
+          g5 += w * dC0;
+          g6 += w * dC1;
+          g7 += w * dC2;
+          g9 += w * dD;
           // Colour / depth of everything behind k, as seen through k.
-          const S la = s.last_a[i];
-          const S acc_r = valid ? la * s.last_r[i] + (S(1) - la) * s.acc_r[i] : s.acc_r[i];
-          const S acc_g = valid ? la * s.last_g[i] + (S(1) - la) * s.acc_g[i] : s.acc_g[i];
-          const S acc_b = valid ? la * s.last_b[i] + (S(1) - la) * s.acc_b[i] : s.acc_b[i];
-          const S acc_d = valid ? la * s.last_d[i] + (S(1) - la) * s.acc_d[i] : s.acc_d[i];
-          const S dl_da = ((c0 - acc_r) * s.dC0[i] + (c1 - acc_g) * s.dC1[i]
-                           + (c2 - acc_b) * s.dC2[i] + (z - acc_d) * s.dD[i]) * T
-                          + s.bg_term[i] * s.T_final[i] * inv_one_minus;
+          const vf la = vload<vf>(s.last_a + i);
+          const vf old_r = vload<vf>(s.acc_r + i), old_g = vload<vf>(s.acc_g + i);
+          const vf old_b = vload<vf>(s.acc_b + i), old_d = vload<vf>(s.acc_d + i);
+          const vf last_r = vload<vf>(s.last_r + i), last_g = vload<vf>(s.last_g + i);
+          const vf last_b = vload<vf>(s.last_b + i), last_d = vload<vf>(s.last_d + i);
+          const vf acc_r = valid ? la * last_r + (S(1) - la) * old_r : old_r;
+          const vf acc_g = valid ? la * last_g + (S(1) - la) * old_g : old_g;
+          const vf acc_b = valid ? la * last_b + (S(1) - la) * old_b : old_b;
+          const vf acc_d = valid ? la * last_d + (S(1) - la) * old_d : old_d;
+          const vf dl_da = ((c0 - acc_r) * dC0 + (c1 - acc_g) * dC1 + (c2 - acc_b) * dC2
+                            + (z - acc_d) * dD) * T
+                           + vload<vf>(s.bg_term + i) * vload<vf>(s.T_final + i) * inv_one_minus;
           // A clamped alpha passes no gradient to the opacity or the Gaussian's shape.
-          const S dl_dG = valid && raw <= S(kAlphaMax) ? dl_da : S(0);
+          const vf dl_dG = (valid & (raw <= S(kAlphaMax))) ? dl_da : zero;
           g8 += G * dl_dG;
-          const S dl_dpower = op * G * dl_dG;
+          const vf dl_dpower = op * G * dl_dG;
           g0 += -dl_dpower * (ca * dx + cb * dy);
           g1 += -dl_dpower * (cc * dy + cb * dx);
           g2 += S(-0.5) * dl_dpower * dx * dx;
           g3 += -dl_dpower * dx * dy;
           g4 += S(-0.5) * dl_dpower * dy * dy;
-          s.T[i] = T;
-          s.acc_r[i] = acc_r;
-          s.acc_g[i] = acc_g;
-          s.acc_b[i] = acc_b;
-          s.acc_d[i] = acc_d;
-          s.last_a[i] = valid ? a : la;
-          s.last_r[i] = valid ? c0 : s.last_r[i];
-          s.last_g[i] = valid ? c1 : s.last_g[i];
-          s.last_b[i] = valid ? c2 : s.last_b[i];
-          s.last_d[i] = valid ? z : s.last_d[i];
+          vstore(s.T + i, T);
+          vstore(s.acc_r + i, acc_r);
+          vstore(s.acc_g + i, acc_g);
+          vstore(s.acc_b + i, acc_b);
+          vstore(s.acc_d + i, acc_d);
+          vstore(s.last_a + i, valid ? a : la);
+          vstore(s.last_r + i, valid ? zero + c0 : last_r);
+          vstore(s.last_g + i, valid ? zero + c1 : last_g);
+          vstore(s.last_b + i, valid ? zero + c2 : last_b);
+          vstore(s.last_d + i, valid ? zero + z : last_d);
         }
         S* gk = &acc[k * kG];
-        gk[0] += g0;
-        gk[1] += g1;
-        gk[2] += g2;
-        gk[3] += g3;
-        gk[4] += g4;
-        gk[5] += g5;
-        gk[6] += g6;
-        gk[7] += g7;
-        gk[8] += g8;
-        gk[9] += g9;
+        gk[0] += hsum(g0);
+        gk[1] += hsum(g1);
+        gk[2] += hsum(g2);
+        gk[3] += hsum(g3);
+        gk[4] += hsum(g4);
+        gk[5] += hsum(g5);
+        gk[6] += hsum(g6);
+        gk[7] += hsum(g7);
+        gk[8] += hsum(g8);
+        gk[9] += hsum(g9);
       }
     }
     // A Gaussian appears once per tile but may appear in several tiles at once.
