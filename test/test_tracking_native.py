@@ -223,3 +223,34 @@ def test_robust_depth_kernel_matches_numpy(monkeypatch):
             ref = features.robust_depth(depth, uv, radius, jump)
         assert np.count_nonzero(ref) > 20 and np.count_nonzero(ref == 0) > 20
         np.testing.assert_array_equal(got, ref)
+
+
+@needs_cpp
+def test_match_lines_kernel_matches_numpy(monkeypatch):
+    from mmdslam_ros.tracking import matching
+    rng = np.random.default_rng(6)
+    M, L = 90, 120
+    p = rng.uniform(0, 640, (M, 2))
+    ang = rng.uniform(-np.pi, np.pi, M)
+    ang[:10] = ang[0] + rng.normal(0, 0.02, 10)          # near-parallel neighbours
+    p[:10] = p[0] + rng.normal(0, 5.0, (10, 2))
+    q = p + rng.uniform(30, 200, M)[:, None] * np.column_stack([np.cos(ang), np.sin(ang)])
+    seg_feat = np.hstack([p, q])
+    desc_feat = rng.integers(0, 256, (M, 32), dtype=np.uint8)
+    src = rng.integers(0, M, L)
+    seg_pred = seg_feat[src] + rng.normal(0, 4.0, (L, 4))
+    # Predictions shifted along their line: overlapping, or not, past an end.
+    shift = rng.uniform(0.0, 1.5, L)[:, None] * (seg_pred[:, 2:] - seg_pred[:, :2])
+    seg_pred[:40] += np.hstack([shift, shift])[:40]
+    flipped = rng.random(L) < 0.5                         # the prediction runs q -> p
+    seg_pred[flipped] = seg_pred[flipped][:, [2, 3, 0, 1]]
+    desc_map = desc_feat[src].copy()
+    flip = rng.integers(0, 32, (L, 5))
+    desc_map[np.arange(L)[:, None], flip] ^= rng.integers(0, 256, (L, 5), dtype=np.uint8)
+    args = (seg_pred, desc_map, seg_feat, desc_feat, 10.0, 15.0, 80, 0.9)
+    got = matching.match_lines(*args)
+    monkeypatch.setattr(native, 'is_available', lambda: False)
+    ref = matching.match_lines(*args)
+    assert len(ref[0]) > 30
+    for a, b in zip(got, ref):
+        np.testing.assert_array_equal(a, b)

@@ -143,6 +143,11 @@ def match_lines(seg_pred: np.ndarray, desc_map: np.ndarray, seg_feat: np.ndarray
     L, M = len(seg_pred), len(seg_feat)
     if L == 0 or M == 0:
         return (np.zeros(0, np.int64),) * 3
+    if geo is None and native.is_available():
+        qi, ti, dist = native.match_lines(seg_pred, desc_map, seg_feat, desc_feat,
+                                          max_angle_deg, max_dist, max_hamming, ratio)
+        keep = resolve_conflicts(qi, ti, dist)
+        return qi[keep], ti[keep], dist[keep]
     if geo is None:
         geo = line_candidates(seg_pred, seg_feat, max_angle_deg, max_dist)
     # Only the geometric candidates (a few per map line) need a descriptor distance.

@@ -10,6 +10,8 @@ module that calls it (the reference always works, and tests hold the two to each
   complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`);
 - `factors.cpp`: the point and line residuals with their Jacobians (eqs. 1-6; reference:
   the functions of `factors`);
+- `match_lines.cpp`: predicted map-line segments matched to detected segments (reference:
+  `matching.line_candidates` and `matching.match_lines`);
 - `robust_depth.cpp`: keypoint depths from their windows (reference:
   `features.robust_depth`);
 - `match_projection.cpp`: map points matched to keypoints around their projections, from
@@ -36,7 +38,7 @@ import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
-                             'robust_depth.cpp'))
+                             'robust_depth.cpp', 'match_lines.cpp'))
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
 _status = {'why': ''}
@@ -113,6 +115,9 @@ def _library():
                                    ctypes.c_double, _P, _P, _P]
     lib.robust_depth.restype = None
     lib.robust_depth.argtypes = [_I, _I, _P, _I, _P, _I, ctypes.c_double, _P]
+    lib.match_lines.restype = _I
+    lib.match_lines.argtypes = [_I, _P, _P, _I, _P, _P, ctypes.c_double, ctypes.c_double, _I,
+                                ctypes.c_double, _P, _P, _P, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -299,3 +304,20 @@ def robust_depth(depth: np.ndarray, uv: np.ndarray, radius: int, max_jump: float
     _library().robust_depth(depth.shape[0], depth.shape[1], _ptr(depth), len(uv), _ptr(uv),
                             int(radius), float(max_jump), _ptr(out))
     return out
+
+
+def match_lines(seg_pred, desc_map, seg_feat, desc_feat, max_angle_deg: float,
+                max_dist: float, max_hamming: int, ratio: float) -> tuple:
+    """Return `matching.match_lines`' matches (map, segment, distance) before conflicts."""
+    L = len(seg_pred)
+    seg_pred, seg_feat = _f64(seg_pred), _f64(seg_feat)
+    desc_map = np.ascontiguousarray(desc_map, dtype=np.uint8)
+    desc_feat = np.ascontiguousarray(desc_feat, dtype=np.uint8)
+    if desc_map.shape[1:] != (32,) or desc_feat.shape[1:] != (32,):
+        raise ValueError('match_lines takes 32-byte descriptors')
+    q, t, d = (np.empty(L, np.int64) for _ in range(3))
+    n = _library().match_lines(L, _ptr(seg_pred), _ptr(desc_map), len(seg_feat), _ptr(seg_feat),
+                               _ptr(desc_feat), float(np.deg2rad(max_angle_deg)),
+                               float(max_dist), int(max_hamming), float(ratio), None, _ptr(q),
+                               _ptr(t), _ptr(d))
+    return q[:n], t[:n], d[:n]

@@ -41,7 +41,7 @@ from mmdslam_ros.tracking.features import (
 )
 from mmdslam_ros.tracking.landmarks import Map, MapKeyframe
 from mmdslam_ros.tracking.local_mapping import create_landmarks
-from mmdslam_ros.tracking.matching import line_candidates, match_by_projection, match_lines
+from mmdslam_ros.tracking.matching import match_by_projection, match_lines
 from mmdslam_ros.tracking.relocalisation import relocalise
 
 STATES = ('initialised', 'ok', 'lost', 'relocalised', 'skipped')
@@ -506,11 +506,9 @@ class Tracker:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         seg_pred = np.hstack([cam.project(Pc[front]), cam.project(Qc[front])])
         lines = feats.lines
-        geo = line_candidates(seg_pred, lines.seg, cfg.line_max_angle_deg,
-                              cfg.line_max_dist * self.px)
         qi, ti, _ = match_lines(seg_pred, L_desc[front], lines.seg, lines.desc,
                                 cfg.line_max_angle_deg, cfg.line_max_dist * self.px,
-                                cfg.line_max_hamming, cfg.line_ratio, geo=geo)
+                                cfg.line_max_hamming, cfg.line_ratio)
         return front[qi], ti
 
     def _count_visibility(self, T_cw, pt_ids, P_w, state: _FrameState) -> None:

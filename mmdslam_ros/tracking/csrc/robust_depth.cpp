@@ -28,10 +28,19 @@ void robust_depth(int64_t H, int64_t W, const float* depth, int64_t N, const dou
         }
         out[i] = 0.0;
         if (2 * n < size) continue;
-        std::sort(vals.begin(), vals.begin() + n);
-        const int64_t last = n - 1;
-        const double med = 0.5 * (vals[last / 2] + vals[(last + 1) / 2]);
-        if (vals[last] - vals[0] <= max_jump * med) out[i] = med;
+        // The order statistics a full sort would give: min, max and the middle one or two.
+        double lo = vals[0], hi = vals[0];
+        for (int64_t a = 1; a < n; ++a) {
+            lo = std::min(lo, vals[a]);
+            hi = std::max(hi, vals[a]);
+        }
+        const int64_t last = n - 1, k1 = last / 2, k2 = (last + 1) / 2;
+        std::nth_element(vals.begin(), vals.begin() + k1, vals.begin() + n);
+        const double m1 = vals[k1];
+        const double m2 = k2 == k1 ? m1 : *std::min_element(vals.begin() + k1 + 1,
+                                                             vals.begin() + n);
+        const double med = 0.5 * (m1 + m2);
+        if (hi - lo <= max_jump * med) out[i] = med;
     }
 }
 
