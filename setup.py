@@ -19,7 +19,7 @@ setup(
         ('share/' + PACKAGE + '/rviz', glob('rviz/*.rviz')),
     ],
     package_data={PACKAGE + '.mapping': ['csrc/*.cpp'],
-                  PACKAGE + '.tracking': ['data/*.npz', 'csrc/*.cpp']},
+                  PACKAGE + '.tracking': ['data/*.npz', 'csrc/*.cpp', 'csrc/*.h']},
     install_requires=['setuptools', 'numpy', 'pyyaml'],
     # Measured against in `mmdslam bench reference` only, never imported at run time.
     extras_require={'reference': [

@@ -39,6 +39,7 @@ import numpy as np
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
                              'robust_depth.cpp', 'match_lines.cpp'))
+HEADERS = (Path(__file__).with_name('csrc') / 'binary_match.h',)
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
 _status = {'why': ''}
@@ -62,7 +63,7 @@ def _cpu_key() -> str:
 
 def _build() -> Path:
     """Compile the kernels unless cached; return the shared library's path."""
-    src = b''.join(path.read_bytes() for path in SOURCES)
+    src = b''.join(path.read_bytes() for path in SOURCES + HEADERS)
     key = hashlib.sha256(src + ' '.join(FLAGS).encode() + _cpu_key().encode()).hexdigest()
     root = os.environ.get('MMDSLAM_CACHE_DIR') or os.environ.get('XDG_CACHE_HOME')
     base = Path(root) if root else Path.home() / '.cache'
@@ -117,7 +118,7 @@ def _library():
     lib.robust_depth.argtypes = [_I, _I, _P, _I, _P, _I, ctypes.c_double, _P]
     lib.match_lines.restype = _I
     lib.match_lines.argtypes = [_I, _P, _P, _I, _P, _P, ctypes.c_double, ctypes.c_double, _I,
-                                ctypes.c_double, _P, _P, _P, _P]
+                                ctypes.c_double, _P, _P, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -318,6 +319,6 @@ def match_lines(seg_pred, desc_map, seg_feat, desc_feat, max_angle_deg: float,
     q, t, d = (np.empty(L, np.int64) for _ in range(3))
     n = _library().match_lines(L, _ptr(seg_pred), _ptr(desc_map), len(seg_feat), _ptr(seg_feat),
                                _ptr(desc_feat), float(np.deg2rad(max_angle_deg)),
-                               float(max_dist), int(max_hamming), float(ratio), None, _ptr(q),
+                               float(max_dist), int(max_hamming), float(ratio), _ptr(q),
                                _ptr(t), _ptr(d))
     return q[:n], t[:n], d[:n]

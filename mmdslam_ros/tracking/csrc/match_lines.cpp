@@ -5,20 +5,10 @@
 // distance is accepted if within max_hamming and below ratio x the second best. C ABI.
 #include <cmath>
 #include <cstdint>
-#include <cstring>
+
+#include "binary_match.h"
 
 namespace {
-
-inline int64_t hamming32(const uint8_t* a, const uint8_t* b) {
-    int64_t s = 0;
-    for (int w = 0; w < 4; ++w) {
-        uint64_t x, y;
-        std::memcpy(&x, a + 8 * w, 8);
-        std::memcpy(&y, b + 8 * w, 8);
-        s += __builtin_popcountll(x ^ y);
-    }
-    return s;
-}
 
 // numpy's floored remainder (npy_divmod): fmod, moved into the divisor's sign.
 inline double floored_mod(double a, double b) {
@@ -35,15 +25,13 @@ inline double floored_mod(double a, double b) {
 
 extern "C" {
 
-// seg_pred [L, 4], desc_map [L, 32]; seg_feat [M, 4], desc_feat [M, 32].
-// geo [L, M] uint8 out (may be null): the geometric candidates. Writes the accepted
-// matches (map index, segment index, distance) to out_q, out_t, out_d ([L] each) and
-// returns how many.
+// seg_pred [L, 4], desc_map [L, 32]; seg_feat [M, 4], desc_feat [M, 32]. Writes the
+// accepted matches (map index, segment index, distance) to out_q, out_t, out_d ([L] each)
+// and returns how many.
 int64_t match_lines(int64_t L, const double* seg_pred, const uint8_t* desc_map, int64_t M,
                     const double* seg_feat, const uint8_t* desc_feat, double max_angle_rad,
-                    double max_dist, int64_t max_hamming, double ratio, uint8_t* geo,
-                    int64_t* out_q, int64_t* out_t, int64_t* out_d) {
-    const int64_t NONE = int64_t(1) << 20;
+                    double max_dist, int64_t max_hamming, double ratio, int64_t* out_q,
+                    int64_t* out_t, int64_t* out_d) {
     const double pi = 3.141592653589793;
     int64_t n_out = 0;
     for (int64_t l = 0; l < L; ++l) {
@@ -53,7 +41,7 @@ int64_t match_lines(int64_t L, const double* seg_pred, const uint8_t* desc_map, 
         double length = std::sqrt(dx * dx + dy * dy);
         if (length < 1e-9) length = 1e-9;
         const double nx = -dy / length, ny = dx / length, ux = dx / length, uy = dy / length;
-        int64_t best = NONE, second = NONE, best_at = -1;
+        binary_match::BestTwo two;
         for (int64_t m = 0; m < M; ++m) {
             const double* sf = seg_feat + 4 * m;
             double da = ang_p - std::atan2(sf[3] - sf[1], sf[2] - sf[0]);
@@ -66,23 +54,10 @@ int64_t match_lines(int64_t L, const double* seg_pred, const uint8_t* desc_map, 
             const double half_f = 0.5 * std::sqrt(fx * fx + fy * fy);
             const bool ok = da < max_angle_rad && perp < max_dist && along > -half_f &&
                             along < length + half_f;
-            if (geo) geo[l * M + m] = ok;
             if (!ok) continue;
-            const int64_t h = hamming32(desc_map + 32 * l, desc_feat + 32 * m);
-            if (h < best) {
-                second = best;
-                best = h;
-                best_at = m;
-            } else if (h < second) {
-                second = h;
-            }
+            two.add(binary_match::hamming32(desc_map + 32 * l, desc_feat + 32 * m), m);
         }
-        if (best <= max_hamming && (second >= NONE || double(best) < ratio * double(second))) {
-            out_q[n_out] = l;
-            out_t[n_out] = best_at;
-            out_d[n_out] = best;
-            ++n_out;
-        }
+        n_out = two.emit(l, max_hamming, ratio, out_q, out_t, out_d, n_out);
     }
     return n_out;
 }

@@ -7,19 +7,9 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
-#include <cstring>
 #include <vector>
 
-static inline int64_t hamming32(const uint8_t* a, const uint8_t* b) {
-    int64_t s = 0;
-    for (int w = 0; w < 4; ++w) {
-        uint64_t x, y;
-        std::memcpy(&x, a + 8 * w, 8);
-        std::memcpy(&y, b + 8 * w, 8);
-        s += __builtin_popcountll(x ^ y);
-    }
-    return s;
-}
+#include "binary_match.h"
 
 extern "C" {
 
@@ -30,7 +20,6 @@ int64_t match_projection(int64_t L, const double* uv_pred, const uint8_t* desc_m
                          const double* radius, int64_t N, const double* uv_feat,
                          const uint8_t* desc_feat, int64_t k, int64_t max_dist, double ratio,
                          int64_t* out_q, int64_t* out_t, int64_t* out_d) {
-    const int64_t NONE = int64_t(1) << 20;  // the reference's distance of an empty slot
     if (L == 0 || N == 0) return 0;
     if (k < 1 || k > 64) return -1;
     double r_max = 0.0;
@@ -93,24 +82,13 @@ int64_t match_projection(int64_t L, const double* uv_pred, const uint8_t* desc_m
         }
         // Best and second-best distance among the slots inside this point's radius; the
         // first (nearest) slot wins a tie, as the reference's stable sort of k slots does.
-        int64_t best = NONE, second = NONE, best_at = -1;
+        binary_match::BestTwo two;
         for (int64_t s = 0; s < n; ++s) {
             if (std::sqrt(best_d2[s]) > r) continue;
-            const int64_t h = hamming32(desc_map + 32 * i, desc_feat + 32 * best_j[s]);
-            if (h < best) {
-                second = best;
-                best = h;
-                best_at = best_j[s];
-            } else if (h < second) {
-                second = h;
-            }
+            two.add(binary_match::hamming32(desc_map + 32 * i, desc_feat + 32 * best_j[s]),
+                    best_j[s]);
         }
-        if (best <= max_dist && (second >= NONE || double(best) < ratio * double(second))) {
-            out_q[n_out] = i;
-            out_t[n_out] = best_at;
-            out_d[n_out] = best;
-            ++n_out;
-        }
+        n_out = two.emit(i, max_dist, ratio, out_q, out_t, out_d, n_out);
     }
     return n_out;
 }
