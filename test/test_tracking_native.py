@@ -254,3 +254,33 @@ def test_match_lines_kernel_matches_numpy(monkeypatch):
     assert len(ref[0]) > 30
     for a, b in zip(got, ref):
         np.testing.assert_array_equal(a, b)
+
+
+@needs_cpp
+def test_line_ransac_kernel_matches_numpy():
+    from mmdslam_ros.tracking import features
+    rng = np.random.default_rng(8)
+    M, S, H = 60, 48, 16
+    # Samples near a 3D line per segment, a quarter of them off it, some without depth.
+    a = rng.uniform([-1, -1, 1], [1, 1, 3], (M, 1, 3))
+    b = a + rng.normal(0, 0.5, (M, 1, 3))
+    t = rng.random((M, S, 1))
+    X = a + t * (b - a) + rng.normal(0, 0.004, (M, S, 3))
+    off = rng.random((M, S)) < 0.25
+    X[off] += rng.normal(0, 0.2, (np.count_nonzero(off), 3))
+    z = X[..., 2].copy()
+    valid = rng.random((M, S)) < 0.85
+    X[~valid], z[~valid] = 0.0, 0.0
+    valid[:3] = False                                   # segments without any depth
+    i, j = rng.integers(0, S, (M, H)), rng.integers(0, S, (M, H))
+    i[5], j[5] = 7, 7                                   # only degenerate hypotheses
+    # Two parallel lines with equally many samples: the first of equal counts wins.
+    X[6, 24:] = a[6] + np.linspace(0, 1, 24)[:, None] * (b[6] - a[6])
+    X[6, :24] = X[6, 24:] + [0.3, 0.0, 0.0]
+    valid[6], z[6] = True, X[6, :, 2]
+    i[6], j[6] = np.resize([30, 0], H), np.resize([40, 10], H)
+    got = native.line_ransac(X, valid, z, i, j, 0.02)
+    ref = features._ransac_inliers(X, valid, z, i, j, 0.02)
+    assert ref.sum() > M * S // 3 and not ref[:3].any() and not ref[5].any()
+    assert ref[6, 24:].all() and not ref[6, :24].any()
+    np.testing.assert_array_equal(got, ref)

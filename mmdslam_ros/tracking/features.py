@@ -8,6 +8,7 @@ back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
 """
 from __future__ import annotations
 
+import functools
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -333,9 +334,54 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M, S)
     X = camera.backproject(uv.reshape(-1, 2), z.reshape(-1)).reshape(M, S, 3)
     valid = z > 0
+    i, j = _hypotheses(M, S, n_hypotheses, seed)
+    if native.is_available():
+        inliers = native.line_ransac(X, valid, z, i, j, tol)
+    else:
+        inliers = _ransac_inliers(X, valid, z, i, j, tol)  # [M, S]
+    # Support must span the segment: at an occluding edge only one side of it has the
+    # line's depth, so count positions along the segment where any offset agrees.
+    support = inliers.reshape(M, len(offsets), n_samples).any(1).mean(1)
+    ok = support >= min_valid
+    # Least-squares 3D line through each segment's inliers: weighted mean + principal axis.
+    w = inliers.astype(np.float64)
+    n_in = np.maximum(w.sum(1), 1.0)
+    # Batched products (BLAS) rather than einsum: the same sums, a fifth of the time.
+    c = (w[:, None, :] @ X)[:, 0] / n_in[:, None]
+    Xc = (X - c[:, None, :]) * w[..., None]
+    cov = Xc.transpose(0, 2, 1) @ Xc
+    direction = np.linalg.eigh(cov)[1][:, :, -1]
+    P = _closest_on_lines(c, direction, camera.backproject(p, np.ones(M)))
+    Q = _closest_on_lines(c, direction, camera.backproject(q, np.ones(M)))
+    # Endpoints behind the camera or collapsed mean the ray and line were near-parallel.
+    ok &= (P[:, 2] > 0) & (Q[:, 2] > 0) & (np.linalg.norm(P - Q, axis=1) > 1e-3)
+    return P, Q, ok
+
+
+@functools.lru_cache(maxsize=256)
+def _hypotheses(M: int, S: int, n_hypotheses: int, seed: int) -> tuple:
+    """Return the RANSAC sample pairs (i, j), each [M, H], drawn from `seed` (read-only).
+
+    They depend only on the sizes and the seed, so a frame with as many segments as an
+    earlier one reuses them instead of seeding a new generator (half a millisecond).
+    """
     rng = np.random.default_rng(seed)
     i = rng.integers(0, S, size=(M, n_hypotheses))
     j = rng.integers(0, S, size=(M, n_hypotheses))
+    i.flags.writeable = j.flags.writeable = False
+    return i, j
+
+
+def _ransac_inliers(X: np.ndarray, valid: np.ndarray, z: np.ndarray, i: np.ndarray,
+                    j: np.ndarray, tol: float) -> np.ndarray:
+    """Return the inliers [M, S] of each segment's best line through two of its samples.
+
+    Args:
+        X: [M, S, 3] back-projected samples; valid: [M, S] which have depth; z: [M, S].
+        i, j: [M, H] the two samples of each hypothesis.
+        tol: inlier distance at 1 m depth.
+    """
+    M = len(X)
     rows = np.arange(M)[:, None]
     A, B = X[rows, i], X[rows, j]                         # [M, H, 3]
     hyp_ok = valid[rows, i] & valid[rows, j] & (np.linalg.norm(B - A, axis=-1) > 1e-3)
@@ -349,25 +395,8 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     dist2 = sq - along * along
     thr = tol * np.maximum(z, 1e-3)[:, None, :]
     inl = (dist2 < thr * thr) & valid[:, None, :] & hyp_ok[..., None]
-    count = inl.sum(-1)
-    best = np.argmax(count, axis=1)
-    inliers = inl[np.arange(M), best]                     # [M, S]
-    # Support must span the segment: at an occluding edge only one side of it has the
-    # line's depth, so count positions along the segment where any offset agrees.
-    support = inliers.reshape(M, len(offsets), n_samples).any(1).mean(1)
-    ok = support >= min_valid
-    # Least-squares 3D line through each segment's inliers: weighted mean + principal axis.
-    w = inliers.astype(np.float64)
-    n_in = np.maximum(w.sum(1), 1.0)
-    c = np.einsum('ms,msk->mk', w, X) / n_in[:, None]
-    Xc = (X - c[:, None, :]) * w[..., None]
-    cov = np.einsum('msi,msj->mij', Xc, Xc)
-    direction = np.linalg.eigh(cov)[1][:, :, -1]
-    P = _closest_on_lines(c, direction, camera.backproject(p, np.ones(M)))
-    Q = _closest_on_lines(c, direction, camera.backproject(q, np.ones(M)))
-    # Endpoints behind the camera or collapsed mean the ray and line were near-parallel.
-    ok &= (P[:, 2] > 0) & (Q[:, 2] > 0) & (np.linalg.norm(P - Q, axis=1) > 1e-3)
-    return P, Q, ok
+    best = np.argmax(inl.sum(-1), axis=1)
+    return inl[np.arange(M), best]
 
 
 def _closest_on_lines(c: np.ndarray, u: np.ndarray, ray: np.ndarray) -> np.ndarray:

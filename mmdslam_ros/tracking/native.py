@@ -12,6 +12,8 @@ module that calls it (the reference always works, and tests hold the two to each
   the functions of `factors`);
 - `match_lines.cpp`: predicted map-line segments matched to detected segments (reference:
   `matching.line_candidates` and `matching.match_lines`);
+- `line_ransac.cpp`: the RANSAC scoring of 3D lines through a segment's depth samples
+  (reference: `features._ransac_inliers`);
 - `robust_depth.cpp`: keypoint depths from their windows (reference:
   `features.robust_depth`);
 - `match_projection.cpp`: map points matched to keypoints around their projections, from
@@ -38,7 +40,7 @@ import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
-                             'robust_depth.cpp', 'match_lines.cpp'))
+                             'robust_depth.cpp', 'match_lines.cpp', 'line_ransac.cpp'))
 HEADERS = (Path(__file__).with_name('csrc') / 'binary_match.h',)
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
@@ -119,6 +121,8 @@ def _library():
     lib.match_lines.restype = _I
     lib.match_lines.argtypes = [_I, _P, _P, _I, _P, _P, ctypes.c_double, ctypes.c_double, _I,
                                 ctypes.c_double, _P, _P, _P]
+    lib.line_ransac.restype = None
+    lib.line_ransac.argtypes = [_I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_double, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -322,3 +326,15 @@ def match_lines(seg_pred, desc_map, seg_feat, desc_feat, max_angle_deg: float,
                                float(max_dist), int(max_hamming), float(ratio), _ptr(q),
                                _ptr(t), _ptr(d))
     return q[:n], t[:n], d[:n]
+
+
+def line_ransac(X, valid, z, i, j, tol: float) -> np.ndarray:
+    """Return `features._ransac_inliers(X, valid, z, i, j, tol)` [M, S] bool."""
+    X, z = _f64(X), _f64(z)
+    M, S = z.shape
+    valid = np.ascontiguousarray(valid, dtype=np.uint8)
+    i, j = _i64(i), _i64(j)
+    out = np.empty((M, S), np.uint8)
+    _library().line_ransac(M, S, i.shape[1], _ptr(X), _ptr(valid), _ptr(z), _ptr(i), _ptr(j),
+                           float(tol), _ptr(out))
+    return out.view(bool)
