@@ -284,3 +284,80 @@ def test_line_ransac_kernel_matches_numpy():
     assert ref.sum() > M * S // 3 and not ref[:3].any() and not ref[5].any()
     assert ref[6, 24:].all() and not ref[6, :24].any()
     np.testing.assert_array_equal(got, ref)
+
+
+def _pose_problem(rng):
+    from mmdslam_ros.camera import Camera
+    from mmdslam_ros.geometry import se3_exp, transform_points
+    from mmdslam_ros.tracking.ba_problem import PoseObservations
+    cam = Camera(525.0, 525.0, 319.5, 239.5, 640, 480)
+    T = se3_exp(rng.normal(0, 0.2, 6))
+    n, m = 400, 40
+    Pc = rng.uniform([-2, -1.5, 1.0], [2, 1.5, 5.0], (n, 3))
+    P_w = transform_points(np.linalg.inv(T), Pc)
+    uv = cam.project(Pc) + rng.normal(0, 0.7, (n, 2))
+    depth = Pc[:, 2] * (1 + rng.normal(0, 0.003, n))
+    depth[rng.random(n) < 0.3] = 0.0                     # 2D rows (eq. 1)
+    uv[:30] += rng.uniform(-40, 40, (30, 2))             # outliers
+    P_w[30:33] = transform_points(np.linalg.inv(T), -Pc[30:33])   # behind the camera
+    sigma2 = 1.2 ** (2.0 * rng.integers(0, 4, n))
+    Lp = rng.uniform([-2, -1.5, 1.5], [2, 1.5, 4.0], (m, 3))
+    Lq = Lp + rng.normal(0, 0.6, (m, 3))
+    seg = np.hstack([cam.project(Lp), cam.project(Lq)]) + rng.normal(0, 0.5, (m, 4))
+    Bp = Lp + rng.normal(0, 0.01, (m, 3))
+    Bq = Lq + rng.normal(0, 0.01, (m, 3))
+    Bp[:4] += 0.5                                        # line outliers
+    inv = np.linalg.inv(T)
+    obs = PoseObservations(P_w, uv, depth, sigma2, transform_points(inv, Lp),
+                           transform_points(inv, Lq), seg, Bp, Bq)
+    start = se3_exp(rng.normal(0, 0.01, 6)) @ T
+    return cam, obs, start
+
+
+@needs_cpp
+@pytest.mark.parametrize('coarse', [False, True])
+def test_pose_fit_kernel_matches_optimize_pose(monkeypatch, coarse):
+    from mmdslam_ros.tracking.ba_problem import refine_pose
+    from mmdslam_ros.tracking.config import BAConfig
+    cfg = BAConfig()
+    for seed in range(4):
+        cam, obs, start = _pose_problem(np.random.default_rng(seed))
+        with pytest.warns(RuntimeWarning, match='behind the camera'):
+            got = refine_pose(start, obs, cam, cfg, coarse)
+        with monkeypatch.context() as m:
+            m.setattr(native, 'is_available', lambda: False)
+            with pytest.warns(RuntimeWarning, match='behind the camera'):
+                ref = refine_pose(start, obs, cam, cfg, coarse)
+        assert not ref[1][:33].all() and ref[1][33:].mean() > 0.9 and not ref[2][:4].any()
+        np.testing.assert_allclose(got[0], ref[0], atol=1e-12)
+        np.testing.assert_array_equal(got[1], ref[1])
+        np.testing.assert_array_equal(got[2], ref[2])
+
+
+@needs_cpp
+def test_pose_fit_kernel_takes_the_same_lm_steps(monkeypatch):
+    from mmdslam_ros.tracking import ba_problem as bp
+    from mmdslam_ros.tracking.config import BAConfig
+    from mmdslam_ros.tracking.optimizer import optimize_pose
+    cfg = BAConfig()
+    cam, obs, start = _pose_problem(np.random.default_rng(11))
+    params = (cam.fx, cam.fy, cam.cx, cam.cy, cfg.bf, cfg.line_omega, 1e-3)
+    monkeypatch.setattr(native, 'is_available', lambda: False)
+    blocks = [b for b in bp.point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth,
+                                         obs.sigma2, P_w=obs.P_w)
+              + bp.line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P,
+                               L_Q=obs.L_Q) if len(b)]
+    specs = bp.pose_fit_blocks(obs, cfg)
+    assert [s[0] for s in specs] == [b.name for b in blocks]
+    for iterations, rounds in ((10, 4), (3, 3), (2, 2), (5, 1)):
+        with pytest.warns(RuntimeWarning):
+            ref = optimize_pose(start, blocks, iterations, rounds)
+        T, inl, chi2, its, cost, bad = native.pose_fit(start, specs, params, iterations, rounds)
+        # Same steps; the rounding of the sums may move the stopping point within the stop
+        # rule's 1e-5 step, which here stays below 1e-8.
+        assert its == ref.n_iterations and cost == pytest.approx(ref.final_cost, rel=1e-6)
+        np.testing.assert_allclose(T, ref.T_cw, atol=1e-8)
+        assert sum(bad) == 3                             # the points behind the camera
+        for a, b, c, d in zip(inl, ref.inliers, chi2, ref.chi2):
+            np.testing.assert_array_equal(a, b)
+            np.testing.assert_allclose(c, d, rtol=1e-5)

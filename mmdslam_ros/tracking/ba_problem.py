@@ -9,6 +9,7 @@ local BA of eq. 7 (`local_bundle_adjust`).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -89,25 +90,31 @@ def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth
     With `lm_idx` the blocks read landmarks from group 0 (BA); with `P_w` [N, 3] they
     use fixed points (pose-only). Blocks may be empty.
     """
-    has_d = depth > 0
     blocks = []
-    for mask, name in ((has_d, 'point_rgbd'), (~has_d, 'point_2d')):
-        sel = np.flatnonzero(mask)
+    for name, sel, obs, row_scale, info, chi2 in _point_terms(bf, depth_sigma, uv, depth,
+                                                               sigma2):
         pi = np.asarray(pose_idx)[sel] if np.ndim(pose_idx) else np.zeros(len(sel), np.int64)
         li = None if lm_idx is None else np.asarray(lm_idx)[sel]
         Pf = None if P_w is None else P_w[sel]
         if name == 'point_rgbd':
-            obs = np.column_stack([uv[sel], uv[sel, 0] - bf / np.maximum(depth[sel], 1e-9)])
-            # With depth noise sigma_z = k z^2, bf/z has the constant std bf k.
-            row_scale = np.sqrt(sigma2[sel]) / max(bf * depth_sigma, 1e-9)
             evaluate = _point_eval(factors.point_rgbd, cam, obs, pi, li, Pf, bf, row_scale)
-            chi2 = CHI2_95[3]
         else:
-            evaluate = _point_eval(factors.point_2d, cam, uv[sel], pi, li, Pf, None)
-            chi2 = CHI2_95[2]
-        blocks.append(ResidualBlock(evaluate, pi, 1.0 / sigma2[sel], chi2, lm_idx=li,
-                                    group=0, name=name))
+            evaluate = _point_eval(factors.point_2d, cam, obs, pi, li, Pf, None)
+        blocks.append(ResidualBlock(evaluate, pi, info, chi2, lm_idx=li, group=0, name=name))
     return blocks
+
+
+def _point_terms(bf, depth_sigma, uv, depth, sigma2):
+    """Yield (name, rows, observations, row scale or None, info, chi2 threshold) of the
+    RGB-D (eq. 2) and the 2D (eq. 1) point terms."""
+    has_d = depth > 0
+    sel = np.flatnonzero(has_d)
+    obs = np.column_stack([uv[sel], uv[sel, 0] - bf / np.maximum(depth[sel], 1e-9)])
+    # With depth noise sigma_z = k z^2, bf/z has the constant std bf k.
+    row_scale = np.sqrt(sigma2[sel]) / max(bf * depth_sigma, 1e-9)
+    yield 'point_rgbd', sel, obs, row_scale, 1.0 / sigma2[sel], CHI2_95[3]
+    sel = np.flatnonzero(~has_d)
+    yield 'point_2d', sel, uv[sel], None, 1.0 / sigma2[sel], CHI2_95[2]
 
 
 def _pose_rows(poses: np.ndarray, pose_idx: np.ndarray) -> np.ndarray:
@@ -203,23 +210,72 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BACo
     Returns:
         (T_cw [4, 4], point inliers [N] bool, line inliers [M] bool).
     """
-    pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth, obs.sigma2,
-                           P_w=obs.P_w)
-    lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P, L_Q=obs.L_Q)
-               if len(obs.seg) else [])
-    blocks = [b for b in pblocks + lblocks if len(b)]
-    if coarse:
-        res = optimize_pose(T_cw0, blocks, max(2, cfg.pose_iterations // 2), 2)
-    else:
-        res = optimize_pose(T_cw0, blocks, cfg.pose_iterations, cfg.pose_rounds)
-    inl = {b.name: m for b, m in zip(blocks, res.inliers)}
+    iterations, rounds = ((max(2, cfg.pose_iterations // 2), 2) if coarse
+                          else (cfg.pose_iterations, cfg.pose_rounds))
+    fit = _refine_pose_native(T_cw0, obs, cam, cfg, iterations, rounds) \
+        if native.is_available() else None
+    if fit is None:
+        pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth,
+                               obs.sigma2, P_w=obs.P_w)
+        lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P,
+                               L_Q=obs.L_Q) if len(obs.seg) else [])
+        blocks = [b for b in pblocks + lblocks if len(b)]
+        res = optimize_pose(T_cw0, blocks, iterations, rounds)
+        fit = res.T_cw, {b.name: m for b, m in zip(blocks, res.inliers)}
+    T_cw, inl = fit
     has_d = obs.depth > 0
     p_in = np.zeros(len(obs.uv), bool)
     p_in[has_d] = inl.get('point_rgbd', np.zeros(0, bool))
     p_in[~has_d] = inl.get('point_2d', np.zeros(0, bool))
     n_l = len(obs.seg)
     l_in = (inl['line_2d'] & inl['line_3d']) if n_l else np.zeros(0, bool)
-    return res.T_cw, p_in, l_in
+    return T_cw, p_in, l_in
+
+
+def _refine_pose_native(T_cw0, obs: PoseObservations, cam: Camera, cfg: BAConfig,
+                        iterations: int, rounds: int) -> tuple | None:
+    """Run `refine_pose`'s fit in C++ (`native.pose_fit`): (T_cw, {block name: inliers}).
+
+    The same blocks as the numpy path (`point_blocks`, `line_blocks`), handed over as
+    arrays; None if the kernel gave up (the numpy path then runs).
+    """
+    T = np.asarray(T_cw0, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f'optimize_pose needs a finite [4, 4] initial pose, got {T.shape}')
+    specs = pose_fit_blocks(obs, cfg)
+    out = native.pose_fit(T, specs, (cam.fx, cam.fy, cam.cx, cam.cy, cfg.bf, cfg.line_omega,
+                                     factors.LINE_3D_EPS), iterations, rounds)
+    if out is None:
+        return None
+    T_cw, inliers, _, _, _, nonfinite = out
+    for spec, bad in zip(specs, nonfinite):
+        if bad:
+            warnings.warn(f'optimize_pose: {bad} of {len(spec[4])} observations of '
+                          f'{spec[0]!r} gave non-finite residuals (NaN input, or a point '
+                          'behind the camera) and are treated as outliers',
+                          RuntimeWarning, stacklevel=3)
+    return T_cw, {spec[0]: m for spec, m in zip(specs, inliers)}
+
+
+def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
+    """Return the non-empty blocks of `refine_pose` as `native.pose_fit` takes them.
+
+    The same terms, in the same order, as `point_blocks` + `line_blocks` build.
+    """
+    specs = []
+    for name, sel, o, row_scale, info, chi2 in _point_terms(cfg.bf, cfg.depth_sigma, obs.uv,
+                                                             obs.depth, obs.sigma2):
+        specs.append((name, obs.P_w[sel], o, row_scale, info, np.ones(len(sel), bool), chi2))
+    n = len(obs.seg)
+    if n:
+        PQ = np.hstack([obs.L_P, obs.L_Q])
+        coeffs = factors.line_coefficients(obs.seg[:, :2], obs.seg[:, 2:])
+        specs.append(('line_2d', PQ, coeffs, None, np.full(n, 1.0 / cfg.line_2d_sigma ** 2),
+                      np.ones(n, bool), CHI2_95[2]))
+        specs.append(('line_3d', PQ, obs.Bp, obs.Bq, _line_info(obs.Bp, obs.Bq,
+                                                                cfg.line_3d_sigma),
+                      np.ones(n, bool), CHI2_95[2]))
+    return [s + (float(np.sqrt(s[6])),) for s in specs if len(s[4])]
 
 
 @dataclass

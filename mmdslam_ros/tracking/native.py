@@ -10,6 +10,8 @@ module that calls it (the reference always works, and tests hold the two to each
   complement of the landmarks (reference: `optimizer._BAProblem`, `optimizer._Coupling`);
 - `factors.cpp`: the point and line residuals with their Jacobians (eqs. 1-6; reference:
   the functions of `factors`);
+- `pose_fit.cpp`: the motion-only fit of one pose to points and lines (reference:
+  `optimizer.optimize_pose` over the blocks of `ba_problem.refine_pose`);
 - `match_lines.cpp`: predicted map-line segments matched to detected segments (reference:
   `matching.line_candidates` and `matching.match_lines`);
 - `line_ransac.cpp`: the RANSAC scoring of 3D lines through a segment's depth samples
@@ -40,7 +42,8 @@ import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
-                             'robust_depth.cpp', 'match_lines.cpp', 'line_ransac.cpp'))
+                             'robust_depth.cpp', 'match_lines.cpp', 'line_ransac.cpp',
+                             'pose_fit.cpp'))
 HEADERS = (Path(__file__).with_name('csrc') / 'binary_match.h',)
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
@@ -123,6 +126,8 @@ def _library():
                                 ctypes.c_double, _P, _P, _P]
     lib.line_ransac.restype = None
     lib.line_ransac.argtypes = [_I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_double, _P]
+    lib.pose_fit.restype = ctypes.c_int
+    lib.pose_fit.argtypes = [_I] + [_P] * 10 + [_I, _I] + [_P] * 5
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     _status['why'] = ''
@@ -338,3 +343,52 @@ def line_ransac(X, valid, z, i, j, tol: float) -> np.ndarray:
     _library().line_ransac(M, S, i.shape[1], _ptr(X), _ptr(valid), _ptr(z), _ptr(i), _ptr(j),
                            float(tol), _ptr(out))
     return out.view(bool)
+
+
+POSE_BLOCK_KINDS = {'point_rgbd': 0, 'point_2d': 1, 'line_2d': 2, 'line_3d': 3}
+
+
+def pose_fit(T_cw0: np.ndarray, blocks: list, params, iterations: int, rounds: int):
+    """Run `optimizer.optimize_pose` for the four tracking blocks in C++.
+
+    Args:
+        T_cw0: [4, 4] initial pose.
+        blocks: per block (name, landmarks, a, b, info, active, chi2_threshold,
+            huber_delta), name a key of POSE_BLOCK_KINDS; landmarks [n, 3] points or
+            [n, 6] line endpoints; a, b the observations (see csrc/pose_fit.cpp).
+        params: (fx, fy, cx, cy, bf, omega, eps).
+
+    Returns:
+        (T_cw, inliers per block, chi2 per block, iterations, cost, non-finite counts per
+        block), or None when a damped system was not positive definite.
+    """
+    nb = len(blocks)
+    keep = []                                      # the arrays the pointers point into
+
+    def ptrs(arrays):
+        arrays = [a if a is None else np.ascontiguousarray(a) for a in arrays]
+        keep.extend(arrays)
+        return np.array([0 if a is None else a.ctypes.data for a in arrays], np.uint64)
+    kind = np.array([POSE_BLOCK_KINDS[b[0]] for b in blocks], np.int64)
+    n = np.array([len(b[4]) for b in blocks], np.int64)
+    lm = ptrs([_f64(b[1]) for b in blocks])
+    a = ptrs([_f64(b[2]) for b in blocks])
+    bb = ptrs([None if b[3] is None else _f64(b[3]) for b in blocks])
+    info = ptrs([_f64(b[4]) for b in blocks])
+    active = ptrs([np.asarray(b[5], dtype=np.uint8) for b in blocks])
+    thr = np.array([b[6] for b in blocks], np.float64)
+    delta = np.array([b[7] for b in blocks], np.float64)
+    inl = [np.empty(k, np.uint8) for k in n]
+    chi2 = [np.empty(k) for k in n]
+    inl_p, chi2_p = ptrs(inl), ptrs(chi2)
+    T = np.array(T_cw0, dtype=np.float64, order='C')
+    stats = np.zeros(3)
+    nonfinite = np.zeros(nb, np.int64)
+    prm = np.asarray(params, dtype=np.float64)
+    bad = _library().pose_fit(nb, _ptr(kind), _ptr(n), _ptr(lm), _ptr(a), _ptr(bb), _ptr(info),
+                              _ptr(active), _ptr(thr), _ptr(delta), _ptr(prm), int(iterations),
+                              int(rounds), _ptr(T), _ptr(inl_p), _ptr(chi2_p), _ptr(stats),
+                              _ptr(nonfinite))
+    if bad:
+        return None
+    return T, [m.view(bool) for m in inl], chi2, int(stats[0]), float(stats[1]), nonfinite
