@@ -55,6 +55,31 @@ def test_seed_normals_are_rotated_to_the_world_and_invalid_off_image():
     assert np.allclose(s, [[0.01, 0.1, 0.1], [0.2, 0.2, 0.2]])
 
 
+def test_normals_at_seed_pixels_equal_the_whole_map():
+    # Seeding computes normals at its seeds' pixels only: the same values as the map there,
+    # borders, the crease, the depth step and the hole included.
+    a, b = np.array([1.0, 0, -1]) / np.sqrt(2), np.array([-1.0, 0, -1]) / np.sqrt(2)
+    depth = np.maximum(plane_depth(a, -2.0), plane_depth(b, -2.0))
+    depth[:, 50:] *= 0.8
+    depth[10, 10] = 0
+    depth[16:28, 16:28] = np.nan   # a hole of NaN: no normals inside it either
+    for step in (1, 2, 3):
+        normals, planar = init.depth_normal_map(depth, CAM, step=step)
+        vs, us = np.mgrid[0:48, 0:64]
+        n_at, ok_at = init.depth_normals_at(depth, CAM, us.ravel(), vs.ravel(), step=step)
+        assert np.array_equal(ok_at, planar.ravel())
+        assert np.array_equal(n_at, normals.reshape(-1, 3))
+    T = np.eye(4)
+    T[:3, 3] = [0.2, -0.1, 0.3]
+    rng = np.random.default_rng(0)
+    uv = rng.uniform(-5, 70, (300, 2))
+    pw = CAM.backproject(uv, rng.uniform(0.5, 3.0, 300)) + T[:3, 3]
+    got = init.seed_normals_from_depth(pw, depth, CAM, T, step=2)
+    want = init.seed_normals(pw, *init.depth_normal_map(depth, CAM, step=2), CAM, T)
+    assert got[1].any() and not got[1].all()
+    assert np.array_equal(got[1], want[1]) and np.array_equal(got[0], want[0])
+
+
 def test_mmge_seeds_planar_depth_as_weak_surface_discs_and_3dgs_as_spheres():
     torch.set_num_threads(1)
     seq = SyntheticSequence(SyntheticConfig(scene='atlanta_room', width=64, height=48,

@@ -114,9 +114,49 @@ def depth_normal_map(depth: np.ndarray, camera: Camera, step: int = 2,
     k = int(step)
     if h <= 2 * k or w <= 2 * k:
         return normals, planar
-    c = P[k:-k, k:-k]
-    left, right = P[k:-k, :-2 * k], P[k:-k, 2 * k:]
-    up, down = P[:-2 * k, k:-k], P[2 * k:, k:-k]
+    n, ok = _plane_normals(P[k:-k, k:-k], P[k:-k, :-2 * k], P[k:-k, 2 * k:], P[:-2 * k, k:-k],
+                           P[2 * k:, k:-k], planarity)
+    normals[k:-k, k:-k] = n
+    planar[k:-k, k:-k] = ok
+    return normals, planar
+
+
+def depth_normals_at(depth: np.ndarray, camera: Camera, u: np.ndarray, v: np.ndarray,
+                     step: int = 2, planarity: float = 0.3) -> tuple[np.ndarray, np.ndarray]:
+    """Return `depth_normal_map`'s (normals [N, 3], planar [N]) at integer pixels (u, v) only.
+
+    Seeding needs the normals of a few thousand seed pixels, not of the whole image: this
+    back-projects just their four neighbours (a keyframe's seeding took ~35 ms for the
+    whole 320x240 map on the 7-Scenes piece). Pixels off the image or within `step` of
+    its border are not planar, as in the map.
+    """
+    u = np.asarray(u, np.int64).reshape(-1)
+    v = np.asarray(v, np.int64).reshape(-1)
+    h, w = depth.shape
+    k = int(step)
+    inside = (u >= k) & (u < w - k) & (v >= k) & (v < h - k)
+    normals = np.zeros((len(u), 3))
+    planar = np.zeros(len(u), bool)
+    if not inside.any():
+        return normals, planar
+    ui, vi = u[inside], v[inside]
+
+    def point(du: int, dv: int) -> np.ndarray:
+        # As Camera.backproject_depth: float32 arithmetic, then float64.
+        uu, vv = ui + du, vi + dv
+        z = depth[vv, uu].astype(np.float32)
+        z = np.where(np.isfinite(z), z, np.float32(0))
+        x = (uu.astype(np.float32) - camera.cx) / camera.fx * z
+        y = (vv.astype(np.float32) - camera.cy) / camera.fy * z
+        return np.stack([x, y, z], axis=-1).astype(np.float64)
+
+    normals[inside], planar[inside] = _plane_normals(point(0, 0), point(-k, 0), point(k, 0),
+                                                     point(0, -k), point(0, k), planarity)
+    return normals, planar
+
+
+def _plane_normals(c, left, right, up, down, planarity: float):
+    """Normals (zero where not planar) and planarity of points c [..., 3] from neighbours."""
     z = c[..., 2]
     ok = (z > 0) & (left[..., 2] > 0) & (right[..., 2] > 0) & (up[..., 2] > 0) & (down[..., 2] > 0)
     bend = np.maximum(np.linalg.norm(left + right - 2 * c, axis=-1),
@@ -130,9 +170,23 @@ def depth_normal_map(depth: np.ndarray, camera: Camera, step: int = 2,
     # Normals point towards the camera (the centre is at the origin of this frame).
     flip = (n * c).sum(-1) > 0
     n[flip] *= -1
-    normals[k:-k, k:-k] = np.where(ok[..., None], n, 0)
-    planar[k:-k, k:-k] = ok
-    return normals, planar
+    return np.where(ok[..., None], n, 0.0), ok
+
+
+def seed_pixels(means_w: np.ndarray, camera: Camera, T_wc: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the rounded pixels (u [N], v [N], clipped to the image) of seeds means_w
+    [N, 3] in their keyframe, and where they fall inside it in front of the camera."""
+    means_w = np.asarray(means_w, np.float64).reshape(-1, 3)
+    T_cw = np.linalg.inv(np.asarray(T_wc, np.float64))
+    pc = means_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+    valid = pc[:, 2] > 1e-6
+    uv = camera.project(np.where(valid[:, None], pc, 1.0))
+    u = np.round(uv[:, 0]).astype(int)
+    v = np.round(uv[:, 1]).astype(int)
+    h, w = camera.height, camera.width
+    valid &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    return np.clip(u, 0, w - 1), np.clip(v, 0, h - 1), valid
 
 
 def seed_normals(means_w: np.ndarray, normals_c: np.ndarray, planar: np.ndarray,
@@ -147,18 +201,20 @@ def seed_normals(means_w: np.ndarray, normals_c: np.ndarray, planar: np.ndarray,
         (normals_w [N, 3], valid [N] bool); invalid where the seed projects off the image,
         behind the camera or on a non-planar pixel.
     """
-    means_w = np.asarray(means_w, np.float64).reshape(-1, 3)
-    T_cw = np.linalg.inv(np.asarray(T_wc, np.float64))
-    pc = means_w @ T_cw[:3, :3].T + T_cw[:3, 3]
-    valid = pc[:, 2] > 1e-6
-    uv = camera.project(np.where(valid[:, None], pc, 1.0))
-    u = np.round(uv[:, 0]).astype(int)
-    v = np.round(uv[:, 1]).astype(int)
-    h, w = planar.shape
-    valid &= (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    uc, vc = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    uc, vc, valid = seed_pixels(means_w, camera, T_wc)
     valid &= planar[vc, uc]
     n_w = normals_c[vc, uc] @ np.asarray(T_wc, np.float64)[:3, :3].T
+    return np.where(valid[:, None], n_w, 0.0), valid
+
+
+def seed_normals_from_depth(means_w: np.ndarray, depth: np.ndarray, camera: Camera,
+                            T_wc: np.ndarray, step: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """`seed_normals` over `depth_normal_map(depth, camera, step)`, computed at the seeds'
+    pixels only (`depth_normals_at`): the same (normals_w [N, 3], valid [N])."""
+    uc, vc, valid = seed_pixels(means_w, camera, T_wc)
+    normals_c, planar = depth_normals_at(depth, camera, uc, vc, step)
+    valid &= planar
+    n_w = normals_c @ np.asarray(T_wc, np.float64)[:3, :3].T
     return np.where(valid[:, None], n_w, 0.0), valid
 
 

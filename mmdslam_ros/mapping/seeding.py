@@ -58,8 +58,8 @@ def seed_rows(seed: dict, depth: np.ndarray, cam: Camera, T_wc: np.ndarray, anch
     scales = np.asarray(seed['scales'], np.float64)
     quats = types = None
     if cfg.use_multimeta and cfg.init_discs:
-        normals_c, planar = init.depth_normal_map(depth, cam, max(1, cfg.init_stride // 2))
-        normals, ok = init.seed_normals(seed['means'], normals_c, planar, cam, T_wc)
+        normals, ok = init.seed_normals_from_depth(seed['means'], depth, cam, T_wc,
+                                                   max(1, cfg.init_stride // 2))
         scales = init.flat_disc_scales(scales, ok, cfg.init_flatness)
         n_t = torch.as_tensor(normals, dtype=torch.float32, device=device)
         n_t[~torch.as_tensor(ok, device=device)] = torch.tensor([1.0, 0, 0], device=device)
