@@ -361,3 +361,28 @@ def test_pose_fit_kernel_takes_the_same_lm_steps(monkeypatch):
         for a, b, c, d in zip(inl, ref.inliers, chi2, ref.chi2):
             np.testing.assert_array_equal(a, b)
             np.testing.assert_allclose(c, d, rtol=1e-5)
+
+
+def test_bundle_adjust_takes_blocks_the_kernels_do_not(monkeypatch):
+    # A 4-row residual (no kernel size) goes through the numpy path of the same solve.
+    from mmdslam_ros.tracking.optimizer import LandmarkGroup, ResidualBlock, bundle_adjust
+    rng = np.random.default_rng(9)
+    target = rng.normal(size=(20, 4))
+
+    def evaluate(poses, landmarks):
+        X = landmarks[np.arange(20) % 5]
+        r = np.column_stack([X, X.sum(1)]) - target
+        J_lm = np.zeros((20, 4, 3))
+        J_lm[:, :3] = np.eye(3)
+        J_lm[:, 3] = 1.0
+        return r, np.zeros((20, 4, 6)), J_lm
+    block = ResidualBlock(evaluate, np.zeros(20, np.int64), np.ones(20), 1e9,
+                          lm_idx=np.arange(20) % 5)
+    res = bundle_adjust(np.eye(4)[None], np.array([True]), [LandmarkGroup(np.zeros((5, 3)))],
+                        [block], iterations=20, robust=False)
+    monkeypatch.setattr(native, 'is_available', lambda: False)
+    ref = bundle_adjust(np.eye(4)[None], np.array([True]), [LandmarkGroup(np.zeros((5, 3)))],
+                        [block], iterations=20, robust=False)
+    np.testing.assert_allclose(res.landmark_groups[0].values, ref.landmark_groups[0].values,
+                               atol=1e-12)
+    assert res.cost_history[-1] < res.cost_history[0]

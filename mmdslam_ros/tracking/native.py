@@ -106,7 +106,7 @@ def _library():
         warnings.warn(f'C++ tracking kernels unavailable, using numpy: {_status["why"]}',
                       RuntimeWarning, stacklevel=3)
         return None
-    lib.ne_accumulate.restype = None
+    lib.ne_accumulate.restype = ctypes.c_int
     lib.ne_accumulate.argtypes = [_I, _I, _I] + [_P] * 11
     lib.match_projection.restype = _I
     lib.match_projection.argtypes = [_I, _P, _P, _P, _I, _P, _P, _I, _I, ctypes.c_double,
@@ -157,6 +157,11 @@ def _i64(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.int64)
 
 
+def accumulates(m: int, J_lm) -> bool:
+    """Return whether `accumulate_block` takes m residual rows and these landmark columns."""
+    return 1 <= m <= 3 and (J_lm is None or J_lm.shape[2] in (3, 6))
+
+
 def accumulate_block(r, J_pose, J_lm, w, kp, kl, Hpp, gp, Hll, gl) -> np.ndarray:
     """Add one block's normal-equation terms in place; return its coupling blocks B.
 
@@ -172,16 +177,16 @@ def accumulate_block(r, J_pose, J_lm, w, kp, kl, Hpp, gp, Hll, gl) -> np.ndarray
         landmarks).
     """
     n, m = r.shape
-    if m > 8:
-        raise ValueError(f'accumulate_block takes residuals of at most 8 rows, got {m}')
     d = 0 if J_lm is None else J_lm.shape[2]
     B = np.zeros((n, 6, d))
     r, J_pose, w = _f64(r), _f64(J_pose), _f64(w)
     J_lm = None if J_lm is None else _f64(J_lm)
     kp = _i64(kp)
     kl = _i64(kl) if d else None
-    _library().ne_accumulate(n, m, d, _ptr(r), _ptr(J_pose), _ptr(J_lm), _ptr(w), _ptr(kp),
-                             _ptr(kl), _ptr(Hpp), _ptr(gp), _ptr(Hll), _ptr(gl), _ptr(B))
+    if _library().ne_accumulate(n, m, d, _ptr(r), _ptr(J_pose), _ptr(J_lm), _ptr(w), _ptr(kp),
+                                _ptr(kl), _ptr(Hpp), _ptr(gp), _ptr(Hll), _ptr(gl), _ptr(B)):
+        raise ValueError(f'accumulate_block takes 1-3 residual rows and landmarks of '
+                         f'dimension 0, 3 or 6, got {m} and {d}')
     return B
 
 

@@ -507,8 +507,8 @@ class _BAProblem:
                 continue
             w = _weights(block, lin, use, robust)
             gi = block.group
-            if native.is_available():
-                has_lm = lin.J_lm is not None
+            has_lm = lin.J_lm is not None
+            if native.is_available() and native.accumulates(lin.r.shape[1], lin.J_lm):
                 B = native.accumulate_block(
                     lin.r, lin.J_pose, lin.J_lm, w, ops['kp'], ops.get('kl'), Hpp, gp,
                     Hll[gi] if has_lm else None, gl[gi] if has_lm else None)

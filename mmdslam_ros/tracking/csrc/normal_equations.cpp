@@ -6,6 +6,64 @@
 // numpy's batched matmul is slowest at. C ABI, row-major float64 / int64 arrays.
 #include <cstdint>
 
+// One block's terms with the residual rows M and landmark dimension D (0: none) known at
+// compile time, so the small products unroll; see ne_accumulate.
+template <int M, int D>
+static void accumulate_fixed(int64_t n, const double* r, const double* Jp, const double* Jl,
+                             const double* w, const int64_t* kp, const int64_t* kl,
+                             double* Hpp, double* gp, double* Hll, double* gl, double* B) {
+    double JpW[6 * M], JlW[(D > 0 ? D : 1) * M];  // weighted transposes [6, M], [D, M]
+    for (int64_t o = 0; o < n; ++o) {
+        const double wo = w[o];
+        if (wo == 0.0) continue;
+        const double* ro = r + o * M;
+        const double* Jpo = Jp + o * M * 6;
+        const int64_t p = kp[o];
+        for (int i = 0; i < 6; ++i)
+            for (int k = 0; k < M; ++k) JpW[i * M + k] = Jpo[k * 6 + i] * wo;
+        if (p >= 0) {
+            double* H = Hpp + p * 36;
+            double* g = gp + p * 6;
+            for (int i = 0; i < 6; ++i) {
+                for (int j = 0; j < 6; ++j) {
+                    double s = 0.0;
+                    for (int k = 0; k < M; ++k) s += JpW[i * M + k] * Jpo[k * 6 + j];
+                    H[i * 6 + j] += s;
+                }
+                double s = 0.0;
+                for (int k = 0; k < M; ++k) s += JpW[i * M + k] * ro[k];
+                g[i] += s;
+            }
+        }
+        if (D == 0) continue;
+        const int64_t l = kl[o];
+        if (l < 0) continue;
+        const double* Jlo = Jl + o * M * D;
+        for (int i = 0; i < D; ++i)
+            for (int k = 0; k < M; ++k) JlW[i * M + k] = Jlo[k * D + i] * wo;
+        double* H = Hll + l * D * D;
+        double* g = gl + l * D;
+        for (int i = 0; i < D; ++i) {
+            for (int j = 0; j < D; ++j) {
+                double s = 0.0;
+                for (int k = 0; k < M; ++k) s += JlW[i * M + k] * Jlo[k * D + j];
+                H[i * D + j] += s;
+            }
+            double s = 0.0;
+            for (int k = 0; k < M; ++k) s += JlW[i * M + k] * ro[k];
+            g[i] += s;
+        }
+        if (p < 0) continue;
+        double* Bo = B + o * 6 * D;
+        for (int i = 0; i < 6; ++i)
+            for (int j = 0; j < D; ++j) {
+                double s = 0.0;
+                for (int k = 0; k < M; ++k) s += JpW[i * M + k] * Jlo[k * D + j];
+                Bo[i * D + j] = s;
+            }
+    }
+}
+
 extern "C" {
 
 // Add one residual block's terms to the normal equations.
@@ -13,59 +71,20 @@ extern "C" {
 //   kp [n] free pose index or -1, kl [n] free landmark index or -1 (unused when d = 0).
 // Adds to Hpp [Kf, 6, 6], gp [Kf, 6], Hll [Lf, d, d], gl [Lf, d]; writes
 // B [n, 6, d] = Jpᵀ w Jl for the observations with both free (others untouched).
-void ne_accumulate(int64_t n, int64_t m, int64_t d, const double* r, const double* Jp,
-                   const double* Jl, const double* w, const int64_t* kp, const int64_t* kl,
-                   double* Hpp, double* gp, double* Hll, double* gl, double* B) {
-    double JpW[6 * 8], JlW[6 * 8];  // [6, m] and [d, m] weighted transposes (m <= 8)
-    for (int64_t o = 0; o < n; ++o) {
-        const double wo = w[o];
-        if (wo == 0.0) continue;
-        const double* ro = r + o * m;
-        const double* Jpo = Jp + o * m * 6;
-        const int64_t p = kp[o];
-        for (int64_t i = 0; i < 6; ++i)
-            for (int64_t k = 0; k < m; ++k) JpW[i * m + k] = Jpo[k * 6 + i] * wo;
-        if (p >= 0) {
-            double* H = Hpp + p * 36;
-            double* g = gp + p * 6;
-            for (int64_t i = 0; i < 6; ++i) {
-                for (int64_t j = 0; j < 6; ++j) {
-                    double s = 0.0;
-                    for (int64_t k = 0; k < m; ++k) s += JpW[i * m + k] * Jpo[k * 6 + j];
-                    H[i * 6 + j] += s;
-                }
-                double s = 0.0;
-                for (int64_t k = 0; k < m; ++k) s += JpW[i * m + k] * ro[k];
-                g[i] += s;
-            }
-        }
-        if (d == 0) continue;
-        const int64_t l = kl[o];
-        if (l < 0) continue;
-        const double* Jlo = Jl + o * m * d;
-        for (int64_t i = 0; i < d; ++i)
-            for (int64_t k = 0; k < m; ++k) JlW[i * m + k] = Jlo[k * d + i] * wo;
-        double* H = Hll + l * d * d;
-        double* g = gl + l * d;
-        for (int64_t i = 0; i < d; ++i) {
-            for (int64_t j = 0; j < d; ++j) {
-                double s = 0.0;
-                for (int64_t k = 0; k < m; ++k) s += JlW[i * m + k] * Jlo[k * d + j];
-                H[i * d + j] += s;
-            }
-            double s = 0.0;
-            for (int64_t k = 0; k < m; ++k) s += JlW[i * m + k] * ro[k];
-            g[i] += s;
-        }
-        if (p < 0) continue;
-        double* Bo = B + o * 6 * d;
-        for (int64_t i = 0; i < 6; ++i)
-            for (int64_t j = 0; j < d; ++j) {
-                double s = 0.0;
-                for (int64_t k = 0; k < m; ++k) s += JpW[i * m + k] * Jlo[k * d + j];
-                Bo[i * d + j] = s;
-            }
+// m is 1..3 and d one of 0, 3, 6; returns 1 for other sizes.
+int ne_accumulate(int64_t n, int64_t m, int64_t d, const double* r, const double* Jp,
+                  const double* Jl, const double* w, const int64_t* kp, const int64_t* kl,
+                  double* Hpp, double* gp, double* Hll, double* gl, double* B) {
+#define NE_CASE(MM, DD)                                                               \
+    if (m == MM && d == DD) {                                                         \
+        accumulate_fixed<MM, DD>(n, r, Jp, Jl, w, kp, kl, Hpp, gp, Hll, gl, B);       \
+        return 0;                                                                     \
     }
+    NE_CASE(1, 0) NE_CASE(2, 0) NE_CASE(3, 0)
+    NE_CASE(1, 3) NE_CASE(2, 3) NE_CASE(3, 3)
+    NE_CASE(1, 6) NE_CASE(2, 6) NE_CASE(3, 6)
+#undef NE_CASE
+    return 1;
 }
 
 }  // extern "C"
