@@ -31,6 +31,7 @@ from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
+from mmdslam_ros.tracking import native
 from mmdslam_ros.tracking.backend import BackEnd
 from mmdslam_ros.tracking.config import TrackerConfig, TrackingConfig
 from mmdslam_ros.tracking.features import (
@@ -104,6 +105,9 @@ class Tracker:
         self.camera = self.color_model.color_camera(camera)
         self.extractor = FeatureExtractor(self.camera, config.features)
         self.backend: BackEnd | None = None
+        # Build (or load) the C++ kernels now: a first build takes seconds, which belong to
+        # start-up, not to the first frame's tracking time.
+        native.is_available()
         self.reset()
 
     # --- lifecycle -----------------------------------------------------------------------
