@@ -30,8 +30,8 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking import native
+from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.backend import BackEnd
 from mmdslam_ros.tracking.config import TrackerConfig, TrackingConfig
 from mmdslam_ros.tracking.features import (
