@@ -386,3 +386,30 @@ def test_bundle_adjust_takes_blocks_the_kernels_do_not(monkeypatch):
     np.testing.assert_allclose(res.landmark_groups[0].values, ref.landmark_groups[0].values,
                                atol=1e-12)
     assert res.cost_history[-1] < res.cost_history[0]
+
+
+@needs_cpp
+def test_match_by_projection_kernel_with_odd_input(monkeypatch):
+    from mmdslam_ros.tracking import matching
+    rng = np.random.default_rng(12)
+    # Keypoints spread over 1e7 px (a grid of radius-wide cells would not fit in memory)
+    # and predictions that are not finite (the k-d tree refuses them): no match for those,
+    # the rest as the k-d tree matches them.
+    uv_feat = np.vstack([rng.uniform(0, 640, (300, 2)), [[1e7, -1e7], [-3e6, 5e6]]])
+    desc_feat = rng.integers(0, 256, (len(uv_feat), 32), dtype=np.uint8)
+    src = rng.integers(0, len(uv_feat), 200)
+    uv_pred = uv_feat[src] + rng.normal(0, 1.0, (200, 2))
+    uv_pred[:10] = np.nan
+    uv_pred[10:12] = np.inf
+    got = matching.match_by_projection(uv_pred, desc_feat[src], uv_feat, desc_feat, 2.0)
+    monkeypatch.setattr(native, 'is_available', lambda: False)
+    ref = matching.match_by_projection(uv_pred[12:], desc_feat[src[12:]], uv_feat, desc_feat,
+                                       2.0)
+    assert len(ref[0]) > 100
+    np.testing.assert_array_equal(got[0], ref[0] + 12)
+    for a, b in zip(got[1:], ref[1:]):
+        np.testing.assert_array_equal(a, b)
+    depth = np.ones((48, 64), np.float32)
+    uv = np.array([[np.nan, 3.0], [5.0, np.inf], [10.0, 10.0]])
+    monkeypatch.undo()
+    np.testing.assert_array_equal(native.robust_depth(depth, uv, 2, 0.04), [0.0, 0.0, 1.0])

@@ -64,7 +64,7 @@ def match_by_projection(uv_pred: np.ndarray, desc_map: np.ndarray, uv_feat: np.n
     if L == 0 or N == 0:
         return empty
     radius = np.broadcast_to(np.asarray(radius, dtype=np.float64), (L,))
-    if tree is None and native.is_available():
+    if tree is None and native.is_available() and np.isfinite(uv_feat).all():
         qi, ti, dist = native.match_projection(uv_pred, desc_map, radius, uv_feat, desc_feat,
                                                k, max_dist, ratio)
         keep = resolve_conflicts(qi, ti, dist)

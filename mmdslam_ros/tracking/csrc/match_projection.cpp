@@ -13,7 +13,7 @@
 
 extern "C" {
 
-// uv_pred [L, 2], desc_map [L, 32], radius [L]; uv_feat [N, 2], desc_feat [N, 32].
+// uv_pred [L, 2], desc_map [L, 32], radius [L]; uv_feat [N, 2] finite, desc_feat [N, 32].
 // Writes the accepted matches (map index, keypoint index, distance) to out_q, out_t, out_d
 // ([L] each, in map order) and returns how many; -1 when k is out of range.
 int64_t match_projection(int64_t L, const double* uv_pred, const uint8_t* desc_map,
@@ -24,7 +24,7 @@ int64_t match_projection(int64_t L, const double* uv_pred, const uint8_t* desc_m
     if (k < 1 || k > 64) return -1;
     double r_max = 0.0;
     for (int64_t i = 0; i < L; ++i) r_max = std::max(r_max, radius[i]);
-    const double cell = std::max(r_max, 1.0);
+    double cell = std::max(r_max, 1.0);
     double u0 = uv_feat[0], v0 = uv_feat[1], u1 = u0, v1 = v0;
     for (int64_t j = 0; j < N; ++j) {
         u0 = std::min(u0, uv_feat[2 * j]);
@@ -32,6 +32,9 @@ int64_t match_projection(int64_t L, const double* uv_pred, const uint8_t* desc_m
         v0 = std::min(v0, uv_feat[2 * j + 1]);
         v1 = std::max(v1, uv_feat[2 * j + 1]);
     }
+    // Wider cells still hold every neighbour inside the 3x3 block; they keep a widely spread
+    // keypoint set (any caller's) from asking for a grid larger than the keypoints need.
+    while (((u1 - u0) / cell + 1) * ((v1 - v0) / cell + 1) > double(4 * N + 1024)) cell *= 2.0;
     const int64_t gw = int64_t((u1 - u0) / cell) + 1, gh = int64_t((v1 - v0) / cell) + 1;
     // Keypoints sorted by cell (counting sort), index order kept inside a cell.
     std::vector<int64_t> start(gw * gh + 1, 0), order(N), cell_of(N);
@@ -50,6 +53,7 @@ int64_t match_projection(int64_t L, const double* uv_pred, const uint8_t* desc_m
     int64_t n_out = 0;
     for (int64_t i = 0; i < L; ++i) {
         const double u = uv_pred[2 * i], v = uv_pred[2 * i + 1], r = radius[i];
+        if (!(std::isfinite(u) && std::isfinite(v))) continue;  // the k-d tree finds none
         const double bound2 = r_max * r_max;
         int64_t n = 0;
         const double fx = std::floor((u - u0) / cell), fy = std::floor((v - v0) / cell);

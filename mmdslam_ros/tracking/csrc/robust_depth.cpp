@@ -14,6 +14,8 @@ void robust_depth(int64_t H, int64_t W, const float* depth, int64_t N, const dou
     const int64_t size = (2 * radius + 1) * (2 * radius + 1);
     std::vector<double> vals(size);
     for (int64_t i = 0; i < N; ++i) {
+        out[i] = 0.0;
+        if (!(std::isfinite(uv[2 * i]) && std::isfinite(uv[2 * i + 1]))) continue;
         // np.rint rounds half to even, as nearbyint in the default rounding mode.
         const int64_t u = int64_t(std::nearbyint(uv[2 * i]));
         const int64_t v = int64_t(std::nearbyint(uv[2 * i + 1]));
@@ -26,7 +28,6 @@ void robust_depth(int64_t H, int64_t W, const float* depth, int64_t N, const dou
                 if (d > 0) vals[n++] = d;
             }
         }
-        out[i] = 0.0;
         if (2 * n < size) continue;
         // The order statistics a full sort would give: min, max and the middle one or two.
         double lo = vals[0], hi = vals[0];
