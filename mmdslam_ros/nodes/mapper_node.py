@@ -319,8 +319,10 @@ class MapperNode(Node):
         return path
 
     def _on_save_map(self, request, response):
+        t0 = time.perf_counter()
         try:
             path = self.save_map()
+            self.get_logger().info(f'map saved to {path} in {time.perf_counter() - t0:.2f} s')
         except (OSError, ValueError, RuntimeError) as exc:
             response.success, response.message = False, f'save_map failed: {exc}'
             return response
