@@ -5,9 +5,9 @@ Three kernels in `csrc/`, each a plain C ABI over raw arrays loaded with ctypes:
 (a counting sort into depth-ordered tile lists) and `blend_tiles.cpp` (front-to-back
 blending and 3DGS's back-to-front backward walk, extended to depth and alpha). Autograd
 Functions wrap them; SH colour stays in torch. They are compiled once with g++ (-O3,
--march=native, threads from std::thread, no OpenMP runtime) into a cache directory keyed by
-the sources, flags and the CPU's model and flags, so no ninja and no torch headers are
-needed and the build takes seconds.
+-march=native, threads from std::thread, no OpenMP runtime) by `cpp_build` into a cache
+directory keyed by the sources, flags and the CPU's model and flags, so no ninja and no
+torch headers are needed and the build takes seconds.
 
 Set MMDSLAM_RASTER_CPP=0 to switch the backend off, MMDSLAM_CACHE_DIR to move the build
 cache; if g++ is missing or the build fails, `is_available()` is False, `why()` says why,
@@ -17,18 +17,15 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import os
 import platform
-import shutil
-import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 
 import torch
 from torch import Tensor
 
+from mmdslam_ros import cpp_build
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.mapping.raster_torch import (
     Projected,
@@ -59,52 +56,6 @@ if _has_avx512():
 _status = {'why': ''}
 
 
-def _cpu_model() -> str:
-    # -march=native code must never load on a CPU lacking its instructions (virtual CPUs
-    # often share one model name), so the instruction-set flags are part of the key.
-    found = {}
-    try:
-        for line in Path('/proc/cpuinfo').read_text().splitlines():
-            key = line.split(':', 1)[0].strip()
-            if key in ('model name', 'flags', 'Features') and key not in found:
-                found[key] = line
-    except OSError:
-        pass
-    return '\n'.join(found.values()) or platform.processor() + platform.machine()
-
-
-def _cache_dir() -> Path:
-    root = os.environ.get('MMDSLAM_CACHE_DIR') or os.environ.get('XDG_CACHE_HOME')
-    base = Path(root) if root else Path.home() / '.cache'
-    return base / 'mmdslam_ros' / 'raster_cpp'
-
-
-def _build() -> Path:
-    """Compile the kernels if they are not cached yet; return the shared library path."""
-    src = b''.join(path.read_bytes() for path in SOURCES)
-    key = hashlib.sha256(src + ' '.join(FLAGS).encode() + _cpu_model().encode()).hexdigest()
-    lib = _cache_dir() / key[:16] / 'mmdslam_raster.so'
-    if lib.exists():
-        return lib
-    cxx = os.environ.get('CXX') or shutil.which('g++') or shutil.which('c++')
-    if cxx is None:
-        raise RuntimeError('no C++ compiler (g++) on PATH')
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    # Build to a temporary name and rename, so concurrent first uses cannot see half a file.
-    fd, tmp = tempfile.mkstemp(suffix='.so', dir=lib.parent)
-    os.close(fd)
-    try:
-        res = subprocess.run([cxx, *FLAGS, *map(str, SOURCES), '-o', tmp], capture_output=True,
-                             text=True, timeout=300)
-        if res.returncode != 0:
-            raise RuntimeError(f'{cxx} failed: {res.stderr.strip()[-2000:]}')
-        os.replace(tmp, lib)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return lib
-
-
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
 
@@ -115,7 +66,7 @@ def _library():
         _status['why'] = 'switched off by MMDSLAM_RASTER_CPP=0'
         return None
     try:
-        lib = ctypes.CDLL(str(_build()))
+        lib = ctypes.CDLL(str(cpp_build.build('raster_cpp', SOURCES, FLAGS)))
     except Exception as exc:  # compiler missing, build error, unloadable library
         _status['why'] = f'building the C++ kernels failed: {exc}'
         warnings.warn(f'cpp rasteriser unavailable, using torch: {_status["why"]}',

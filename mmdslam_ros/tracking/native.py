@@ -1,9 +1,9 @@
 """Compiled hot loops of the tracker (paper eqs. 1-8): C++ kernels loaded with ctypes.
 
 The kernels in `csrc/` are plain C ABIs over raw float64 / int64 arrays, compiled once with
-g++ (-O3, -march=native) into a cache directory keyed by the sources, the flags and the
-CPU, as `mapping/raster_cpp.py` does for the rasteriser; no Python headers are needed and
-the build takes a few seconds at first use. Every kernel has a numpy reference in the
+g++ (-O3, -march=native) by `cpp_build` (as the rasteriser's) into a cache directory keyed
+by the sources, the flags and the CPU; no Python headers are needed and the build takes a
+few seconds at first use. Every kernel has a numpy reference in the
 module that calls it (the reference always works, and tests hold the two to each other):
 
 - `normal_equations.cpp`: the per-observation normal-equation blocks of BA and the Schur
@@ -29,16 +29,13 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from mmdslam_ros import cpp_build
 
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
@@ -52,55 +49,13 @@ _P = ctypes.c_void_p
 _I = ctypes.c_int64
 
 
-def _cpu_key() -> str:
-    # -march=native code must never load on a CPU lacking its instructions.
-    try:
-        lines = Path('/proc/cpuinfo').read_text(errors='replace').splitlines()
-    except OSError:
-        lines = []
-    found = {}
-    for line in lines:
-        key = line.split(':', 1)[0].strip()
-        if key in ('model name', 'flags', 'Features') and key not in found:
-            found[key] = line
-    return '\n'.join(found.values()) or platform.processor() + platform.machine()
-
-
-def _build() -> Path:
-    """Compile the kernels unless cached; return the shared library's path."""
-    src = b''.join(path.read_bytes() for path in SOURCES + HEADERS)
-    key = hashlib.sha256(src + ' '.join(FLAGS).encode() + _cpu_key().encode()).hexdigest()
-    root = os.environ.get('MMDSLAM_CACHE_DIR') or os.environ.get('XDG_CACHE_HOME')
-    base = Path(root) if root else Path.home() / '.cache'
-    lib = base / 'mmdslam_ros' / 'tracking_cpp' / key[:16] / 'mmdslam_tracking.so'
-    if lib.exists():
-        return lib
-    cxx = os.environ.get('CXX') or shutil.which('g++') or shutil.which('c++')
-    if cxx is None:
-        raise RuntimeError('no C++ compiler (g++) on PATH')
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    # Build to a temporary name and rename: a concurrent first use never sees half a file.
-    fd, tmp = tempfile.mkstemp(suffix='.so', dir=lib.parent)
-    os.close(fd)
-    try:
-        res = subprocess.run([cxx, *FLAGS, *map(str, SOURCES), '-o', tmp],
-                             capture_output=True, text=True, timeout=300)
-        if res.returncode != 0:
-            raise RuntimeError(f'{cxx} failed: {res.stderr.strip()[-2000:]}')
-        os.replace(tmp, lib)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return lib
-
-
 @functools.lru_cache(maxsize=1)
 def _library():
     if os.environ.get('MMDSLAM_TRACKING_CPP', '1') == '0':
         _status['why'] = 'switched off by MMDSLAM_TRACKING_CPP=0'
         return None
     try:
-        lib = ctypes.CDLL(str(_build()))
+        lib = ctypes.CDLL(str(cpp_build.build('tracking_cpp', SOURCES, FLAGS, HEADERS)))
     except Exception as exc:  # compiler missing, build error, unloadable library
         _status['why'] = f'building the C++ tracking kernels failed: {exc}'
         warnings.warn(f'C++ tracking kernels unavailable, using numpy: {_status["why"]}',
