@@ -207,3 +207,76 @@ def test_local_mapping_thread_matches_inline_mode(seq, frames):
     tracker.reset()
     assert len(tracker.keyframe_poses()) == 0 and len(tracker.trajectory()[0]) == 0
     tracker.close()
+
+
+class _CorrectingLock:
+    """The map's re-entrant lock, applying a whole-map correction (a rigid move of every
+    keyframe and landmark, the epoch bumped, as loop closing and global BA write it) on
+    its `at`-th outermost acquisition from now: another thread's correction landing right
+    before one of the tracker's critical sections (never inside one: the lock is held)."""
+
+    def __init__(self, tracker, at: int, G: np.ndarray):
+        self.inner, self.map, self.at, self.G = tracker.map.lock, tracker.map, at, G
+        self.n, self.depth = 0, 0
+
+    def acquire(self, *args, **kwargs):
+        ok = self.inner.acquire(*args, **kwargs)
+        self.depth += 1
+        if self.depth > 1:
+            return ok
+        self.n += 1
+        if self.n == self.at:
+            m, G = self.map, self.G
+            for kf in m.keyframes.values():
+                kf.T_wc = G @ kf.T_wc
+            m.points._cols['pos'][:len(m.points)] = transform_points(G, m.points.pos)
+            for end in ('P', 'Q'):
+                m.lines._cols[end][:len(m.lines)] = transform_points(G, getattr(m.lines, end))
+            m.epoch += 1
+        return ok
+
+    def release(self):
+        self.depth -= 1
+        self.inner.release()
+
+    __enter__ = acquire
+
+    def __exit__(self, *exc):
+        self.release()
+
+
+def test_a_correction_landing_anywhere_in_a_frame_moves_the_frame_with_the_map(seq, frames):
+    # A correction moves the map between two of the tracker's critical sections of one
+    # frame; the frame must end up in the corrected map's frame like every other
+    # (stored relative to its keyframe), not carried twice nor left behind.
+    G = np.eye(4)
+    G[:3, :3] = cv2.Rodrigues(np.array([0.0, 0.05, 0.0]))[0]
+    G[:3, 3] = [0.12, -0.05, 0.08]
+    first, hit, n_sections = 12, 14, None
+    k = 1
+    while n_sections is None or k <= n_sections:
+        cfg = TrackerConfig().replace(local_mapping_thread=False, use_loop_closing=False)
+        tracker = Tracker(seq.camera, cfg)
+        for f in frames[:hit]:
+            tracker.track(f)
+        lock = _CorrectingLock(tracker, k, G)
+        tracker.map.lock = lock
+        result = tracker.track(frames[hit])
+        tracker.map.lock = lock.inner
+        n_sections = lock.n if n_sections is None else n_sections
+        for f in frames[hit + 1:hit + 3]:
+            tracker.track(f)
+        stamps, poses = tracker.trajectory()
+        tracker.close()
+        assert result.state == 'ok' and len(stamps) == hit + 3, (k, result.state)
+        # Every frame is in one frame of reference: the motion between consecutive
+        # frames is the true one (the synthetic camera moves ~1 cm per frame).
+        gt = dict(zip(np.round(seq.stamps, 6), seq.gt_poses))
+        for i in range(first, hit + 3):
+            est = se3_inverse(poses[i - 1]) @ poses[i]
+            true = se3_inverse(gt[round(stamps[i - 1], 6)]) @ gt[round(stamps[i], 6)]
+            jump = np.linalg.norm(est[:3, 3] - true[:3, 3])
+            assert jump < 0.02, (f'correction on critical section {k} of {n_sections}: '
+                                 f'frame {i} jumps {100 * jump:.1f} cm')
+        k += 1
+    assert n_sections >= 3

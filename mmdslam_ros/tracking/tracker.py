@@ -275,7 +275,7 @@ class Tracker:
             return self._initialise(frame, feats, depth, t0)
         if self._lost:
             return self._try_relocalise(frame, feats, depth, t0)
-        state = self._track_local_map(feats, self._predict())
+        state = self._track_local_map(feats)
         if state is None:
             self._lost = True
             result = self._try_relocalise(frame, feats, depth, t0)
@@ -323,11 +323,17 @@ class Tracker:
         with self.map.lock:
             return self.map.keyframes[self._ref_kf].T_wc @ self._last_rel
 
-    def _predict(self) -> np.ndarray:
-        with self.map.lock:
-            self._pred_ref = (self.map.epoch, self._ref_kf,
-                              self.map.keyframes[self._ref_kf].T_wc.copy())
-        return self._velocity @ se3_inverse(self._current_T_wc())
+    def _predict_locked(self) -> np.ndarray:
+        """Return the constant-velocity T_cw prediction; call it holding `map.lock`.
+
+        It remembers the map's frame the prediction is in (epoch, reference keyframe and
+        its pose) in the same critical section as the caller's snapshot of the local map,
+        so a loop correction or global BA landing afterwards is carried over exactly once
+        (`_after_map_move`); one landing in between would have been carried twice.
+        """
+        T_ref = self.map.keyframes[self._ref_kf].T_wc.copy()
+        self._pred_ref = (self.map.epoch, self._ref_kf, T_ref)
+        return self._velocity @ se3_inverse(T_ref @ self._last_rel)
 
     # --- initialisation and keyframes ---------------------------------------------------
     def _initialise(self, frame, feats: FrameFeatures, depth, t0) -> TrackResult:
@@ -400,22 +406,27 @@ class Tracker:
 
     def _accept(self, frame, feats, depth, state: _FrameState, label: str, t0) -> TrackResult:
         state.T_cw = orthonormalise(state.T_cw)
-        T_wc = self._after_map_move(se3_inverse(state.T_cw), label)
-        state.T_cw = se3_inverse(T_wc)
-        last_T_wc = self._current_T_wc()
-        self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
-                          else np.eye(4))
-        self._frames_since_kf += 1
-        kf_id = None
-        if self._need_keyframe(state) or label == 'relocalised':
-            kf = self._make_keyframe(frame, feats, depth, state, T_wc)
-            kf_id = kf.id
-            self._ref_kf = kf.id
-            self.backend.submit(kf)
+        kf = None
+        # One critical section from carrying the pose into the map's current frame to
+        # storing it relative to its reference keyframe (and making a keyframe at it): a
+        # correction landing in between would leave this frame, and the keyframe made at
+        # it, in the frame the map had before (a jump of the correction's size).
         with self.map.lock:
+            T_wc = self._after_map_move(se3_inverse(state.T_cw), label)
+            state.T_cw = se3_inverse(T_wc)
+            last_T_wc = self._current_T_wc()
+            self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
+                              else np.eye(4))
+            self._frames_since_kf += 1
+            if self._need_keyframe(state) or label == 'relocalised':
+                kf = self._make_keyframe(frame, feats, depth, state, T_wc)
+                self._ref_kf = kf.id
             T_ref = self.map.keyframes[self._ref_kf].T_wc
-        self._last_rel = orthonormalise(se3_inverse(T_ref) @ T_wc)
-        self._frames.append((frame.stamp, self._ref_kf, self._last_rel.copy()))
+            self._last_rel = orthonormalise(se3_inverse(T_ref) @ T_wc)
+            self._frames.append((frame.stamp, self._ref_kf, self._last_rel.copy()))
+        kf_id = None if kf is None else kf.id
+        if kf is not None:
+            self.backend.submit(kf)     # outside the lock: local mapping takes it too
         self._after_mapping()
         return TrackResult(frame.stamp, T_wc, label, kf_id is not None, kf_id, state.n_points,
                            state.n_lines, self._elapsed(t0))
@@ -434,10 +445,13 @@ class Tracker:
         self.stats.update(self.backend.stats())
 
     # --- matching and pose fit ------------------------------------------------------------------
-    def _track_local_map(self, feats: FrameFeatures, T_cw_pred: np.ndarray,
+    def _track_local_map(self, feats: FrameFeatures, T_cw_pred: np.ndarray | None = None,
                          kf_ids: list[int] | None = None) -> _FrameState | None:
+        """Match and fit against the local map (T_cw_pred None: the motion prediction)."""
         cfg = self.cfg.matching
         with self.map.lock:
+            if T_cw_pred is None:
+                T_cw_pred = self._predict_locked()
             kf_ids = kf_ids or self.map.covisible(self._ref_kf, self.cfg.ba.local_window)
             pt_ids = self.map.local_points(kf_ids)
             P_w = self.map.points.pos[pt_ids]
