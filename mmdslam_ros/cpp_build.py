@@ -9,12 +9,14 @@ compiler is present or the build fails.
 """
 from __future__ import annotations
 
+import ctypes
 import hashlib
 import os
 import platform
 import shutil
 import subprocess
 import tempfile
+import warnings
 from pathlib import Path
 
 
@@ -75,4 +77,28 @@ def build(name: str, sources: tuple, flags: tuple, headers: tuple = ()) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+    return lib
+
+
+def load(name: str, sources: tuple, flags: tuple, switch: str, what: str, fallback: str,
+         status: dict, headers: tuple = ()) -> ctypes.CDLL | None:
+    """Build (`build`) and load a kernel library; None where it cannot be used.
+
+    Args:
+        switch: environment variable that switches the kernels off when '0'.
+        what / fallback: names of the kernels and of the code that runs without them, for
+            the one RuntimeWarning a failed build gives.
+        status: its 'why' becomes the reason there is no library ('' when loaded).
+    """
+    if os.environ.get(switch, '1') == '0':
+        status['why'] = f'switched off by {switch}=0'
+        return None
+    try:
+        lib = ctypes.CDLL(str(build(name, sources, flags, headers)))
+    except Exception as exc:  # compiler missing, build error, unloadable library
+        status['why'] = f'building the {what} failed: {exc}'
+        warnings.warn(f'{what} unavailable, using {fallback}: {status["why"]}',
+                      RuntimeWarning, stacklevel=4)
+        return None
+    status['why'] = ''
     return lib

@@ -48,3 +48,28 @@ def test_no_compiler_and_a_failing_compile_are_named(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match='failed: .*bad.cpp'):
         cpp_build.build('bad', (src,), ('-shared', '-fPIC'))
     assert not list((tmp_path / 'cache').rglob('*.so'))   # no half-built library left
+
+
+def test_load_switched_off_or_failing_says_why_and_warns_once(tmp_path, monkeypatch):
+    monkeypatch.setenv('MMDSLAM_CACHE_DIR', str(tmp_path / 'cache'))
+    src = tmp_path / 'twice.cpp'
+    src.write_text(SOURCE)
+    status = {}
+    monkeypatch.setenv('MMDSLAM_DEMO_CPP', '0')
+    assert cpp_build.load('demo', (src,), ('-shared', '-fPIC'), 'MMDSLAM_DEMO_CPP',
+                          'demo kernels', 'numpy', status) is None
+    assert status['why'] == 'switched off by MMDSLAM_DEMO_CPP=0'
+    monkeypatch.setenv('MMDSLAM_DEMO_CPP', '1')
+    monkeypatch.setenv('CXX', str(tmp_path / 'no-such-g++'))
+    with pytest.warns(RuntimeWarning, match='demo kernels unavailable, using numpy: '
+                                            'building the demo kernels failed'):
+        assert cpp_build.load('demo', (src,), ('-shared', '-fPIC'), 'MMDSLAM_DEMO_CPP',
+                              'demo kernels', 'numpy', status) is None
+    assert 'no-such-g++' in status['why']
+    if shutil.which('g++') is None:
+        return
+    monkeypatch.delenv('CXX')
+    lib = cpp_build.load('demo', (src,), ('-shared', '-fPIC'), 'MMDSLAM_DEMO_CPP',
+                         'demo kernels', 'numpy', status)
+    assert lib is not None and status['why'] == ''
+    assert lib.twice(21) == 42

@@ -19,7 +19,6 @@ import ctypes
 import functools
 import os
 import platform
-import warnings
 from pathlib import Path
 
 import torch
@@ -62,15 +61,9 @@ _I = ctypes.c_int64
 
 @functools.lru_cache(maxsize=1)
 def _library():
-    if os.environ.get('MMDSLAM_RASTER_CPP', '1') == '0':
-        _status['why'] = 'switched off by MMDSLAM_RASTER_CPP=0'
-        return None
-    try:
-        lib = ctypes.CDLL(str(cpp_build.build('raster_cpp', SOURCES, FLAGS)))
-    except Exception as exc:  # compiler missing, build error, unloadable library
-        _status['why'] = f'building the C++ kernels failed: {exc}'
-        warnings.warn(f'cpp rasteriser unavailable, using torch: {_status["why"]}',
-                      RuntimeWarning, stacklevel=3)
+    lib = cpp_build.load('raster_cpp', SOURCES, FLAGS, 'MMDSLAM_RASTER_CPP',
+                         'cpp rasteriser', 'torch', _status)
+    if lib is None:
         return None
     for suffix in ('f32', 'f64'):
         fwd = getattr(lib, f'blend_forward_{suffix}')
@@ -90,7 +83,6 @@ def _library():
         pb.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, ctypes.c_int]
     lib.build_tile_lists.restype = ctypes.c_int64
     lib.build_tile_lists.argtypes = [_I, _P, _P, _I, _I, _P, _P, _I]
-    _status['why'] = ''
     return lib
 
 

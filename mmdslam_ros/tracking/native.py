@@ -29,8 +29,6 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import os
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -51,15 +49,9 @@ _I = ctypes.c_int64
 
 @functools.lru_cache(maxsize=1)
 def _library():
-    if os.environ.get('MMDSLAM_TRACKING_CPP', '1') == '0':
-        _status['why'] = 'switched off by MMDSLAM_TRACKING_CPP=0'
-        return None
-    try:
-        lib = ctypes.CDLL(str(cpp_build.build('tracking_cpp', SOURCES, FLAGS, HEADERS)))
-    except Exception as exc:  # compiler missing, build error, unloadable library
-        _status['why'] = f'building the C++ tracking kernels failed: {exc}'
-        warnings.warn(f'C++ tracking kernels unavailable, using numpy: {_status["why"]}',
-                      RuntimeWarning, stacklevel=3)
+    lib = cpp_build.load('tracking_cpp', SOURCES, FLAGS, 'MMDSLAM_TRACKING_CPP',
+                         'C++ tracking kernels', 'numpy', _status, HEADERS)
+    if lib is None:
         return None
     lib.ne_accumulate.restype = ctypes.c_int
     lib.ne_accumulate.argtypes = [_I, _I, _I] + [_P] * 11
@@ -85,7 +77,6 @@ def _library():
     lib.pose_fit.argtypes = [_I] + [_P] * 10 + [_I, _I] + [_P] * 5
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
-    _status['why'] = ''
     return lib
 
 
