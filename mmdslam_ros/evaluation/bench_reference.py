@@ -187,17 +187,11 @@ def run_method(method: str, name: str, frames: list, camera, args, vocabulary, o
     """Run one method once on loaded frames; return (row, (stamps [N], T_wc [N, 4, 4])).
 
     Raises:
-        RuntimeError: the method gave no trajectory, or ORB-SLAM3's vocabulary was trained
-            on frames of this sequence.
+        RuntimeError: the method gave no trajectory.
     """
-    from mmdslam_ros.evaluation.orb_vocabulary import pixel_digest
     if method in OURS:
         return run_ours(method, name, frames, camera)
     if method == 'orbslam3':
-        seen = sum(pixel_digest(f.color) in vocabulary[2] for f in frames)
-        if seen:
-            raise RuntimeError(f'its vocabulary was trained on {seen} frames of this '
-                               'sequence')
         log = None if folder is None else folder / 'orbslam3.log'
         if log is not None:
             log.parent.mkdir(parents=True, exist_ok=True)
@@ -328,6 +322,7 @@ def _problem(args) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Run every method on every sequence and print one row per run."""
+    from mmdslam_ros.evaluation.orb_vocabulary import pixel_digest
     from mmdslam_ros.evaluation.report import format_table, write_results_json
     from mmdslam_ros.evaluation.trajectory import write_tum_trajectory
 
@@ -359,6 +354,14 @@ def run(args: argparse.Namespace) -> int:
         for method in methods:
             folder = None if args.out is None else args.out / f'{name}-{method}'
             runs = []
+            if method == 'orbslam3':
+                # Once per sequence, not per run: the frames' digests against the
+                # vocabulary's training images.
+                seen = sum(pixel_digest(f.color) in vocabulary[2] for f in frames)
+                if seen:
+                    print(f'bench reference: {name} {method}: no row: its vocabulary was '
+                          f'trained on {seen} frames of this sequence', file=sys.stderr)
+                    continue
             for k in range(args.runs):
                 try:
                     row, (est_stamps, poses) = run_method(method, name, frames, seq.camera,

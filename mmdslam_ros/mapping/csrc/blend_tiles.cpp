@@ -24,27 +24,6 @@ constexpr double kAlphaMin = 1.0 / 255.0;
 constexpr double kAlphaMax = 0.99;
 constexpr double kTMin = 1e-4;
 
-// exp() that the compiler can vectorise: Cephes' single-precision polynomial (about 1 ulp,
-// like torch's own vectorised expf). Double precision keeps std::exp, for the exact tests.
-inline float vexp(float x) {
-  x = x < -87.0f ? -87.0f : (x > 88.0f ? 88.0f : x);
-  const float n = std::nearbyint(x * 1.44269504088896341f);
-  const float r = (x - n * 0.693359375f) + n * 2.12194440e-4f;
-  float p = 1.9875691500e-4f;
-  p = p * r + 1.3981999507e-3f;
-  p = p * r + 8.3334519073e-3f;
-  p = p * r + 4.1665795894e-2f;
-  p = p * r + 1.6666665459e-1f;
-  p = p * r + 5.0000001201e-1f;
-  p = p * r * r + r + 1.0f;
-  int32_t bits;
-  std::memcpy(&bits, &p, sizeof(bits));
-  bits += static_cast<int32_t>(n) << 23;
-  float out;
-  std::memcpy(&out, &bits, sizeof(out));
-  return out;
-}
-inline double vexp(double x) { return std::exp(x); }
 
 // Vectors of S (256-bit: 8 floats or 4 doubles; 512-bit with AVX-512, one 16-pixel tile row
 // of floats) and their lane masks (-1 / 0 per lane). kTile is a multiple of every width.
@@ -81,8 +60,10 @@ inline void vstore(P* p, const T& v) {
   std::memcpy(p, &v, sizeof(T));
 }
 
-// vexp of every lane, bit for bit the scalar one: round-to-nearest by the 1.5 * 2^23
-// trick is nearbyint's default rounding for |x log2 e| < 2^22 (x is clamped to [-87, 88]).
+// exp() of every lane in explicit vectors: Cephes' single-precision polynomial (about 1 ulp,
+// like torch's own vectorised expf); round-to-nearest by the 1.5 * 2^23 trick (nearbyint's
+// default rounding for |x log2 e| < 2^22, x clamped to [-87, 88]). Double precision keeps
+// std::exp per lane, for the exact tests.
 inline Vec<float>::v vexp(Vec<float>::v x) {
   typedef Vec<float>::v vf;
   typedef Vec<float>::m vi;
