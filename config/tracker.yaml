@@ -61,6 +61,8 @@ tracker:
     min_valid_depth: 0.01                 # fraction of valid depth pixels below which frame skips
     reloc_keyframes: 8                    # candidate keyframes tried when relocalising
     reloc_min_inliers: 30                 # PnP inliers needed to accept a relocalisation
+    motion_prior_sigma_m: 0.01            # constant-velocity prior per frame (m; 0 = off)
+    motion_prior_sigma_deg: 1.0           # ... its rotation std (degrees)
     color_registration: 'off'             # 'off', 'auto' (estimated on the first frame), 'fixed'
     color_scale: 1.0                      # 'fixed': colour focal length / given focal length
     color_shift_x: 0.0                    # 'fixed': colour principal point shift (px at 640)
@@ -73,6 +75,7 @@ tracker:
     # --- tracker core (TrackerConfig): BAConfig ---
     bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
     depth_sigma: 0.0015
+    depth_slope_term: false               # add position error x depth slope to k z^2
     line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
     line_2d_sigma: 0.35                   # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
@@ -83,6 +86,7 @@ tracker:
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     ba_child_process: true
+    ba_child_nice: 10                     # niceness added to the BA child process
     global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
     pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: 20             # LM iterations of the loop pose graph

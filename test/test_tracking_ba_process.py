@@ -144,3 +144,18 @@ def test_the_child_loop_ends_quietly_when_the_parent_is_gone(problem):
     answer.seek(0)
     ok, result = ba_process._receive(answer)
     assert ok and result[0].shape == problem[0][0].shape
+
+
+@pytest.mark.skipif(not hasattr(os, 'getpriority'), reason='no POSIX scheduling priorities')
+def test_the_child_runs_at_the_niceness_it_was_started_with(problem):
+    ba_process.shutdown()
+    try:
+        ba_process.start(7)
+        child = ba_process._child
+        assert child is not None
+        _assert_same(ba_process.solve(True, *problem[0], **problem[1]),
+                     ba_process.local_bundle_adjust(*problem[0], **problem[1]))
+        mine = os.getpriority(os.PRIO_PROCESS, 0)
+        assert os.getpriority(os.PRIO_PROCESS, child.proc.pid) == min(mine + 7, 19)
+    finally:
+        ba_process.shutdown()

@@ -35,6 +35,9 @@ OLD_NAMES = (
     'loop_global_ba global_ba_iterations pose_graph_backend pose_graph_iterations dense_gaps '
     'dense_sigma_m dense_sigma_deg dense_odometry_sigma_m dense_odometry_sigma_deg '
     'dense_max_step_m dense_max_step_deg').split()
+# Fields added after the grouping.
+NEW_NAMES = ('depth_slope_term', 'motion_prior_sigma_m', 'motion_prior_sigma_deg',
+             'ba_child_nice')
 SECTIONS = {'features': tc.FeatureConfig, 'matching': tc.MatchingConfig,
             'tracking': tc.TrackingConfig, 'keyframes': tc.KeyframeConfig, 'ba': tc.BAConfig,
             'loop': tc.LoopConfig, 'dense': tc.DenseConfig}
@@ -59,7 +62,7 @@ def _section_of(name):
 def test_every_old_flat_name_is_one_field_of_one_section():
     names = [f.name for f in config_fields(tc.TrackerConfig)]
     assert len(names) == len(set(names)), 'a flat name in two sections'
-    assert sorted(names) == sorted(OLD_NAMES)
+    assert sorted(names) == sorted(OLD_NAMES + list(NEW_NAMES))
     assert {f.name: f.default_factory for f in dataclasses.fields(tc.TrackerConfig)} == SECTIONS
     defaults = config_to_dict(tc.TrackerConfig())
     for name in OLD_NAMES:
@@ -109,7 +112,7 @@ def test_ros_parameters_keep_the_flat_names():
     params = pytest.importorskip('mmdslam_ros.nodes.params')
     node = _FakeNode({'kf_max_frames': 4, 'dense_sigma_deg': 0.5, 'use_loop_closing': False})
     cfg = params.declare_config(node, tc.TrackerConfig)
-    assert set(node.values) == set(OLD_NAMES)
+    assert set(node.values) == set(OLD_NAMES) | set(NEW_NAMES)
     assert node.descriptions['loop_min_gap'].startswith('candidates are at least')
     assert (cfg.keyframes.kf_max_frames, cfg.dense.dense_sigma_deg,
             cfg.loop.use_loop_closing) == (4, 0.5, False)

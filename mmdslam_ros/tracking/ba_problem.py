@@ -9,13 +9,14 @@ local BA of eq. 7 (`local_bundle_adjust`).
 """
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.geometry import transform_points
+from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.tracking import factors, native
 from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.features import LineFeatures, PointFeatures
@@ -41,14 +42,17 @@ class PoseObservations:
     seg: np.ndarray        # [M, 4] observed segments, ordered like P -> Q
     Bp: np.ndarray         # [M, 3] back-projected observed endpoints (camera frame)
     Bq: np.ndarray         # [M, 3]
+    slope: np.ndarray | None = None   # [N] depth slope at the keypoints (m/px), None = 0
+    prior: tuple | None = None        # (predicted T_cw [4, 4], stds [6]) or None: no prior
 
     @staticmethod
     def from_points(P_w: np.ndarray, points: PointFeatures, idx: np.ndarray
                     ) -> PoseObservations:
         """Pair map points [N, 3] with the keypoints `idx` [N] of a frame."""
         z3 = np.zeros((0, 3))
+        slope = None if points.depth_slope is None else points.depth_slope[idx]
         return PoseObservations(P_w, points.uv[idx], points.depth[idx], points.sigma2[idx],
-                                z3, z3, np.zeros((0, 4)), z3, z3)
+                                z3, z3, np.zeros((0, 4)), z3, z3, slope)
 
     def with_lines(self, L_P: np.ndarray, L_Q: np.ndarray, lines: LineFeatures,
                    idx: np.ndarray, T_cw: np.ndarray) -> PoseObservations:
@@ -56,7 +60,15 @@ class PoseObservations:
         seg, Bp, Bq = orient_observations(L_P, L_Q, lines.seg[idx], lines.P_c[idx],
                                           lines.Q_c[idx], T_cw)
         return PoseObservations(self.P_w, self.uv, self.depth, self.sigma2, L_P, L_Q, seg,
-                                Bp, Bq)
+                                Bp, Bq, self.slope, self.prior)
+
+    def with_prior(self, T_cw_pred: np.ndarray, sigma_m: float, sigma_deg: float
+                   ) -> PoseObservations:
+        """Add the motion prior: the predicted pose, with these stds (0 or less: none)."""
+        if sigma_m <= 0 or sigma_deg <= 0:
+            return self
+        stds = np.array([sigma_m] * 3 + [np.radians(sigma_deg)] * 3)
+        return dataclasses.replace(self, prior=(np.asarray(T_cw_pred, np.float64), stds))
 
 
 def orient_observations(L_P, L_Q, seg, Bp, Bq, T_cw) -> tuple:
@@ -84,15 +96,16 @@ def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth, sigma2,
-                 lm_idx=None, P_w=None) -> list[ResidualBlock]:
+                 lm_idx=None, P_w=None, slope=None) -> list[ResidualBlock]:
     """Return the RGB-D (eq. 2) and 2D (eq. 1) point blocks; order: [rgbd, 2d].
 
     With `lm_idx` the blocks read landmarks from group 0 (BA); with `P_w` [N, 3] they
-    use fixed points (pose-only). Blocks may be empty.
+    use fixed points (pose-only). `slope` [N]: the depth slope term of `depth_std`.
+    Blocks may be empty.
     """
     blocks = []
     for name, sel, obs, row_scale, info, chi2 in _point_terms(bf, depth_sigma, uv, depth,
-                                                               sigma2):
+                                                               sigma2, slope):
         pi = np.asarray(pose_idx)[sel] if np.ndim(pose_idx) else np.zeros(len(sel), np.int64)
         li = None if lm_idx is None else np.asarray(lm_idx)[sel]
         Pf = None if P_w is None else P_w[sel]
@@ -104,14 +117,34 @@ def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth
     return blocks
 
 
-def _point_terms(bf, depth_sigma, uv, depth, sigma2):
+def depth_std(depth: np.ndarray, sigma2: np.ndarray, depth_sigma: float,
+              slope: np.ndarray | None = None) -> np.ndarray:
+    """Return the std (m) of each keypoint's measured depth [N] (depth > 0).
+
+    Two independent errors: the sensor's disparity error, which gives sigma = k z^2 for
+    a triangulating sensor (structured light, stereo; k = `depth_sigma`), and the error
+    of where the depth is read: the keypoint's position error (sqrt(sigma2) px at its
+    pyramid level) times the depth map's slope there (m/px). On a surface seen at a
+    grazing angle or across a depth edge the second one dominates, and a fixed k z^2
+    would trust those depths as much as a frontal wall's.
+    """
+    var = (depth_sigma * depth ** 2) ** 2
+    if slope is not None:
+        var = var + slope ** 2 * sigma2
+    return np.sqrt(var)
+
+
+def _point_terms(bf, depth_sigma, uv, depth, sigma2, slope=None):
     """Yield (name, rows, observations, row scale or None, info, chi2 threshold) of the
     RGB-D (eq. 2) and the 2D (eq. 1) point terms."""
     has_d = depth > 0
     sel = np.flatnonzero(has_d)
-    obs = np.column_stack([uv[sel], uv[sel, 0] - bf / np.maximum(depth[sel], 1e-9)])
-    # With depth noise sigma_z = k z^2, bf/z has the constant std bf k.
-    row_scale = np.sqrt(sigma2[sel]) / max(bf * depth_sigma, 1e-9)
+    z = np.maximum(depth[sel], 1e-9)
+    obs = np.column_stack([uv[sel], uv[sel, 0] - bf / z])
+    # The virtual right coordinate u - bf/z has the std bf sigma_z / z^2 (bf k with
+    # sigma_z = k z^2); the row is scaled so that the level information 1/sigma2 gives it.
+    sz = depth_std(z, sigma2[sel], depth_sigma, None if slope is None else slope[sel])
+    row_scale = np.sqrt(sigma2[sel]) * z ** 2 / np.maximum(bf * sz, 1e-12)
     yield 'point_rgbd', sel, obs, row_scale, 1.0 / sigma2[sel], CHI2_95[3]
     sel = np.flatnonzero(~has_d)
     yield 'point_2d', sel, uv[sel], None, 1.0 / sigma2[sel], CHI2_95[2]
@@ -216,10 +249,12 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BACo
         if native.is_available() else None
     if fit is None:
         pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth,
-                               obs.sigma2, P_w=obs.P_w)
+                               obs.sigma2, P_w=obs.P_w, slope=_slope(obs.slope, cfg))
         lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P,
                                L_Q=obs.L_Q) if len(obs.seg) else [])
         blocks = [b for b in pblocks + lblocks if len(b)]
+        if obs.prior is not None:
+            blocks.append(_prior_block(obs.prior))
         res = optimize_pose(T_cw0, blocks, iterations, rounds)
         fit = res.T_cw, {b.name: m for b, m in zip(blocks, res.inliers)}
     T_cw, inl = fit
@@ -257,6 +292,40 @@ def _refine_pose_native(T_cw0, obs: PoseObservations, cam: Camera, cfg: BAConfig
     return T_cw, {spec[0]: m for spec, m in zip(specs, inliers)}
 
 
+# The prior is never an outlier and never down-weighted: a chi2 threshold whose square
+# root (the Huber threshold) is finite, so the robust weight stays exactly 1.
+_PRIOR_CHI2 = 1e60
+
+
+def motion_prior(T_cw_pred: np.ndarray, stds: np.ndarray, T_cw: np.ndarray) -> tuple:
+    """Return (r [6], J [6, 6]) of the motion prior at T_cw (w.r.t. T <- exp(d) T).
+
+    With D = T_cw T_pred^-1, r = [t_D, vee(R_D - R_D^T) / 2] / stds: the translation and
+    the (small-angle) rotation by which the fit leaves the prediction, and J = diag(1 /
+    stds), exact at the prediction. csrc/pose_fit.cpp (kind 4) computes the same.
+    """
+    D = T_cw @ se3_inverse(T_cw_pred)
+    R = D[:3, :3]
+    r = np.concatenate([D[:3, 3], 0.5 * np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0],
+                                                   R[1, 0] - R[0, 1]])]) / stds
+    return r, np.diag(1.0 / stds)
+
+
+def _prior_block(prior) -> ResidualBlock:
+    T_pred, stds = prior
+
+    def evaluate(poses, landmarks):
+        r, J = motion_prior(T_pred, stds, poses[0])
+        return r[None], J[None], None
+    return ResidualBlock(evaluate, np.zeros(1, np.int64), np.ones(1), _PRIOR_CHI2,
+                         name='motion_prior')
+
+
+def _slope(slope, cfg: BAConfig):
+    """The depth slopes the error model uses: None (k z^2 alone) with the term off."""
+    return slope if cfg.depth_slope_term else None
+
+
 def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
     """Return the non-empty blocks of `refine_pose` as `native.pose_fit` takes them.
 
@@ -264,7 +333,8 @@ def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
     """
     specs = []
     for name, sel, o, row_scale, info, chi2 in _point_terms(cfg.bf, cfg.depth_sigma, obs.uv,
-                                                             obs.depth, obs.sigma2):
+                                                             obs.depth, obs.sigma2,
+                                                             _slope(obs.slope, cfg)):
         specs.append((name, obs.P_w[sel], o, row_scale, info, np.ones(len(sel), bool), chi2))
     n = len(obs.seg)
     if n:
@@ -275,6 +345,10 @@ def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
         specs.append(('line_3d', PQ, obs.Bp, obs.Bq, _line_info(obs.Bp, obs.Bq,
                                                                 cfg.line_3d_sigma),
                       np.ones(n, bool), CHI2_95[2]))
+    if obs.prior is not None:
+        T_pred, stds = obs.prior
+        specs.append(('motion_prior', T_pred.reshape(1, 16), (1.0 / stds)[None], None,
+                      np.ones(1), np.ones(1, bool), _PRIOR_CHI2))
     return [s + (float(np.sqrt(s[6])),) for s in specs if len(s[4])]
 
 
@@ -292,6 +366,7 @@ class BAObservations:
     ln_seg: np.ndarray     # [M, 4] observed segments ordered like P -> Q
     ln_Bp: np.ndarray      # [M, 3]
     ln_Bq: np.ndarray      # [M, 3]
+    pt_slope: np.ndarray | None = None   # [N] depth slope (m/px), None = 0
 
 
 def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
@@ -309,7 +384,8 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
         line inliers [M_obs] bool, BAResult).
     """
     pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv,
-                           obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm)
+                           obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm,
+                           slope=_slope(obs.pt_slope, cfg))
     lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
                            lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]

@@ -11,6 +11,8 @@ without the GIL. A plain subprocess rather than multiprocessing: 'spawn' and
 twice) and forking a process with DDS and BA threads is not safe. The child ignores
 SIGINT and exits when its stdin closes (the parent exits or calls `shutdown`). If it
 cannot start or dies, solves run on the calling thread, with one warning naming why.
+It runs at a lower scheduling priority (`BAConfig.ba_child_nice`): BA can wait for a
+core, the frame being tracked cannot.
 """
 from __future__ import annotations
 
@@ -33,11 +35,12 @@ _HEADER = struct.Struct('<Q')
 class _Child:
     """One `python -m mmdslam_ros.tracking.ba_process`; one request at a time."""
 
-    def __init__(self):
+    def __init__(self, nice: int = 0):
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])   # the folder holding mmdslam_ros
         env['PYTHONPATH'] = os.pathsep.join(p for p in (root, env.get('PYTHONPATH')) if p)
-        self.proc = subprocess.Popen([sys.executable, '-m', 'mmdslam_ros.tracking.ba_process'],
+        self.proc = subprocess.Popen([sys.executable, '-m', 'mmdslam_ros.tracking.ba_process',
+                                      str(int(nice))],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
         self.lock = threading.Lock()
 
@@ -89,13 +92,16 @@ def _give_up(reason: str) -> None:
     _failed, _child = reason, None
 
 
-def start() -> None:
-    """Start the child now (it imports NumPy while the caller goes on); no-op if running."""
+def start(nice: int = 0) -> None:
+    """Start the child now (it imports NumPy while the caller goes on); no-op if running.
+
+    `nice`: added to the child's scheduling niceness (0: the caller's priority).
+    """
     global _child
     with _lock:
         if _child is None and _failed is None:
             try:
-                _child = _Child()
+                _child = _Child(nice)
             except OSError as exc:
                 _give_up(f'cannot start it: {exc!r}')
 
@@ -144,6 +150,8 @@ def serve(stdin, stdout) -> None:
 
 if __name__ == '__main__':
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if len(sys.argv) > 1 and int(sys.argv[1]) > 0 and hasattr(os, 'nice'):
+        os.nice(int(sys.argv[1]))
     _pipe_in, _pipe_out = sys.stdin.buffer, sys.stdout.buffer
     sys.stdout = sys.stderr          # stray prints must not corrupt the result pipe
     serve(_pipe_in, _pipe_out)

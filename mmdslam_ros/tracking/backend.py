@@ -65,7 +65,8 @@ class BackEnd:
         self._own_gba = [0, 0.0]                    # optimize_global calls: count, ms
         threaded = ba.local_mapping_thread
         if use_child_process(ba):
-            ba_process.start()      # it imports NumPy while the first frames are tracked
+            # It imports NumPy while the first frames are tracked.
+            ba_process.start(ba.ba_child_nice)
         self.loop_closer: LoopCloser | None = None
         if loop.use_loop_closing:
             try:

@@ -59,6 +59,16 @@ class TrackingConfig:
     min_valid_depth: float = 0.01       # fraction of valid depth pixels below which frame skips
     reloc_keyframes: int = 8            # candidate keyframes tried when relocalising
     reloc_min_inliers: int = 30         # PnP inliers needed to accept a relocalisation
+    # Constant-velocity motion prior in each frame's pose fit (ba_problem.motion_prior):
+    # the std of the prediction's error per frame; 0 switches the prior off. A hand-held
+    # or robot-mounted camera changes its velocity by little between frames, so a fit
+    # that many inliers support barely feels it, while a fit on a few dozen (blur, a
+    # texture-poor view) cannot wander centimetres away from the motion on their word.
+    # --deterministic --final-ba, lines on / off, without -> with: loop_room 0.685 ->
+    # 0.519 / 0.443 -> 0.412 cm, largest jump 16.3 -> 1.7 / 2.2 -> 2.1 cm; atlanta 0.093
+    # -> 0.093, office 0.099 -> 0.097, lowtex 0.194 -> 0.188, 7-Scenes 1.632 -> 1.687 cm.
+    motion_prior_sigma_m: float = 0.01
+    motion_prior_sigma_deg: float = 1.0
     # Colour/depth registration (mmdslam_ros/registration.py): depth of a sensor whose two
     # images are not registered is warped into the colour image, which is then tracked
     # with the colour camera's intrinsics (focal s f, principal point shifted by t).
@@ -88,6 +98,13 @@ class BAConfig:
     # 2.03 / 0.125 / 0.140 / 0.216 cm ATE (7-Scenes / atlanta / office / lowtex, lines on,
     # --deterministic), 1.5 mm gives 1.90 / 0.108 / 0.105 / 0.264 cm.
     depth_sigma: float = 0.0015
+    # Add the error of where a keypoint reads its depth (position error x depth slope) to
+    # k z^2 (ba_problem.depth_std). Off: it raised ATE on every bench sequence tried
+    # (--deterministic, lines on: 7-Scenes 1.632 -> 1.796, atlanta 0.093 -> 0.095, office
+    # 0.099 -> 0.101, lowtex 0.194 -> 0.200 cm); the window median of robust_depth already
+    # reads a slope's depth at the keypoint's centre, so the term mostly takes information
+    # away from good depths.
+    depth_slope_term: bool = False
     line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
     line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
@@ -100,6 +117,9 @@ class BAConfig:
     # With local mapping on its thread: solve local and global BA in a child process
     # (tracking/ba_process.py), so the solve never holds the tracking thread's GIL.
     ba_child_process: bool = True
+    # Niceness added to that child: on a machine with fewer cores than runnable threads
+    # the frame being tracked gets the core first and BA fills the gaps (0: equal).
+    ba_child_nice: int = 10
     global_ba_iterations: int = 10      # LM iterations of global BA (eq. 8)
     pose_graph_backend: str = 'gtsam'   # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: int = 20     # LM iterations of the loop pose graph

@@ -296,17 +296,19 @@ def line_ransac(X, valid, z, i, j, tol: float) -> np.ndarray:
     return out.view(bool)
 
 
-POSE_BLOCK_KINDS = {'point_rgbd': 0, 'point_2d': 1, 'line_2d': 2, 'line_3d': 3}
+POSE_BLOCK_KINDS = {'point_rgbd': 0, 'point_2d': 1, 'line_2d': 2, 'line_3d': 3,
+                    'motion_prior': 4}
 
 
 def pose_fit(T_cw0: np.ndarray, blocks: list, params, iterations: int, rounds: int):
-    """Run `optimizer.optimize_pose` for the four tracking blocks in C++.
+    """Run `optimizer.optimize_pose` for the tracking blocks (and the motion prior) in C++.
 
     Args:
         T_cw0: [4, 4] initial pose.
         blocks: per block (name, landmarks, a, b, info, active, chi2_threshold,
-            huber_delta), name a key of POSE_BLOCK_KINDS; landmarks [n, 3] points or
-            [n, 6] line endpoints; a, b the observations (see csrc/pose_fit.cpp).
+            huber_delta), name a key of POSE_BLOCK_KINDS; landmarks [n, 3] points,
+            [n, 6] line endpoints or [n, 16] predicted poses; a, b the observations
+            (see csrc/pose_fit.cpp).
         params: (fx, fy, cx, cy, bf, omega, eps).
 
     Returns:

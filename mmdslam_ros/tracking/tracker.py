@@ -125,6 +125,7 @@ class Tracker:
         self._ref_kf: int | None = None
         self._last_rel: np.ndarray | None = None    # T_ref_c of the last tracked frame
         self._velocity = np.eye(4)                  # T_c(k) c(k-1)
+        self._velocity_known = False                # measured between two tracked frames
         self._last_stamp: float | None = None
         self._prev_depth: np.ndarray | None = None
         self._sensor_depth: np.ndarray | None = None  # this frame's depth before registration
@@ -346,6 +347,7 @@ class Tracker:
         self._ref_kf = kf.id
         self._last_rel = np.eye(4)
         self._velocity = np.eye(4)
+        self._velocity_known = False
         self._frames.append((frame.stamp, kf.id, np.eye(4)))
         self.backend.submit(kf)
         self._after_mapping()
@@ -417,6 +419,7 @@ class Tracker:
             last_T_wc = self._current_T_wc()
             self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
                               else np.eye(4))
+            self._velocity_known = label == 'ok'
             self._frames_since_kf += 1
             if self._need_keyframe(state) or label == 'relocalised':
                 kf = self._make_keyframe(frame, feats, depth, state, T_wc)
@@ -449,9 +452,12 @@ class Tracker:
                          kf_ids: list[int] | None = None) -> _FrameState | None:
         """Match and fit against the local map (T_cw_pred None: the motion prediction)."""
         cfg = self.cfg.matching
+        prior = None
         with self.map.lock:
             if T_cw_pred is None:
                 T_cw_pred = self._predict_locked()
+                if self._velocity_known:
+                    prior = T_cw_pred
             kf_ids = kf_ids or self.map.covisible(self._ref_kf, self.cfg.ba.local_window)
             pt_ids = self.map.local_points(kf_ids)
             P_w = self.map.points.pos[pt_ids]
@@ -465,7 +471,7 @@ class Tracker:
         state = None
         for radius in (cfg.match_radius_coarse, 3 * cfg.match_radius_coarse):
             state = self._match_and_fit(feats, T_cw_pred, pt_ids, P_w, P_desc, radius * self.px,
-                                        coarse=True)
+                                        coarse=True, prior=prior)
             if state is not None:
                 break
         if state is None:
@@ -473,13 +479,14 @@ class Tracker:
         # Second pass: with a good pose, a tight radius finds many more correct matches.
         fine = self._match_and_fit(feats, state.T_cw, pt_ids, P_w, P_desc,
                                    cfg.match_radius_fine * self.px,
-                                   lines=(ln_ids, L_P, L_Q, L_desc) if len(ln_ids) else None)
+                                   lines=(ln_ids, L_P, L_Q, L_desc) if len(ln_ids) else None,
+                                   prior=prior)
         state = fine if fine is not None else state
         self._count_visibility(state.T_cw, pt_ids, P_w, state)
         return state
 
     def _match_and_fit(self, feats, T_cw, pt_ids, P_w, P_desc, radius, lines=None,
-                       coarse=False):
+                       coarse=False, prior=None):
         cfg, cam = self.cfg.matching, self.camera
         min_inliers = self.cfg.tracking.min_inliers
         P_c = transform_points(T_cw, P_w)
@@ -500,6 +507,9 @@ class Tracker:
             ln_ids, L_P, L_Q, L_desc = lines
             line_q, line_t = self._match_lines(T_cw, L_P, L_Q, L_desc, feats)
             obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
+        if prior is not None:
+            tcfg = self.cfg.tracking
+            obs = obs.with_prior(prior, tcfg.motion_prior_sigma_m, tcfg.motion_prior_sigma_deg)
         T_new, p_in, l_in = refine_pose(T_cw, obs, cam, self.cfg.ba, coarse)
         n_pts = int(np.count_nonzero(p_in))
         if n_pts < min_inliers or not np.all(np.isfinite(T_new)):

@@ -27,14 +27,45 @@ namespace {
 const double kInf = std::numeric_limits<double>::infinity();
 
 // One residual block: kind 0 point RGB-D (a = obs [n, 3], b = row_scale), 1 point 2D
-// (a = obs [n, 2]), 2 line 2D (a = line coefficients [n, 3]), 3 line 3D (a = Bp, b = Bq).
+// (a = obs [n, 2]), 2 line 2D (a = line coefficients [n, 3]), 3 line 3D (a = Bp, b = Bq),
+// 4 motion prior (lm = predicted T_cw [n, 16], a = inverse stds [n, 6]).
 struct Block {
     int64_t kind, n;
     const double *lm, *a, *b, *info;
     double thr, delta;
     const uint8_t* active;
-    int m() const { return kind == 0 ? 3 : 2; }
+    int m() const { return kind == 0 ? 3 : kind == 4 ? 6 : 2; }
 };
+
+// The motion prior's residual (ba_problem.motion_prior_block): D = T T_p^-1, r =
+// [t_D, vee(R_D - R_D^T) / 2] scaled by the inverse stds, Jacobian diag(scales).
+void factor_prior(int64_t n, const double* T, const double* Tp, const double* scale,
+                  double* r, double* J) {
+    for (int64_t o = 0; o < n; ++o) {
+        const double* P = Tp + 16 * o;
+        const double* s = scale + 6 * o;
+        double R[9], t[3];
+        for (int i = 0; i < 3; ++i)
+            for (int j = 0; j < 3; ++j) {
+                double v = 0.0;   // R_T R_p^T
+                for (int k = 0; k < 3; ++k) v += T[i * 4 + k] * P[j * 4 + k];
+                R[i * 3 + j] = v;
+            }
+        for (int i = 0; i < 3; ++i) {
+            double v = T[i * 4 + 3];
+            for (int k = 0; k < 3; ++k) v -= R[i * 3 + k] * P[k * 4 + 3];
+            t[i] = v;
+        }
+        double* ro = r + 6 * o;
+        ro[0] = s[0] * t[0], ro[1] = s[1] * t[1], ro[2] = s[2] * t[2];
+        ro[3] = s[3] * 0.5 * (R[7] - R[5]);
+        ro[4] = s[4] * 0.5 * (R[2] - R[6]);
+        ro[5] = s[5] * 0.5 * (R[3] - R[1]);
+        double* Jo = J + 36 * o;
+        for (int i = 0; i < 36; ++i) Jo[i] = 0.0;
+        for (int i = 0; i < 6; ++i) Jo[i * 7] = s[i];
+    }
+}
 
 struct Params {
     double fx, fy, cx, cy, bf, omega, eps;
@@ -61,9 +92,11 @@ void linearize(const std::vector<Block>& blocks, const Params& p, const double* 
         else if (B.kind == 2)
             factor_line_2d(B.n, T, zeros.data(), B.lm, nullptr, B.a, p.fx, p.fy, p.cx, p.cy,
                            L.r.data(), L.J.data(), nullptr);
-        else
+        else if (B.kind == 3)
             factor_line_3d(B.n, T, zeros.data(), B.lm, nullptr, B.a, B.b, p.omega, p.eps,
                            L.r.data(), L.J.data(), nullptr);
+        else
+            factor_prior(B.n, T, B.lm, B.a, L.r.data(), L.J.data());
         for (int64_t o = 0; o < B.n; ++o) {
             double s = 0.0;
             bool finite = true;
