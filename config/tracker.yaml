@@ -86,7 +86,7 @@ tracker:
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     ba_child_process: true
-    ba_child_nice: 10                     # niceness added to the BA child process
+    ba_child_nice: 5                      # niceness added to the BA child process
     global_ba_iterations: 10              # LM iterations of global BA (eq. 8)
     pose_graph_backend: 'gtsam'           # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: 20             # LM iterations of the loop pose graph

@@ -119,7 +119,9 @@ class BAConfig:
     ba_child_process: bool = True
     # Niceness added to that child: on a machine with fewer cores than runnable threads
     # the frame being tracked gets the core first and BA fills the gaps (0: equal).
-    ba_child_nice: int = 10
+    # 7-Scenes piece, 2 cores, niceness 0 / 5 / 10: 18.3 / 21.6 / 23.4 FPS, p95 88 / 68 /
+    # 63 ms, local BA after 71 / 63 / 37 of ~78 keyframes (one run each, a loaded host).
+    ba_child_nice: int = 5
     global_ba_iterations: int = 10      # LM iterations of global BA (eq. 8)
     pose_graph_backend: str = 'gtsam'   # 'gtsam' or 'lm' (own LM), see bench_graph
     pose_graph_iterations: int = 20     # LM iterations of the loop pose graph
