@@ -280,3 +280,27 @@ def test_a_correction_landing_anywhere_in_a_frame_moves_the_frame_with_the_map(s
                                  f'frame {i} jumps {100 * jump:.1f} cm')
         k += 1
     assert n_sections >= 3
+
+
+def test_each_tracked_frame_fits_with_the_constant_velocity_prior(seq, frames, monkeypatch):
+    from mmdslam_ros.tracking import tracker as tracker_module
+    seen = []
+    real = tracker_module.refine_pose
+
+    def spy(T_cw0, obs, cam, cfg, coarse=False):
+        seen.append(obs.prior)
+        return real(T_cw0, obs, cam, cfg, coarse)
+    monkeypatch.setattr(tracker_module, 'refine_pose', spy)
+    for sigma, on in ((0.01, True), (0.0, False)):
+        seen.clear()
+        tracker, results = _run(seq.camera, frames[:6], use_loop_closing=False,
+                                motion_prior_sigma_m=sigma)
+        tracker.close()
+        assert [r.state for r in results[1:]] == ['ok'] * 5
+        # Frame 1 has no measured velocity yet; every later fit carries the prediction.
+        with_prior = [p is not None for p in seen]
+        assert any(with_prior) == on and (not on or with_prior[-1])
+        if on:
+            T_pred, stds = next(p for p in seen if p is not None)
+            np.testing.assert_allclose(stds, [0.01] * 3 + [np.radians(1.0)] * 3)
+            assert T_pred.shape == (4, 4)
