@@ -21,3 +21,17 @@ def test_final_global_ba_after_the_last_frame(tmp_path, final_ba):
     assert ba['final_cost'] <= ba['initial_cost']
     assert res['tracker_stats']['global_ba_count'] >= 1
     assert res['ate_rmse_m'] < 0.05
+
+
+def test_refinement_trains_every_keyframe_for_the_given_time_after_the_budget(tmp_path):
+    from mmdslam_ros.mapping.config import MapperConfig
+    seq = SyntheticSequence(noisy(SyntheticConfig(width=160, height=120, n_frames=12,
+                                                  fps=10.0)))
+    cfg = MapperConfig(keyframe_budget_s=0.0, iterations_per_keyframe=2)
+    runs = {s: run_slam(seq, TrackerConfig(), cfg, tmp_path / f'r{s}', progress=False,
+                        final_ba=False, refine_s=s) for s in (0.0, 1.5)}
+    plain, refined = runs[0.0], runs[1.5]
+    assert 'refine_iterations' not in plain
+    assert refined['refine_iterations'] > 0 and refined['refine_s'] >= 1.5
+    assert refined['mapper_iterations'] == plain['mapper_iterations']   # the budget alike
+    assert refined['psnr_db'] > plain['psnr_db']

@@ -1,9 +1,10 @@
-"""`mmdslam run`'s wait for the mapper's tail: a lost keyframe path is sent again."""
+"""`mmdslam run`'s wait for the mapper's tail: a lost keyframe path is sent again; the
+refinement after the budget lasts its time and ends on a dead mapper."""
 import time
 
 import pytest
 
-from mmdslam_ros.pipeline.ros import _wait_budget
+from mmdslam_ros.pipeline.ros import _wait_budget, _wait_refine
 
 
 class FakeMapper:
@@ -52,3 +53,26 @@ def test_all_paths_taken_needs_no_resend():
     mp = FakeMapper(paths_received=6)
     assert _wait_budget(mp, 0, 6, time.monotonic() + 5, False,
                         resend=lambda: pytest.fail('resent')) == 0
+
+
+def test_the_refinement_waits_its_seconds_while_the_mapper_trains():
+    mp = FakeMapper(paths_received=0)
+    t0 = time.monotonic()
+    _wait_refine(mp, 0.6, False)
+    assert 0.6 <= time.monotonic() - t0 < 1.5
+    t0 = time.monotonic()
+    _wait_refine(mp, 0.0, False)
+    assert time.monotonic() - t0 < 0.05
+
+
+def test_a_mapper_dying_during_the_refinement_ends_it():
+    class Died(Exception):
+        pass
+
+    class Dying(FakeMapper):
+        def wait_stats(self, predicate, timeout_s):
+            raise Died('exit code -9')
+    t0 = time.monotonic()
+    with pytest.raises(Died):
+        _wait_refine(Dying(0), 30.0, False)
+    assert time.monotonic() - t0 < 1.0

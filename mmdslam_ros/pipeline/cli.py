@@ -74,6 +74,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--autosave-s', type=float, default=120.0,
                         help='ROS path: the mapper saves map.ply this often (s) during the run, '
                         'so a mapper that dies leaves its last map; 0: only at the end')
+    parser.add_argument('--refine-s', type=float, default=REFINE_S,
+                        help='after the last frame and the owed training, train the map on '
+                        'every keyframe alike for this many more seconds (0: stop at the '
+                        f'budget; default {REFINE_S:g})')
+
+
+# Seconds of all-keyframe training after the owed budget (MonoGS ends its runs with such a
+# refinement): the live window trains the recent keyframes most. 7-Scenes piece, a tail
+# of 22 s vs 65 s (416 vs 820 iterations): 20.91 vs 22.47 dB, SSIM 0.681 vs 0.707.
+REFINE_S = 30.0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -105,6 +115,8 @@ def _run(args: argparse.Namespace, out: Path) -> int:
         tracker_cfg, mapper_cfg = _load_configs(args.tracker_params, args.mapper_params)
         if not args.no_ros and args.no_mapper:
             raise ValueError('--no-mapper applies to --no-ros only')
+        if not args.refine_s >= 0:
+            raise ValueError(f'--refine-s must be >= 0 seconds, got {args.refine_s}')
         domain = None if args.no_ros else choose_domain(args.domain_id)
         seq = open_source(args.src, strict=args.strict)
     except (ValueError, FileNotFoundError) as exc:
@@ -113,7 +125,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
     if args.no_ros:
         res = run_slam(seq, tracker_cfg, mapper_cfg, out, max_frames=args.frames,
                        use_mapper=not args.no_mapper, progress=not args.no_progress,
-                       final_ba=not args.no_final_ba)
+                       final_ba=not args.no_final_ba, refine_s=args.refine_s)
     else:
         print(f'mmdslam run: DDS domain {domain.id} ({domain.how})', file=sys.stderr)
         t0 = time.perf_counter()
@@ -133,7 +145,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
                       rate=args.rate, progress=not args.no_progress,
                       final_ba=not args.no_final_ba, timings=timings,
                       autosave_s=args.autosave_s, input_sequence=seq,
-                      domain_id=domain.id)
+                      domain_id=domain.id, refine_s=args.refine_s)
     print(summary_text(res, out))
     return EXIT_OK      # a run that did not end well raised RunStopped instead
 

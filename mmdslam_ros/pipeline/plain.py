@@ -31,7 +31,7 @@ _LOG = logging.getLogger('mmdslam_ros.run')
 
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
              use_mapper: bool = True, progress: bool = True, device=None,
-             final_ba: bool = True) -> dict:
+             final_ba: bool = True, refine_s: float = 0.0) -> dict:
     """Run tracker and mapper on `sequence` without ROS; write and return the results.
 
     Nothing is lost when the run does not end well (issue 25): trajectory.txt grows as
@@ -51,6 +51,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
         progress: show progress (a bar on a terminal, else a line every few seconds).
         device: torch device of the mapper (None: its config decides).
         final_ba: run the tracker's global BA after the last frame.
+        refine_s: then train every keyframe alike for this many more seconds.
 
     Raises:
         OutputDirError: `out_dir` cannot be written (nothing was done).
@@ -124,6 +125,8 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
                     # The map moves with its keyframes; the training the correction
                     # re-owed to the moved keyframes (MapperConfig.refit_move_m) is spent here.
                     _train(mapper, training, timing)
+                    if refine_s > 0:
+                        _refine(mapper, refine_s, timing)
                 except Exception as exc:  # noqa: BLE001 - as above
                     mapper, mapper_failure = None, _mapper_failed(exc, None, 'the last frame')
         log.close()
@@ -175,6 +178,14 @@ def final_global_ba(tracker, optimize=None) -> dict | None:
 def _make_mapper(mapper_cfg, device):
     from mmdslam_ros.mapping.mapper import Mapper
     return Mapper(mapper_cfg, device=device)
+
+
+def _refine(mapper, seconds: float, timing: dict) -> None:
+    # No keyframe comes any more: every one alike, for the whole time (the node's tail).
+    mapper.refine_all_keyframes = True
+    t0 = time.perf_counter()
+    timing['refine_iterations'] = mapper.train_for(seconds, idle=True)
+    timing['refine_s'] = time.perf_counter() - t0
 
 
 def _train(mapper, training, timing: dict) -> None:

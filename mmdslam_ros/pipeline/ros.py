@@ -153,7 +153,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
             progress: bool = True, final_ba: bool = True, timings: dict | None = None,
             autosave_s: float = 120.0, input_sequence=None,
-            domain_id: int | None = None) -> dict:
+            domain_id: int | None = None, refine_s: float = 0.0) -> dict:
     """Replay a bag through the tracker here and the mapper node in a child process.
 
     The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
@@ -173,6 +173,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             the map a run keeps when the mapper process dies.
         input_sequence: the dataset the bag was converted from (its skipped frames go
             into results.json); None: `sequence`.
+        refine_s: after the owed training, let the mapper train every keyframe alike for
+            this many more seconds (0: save at the budget).
         domain_id: the DDS domain (`choose_domain`), recorded in results.json.
 
     Raises:
@@ -242,6 +244,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                                   'keyframe bundles', stacklevel=2)
                 _wait_budget(mp, training.iterations_for(n_kf), n_paths, end, progress,
                              resend=tn.publish_keyframe_path)
+                _wait_refine(mp, refine_s, progress)
                 t_budget = time.perf_counter()
                 ply_path = _save_map(mp)
                 t_done = time.perf_counter()
@@ -287,7 +290,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
     info = {**partial, 'wall_s': t_done - t_start,
             'tracking_wall_s': tracking_wall,
             'system_fps_live': n_frames / tracking_wall if tracking_wall > 0 else None,
-            'mapping_tail_s': max(0.0, t_budget - t_last),
+            'mapping_tail_s': max(0.0, t_budget - t_last), 'refine_s': refine_s,
             'mapper_budget_iterations': training.iterations_for(n_kf),
             'mapper_pid': mstats.get('pid'),
             'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
@@ -421,6 +424,21 @@ def _bundles_settled(stats: dict) -> int:
     dropped = stats.get('bundles') or {}
     return (stats['counts'].get('keyframes_added', 0) + dropped.get('timed_out', 0)
             + dropped.get('malformed', 0))
+
+
+def _wait_refine(mp, refine_s: float, progress: bool) -> None:
+    """Let the mapper train `refine_s` more seconds (it trains when idle, every keyframe
+    alike after the last frame); a mapper that dies meanwhile raises MapperDied."""
+    if refine_s <= 0:
+        return
+    bar = Progress(int(round(refine_s)), 'mapper training (refinement)', 's', progress)
+    t0 = time.monotonic()
+    try:
+        while (left := refine_s - (time.monotonic() - t0)) > 0:
+            mp.wait_stats(lambda s: False, min(0.5, left))
+            bar.update(min(int(refine_s), int(time.monotonic() - t0)))
+    finally:
+        bar.close()
 
 
 def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
