@@ -186,6 +186,16 @@ def test_output_folder_is_refused_before_any_work(clean, tmp_path, capsys, make)
     assert str(out) in err and words in err and 'Traceback' not in err
 
 
+@pytest.mark.parametrize('value', ['-1', 'nan'])
+def test_a_negative_refinement_time_is_refused_before_any_work(clean, tmp_path, capsys, value):
+    t0 = time.perf_counter()
+    rc = main(['run', str(clean), '--out', str(tmp_path / 'out'), '--no-ros',
+               '--refine-s', value])
+    assert time.perf_counter() - t0 < 1.0 and rc == outputs.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert '--refine-s must be >= 0 seconds' in err and 'Traceback' not in err
+
+
 def test_output_folder_is_created_and_probed(tmp_path):
     out = outputs.prepare_output_dir(tmp_path / 'a' / 'b')
     assert out.is_dir() and list(out.iterdir()) == []
