@@ -36,8 +36,7 @@ OLD_NAMES = (
     'dense_sigma_m dense_sigma_deg dense_odometry_sigma_m dense_odometry_sigma_deg '
     'dense_max_step_m dense_max_step_deg').split()
 # Fields added after the grouping.
-NEW_NAMES = ('depth_slope_term', 'motion_prior_sigma_m', 'motion_prior_sigma_deg',
-             'ba_child_nice')
+NEW_NAMES = ('motion_prior_sigma_m', 'motion_prior_sigma_deg', 'ba_child_nice')
 SECTIONS = {'features': tc.FeatureConfig, 'matching': tc.MatchingConfig,
             'tracking': tc.TrackingConfig, 'keyframes': tc.KeyframeConfig, 'ba': tc.BAConfig,
             'loop': tc.LoopConfig, 'dense': tc.DenseConfig}

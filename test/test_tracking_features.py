@@ -10,7 +10,6 @@ from mmdslam_ros.tracking.config import FeatureConfig
 from mmdslam_ros.tracking.features import (
     FeatureExtractor,
     clean_depth,
-    depth_slope,
     fit_segment_endpoints,
     spread_over_grid,
 )
@@ -73,27 +72,6 @@ def test_orb_count_levels_and_sigma2(extractor, frames):
     both = kept & (at_pixel > 0)
     np.testing.assert_allclose(pts.depth[both], at_pixel[both],
                                rtol=extractor.cfg.depth_edge_jump)
-
-
-def test_depth_slope_is_the_gradient_of_a_plane_and_zero_without_depth():
-    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
-    depth = (2.0 + 0.004 * u - 0.003 * v).astype(np.float32)   # |grad| = 5 mm/px
-    depth[:, :40] = 0.0                                          # a hole on the left
-    uv = np.array([[160.0, 120.0], [300.0, 200.0], [20.0, 120.0], [42.0, 100.0]])
-    g = depth_slope(depth, uv, radius=4)
-    np.testing.assert_allclose(g[:2], 0.005, rtol=1e-4)
-    assert g[2] == 0.0                              # no depth on either side
-    np.testing.assert_allclose(g[3], 0.003, rtol=1e-4)   # only the v axis is measured
-    np.testing.assert_allclose(depth_slope(np.full((H, W), 3.0, np.float32), uv, 4), 0.0)
-
-
-def test_extracted_keypoints_carry_the_depth_slope(extractor, frames):
-    f = frames[0]
-    pts = extractor.extract_points(cv2.cvtColor(f.color, cv2.COLOR_RGB2GRAY),
-                                   clean_depth(f.depth, 0.1, 8.0))
-    assert pts.depth_slope.shape == pts.depth.shape
-    assert np.all(pts.depth_slope[pts.depth == 0] == 0)
-    assert np.all(np.isfinite(pts.depth_slope)) and pts.depth_slope.max() > 0
 
 
 def test_grid_spread_takes_every_cell_before_second_best():

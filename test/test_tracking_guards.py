@@ -5,9 +5,7 @@ tracker's pose fit makes of them, on small exact problems where each term has a 
 no other term can do:
 
 - eq. 2: the RGB-D row must carry the depth error alone, weighted by the depth noise; then
-  a keypoint whose depth is off by a few per cent is an outlier, not a mild inlier; and
-  a keypoint on a steep depth slope, whose depth is read where its (noisy) position
-  says, keeps a larger depth error (`ba_problem.depth_std`) without being rejected;
+  a keypoint whose depth is off by a few per cent is an outlier, not a mild inlier;
 - eq. 3: the endpoint-to-line image error pins the pose to sub-pixel image lines when the
   back-projected (depth) endpoints are noisy;
 - the motion prior: a fit on a few dozen weak points stays near the constant-velocity
@@ -110,37 +108,6 @@ def test_depth_outliers_are_rejected_by_the_rgbd_row(seed):
     assert np.mean(p_in[~bad]) > 0.9
     t_err, r_err = pose_error(T)
     assert t_err < 0.005 and r_err < 0.2
-
-
-def slope_problem(seed, n=150, steep=0.7):
-    """Points whose depth is read from the surface at their noisy keypoint (1 px): on
-    `steep` of them the depth map slopes 5-30 mm/px, so the depth read is off by slope x
-    position error, and each keypoint carries the slope the tracker would measure."""
-    rng = np.random.default_rng(100 + seed)
-    Pc = camera_points(rng, n)
-    d_uv = rng.normal(0, 1.0, (n, 2))
-    slope = np.where(rng.random(n) < steep, rng.uniform(0.005, 0.03, n), 0.0)
-    angle = rng.uniform(0, 2 * np.pi, n)
-    grad = slope[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
-    z = Pc[:, 2]
-    depth = z + (grad * d_uv).sum(1) + rng.normal(0, 1, n) * CFG.depth_sigma * z ** 2
-    feats = point_features(CAM.project(Pc) + d_uv, depth)
-    feats.depth_slope = slope
-    return PoseObservations.from_points(transform_points(se3_inverse(T_TRUE), Pc), feats,
-                                        np.arange(n))
-
-
-def test_depth_read_on_a_slope_is_weighted_by_the_slope_not_rejected():
-    with_term, without = [], []
-    for seed in range(16):
-        obs = slope_problem(seed)
-        for cfg, out in ((BAConfig(depth_slope_term=True), with_term), (CFG, without)):
-            T, p_in, _ = refine_pose(T_START, obs, CAM, cfg)
-            out.append((pose_error(T)[0], np.mean(p_in)))
-    (t_on, in_on), (t_off, in_off) = np.mean(with_term, 0), np.mean(without, 0)
-    # k z^2 alone calls a fifth of the sloped depths outliers and over-trusts the rest.
-    assert in_on > 0.9 and in_off < 0.87
-    assert t_on < 0.85 * t_off
 
 
 # ---------------------------------------------------------------------- the motion prior

@@ -318,8 +318,6 @@ def _pose_problem(rng):
 @pytest.mark.parametrize('coarse', [False, True])
 @pytest.mark.parametrize('extras', [False, True])
 def test_pose_fit_kernel_matches_optimize_pose(monkeypatch, coarse, extras):
-    import dataclasses
-
     from mmdslam_ros.geometry import se3_exp
     from mmdslam_ros.tracking.ba_problem import refine_pose
     from mmdslam_ros.tracking.config import BAConfig
@@ -327,8 +325,7 @@ def test_pose_fit_kernel_matches_optimize_pose(monkeypatch, coarse, extras):
     for seed in range(4):
         rng = np.random.default_rng(seed)
         cam, obs, start = _pose_problem(rng)
-        if extras:   # per-point depth slopes and the motion prior (kind 4)
-            obs = dataclasses.replace(obs, slope=rng.uniform(0, 0.02, len(obs.uv)))
+        if extras:   # the motion prior (kind 4)
             obs = obs.with_prior(se3_exp(rng.normal(0, 0.01, 6)) @ start, 0.01, 1.0)
         with pytest.warns(RuntimeWarning, match='behind the camera'):
             got = refine_pose(start, obs, cam, cfg, coarse)

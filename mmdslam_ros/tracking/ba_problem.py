@@ -42,7 +42,6 @@ class PoseObservations:
     seg: np.ndarray        # [M, 4] observed segments, ordered like P -> Q
     Bp: np.ndarray         # [M, 3] back-projected observed endpoints (camera frame)
     Bq: np.ndarray         # [M, 3]
-    slope: np.ndarray | None = None   # [N] depth slope at the keypoints (m/px), None = 0
     prior: tuple | None = None        # (predicted T_cw [4, 4], stds [6]) or None: no prior
 
     @staticmethod
@@ -50,9 +49,8 @@ class PoseObservations:
                     ) -> PoseObservations:
         """Pair map points [N, 3] with the keypoints `idx` [N] of a frame."""
         z3 = np.zeros((0, 3))
-        slope = None if points.depth_slope is None else points.depth_slope[idx]
         return PoseObservations(P_w, points.uv[idx], points.depth[idx], points.sigma2[idx],
-                                z3, z3, np.zeros((0, 4)), z3, z3, slope)
+                                z3, z3, np.zeros((0, 4)), z3, z3)
 
     def with_lines(self, L_P: np.ndarray, L_Q: np.ndarray, lines: LineFeatures,
                    idx: np.ndarray, T_cw: np.ndarray) -> PoseObservations:
@@ -60,7 +58,7 @@ class PoseObservations:
         seg, Bp, Bq = orient_observations(L_P, L_Q, lines.seg[idx], lines.P_c[idx],
                                           lines.Q_c[idx], T_cw)
         return PoseObservations(self.P_w, self.uv, self.depth, self.sigma2, L_P, L_Q, seg,
-                                Bp, Bq, self.slope, self.prior)
+                                Bp, Bq, self.prior)
 
     def with_prior(self, T_cw_pred: np.ndarray, sigma_m: float, sigma_deg: float
                    ) -> PoseObservations:
@@ -96,16 +94,15 @@ def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float) -> np.ndarray:
 
 
 def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth, sigma2,
-                 lm_idx=None, P_w=None, slope=None) -> list[ResidualBlock]:
+                 lm_idx=None, P_w=None) -> list[ResidualBlock]:
     """Return the RGB-D (eq. 2) and 2D (eq. 1) point blocks; order: [rgbd, 2d].
 
     With `lm_idx` the blocks read landmarks from group 0 (BA); with `P_w` [N, 3] they
-    use fixed points (pose-only). `slope` [N]: the depth slope term of `depth_std`.
-    Blocks may be empty.
+    use fixed points (pose-only). Blocks may be empty.
     """
     blocks = []
     for name, sel, obs, row_scale, info, chi2 in _point_terms(bf, depth_sigma, uv, depth,
-                                                               sigma2, slope):
+                                                               sigma2):
         pi = np.asarray(pose_idx)[sel] if np.ndim(pose_idx) else np.zeros(len(sel), np.int64)
         li = None if lm_idx is None else np.asarray(lm_idx)[sel]
         Pf = None if P_w is None else P_w[sel]
@@ -117,34 +114,14 @@ def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth
     return blocks
 
 
-def depth_std(depth: np.ndarray, sigma2: np.ndarray, depth_sigma: float,
-              slope: np.ndarray | None = None) -> np.ndarray:
-    """Return the std (m) of each keypoint's measured depth [N] (depth > 0).
-
-    Two independent errors: the sensor's disparity error, which gives sigma = k z^2 for
-    a triangulating sensor (structured light, stereo; k = `depth_sigma`), and the error
-    of where the depth is read: the keypoint's position error (sqrt(sigma2) px at its
-    pyramid level) times the depth map's slope there (m/px). On a surface seen at a
-    grazing angle or across a depth edge the second one dominates, and a fixed k z^2
-    would trust those depths as much as a frontal wall's.
-    """
-    var = (depth_sigma * depth ** 2) ** 2
-    if slope is not None:
-        var = var + slope ** 2 * sigma2
-    return np.sqrt(var)
-
-
-def _point_terms(bf, depth_sigma, uv, depth, sigma2, slope=None):
+def _point_terms(bf, depth_sigma, uv, depth, sigma2):
     """Yield (name, rows, observations, row scale or None, info, chi2 threshold) of the
     RGB-D (eq. 2) and the 2D (eq. 1) point terms."""
     has_d = depth > 0
     sel = np.flatnonzero(has_d)
-    z = np.maximum(depth[sel], 1e-9)
-    obs = np.column_stack([uv[sel], uv[sel, 0] - bf / z])
-    # The virtual right coordinate u - bf/z has the std bf sigma_z / z^2 (bf k with
-    # sigma_z = k z^2); the row is scaled so that the level information 1/sigma2 gives it.
-    sz = depth_std(z, sigma2[sel], depth_sigma, None if slope is None else slope[sel])
-    row_scale = np.sqrt(sigma2[sel]) * z ** 2 / np.maximum(bf * sz, 1e-12)
+    obs = np.column_stack([uv[sel], uv[sel, 0] - bf / np.maximum(depth[sel], 1e-9)])
+    # With depth noise sigma_z = k z^2, bf/z has the constant std bf k.
+    row_scale = np.sqrt(sigma2[sel]) / max(bf * depth_sigma, 1e-9)
     yield 'point_rgbd', sel, obs, row_scale, 1.0 / sigma2[sel], CHI2_95[3]
     sel = np.flatnonzero(~has_d)
     yield 'point_2d', sel, uv[sel], None, 1.0 / sigma2[sel], CHI2_95[2]
@@ -249,7 +226,7 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BACo
         if native.is_available() else None
     if fit is None:
         pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth,
-                               obs.sigma2, P_w=obs.P_w, slope=_slope(obs.slope, cfg))
+                               obs.sigma2, P_w=obs.P_w)
         lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P,
                                L_Q=obs.L_Q) if len(obs.seg) else [])
         blocks = [b for b in pblocks + lblocks if len(b)]
@@ -321,11 +298,6 @@ def _prior_block(prior) -> ResidualBlock:
                          name='motion_prior')
 
 
-def _slope(slope, cfg: BAConfig):
-    """The depth slopes the error model uses: None (k z^2 alone) with the term off."""
-    return slope if cfg.depth_slope_term else None
-
-
 def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
     """Return the non-empty blocks of `refine_pose` as `native.pose_fit` takes them.
 
@@ -333,8 +305,7 @@ def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
     """
     specs = []
     for name, sel, o, row_scale, info, chi2 in _point_terms(cfg.bf, cfg.depth_sigma, obs.uv,
-                                                             obs.depth, obs.sigma2,
-                                                             _slope(obs.slope, cfg)):
+                                                             obs.depth, obs.sigma2):
         specs.append((name, obs.P_w[sel], o, row_scale, info, np.ones(len(sel), bool), chi2))
     n = len(obs.seg)
     if n:
@@ -366,7 +337,6 @@ class BAObservations:
     ln_seg: np.ndarray     # [M, 4] observed segments ordered like P -> Q
     ln_Bp: np.ndarray      # [M, 3]
     ln_Bq: np.ndarray      # [M, 3]
-    pt_slope: np.ndarray | None = None   # [N] depth slope (m/px), None = 0
 
 
 def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
@@ -384,8 +354,7 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
         line inliers [M_obs] bool, BAResult).
     """
     pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv,
-                           obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm,
-                           slope=_slope(obs.pt_slope, cfg))
+                           obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm)
     lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
                            lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]

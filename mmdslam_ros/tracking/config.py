@@ -98,13 +98,6 @@ class BAConfig:
     # 2.03 / 0.125 / 0.140 / 0.216 cm ATE (7-Scenes / atlanta / office / lowtex, lines on,
     # --deterministic), 1.5 mm gives 1.90 / 0.108 / 0.105 / 0.264 cm.
     depth_sigma: float = 0.0015
-    # Add the error of where a keypoint reads its depth (position error x depth slope) to
-    # k z^2 (ba_problem.depth_std). Off: it raised ATE on every bench sequence tried
-    # (--deterministic, lines on: 7-Scenes 1.632 -> 1.796, atlanta 0.093 -> 0.095, office
-    # 0.099 -> 0.101, lowtex 0.194 -> 0.200 cm); the window median of robust_depth already
-    # reads a slope's depth at the keypoint's centre, so the term mostly takes information
-    # away from good depths.
-    depth_slope_term: bool = False
     line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
     line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale

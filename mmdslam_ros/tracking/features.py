@@ -30,9 +30,6 @@ class PointFeatures:
     sigma2: np.ndarray    # [N] float noise variance scale^(2 level)
     desc: np.ndarray      # [N, 32] uint8 ORB descriptors
     depth: np.ndarray     # [N] float metres, 0 where invalid
-    # [N] |grad z| (m/px) of the depth map around each keypoint, 0 where unknown: with the
-    # keypoint's position error it sets the error of the depth read there (ba_problem).
-    depth_slope: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.uv)
@@ -100,24 +97,6 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     out = np.zeros(len(uv), dtype=np.float64)
     out[inside] = depth[v[inside], u[inside]]
     return out
-
-
-def depth_slope(depth: np.ndarray, uv: np.ndarray, radius: int) -> np.ndarray:
-    """Return |grad z| [N] (metres per pixel) of depth [H, W] around each uv [N, 2].
-
-    Central differences over +-`radius` pixels along each image axis; an axis whose two
-    samples are not both valid adds 0 (unknown slope is not steep slope).
-    """
-    if len(uv) == 0:
-        return np.zeros(0)
-    r = max(int(radius), 1)
-    g2 = np.zeros(len(uv))
-    for du, dv in ((r, 0), (0, r)):
-        a = sample_depth(depth, uv + (du, dv))
-        b = sample_depth(depth, uv - (du, dv))
-        ok = (a > 0) & (b > 0)
-        g2 += np.where(ok, ((a - b) / (2 * r)) ** 2, 0.0)
-    return np.sqrt(g2)
 
 
 def robust_depth(depth: np.ndarray, uv: np.ndarray, radius: int = 2,
@@ -250,8 +229,7 @@ class FeatureExtractor:
         """Keep grid-spread keypoints of one detection and read their depths."""
         if desc is None or len(kps) == 0:
             return PointFeatures(np.zeros((0, 2)), np.zeros(0, np.int64), np.zeros(0),
-                                 np.zeros(0), np.zeros((0, 32), np.uint8), np.zeros(0),
-                                 np.zeros(0))
+                                 np.zeros(0), np.zeros((0, 32), np.uint8), np.zeros(0))
         uv = cv2.KeyPoint_convert(kps).astype(np.float64)
         response = np.array([k.response for k in kps])
         octave = np.array([k.octave for k in kps], dtype=np.int64)
@@ -262,9 +240,8 @@ class FeatureExtractor:
                                 self.cfg.n_features)
         uv, octave, angle, desc = uv[keep], octave[keep], angle[keep], desc[keep]
         radius = int(round(self.cfg.depth_edge_radius * self.px_scale))
-        z = robust_depth(depth, uv, radius, self.cfg.depth_edge_jump)
-        return PointFeatures(uv, octave, angle, self.sigma2_levels[octave], desc, z,
-                             np.where(z > 0, depth_slope(depth, uv, radius), 0.0))
+        return PointFeatures(uv, octave, angle, self.sigma2_levels[octave], desc,
+                             robust_depth(depth, uv, radius, self.cfg.depth_edge_jump))
 
     def detect_segments(self, gray: np.ndarray) -> np.ndarray:
         """Run EDLines and return the longest segments [M, 4] above the minimum length."""

@@ -224,8 +224,8 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
     """
     # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
     # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
-    cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'sl', 'pf', 'lp', 'll', 'seg',
-                            'bp', 'bq', 'lf')}
+    cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
+                            'bq', 'lf')}
     in_lns = id_mask(ln_ids, len(map_.lines))
     for k_i, kf in enumerate(kfs):
         feat = np.flatnonzero(in_pts[kf.point_lm])
@@ -235,8 +235,6 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
         cols['uv'].append(pts.uv[feat])
         cols['d'].append(pts.depth[feat])
         cols['s2'].append(pts.sigma2[feat])
-        cols['sl'].append(np.zeros(len(feat)) if pts.depth_slope is None
-                          else pts.depth_slope[feat])
         cols['pf'].append(feat)
         if len(ln_ids):
             lf = np.flatnonzero(in_lns[kf.line_lm])
@@ -256,8 +254,7 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
     obs = BAObservations(cat('pp', 0).astype(np.int64), cat('pl', 0).astype(np.int64),
                          cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
                          cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
-                         cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)),
-                         cat('sl', 0))
+                         cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)))
     refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
             cat('lf', 0).astype(np.int64))
     return obs, refs
