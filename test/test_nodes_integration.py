@@ -112,6 +112,7 @@ def run(tmp_path_factory):
             out = {'seen': {k: list(v) for k, v in seen.items()}, 'bundles': list(bundles),
                    'keyframes_sent': tn.counts['keyframes_sent'],
                    'tracker_keyframes': tn.tracker.stats['keyframes'],
+                   'tracker_stats': dict(tn.tracker.stats),
                    'mapper_bundles': mn.counts['bundles_received'],
                    'mapper_added': mn.counts['keyframes_added'],
                    'assembler': mn.assembler.counters, 'service': responses,
@@ -133,6 +134,16 @@ def test_every_keyframe_bundle_arrives_whole(run):
     for kf in run['bundles']:
         assert kf.color.shape == (240, 320, 3) and kf.depth.shape == (240, 320)
         assert len(kf.points_w) > 0 and np.isfinite(kf.points_w).all()
+
+
+def test_queued_frames_are_prefetched_and_every_frame_tracked(run):
+    # The bag is replayed as fast as it is read, so frames queue behind the one being
+    # tracked: the node hands the next one to the tracker to extract ahead.
+    stats = run['tracker_stats']
+    assert stats['prefetched'] > N_FRAMES // 2, stats
+    assert stats['frames'] == N_FRAMES and stats['skipped'] == 0 and stats['lost'] == 0
+    assert len(run['stamps']) == N_FRAMES
+    np.testing.assert_allclose(run['stamps'], run['seq'].stamps[:N_FRAMES], atol=1e-6)
 
 
 def test_pose_odometry_path_and_lines_are_well_formed(run):

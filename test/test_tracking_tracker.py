@@ -304,3 +304,47 @@ def test_each_tracked_frame_fits_with_the_constant_velocity_prior(seq, frames, m
             T_pred, stds = next(p for p in seen if p is not None)
             np.testing.assert_allclose(stds, [0.01] * 3 + [np.radians(1.0)] * 3)
             assert T_pred.shape == (4, 4)
+
+
+def test_next_frame_prefetch_gives_the_same_poses_and_is_used(seq, frames, lines_on):
+    """Features of frame k+1 extracted while frame k is fitted (`next_frame`) are the
+    features the tracker would extract itself, so the trajectory is the same."""
+    tracker_ref = lines_on[0]
+    cfg = TrackerConfig().replace(local_mapping_thread=False)
+    tracker = Tracker(seq.camera, cfg)
+    results = [tracker.track(f, frames[i + 1] if i + 1 < len(frames) else None)
+               for i, f in enumerate(frames)]
+    try:
+        assert [r.state for r in results] == ['initialised'] + ['ok'] * (N_FRAMES - 1)
+        # Every frame from the third on: the first initialises the map, and the second is
+        # announced by a call made before that map existed.
+        assert tracker.stats['prefetched'] == N_FRAMES - 2
+        _, poses = tracker.trajectory()
+        _, poses_ref = tracker_ref.trajectory()
+        np.testing.assert_allclose(poses, poses_ref, atol=1e-9)
+    finally:
+        tracker.close()
+
+
+def test_prefetch_of_another_or_a_bad_frame_is_dropped(seq, frames):
+    """A caller may announce one frame and hand over another; a bad announced frame is
+    reported when it is tracked, as without the prefetch."""
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
+    try:
+        tracker.track(frames[0])
+        assert tracker.track(frames[1], frames[2]).state == 'ok'
+        # frames[2] was announced; frames[3] comes instead: tracked from its own features.
+        assert tracker.track(frames[3], frames[4]).state == 'ok'
+        assert tracker.stats['prefetched'] == 0
+        assert tracker.track(frames[4]).state == 'ok'
+        assert tracker.stats['prefetched'] == 1
+        small = replace(frames[5], color=frames[5].color[:100], depth=frames[5].depth[:100])
+        assert tracker.track(frames[5], small).state == 'ok'
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always')
+            bad = tracker.track(small)
+        assert bad.state == 'skipped' and 'colour is (100, 320, 3)' in bad.message
+        assert any('colour is (100, 320, 3)' in str(w.message) for w in caught)
+        assert tracker.track(frames[6]).state == 'ok'
+    finally:
+        tracker.close()

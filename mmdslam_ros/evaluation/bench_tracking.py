@@ -263,9 +263,9 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool,
     times = []
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
-        for frame in frames:
+        for i, frame in enumerate(frames):
             t0 = time.perf_counter()
-            tracker.track(frame)
+            tracker.track(frame, frames[i + 1] if i + 1 < len(frames) else None)
             times.append(time.perf_counter() - t0)
         tracker.close()
         if final_ba:

@@ -105,6 +105,7 @@ class TrackerNode(Node):
         self._sync_lock = threading.Lock()     # synchroniser and camera_info
         self._waiting_info: list = []          # pairs that came before any camera_info
         self._queue: collections.deque = collections.deque()
+        self._ahead: tuple | None = None       # (queued item, its RGBDFrame) converted early
         self._busy = False
         self._stop = False
         self._last_stamp_ns: int | None = None
@@ -239,12 +240,13 @@ class TrackerNode(Node):
                 if self._stop:
                     return
                 item = self._queue.popleft() if self._queue else None
+                upcoming = self._queue[0] if self._queue else None
                 self._busy = True
             try:
                 if item is None:
                     self._poll_corrections()
                 else:
-                    self._process(*item)
+                    self._process(*item, upcoming=upcoming)
             except Exception as exc:  # noqa: BLE001 - a bad frame must not kill the node
                 where = traceback.extract_tb(exc.__traceback__)[-1]
                 self.warnings.warn('tracker_error', f'tracking failed on a frame: {exc!r} '
@@ -266,10 +268,26 @@ class TrackerNode(Node):
         return True
 
     def _process(self, ns: int, color_msg: Image, depth_msg: Image, info: CameraInfo,
-                 t_in: float | None = None) -> None:
-        frame = self._to_frame(ns, color_msg, depth_msg, info)
+                 t_in: float | None = None, upcoming: tuple | None = None) -> None:
+        item = (ns, color_msg, depth_msg, info, t_in)
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and all(a is b for a, b in zip(ahead[0][:4], item[:4])):
+            frame = ahead[1]                # converted (and any problem reported) already
+        else:
+            frame = self._to_frame(ns, color_msg, depth_msg, info)
         if frame is None:
             return
+        # A frame already queued behind this one: the tracker extracts its features while
+        # it fits this one (Tracker.track's next_frame). One that is dropped before its
+        # turn (latest wins) only costs that extraction.
+        next_frame = None
+        if upcoming is not None:
+            next_frame = self._to_frame(*upcoming[:4])
+            if next_frame is not None:     # numbered as the frame after this one
+                next_frame = dataclasses.replace(next_frame, index=frame.index + 1)
+            self._ahead = (upcoming, next_frame)
+            if next_frame is not None and next_frame.camera != frame.camera:
+                next_frame = None
         if self.tracker is None:
             self.tracker = Tracker(frame.camera, self.tracker_cfg)
         elif frame.camera != self.tracker.input_camera:
@@ -279,7 +297,7 @@ class TrackerNode(Node):
             return
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')     # skips come back in result.message
-            result = self.tracker.track(frame)
+            result = self.tracker.track(frame, next_frame)
         self.counts['frames_tracked'] += 1
         self.track_time_s += result.time_ms / 1e3
         self.last_state = result.state
@@ -521,6 +539,7 @@ class TrackerNode(Node):
             self._queue.clear()
             while self._busy:
                 self._lock.wait(0.1)
+            self._ahead = None
             self.node_cfg = params.read_config(self, TrackerNodeConfig)
             self.tracker_cfg = params.read_config(self, TrackerConfig)
             if self.tracker is not None:

@@ -29,6 +29,20 @@ from mmdslam_ros.progress import Progress
 _LOG = logging.getLogger('mmdslam_ros.run')
 
 
+
+def with_next(items):
+    """Yield (item, the next item or None): the tracker extracts the next frame's
+    features while it fits this one (`Tracker.track`'s `next_frame`)."""
+    it = iter(items)
+    current = next(it, _END)
+    while current is not _END:
+        upcoming = next(it, _END)
+        yield current, (None if upcoming is _END else upcoming)
+        current = upcoming
+
+
+_END = object()
+
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
              use_mapper: bool = True, progress: bool = True, device=None,
              final_ba: bool = True, refine_s: float = 0.0) -> dict:
@@ -80,7 +94,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
                 **input_report(sequence, warn), **timing}
     i, last_stamp = -1, None
     try:
-        for i, frame in readable_frames(sequence, range(n)):
+        for (i, frame), upcoming in with_next(readable_frames(sequence, range(n))):
             bar.update(i)
             if last_stamp is not None and not frame.stamp > last_stamp:
                 warn.warn(*stamp_not_after(frame.stamp, last_stamp), stamp=frame.stamp)
@@ -89,7 +103,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
             t0 = time.perf_counter()
             with warnings.catch_warnings():
                 warnings.simplefilter('ignore')     # its problems come back in `result`
-                result = tracker.track(frame)
+                result = tracker.track(frame, upcoming[1] if upcoming else None)
             timing['track_s'] += time.perf_counter() - t0
             states[result.state] = states.get(result.state, 0) + 1
             problem = track_result_warning(result)

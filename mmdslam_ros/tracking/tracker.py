@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -105,6 +106,8 @@ class Tracker:
         self.camera = self.color_model.color_camera(camera)
         self.extractor = FeatureExtractor(self.camera, config.features)
         self.backend: BackEnd | None = None
+        self._prefetch_pool: ThreadPoolExecutor | None = None
+        self._prefetch: tuple | None = None          # (next frame, Future of its _prepare)
         # Build (or load) the C++ kernels now: a first build takes seconds, which belong to
         # start-up, not to the first frame's tracking time.
         native.is_available()
@@ -129,6 +132,7 @@ class Tracker:
         self._last_stamp: float | None = None
         self._prev_depth: np.ndarray | None = None
         self._sensor_depth: np.ndarray | None = None  # this frame's depth before registration
+        self._take_prefetched(None)                 # a pending prefetch belongs to the old map
         self._stale = False
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
@@ -137,7 +141,7 @@ class Tracker:
                       'ba_runs': 0, 'mean_ba_ms': 0.0, 'lines_matched': 0,
                       'line_residuals': 0, 'loops_detected': 0, 'loops_accepted': 0,
                       'loops_rejected': 0, 'global_ba_count': 0, 'global_ba_ms': 0.0,
-                      'stale_depth': 0}
+                      'stale_depth': 0, 'prefetched': 0}
 
     @staticmethod
     def _initial_color_model(camera: Camera, cfg: TrackingConfig):
@@ -175,7 +179,11 @@ class Tracker:
         self.stats.update(stats)
 
     def close(self) -> None:
-        """Stop the back end's threads (after their queued keyframes)."""
+        """Stop the back end's threads (after their queued keyframes) and the prefetch."""
+        self._take_prefetched(None)
+        if self._prefetch_pool is not None:
+            self._prefetch_pool.shutdown()
+            self._prefetch_pool = None
         if self.backend is not None:
             self.backend.close()
             self._after_mapping()
@@ -233,33 +241,33 @@ class Tracker:
         return stamps, (np.array(poses) if poses else np.zeros((0, 4, 4)))
 
     # --- tracking ----------------------------------------------------------------------------
-    def track(self, frame: RGBDFrame) -> TrackResult:
-        """Track one frame and return its pose and state (never raises on bad input)."""
+    def track(self, frame: RGBDFrame, next_frame: RGBDFrame | None = None) -> TrackResult:
+        """Track one frame and return its pose and state (never raises on bad input).
+
+        Args:
+            frame: the frame to track.
+            next_frame: the frame that will be tracked next, where the caller has it
+                already (a file, a bag, a queue): its features are then extracted on a
+                worker thread while this frame is matched and fitted, and the next call
+                picks them up. Features do not depend on the pose, so the result is the
+                same with or without it.
+        """
         t0 = time.perf_counter()
         self.stats['frames'] += 1
         problem = self._check_frame(frame)
+        prepared = self._take_prefetched(frame)
         if problem:
             return self._skip(frame, problem, t0)
-        tcfg = self.cfg.tracking
-        depth = clean_depth(frame.depth, tcfg.depth_min, tcfg.depth_max)
-        valid = np.count_nonzero(depth) / depth.size
-        if valid < tcfg.min_valid_depth:
-            return self._skip(frame, f'frame {frame.index}: only {100 * valid:.1f}% of depth '
-                                     'pixels are valid (NaN, zero or out of range)', t0)
-        if self._estimate_pending and not self._initialised:
-            self._estimate_color_model(np.ascontiguousarray(frame.color), depth)
-        # Depth seen by another camera than colour: look it up where colour sees it. The
-        # mapper gets keyframes as the sensor gave them (it registers them itself).
-        self._sensor_depth = depth
-        depth = registration.register_depth(depth, self.color_model, self.input_camera)
-        gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
-        # Lines, their 3D fit and their LBD descriptors come from the extractor's worker
-        # thread while ORB and the point matching run here (see FeatureExtractor.extract).
-        feats = self.extractor.extract(gray, depth)
-        n_depth = int(np.count_nonzero(feats.points.depth > 0))
-        if len(feats.points) < tcfg.min_features or n_depth < tcfg.min_features // 2:
-            return self._skip(frame, f'frame {frame.index}: too few features '
-                                     f'({len(feats.points)} ORB, {n_depth} with depth)', t0)
+        if prepared is None:
+            prepared = self._prepare(frame)
+        else:
+            self.stats['prefetched'] += 1
+        if next_frame is not None and self._initialised:
+            job = self._prefetcher().submit(self._prefetch_job, next_frame)
+            self._prefetch = (next_frame, job)
+        if isinstance(prepared, str):
+            return self._skip(frame, prepared, t0)
+        depth, self._sensor_depth, feats = prepared
         self._last_stamp = frame.stamp
         stale = self._stale_depth(frame.depth)
         self._stale = False
@@ -284,6 +292,64 @@ class Tracker:
                 result.message = 'tracking lost: too few inliers; ' + result.message
             return result
         return self._accept(frame, feats, depth, state, 'ok', t0)
+
+    def _prepare(self, frame: RGBDFrame):
+        """Clean and register a frame's depth and extract its features.
+
+        Returns (registered depth, sensor depth, FrameFeatures), or the reason to skip the
+        frame. Reads only what is fixed once tracking has started (the colour model), so
+        it may run on the prefetch thread (`track`'s `next_frame`).
+        """
+        tcfg = self.cfg.tracking
+        depth = clean_depth(frame.depth, tcfg.depth_min, tcfg.depth_max)
+        valid = np.count_nonzero(depth) / depth.size
+        if valid < tcfg.min_valid_depth:
+            return (f'frame {frame.index}: only {100 * valid:.1f}% of depth '
+                    'pixels are valid (NaN, zero or out of range)')
+        if self._estimate_pending and not self._initialised:
+            self._estimate_color_model(np.ascontiguousarray(frame.color), depth)
+        # Depth seen by another camera than colour: look it up where colour sees it. The
+        # mapper gets keyframes as the sensor gave them (it registers them itself).
+        sensor_depth = depth
+        depth = registration.register_depth(depth, self.color_model, self.input_camera)
+        gray = cv2.cvtColor(np.ascontiguousarray(frame.color), cv2.COLOR_RGB2GRAY)
+        # Lines, their 3D fit and their LBD descriptors come from the extractor's worker
+        # thread while ORB runs here (see FeatureExtractor.extract).
+        feats = self.extractor.extract(gray, depth)
+        n_depth = int(np.count_nonzero(feats.points.depth > 0))
+        if len(feats.points) < tcfg.min_features or n_depth < tcfg.min_features // 2:
+            return (f'frame {frame.index}: too few features '
+                    f'({len(feats.points)} ORB, {n_depth} with depth)')
+        return depth, sensor_depth, feats
+
+    def _prefetch_job(self, frame: RGBDFrame):
+        """`_prepare` on the prefetch thread, for a frame of the expected image sizes only
+        (None otherwise: `track` checks and reports that frame itself)."""
+        h, w = self.camera.height, self.camera.width
+        color, depth = np.asarray(frame.color), np.asarray(frame.depth)
+        if color.shape != (h, w, 3) or color.dtype != np.uint8 or depth.shape != (h, w):
+            return None
+        return self._prepare(frame)
+
+    def _prefetcher(self) -> ThreadPoolExecutor:
+        if self._prefetch_pool is None:
+            self._prefetch_pool = ThreadPoolExecutor(1, thread_name_prefix='prefetch')
+        return self._prefetch_pool
+
+    def _take_prefetched(self, frame: RGBDFrame):
+        """Return what the prefetch thread prepared for `frame`, or None.
+
+        Always waits for a pending prefetch first: the extractor's detectors are used by
+        one thread at a time. A prefetch of another frame (the caller changed its mind) is
+        dropped; its exception, if any, is re-raised only when it was for this frame.
+        """
+        if self._prefetch is None:
+            return None
+        (pending, future), self._prefetch = self._prefetch, None
+        if pending is not frame:
+            future.exception()
+            return None
+        return future.result()
 
     def _stale_depth(self, depth: np.ndarray) -> bool:
         """Return whether `depth` equals the previous frame's depth (and remember it)."""
