@@ -21,6 +21,7 @@ mapper:
     use_multimeta: true                   # MMGE: typed Gaussians, TSS conversion, typed split/merge
     use_structural_losses: true           # SSO: shape (eqs. 16-17) and direction (eq. 18) losses
     lambda_depth: 0.1                     # weight of the L1 depth loss
+    lambda_ssim: 0.2                      # weight of D-SSIM inside the colour loss
     lambda_shape: 0.0                     # weight of the shape loss (eqs. 16-17)
     lambda_dir: 0.2                       # weight of the direction loss
     conversion_interval: 100              # iterations between TSS reclassifications

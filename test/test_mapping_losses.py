@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.evaluation.image_metrics import ssim
 from mmdslam_ros.mapping.atlanta import (
     depth_normals,
     estimate_from_lines,
@@ -12,8 +13,11 @@ from mmdslam_ros.mapping.atlanta import (
 from mmdslam_ros.mapping.gaussians import LINE, POINT, SURFACE
 from mmdslam_ros.mapping.losses import (
     direction_loss,
+    dssim,
+    gaussian_blur,
     l1_color,
     l1_depth,
+    photometric,
     reference_directions,
     shape_loss,
     shape_terms,
@@ -31,6 +35,64 @@ def test_l1_colour_and_depth_on_valid_pixels_only():
     d_pred[:, :2] = 100.0
     assert float(l1_depth(d_pred, d_gt)) == pytest.approx(0.5)
     assert float(l1_depth(d_pred, torch.zeros(4, 5))) == 0.0
+
+
+def test_dssim_is_one_minus_the_evaluated_ssim():
+    rng = np.random.default_rng(0)
+    gt = rng.random((60, 80, 3)).astype(np.float32)
+    pred = np.clip(gt + 0.1 * rng.standard_normal(gt.shape), 0, 1).astype(np.float32)
+    d = float(dssim(torch.from_numpy(pred), torch.from_numpy(gt)))
+    # Same window and constants; only the 5-pixel border differs (zero padding here,
+    # windows inside the image there).
+    assert d == pytest.approx(1.0 - ssim(pred, gt), abs=0.01)
+    assert float(dssim(torch.from_numpy(gt), torch.from_numpy(gt))) == pytest.approx(0, abs=1e-6)
+
+
+def test_opencv_blur_matches_the_convolution_in_value_and_gradient():
+    """The CPU blur's backward pass is the blur itself (self-adjoint with zero padding);
+    the float64 path is torch's depthwise convolution: both must agree."""
+    torch.manual_seed(0)
+    x = torch.rand(23, 31, 4, dtype=torch.float64, requires_grad=True)
+    w = torch.rand(23, 31, 4, dtype=torch.float64)
+    assert torch.autograd.gradcheck(gaussian_blur, (x,))
+    (gaussian_blur(x) * w).sum().backward()
+    x32 = x.detach().float().requires_grad_()
+    out32 = gaussian_blur(x32)
+    (out32 * w.float()).sum().backward()
+    np.testing.assert_allclose(out32.detach(), gaussian_blur(x.detach()).detach(), atol=1e-6)
+    np.testing.assert_allclose(x32.grad, x.grad, atol=1e-6)
+
+
+def test_cpp_ssim_kernel_matches_the_torch_path(monkeypatch):
+    """The fused C++ kernel (the CPU float32 path) against torch autograd (the path on
+    other devices and where the kernel cannot be built): loss and gradient."""
+    from mmdslam_ros.mapping import losses
+
+    assert losses._ssim_library() is not None, losses._SSIM_STATUS['why']
+    torch.manual_seed(2)
+    for h, w in ((37, 53), (120, 160)):
+        gt = torch.rand(h, w, 3)
+        pred = (gt + 0.15 * torch.randn_like(gt)).clamp(0, 1).requires_grad_()
+        loss_cpp = dssim(pred, gt)
+        loss_cpp.backward()
+        grad_cpp = pred.grad.clone()
+        pred.grad = None
+        with monkeypatch.context() as m:
+            m.setattr(losses, '_ssim_library', lambda: None)
+            loss_torch = dssim(pred, gt)
+            loss_torch.backward()
+        assert float(loss_cpp) == pytest.approx(float(loss_torch), rel=1e-5)
+        scale = float(pred.grad.abs().max())
+        np.testing.assert_allclose(grad_cpp, pred.grad, atol=1e-5 * scale)
+
+
+def test_photometric_blends_l1_and_dssim():
+    torch.manual_seed(1)
+    gt = torch.rand(30, 40, 3)
+    pred = (gt + 0.2 * torch.randn_like(gt)).clamp(0, 1)
+    l1, d = float(l1_color(pred, gt)), float(dssim(pred, gt))
+    assert float(photometric(pred, gt, 0.0)) == pytest.approx(l1)
+    assert float(photometric(pred, gt, 0.2)) == pytest.approx(0.8 * l1 + 0.2 * d, rel=1e-6)
 
 
 def test_line_shape_term_prefers_long_round_needles():

@@ -69,6 +69,19 @@ def test_mapper_step_weights_shape_and_direction_terms_by_their_lambdas(seq):
     assert out['loss'] == pytest.approx(want, rel=1e-5)
 
 
+def test_mapper_step_blends_dssim_into_the_colour_term_by_lambda_ssim(seq):
+    # The first step renders the same initial map in all three mappers, so the logged
+    # colour term is L1 at 0, D-SSIM at 1 and their mean at 0.5.
+    outs = {}
+    for lam in (0.0, 0.5, 1.0):
+        mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=4, lambda_ssim=lam, seed=0),
+                        device='cpu')
+        mapper.add_keyframe(first_keyframe(seq))
+        outs[lam] = mapper.train(1)['l_rgb']
+    assert outs[1.0] > 0 and abs(outs[1.0] - outs[0.0]) > 1e-3, outs
+    assert outs[0.5] == pytest.approx(0.5 * (outs[0.0] + outs[1.0]), rel=1e-5)
+
+
 # ----- eq. 13 -------------------------------------------------------------------------
 def _stable(means, scales, quats, gtype):
     m = GaussianModel()
@@ -118,6 +131,7 @@ def test_surface_split_offsets_and_scales_children_by_phi(phi):
 def test_paper_preset_has_the_papers_loss_weights(paper):
     # §IV-A, implementation details: lambda_depth = 0.1, lambda_shape = 0.2, lambda_dir = 0.2.
     assert (paper.lambda_depth, paper.lambda_shape, paper.lambda_dir) == (0.1, 0.2, 0.2)
+    assert paper.lambda_ssim == 0.0           # eq. 19's colour term is L1 alone
     assert paper.use_multimeta and paper.use_structural_losses
 
 

@@ -7,6 +7,8 @@ mapper:
     # The shape loss at the paper's weight lambda_shape = 0.2 (package: 0, see
     # mapping/config.py for the measurements).
     lambda_shape: 0.2
+    # Eq. 19's colour term is L1 alone (package: 0.8 L1 + 0.2 D-SSIM, as 3DGS).
+    lambda_ssim: 0.0
     # "we reclassify all Weak Gaussians every 1000 iterations" (package: 100).
     conversion_interval: 1000
     # Promotion at TSS = n and nothing else: no point-roundness, pair-ratio or

@@ -17,6 +17,9 @@ class MapperConfig:
     use_structural_losses: bool = True   # SSO: shape (eqs. 16-17) and direction (eq. 18) losses
     # --- loss weights (eq. 19) ---
     lambda_depth: float = 0.1            # weight of the L1 depth loss
+    # L_rgb = (1 - l) L1 + l (1 - SSIM), as 3DGS trains (l = 0.2); the paper's eq. 19 has
+    # L1 alone (config/presets/paper.yaml sets 0).
+    lambda_ssim: float = 0.2             # weight of D-SSIM inside the colour loss
     # The paper's 0.2 (config/presets/paper.yaml keeps it) costs held-out PSNR at our
     # iteration counts: +MMGE+SSO row, 2100 its, lambda_shape 0.2 -> 0 (one run each):
     # dev atlanta_room@0 / office_boxes@0 33.06 -> 33.76 / 33.84 -> 34.39 (0.02: 33.49 /

@@ -1,4 +1,5 @@
-"""Mapping losses: L1 colour and depth, shape (eqs. 16-17), direction (eq. 18), total (eq. 19).
+"""Mapping losses: colour (L1, optionally with D-SSIM) and depth, shape (eqs. 16-17),
+direction (eq. 18), total (eq. 19).
 
 Shape loss. With sorted scales s_max >= s_mid >= s_min, e = s_max / s_min and
 f = s_mid / s_min, lines use the printed F_L = 1/e + (f - 1)^2 (minimal for a needle:
@@ -16,8 +17,13 @@ horizontal for walls) and their term is averaged into L_dir with the lines'.
 """
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
+from pathlib import Path
 
+import cv2
+import numpy as np
 import torch
 
 from mmdslam_ros.mapping.gaussians import LINE, SURFACE
@@ -26,6 +32,133 @@ from mmdslam_ros.mapping.gaussians import LINE, SURFACE
 def l1_color(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     """Mean absolute colour error of images [H, W, 3]."""
     return (pred - gt).abs().mean()
+
+
+def _gauss_1d() -> np.ndarray:
+    """The 11-tap Gaussian (sigma 1.5) of SSIM, normalised to sum 1."""
+    x = np.arange(11, dtype=np.float32) - 5.0
+    g = np.exp(-x ** 2 / (2 * 1.5 ** 2))
+    return (g / g.sum()).astype(np.float32)
+
+
+_G = _gauss_1d()
+
+
+def _blur_np(a: np.ndarray) -> np.ndarray:
+    """Separable Gaussian blur of [H, W, C] float32 with zeros outside the image."""
+    out = cv2.sepFilter2D(a, -1, _G, _G, borderType=cv2.BORDER_CONSTANT)
+    return out.reshape(a.shape)
+
+
+class _Blur(torch.autograd.Function):
+    """Gaussian blur on the CPU through OpenCV. With zero padding and a symmetric kernel
+    the blur is its own adjoint, so the backward pass is the same blur of the gradient."""
+
+    @staticmethod
+    def forward(ctx, a):
+        return torch.from_numpy(_blur_np(a.detach().contiguous().numpy()))
+
+    @staticmethod
+    def backward(ctx, grad):
+        return torch.from_numpy(_blur_np(grad.contiguous().numpy()))
+
+
+def gaussian_blur(a: torch.Tensor) -> torch.Tensor:
+    """The SSIM window applied to every channel of [H, W, C] (zero padding), differentiable.
+
+    OpenCV on the CPU (an order of magnitude faster than torch's depthwise convolution
+    there), a separable depthwise convolution elsewhere.
+    """
+    if a.device.type == 'cpu' and a.dtype == torch.float32:
+        return _Blur.apply(a)
+    import torch.nn.functional as F  # noqa: N812
+
+    c = a.shape[2]
+    k = torch.from_numpy(_G).to(a.device, a.dtype).view(1, 1, 11).repeat(c, 1, 1)
+    x = a.permute(2, 0, 1)[None]
+    x = F.conv2d(x, k[:, :, None, :], padding=(0, 5), groups=c)
+    x = F.conv2d(x, k[:, :, :, None], padding=(5, 0), groups=c)
+    return x[0].permute(1, 2, 0)
+
+
+_SSIM_STATUS = {'why': ''}
+
+
+@functools.lru_cache(maxsize=1)
+def _ssim_library():
+    """The C++ SSIM kernel (csrc/ssim.cpp), or None (then the torch path below runs)."""
+    from mmdslam_ros import cpp_build
+    from mmdslam_ros.mapping.raster_cpp import FLAGS
+
+    lib = cpp_build.load('ssim_cpp', (Path(__file__).with_name('csrc') / 'ssim.cpp',), FLAGS,
+                         'MMDSLAM_SSIM_CPP', 'C++ SSIM kernel', 'torch', _SSIM_STATUS)
+    if lib is not None:
+        p, i = ctypes.c_void_p, ctypes.c_int64
+        lib.ssim_forward.restype = ctypes.c_double
+        lib.ssim_forward.argtypes = [p, p, i, i, i, p, i]
+        lib.ssim_backward.restype = None
+        lib.ssim_backward.argtypes = [p, p, p, i, i, i, ctypes.c_float, p, i]
+        lib.ssim_work_size.restype = i
+        lib.ssim_work_size.argtypes = [i, i, i]
+    return lib
+
+
+class _SSIMcpp(torch.autograd.Function):
+    """Mean SSIM of [H, W, C] float32 CPU images in C++, differentiable in the first."""
+
+    @staticmethod
+    def forward(ctx, pred, gt):
+        lib = _ssim_library()
+        x, y = pred.detach().contiguous(), gt.detach().contiguous()
+        h, w, c = x.shape
+        work = torch.empty(lib.ssim_work_size(h, w, c))
+        threads = torch.get_num_threads()
+        s = lib.ssim_forward(x.data_ptr(), y.data_ptr(), h, w, c, work.data_ptr(), threads)
+        ctx.save_for_backward(x, y, work)
+        return torch.tensor(s, dtype=pred.dtype)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y, work = ctx.saved_tensors
+        h, w, c = x.shape
+        out = torch.empty_like(x)
+        # work is overwritten: a second backward through the same graph is not supported
+        # (the training step runs one).
+        _ssim_library().ssim_backward(x.data_ptr(), y.data_ptr(), work.data_ptr(), h, w, c,
+                                      float(grad), out.data_ptr(), torch.get_num_threads())
+        return out, None
+
+
+def dssim(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """1 - SSIM of images [H, W, 3] in 0..1, differentiable (the 3DGS photometric term).
+
+    The window and constants of `evaluation.image_metrics.ssim` (11x11 Gaussian, sigma
+    1.5, K1 0.01, K2 0.03), but with zero padding so that every pixel gets a gradient.
+    On the CPU in float32 a fused C++ kernel (csrc/ssim.cpp, ~10x the torch code below,
+    MMDSLAM_SSIM_CPP=0 switches it off); elsewhere torch autograd.
+    """
+    if (pred.device.type == 'cpu' and pred.dtype == torch.float32 == gt.dtype
+            and pred.shape == gt.shape and gt.device.type == 'cpu'
+            and _ssim_library() is not None):
+        return 1.0 - _SSIMcpp.apply(pred, gt)
+    c = pred.shape[2]
+    m = gaussian_blur(torch.cat([pred, gt, pred * pred, gt * gt, pred * gt], 2))
+    mu_x, mu_y, exx, eyy, exy = m.split(c, 2)
+    var_x = exx - mu_x * mu_x
+    var_y = eyy - mu_y * mu_y
+    cov = exy - mu_x * mu_y
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)
+         / ((mu_x * mu_x + mu_y * mu_y + c1) * (var_x + var_y + c2)))
+    return 1.0 - s.mean()
+
+
+def photometric(pred: torch.Tensor, gt: torch.Tensor, lambda_ssim: float) -> torch.Tensor:
+    """L_rgb: L1 colour, blended with D-SSIM as (1 - l) L1 + l (1 - SSIM) when l > 0."""
+    l1 = l1_color(pred, gt)
+    if not lambda_ssim:
+        return l1
+    return (1.0 - lambda_ssim) * l1 + lambda_ssim * dssim(pred, gt)
 
 
 def l1_depth(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:

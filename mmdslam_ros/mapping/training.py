@@ -2,7 +2,8 @@
 
 Each step renders one keyframe of the training window at a level of its image pyramid
 (`schedule.pyramid_level`: coarse first, the finest level only for a share of the
-iterations), applies the exposure of that keyframe, computes eq. 19 (L1 colour and depth,
+iterations), applies the exposure of that keyframe, computes eq. 19 (L1 colour, with D-SSIM at
+`lambda_ssim`, and L1 depth,
 shape loss of eqs. 16-17 and direction loss of eq. 18 with their weights) and lets the
 evolution strategy (Multi-Meta or plain 3DGS) edit the Gaussians around `backward()`.
 The window is the most recent keyframes plus a few random older ones.
@@ -18,7 +19,7 @@ from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.exposure import apply_exposure
 from mmdslam_ros.mapping.gaussians import GaussianModel
 from mmdslam_ros.mapping.lines import LineGuide
-from mmdslam_ros.mapping.losses import l1_color, l1_depth, shape_loss, total_loss
+from mmdslam_ros.mapping.losses import l1_depth, photometric, shape_loss, total_loss
 from mmdslam_ros.mapping.rasterizer import RenderOutput
 from mmdslam_ros.mapping.rasterizer import render as rasterize
 from mmdslam_ros.mapping.views import TrainView
@@ -67,7 +68,7 @@ def train_step(model: GaussianModel, strategy, strategy_state: dict, view: Train
     pred = out.color
     if view.exposure is not None:
         pred = apply_exposure(pred, view.exposure)
-    l_rgb = l1_color(pred, color)
+    l_rgb = photometric(pred, color, cfg.lambda_ssim)
     l_depth = l1_depth(out.depth, depth)
     zero = out.color.sum() * 0
     l_shape, l_dir = zero, zero
