@@ -32,16 +32,25 @@ _LOG = logging.getLogger('mmdslam_ros.run')
 
 def with_next(items):
     """Yield (item, the next item or None): the tracker extracts the next frame's
-    features while it fits this one (`Tracker.track`'s `next_frame`)."""
+    features while it fits this one (`Tracker.track`'s `next_frame`). A read that fails
+    (a strict reader's DatasetError) is raised after the item before it has been yielded,
+    as without the look-ahead."""
     it = iter(items)
-    current = next(it, _END)
-    while current is not _END:
-        upcoming = next(it, _END)
-        yield current, (None if upcoming is _END else upcoming)
+    try:
+        current = next(it)
+    except StopIteration:
+        return
+    while True:
+        try:
+            upcoming = next(it)
+        except StopIteration:
+            yield current, None
+            return
+        except Exception:
+            yield current, None
+            raise
+        yield current, upcoming
         current = upcoming
-
-
-_END = object()
 
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
              use_mapper: bool = True, progress: bool = True, device=None,
