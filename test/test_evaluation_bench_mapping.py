@@ -113,7 +113,7 @@ PAPER = {'conversion_interval': 1000, 'point_ratio': float('inf'),
          'pair_ratio': float('inf'), 'tss_min_seen': 0, 'dir_stable_only': False,
          'dir_segment_deg': 90.0, 'atlanta_snap_deg': 90.0, 'init_discs': False,
          'init_lines': False, 'lambda_shape': 0.2, 'dir_surfaces': False,
-         'structural_visible_only': False}
+         'structural_visible_only': False, 'lambda_ssim': 0.0}
 
 
 def test_paper_preset_sets_exactly_the_paper_rules():

@@ -60,7 +60,7 @@ class _FakeTracker:
         self.poses = {k: (float(seq[i].stamp), seq[i].gt_pose) for k, i in IDS.items()}
         self._kfs, self._corr = [], None
 
-    def track(self, frame):
+    def track(self, frame, next_frame=None):
         self.i += 1
         self._kfs = [_keyframe(self.seq, k) for k, i in IDS.items() if i == self.i]
         if self.i == max(IDS.values()) + 1:       # the frame after the last keyframe
