@@ -13,7 +13,7 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.features import clean_depth
 from mmdslam_ros.tracking.relocalisation import relocalise
-from mmdslam_ros.tracking.tracker import Tracker
+from mmdslam_ros.tracking.tracker import MAX_EXTRAPOLATION, Tracker
 
 N_FRAMES = 60
 
@@ -346,5 +346,40 @@ def test_prefetch_of_another_or_a_bad_frame_is_dropped(seq, frames):
         assert bad.state == 'skipped' and 'colour is (100, 320, 3)' in bad.message
         assert any('colour is (100, 320, 3)' in str(w.message) for w in caught)
         assert tracker.track(frames[6]).state == 'ok'
+    finally:
+        tracker.close()
+
+
+def test_motion_model_spans_a_dropped_frame_in_time(seq, frames):
+    """The constant-velocity prediction covers the time elapsed, not one frame: a sensor
+    that drops frame k+1 has moved the camera by two steps when frame k+2 arrives, and the
+    motion prior is loosened by the same factor (found on loop_room's realistic sensor,
+    where per-frame prediction put frames after a drop 5-7 cm off)."""
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
+    try:
+        for f in frames[:30]:
+            tracker.track(f)
+        V = tracker._velocity
+        assert tracker._velocity_dt == pytest.approx(frames[29].stamp - frames[28].stamp)
+
+        def motion_at(frame):
+            tracker._stamp = frame.stamp
+            return tracker._motion(), tracker._prior_scale
+
+        m, scale = motion_at(frames[30])
+        assert scale == 1.0 and np.allclose(m, V)
+        m, scale = motion_at(frames[31])                # frame 30 dropped
+        assert scale == pytest.approx(2.0, rel=1e-6)
+        np.testing.assert_allclose(m, V @ V, atol=1e-9)
+        m, scale = motion_at(frames[59])                # a dropout: bounded extrapolation
+        assert scale == pytest.approx(MAX_EXTRAPOLATION)
+        with tracker.map.lock:                          # the prediction uses that motion
+            tracker._stamp = frames[31].stamp
+            T_pred = tracker._predict_locked()
+        np.testing.assert_allclose(T_pred, V @ V @ se3_inverse(tracker._current_T_wc()),
+                                   atol=1e-9)
+        # The frame after the gap is tracked, and its velocity spans the gap.
+        assert tracker.track(frames[31]).state == 'ok'
+        assert tracker._velocity_dt == pytest.approx(frames[31].stamp - frames[29].stamp)
     finally:
         tracker.close()

@@ -29,7 +29,7 @@ import numpy as np
 from mmdslam_ros import registration
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.frame import RGBDFrame
-from mmdslam_ros.geometry import se3_inverse, transform_points
+from mmdslam_ros.geometry import se3_exp, se3_inverse, se3_log, transform_points
 from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.tracking import native
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
@@ -47,6 +47,9 @@ from mmdslam_ros.tracking.matching import match_by_projection, match_lines
 from mmdslam_ros.tracking.relocalisation import relocalise
 
 STATES = ('initialised', 'ok', 'lost', 'relocalised', 'skipped')
+# A velocity measured over one time step predicts at most this many steps ahead: beyond,
+# a gap in the stream (a dropout of seconds) is no longer bridged by constant velocity.
+MAX_EXTRAPOLATION = 5.0
 
 
 def orthonormalise(T: np.ndarray) -> np.ndarray:
@@ -129,6 +132,9 @@ class Tracker:
         self._last_rel: np.ndarray | None = None    # T_ref_c of the last tracked frame
         self._velocity = np.eye(4)                  # T_c(k) c(k-1)
         self._velocity_known = False                # measured between two tracked frames
+        self._velocity_dt = 0.0                     # seconds it spans (stamp(k) - stamp(k-1))
+        self._stamp = 0.0                           # stamp of the frame being tracked
+        self._prior_scale = 1.0                     # the prediction's span / the velocity's
         self._last_stamp: float | None = None
         self._prev_depth: np.ndarray | None = None
         self._sensor_depth: np.ndarray | None = None  # this frame's depth before registration
@@ -268,6 +274,7 @@ class Tracker:
         if isinstance(prepared, str):
             return self._skip(frame, prepared, t0)
         depth, self._sensor_depth, feats = prepared
+        self._stamp = frame.stamp
         self._last_stamp = frame.stamp
         stale = self._stale_depth(frame.depth)
         self._stale = False
@@ -400,7 +407,27 @@ class Tracker:
         """
         T_ref = self.map.keyframes[self._ref_kf].T_wc.copy()
         self._pred_ref = (self.map.epoch, self._ref_kf, T_ref)
-        return self._velocity @ se3_inverse(T_ref @ self._last_rel)
+        return self._motion() @ se3_inverse(T_ref @ self._last_rel)
+
+    def _motion(self) -> np.ndarray:
+        """The constant-velocity motion from the last tracked frame to this one.
+
+        Constant in time, not per frame: a sensor that drops a frame (USB cameras do) or
+        delivers one late moves the camera by more than one frame's motion, and the frame
+        after such a gap by one again. The measured velocity is scaled along its geodesic
+        to this frame's time step (at most MAX_EXTRAPOLATION of its own span), and the
+        motion prior's stds grow by the same factor (`_prior_scale`).
+        """
+        self._prior_scale = 1.0
+        if not self._velocity_known or not self._frames or self._velocity_dt <= 0:
+            return self._velocity
+        dt = self._stamp - self._frames[-1][0]
+        ratio = dt / self._velocity_dt
+        if not np.isfinite(ratio) or ratio <= 0 or abs(ratio - 1.0) < 1e-6:
+            return self._velocity
+        ratio = min(ratio, MAX_EXTRAPOLATION)
+        self._prior_scale = max(1.0, ratio)
+        return se3_exp(ratio * se3_log(self._velocity))
 
     # --- initialisation and keyframes ---------------------------------------------------
     def _initialise(self, frame, feats: FrameFeatures, depth, t0) -> TrackResult:
@@ -486,6 +513,7 @@ class Tracker:
             self._velocity = (orthonormalise(state.T_cw @ last_T_wc) if label == 'ok'
                               else np.eye(4))
             self._velocity_known = label == 'ok'
+            self._velocity_dt = frame.stamp - self._frames[-1][0] if self._frames else 0.0
             self._frames_since_kf += 1
             if self._need_keyframe(state) or label == 'relocalised':
                 kf = self._make_keyframe(frame, feats, depth, state, T_wc)
@@ -575,7 +603,8 @@ class Tracker:
             obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
         if prior is not None:
             tcfg = self.cfg.tracking
-            obs = obs.with_prior(prior, tcfg.motion_prior_sigma_m, tcfg.motion_prior_sigma_deg)
+            obs = obs.with_prior(prior, tcfg.motion_prior_sigma_m * self._prior_scale,
+                                 tcfg.motion_prior_sigma_deg * self._prior_scale)
         T_new, p_in, l_in = refine_pose(T_cw, obs, cam, self.cfg.ba, coarse)
         n_pts = int(np.count_nonzero(p_in))
         if n_pts < min_inliers or not np.all(np.isfinite(T_new)):
