@@ -14,7 +14,6 @@ from mmdslam_ros.mapping.gaussians import LINE, POINT, SURFACE
 from mmdslam_ros.mapping.losses import (
     direction_loss,
     dssim,
-    gaussian_blur,
     l1_color,
     l1_depth,
     photometric,
@@ -46,21 +45,6 @@ def test_dssim_is_one_minus_the_evaluated_ssim():
     # windows inside the image there).
     assert d == pytest.approx(1.0 - ssim(pred, gt), abs=0.01)
     assert float(dssim(torch.from_numpy(gt), torch.from_numpy(gt))) == pytest.approx(0, abs=1e-6)
-
-
-def test_opencv_blur_matches_the_convolution_in_value_and_gradient():
-    """The CPU blur's backward pass is the blur itself (self-adjoint with zero padding);
-    the float64 path is torch's depthwise convolution: both must agree."""
-    torch.manual_seed(0)
-    x = torch.rand(23, 31, 4, dtype=torch.float64, requires_grad=True)
-    w = torch.rand(23, 31, 4, dtype=torch.float64)
-    assert torch.autograd.gradcheck(gaussian_blur, (x,))
-    (gaussian_blur(x) * w).sum().backward()
-    x32 = x.detach().float().requires_grad_()
-    out32 = gaussian_blur(x32)
-    (out32 * w.float()).sum().backward()
-    np.testing.assert_allclose(out32.detach(), gaussian_blur(x.detach()).detach(), atol=1e-6)
-    np.testing.assert_allclose(x32.grad, x.grad, atol=1e-6)
 
 
 def test_cpp_ssim_kernel_matches_the_torch_path(monkeypatch):

@@ -350,7 +350,7 @@ def test_prefetch_of_another_or_a_bad_frame_is_dropped(seq, frames):
         tracker.close()
 
 
-def test_motion_model_spans_a_dropped_frame_in_time(seq, frames):
+def test_motion_model_spans_a_dropped_frame_in_time(seq, frames, monkeypatch):
     """The constant-velocity prediction covers the time elapsed, not one frame: a sensor
     that drops frame k+1 has moved the camera by two steps when frame k+2 arrives, and the
     motion prior is loosened by the same factor (found on loop_room's realistic sensor,
@@ -362,24 +362,30 @@ def test_motion_model_spans_a_dropped_frame_in_time(seq, frames):
         V = tracker._velocity
         assert tracker._velocity_dt == pytest.approx(frames[29].stamp - frames[28].stamp)
 
-        def motion_at(frame):
-            tracker._stamp = frame.stamp
-            return tracker._motion(), tracker._prior_scale
-
-        m, scale = motion_at(frames[30])
+        m, scale = tracker._motion(frames[30].stamp)
         assert scale == 1.0 and np.allclose(m, V)
-        m, scale = motion_at(frames[31])                # frame 30 dropped
+        m, scale = tracker._motion(frames[31].stamp)    # frame 30 dropped
         assert scale == pytest.approx(2.0, rel=1e-6)
         np.testing.assert_allclose(m, V @ V, atol=1e-9)
-        m, scale = motion_at(frames[59])                # a dropout: bounded extrapolation
+        _, scale = tracker._motion(frames[59].stamp)    # a dropout: bounded extrapolation
         assert scale == pytest.approx(MAX_EXTRAPOLATION)
         with tracker.map.lock:                          # the prediction uses that motion
-            tracker._stamp = frames[31].stamp
-            T_pred = tracker._predict_locked()
+            T_pred, scale = tracker._predict_locked(frames[31].stamp)
+        assert scale == pytest.approx(2.0, rel=1e-6)
         np.testing.assert_allclose(T_pred, V @ V @ se3_inverse(tracker._current_T_wc()),
                                    atol=1e-9)
-        # The frame after the gap is tracked, and its velocity spans the gap.
+        # The frame after the gap is fitted with the prior twice as loose, and its
+        # velocity spans the gap.
+        from mmdslam_ros.tracking import tracker as tracker_module
+        seen, real = [], tracker_module.refine_pose
+
+        def spy(T_cw0, obs, cam, cfg, coarse=False):
+            seen.append(obs.prior)
+            return real(T_cw0, obs, cam, cfg, coarse)
+        monkeypatch.setattr(tracker_module, 'refine_pose', spy)
         assert tracker.track(frames[31]).state == 'ok'
+        assert seen and all(p is not None for p in seen)
+        np.testing.assert_allclose(seen[0][1], [0.02] * 3 + [np.radians(2.0)] * 3)
         assert tracker._velocity_dt == pytest.approx(frames[31].stamp - frames[29].stamp)
     finally:
         tracker.close()

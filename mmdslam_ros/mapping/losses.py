@@ -22,10 +22,9 @@ import functools
 import math
 from pathlib import Path
 
-import cv2
-import numpy as np
 import torch
 
+from mmdslam_ros.evaluation.image_metrics import SSIM_K1, SSIM_K2, gaussian_window_1d
 from mmdslam_ros.mapping.gaussians import LINE, SURFACE
 
 
@@ -34,50 +33,18 @@ def l1_color(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     return (pred - gt).abs().mean()
 
 
-def _gauss_1d() -> np.ndarray:
-    """The 11-tap Gaussian (sigma 1.5) of SSIM, normalised to sum 1."""
-    x = np.arange(11, dtype=np.float32) - 5.0
-    g = np.exp(-x ** 2 / (2 * 1.5 ** 2))
-    return (g / g.sum()).astype(np.float32)
-
-
-_G = _gauss_1d()
-
-
-def _blur_np(a: np.ndarray) -> np.ndarray:
-    """Separable Gaussian blur of [H, W, C] float32 with zeros outside the image."""
-    out = cv2.sepFilter2D(a, -1, _G, _G, borderType=cv2.BORDER_CONSTANT)
-    return out.reshape(a.shape)
-
-
-class _Blur(torch.autograd.Function):
-    """Gaussian blur on the CPU through OpenCV. With zero padding and a symmetric kernel
-    the blur is its own adjoint, so the backward pass is the same blur of the gradient."""
-
-    @staticmethod
-    def forward(ctx, a):
-        return torch.from_numpy(_blur_np(a.detach().contiguous().numpy()))
-
-    @staticmethod
-    def backward(ctx, grad):
-        return torch.from_numpy(_blur_np(grad.contiguous().numpy()))
-
-
 def gaussian_blur(a: torch.Tensor) -> torch.Tensor:
-    """The SSIM window applied to every channel of [H, W, C] (zero padding), differentiable.
-
-    OpenCV on the CPU (an order of magnitude faster than torch's depthwise convolution
-    there), a separable depthwise convolution elsewhere.
-    """
-    if a.device.type == 'cpu' and a.dtype == torch.float32:
-        return _Blur.apply(a)
+    """The SSIM window applied to every channel of [H, W, C] (zero padding), differentiable:
+    a separable depthwise convolution (the torch path of `dssim`)."""
     import torch.nn.functional as F  # noqa: N812
 
     c = a.shape[2]
-    k = torch.from_numpy(_G).to(a.device, a.dtype).view(1, 1, 11).repeat(c, 1, 1)
+    k = torch.from_numpy(gaussian_window_1d()).to(a.device, a.dtype).view(1, 1, -1)
+    k = k.repeat(c, 1, 1)
+    r = k.shape[-1] // 2
     x = a.permute(2, 0, 1)[None]
-    x = F.conv2d(x, k[:, :, None, :], padding=(0, 5), groups=c)
-    x = F.conv2d(x, k[:, :, :, None], padding=(5, 0), groups=c)
+    x = F.conv2d(x, k[:, :, None, :], padding=(0, r), groups=c)
+    x = F.conv2d(x, k[:, :, :, None], padding=(r, 0), groups=c)
     return x[0].permute(1, 2, 0)
 
 
@@ -134,8 +101,8 @@ def dssim(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
 
     The window and constants of `evaluation.image_metrics.ssim` (11x11 Gaussian, sigma
     1.5, K1 0.01, K2 0.03), but with zero padding so that every pixel gets a gradient.
-    On the CPU in float32 a fused C++ kernel (csrc/ssim.cpp, ~10x the torch code below,
-    MMDSLAM_SSIM_CPP=0 switches it off); elsewhere torch autograd.
+    On the CPU in float32 a fused C++ kernel (csrc/ssim.cpp, a fifth of the torch code's
+    time at 640x480; MMDSLAM_SSIM_CPP=0 switches it off); elsewhere torch autograd.
     """
     if (pred.device.type == 'cpu' and pred.dtype == torch.float32 == gt.dtype
             and pred.shape == gt.shape and gt.device.type == 'cpu'
@@ -147,7 +114,7 @@ def dssim(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
     var_x = exx - mu_x * mu_x
     var_y = eyy - mu_y * mu_y
     cov = exy - mu_x * mu_y
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    c1, c2 = SSIM_K1 ** 2, SSIM_K2 ** 2
     s = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)
          / ((mu_x * mu_x + mu_y * mu_y + c1) * (var_x + var_y + c2)))
     return 1.0 - s.mean()

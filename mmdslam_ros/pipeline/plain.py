@@ -29,7 +29,6 @@ from mmdslam_ros.progress import Progress
 _LOG = logging.getLogger('mmdslam_ros.run')
 
 
-
 def with_next(items):
     """Yield (item, the next item or None): the tracker extracts the next frame's
     features while it fits this one (`Tracker.track`'s `next_frame`). A read that fails
@@ -51,6 +50,7 @@ def with_next(items):
             raise
         yield current, upcoming
         current = upcoming
+
 
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
              use_mapper: bool = True, progress: bool = True, device=None,

@@ -133,12 +133,9 @@ class Tracker:
         self._velocity = np.eye(4)                  # T_c(k) c(k-1)
         self._velocity_known = False                # measured between two tracked frames
         self._velocity_dt = 0.0                     # seconds it spans (stamp(k) - stamp(k-1))
-        self._stamp = 0.0                           # stamp of the frame being tracked
-        self._prior_scale = 1.0                     # the prediction's span / the velocity's
         self._last_stamp: float | None = None
         self._prev_depth: np.ndarray | None = None
         self._sensor_depth: np.ndarray | None = None  # this frame's depth before registration
-        self._take_prefetched(None)                 # a pending prefetch belongs to the old map
         self._stale = False
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
@@ -274,7 +271,6 @@ class Tracker:
         if isinstance(prepared, str):
             return self._skip(frame, prepared, t0)
         depth, self._sensor_depth, feats = prepared
-        self._stamp = frame.stamp
         self._last_stamp = frame.stamp
         stale = self._stale_depth(frame.depth)
         self._stale = False
@@ -291,7 +287,7 @@ class Tracker:
             return self._initialise(frame, feats, depth, t0)
         if self._lost:
             return self._try_relocalise(frame, feats, depth, t0)
-        state = self._track_local_map(feats)
+        state = self._track_local_map(feats, stamp=frame.stamp)
         if state is None:
             self._lost = True
             result = self._try_relocalise(frame, feats, depth, t0)
@@ -332,11 +328,7 @@ class Tracker:
     def _prefetch_job(self, frame: RGBDFrame):
         """`_prepare` on the prefetch thread, for a frame of the expected image sizes only
         (None otherwise: `track` checks and reports that frame itself)."""
-        h, w = self.camera.height, self.camera.width
-        color, depth = np.asarray(frame.color), np.asarray(frame.depth)
-        if color.shape != (h, w, 3) or color.dtype != np.uint8 or depth.shape != (h, w):
-            return None
-        return self._prepare(frame)
+        return None if self._check_images(frame) else self._prepare(frame)
 
     def _prefetcher(self) -> ThreadPoolExecutor:
         if self._prefetch_pool is None:
@@ -368,7 +360,7 @@ class Tracker:
         return (np.array_equal(prev[::8, ::8], depth[::8, ::8], equal_nan=True)
                 and np.array_equal(prev, depth, equal_nan=True))
 
-    def _check_frame(self, frame: RGBDFrame) -> str:
+    def _check_images(self, frame: RGBDFrame) -> str:
         h, w = self.camera.height, self.camera.width
         color, depth = np.asarray(frame.color), np.asarray(frame.depth)
         if color.shape != (h, w, 3) or color.dtype != np.uint8:
@@ -376,6 +368,12 @@ class Tracker:
                     f'expected ({h}, {w}, 3) uint8')
         if depth.shape != (h, w):
             return f'frame {frame.index}: depth is {depth.shape}, expected ({h}, {w})'
+        return ''
+
+    def _check_frame(self, frame: RGBDFrame) -> str:
+        problem = self._check_images(frame)
+        if problem:
+            return problem
         if self._last_stamp is not None and not frame.stamp > self._last_stamp:
             return (f'frame {frame.index}: stamp {frame.stamp:.6f} is not after the last '
                     f'tracked one {self._last_stamp:.6f}')
@@ -397,8 +395,9 @@ class Tracker:
         with self.map.lock:
             return self.map.keyframes[self._ref_kf].T_wc @ self._last_rel
 
-    def _predict_locked(self) -> np.ndarray:
-        """Return the constant-velocity T_cw prediction; call it holding `map.lock`.
+    def _predict_locked(self, stamp: float) -> tuple[np.ndarray, float]:
+        """Return the constant-velocity T_cw prediction for a frame at `stamp` and its span
+        in velocity steps (`_motion`); call it holding `map.lock`.
 
         It remembers the map's frame the prediction is in (epoch, reference keyframe and
         its pose) in the same critical section as the caller's snapshot of the local map,
@@ -407,27 +406,26 @@ class Tracker:
         """
         T_ref = self.map.keyframes[self._ref_kf].T_wc.copy()
         self._pred_ref = (self.map.epoch, self._ref_kf, T_ref)
-        return self._motion() @ se3_inverse(T_ref @ self._last_rel)
+        motion, span = self._motion(stamp)
+        return motion @ se3_inverse(T_ref @ self._last_rel), span
 
-    def _motion(self) -> np.ndarray:
-        """The constant-velocity motion from the last tracked frame to this one.
+    def _motion(self, stamp: float) -> tuple[np.ndarray, float]:
+        """The constant-velocity motion from the last tracked frame to one at `stamp`, and
+        the motion prior's std factor.
 
         Constant in time, not per frame: a sensor that drops a frame (USB cameras do) or
         delivers one late moves the camera by more than one frame's motion, and the frame
         after such a gap by one again. The measured velocity is scaled along its geodesic
         to this frame's time step (at most MAX_EXTRAPOLATION of its own span), and the
-        motion prior's stds grow by the same factor (`_prior_scale`).
+        motion prior's stds grow by the same factor (never below 1).
         """
-        self._prior_scale = 1.0
         if not self._velocity_known or not self._frames or self._velocity_dt <= 0:
-            return self._velocity
-        dt = self._stamp - self._frames[-1][0]
-        ratio = dt / self._velocity_dt
+            return self._velocity, 1.0
+        ratio = (stamp - self._frames[-1][0]) / self._velocity_dt
         if not np.isfinite(ratio) or ratio <= 0 or abs(ratio - 1.0) < 1e-6:
-            return self._velocity
+            return self._velocity, 1.0      # even stamps: the measured motion as it is
         ratio = min(ratio, MAX_EXTRAPOLATION)
-        self._prior_scale = max(1.0, ratio)
-        return se3_exp(ratio * se3_log(self._velocity))
+        return se3_exp(ratio * se3_log(self._velocity)), max(1.0, ratio)
 
     # --- initialisation and keyframes ---------------------------------------------------
     def _initialise(self, frame, feats: FrameFeatures, depth, t0) -> TrackResult:
@@ -543,15 +541,17 @@ class Tracker:
 
     # --- matching and pose fit ------------------------------------------------------------------
     def _track_local_map(self, feats: FrameFeatures, T_cw_pred: np.ndarray | None = None,
-                         kf_ids: list[int] | None = None) -> _FrameState | None:
-        """Match and fit against the local map (T_cw_pred None: the motion prediction)."""
+                         kf_ids: list[int] | None = None, stamp: float = 0.0
+                         ) -> _FrameState | None:
+        """Match and fit against the local map (T_cw_pred None: the motion prediction for
+        a frame at `stamp`, also the motion prior once the velocity is measured)."""
         cfg = self.cfg.matching
-        prior = None
+        prior = None                         # (predicted T_cw, std factor)
         with self.map.lock:
             if T_cw_pred is None:
-                T_cw_pred = self._predict_locked()
+                T_cw_pred, span = self._predict_locked(stamp)
                 if self._velocity_known:
-                    prior = T_cw_pred
+                    prior = (T_cw_pred, span)
             kf_ids = kf_ids or self.map.covisible(self._ref_kf, self.cfg.ba.local_window)
             pt_ids = self.map.local_points(kf_ids)
             P_w = self.map.points.pos[pt_ids]
@@ -603,8 +603,9 @@ class Tracker:
             obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
         if prior is not None:
             tcfg = self.cfg.tracking
-            obs = obs.with_prior(prior, tcfg.motion_prior_sigma_m * self._prior_scale,
-                                 tcfg.motion_prior_sigma_deg * self._prior_scale)
+            T_pred, factor = prior
+            obs = obs.with_prior(T_pred, tcfg.motion_prior_sigma_m * factor,
+                                 tcfg.motion_prior_sigma_deg * factor)
         T_new, p_in, l_in = refine_pose(T_cw, obs, cam, self.cfg.ba, coarse)
         n_pts = int(np.count_nonzero(p_in))
         if n_pts < min_inliers or not np.all(np.isfinite(T_new)):
