@@ -4,6 +4,7 @@ import subprocess
 import sys
 import textwrap
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -157,5 +158,21 @@ def test_the_child_runs_at_the_niceness_it_was_started_with(problem):
                      ba_process.local_bundle_adjust(*problem[0], **problem[1]))
         mine = os.getpriority(os.PRIO_PROCESS, 0)
         assert os.getpriority(os.PRIO_PROCESS, child.proc.pid) == min(mine + 7, 19)
+    finally:
+        ba_process.shutdown()
+
+
+@pytest.mark.skipif(not Path('/proc/self/environ').exists(), reason='no /proc to read')
+def test_the_child_runs_one_blas_thread(problem, monkeypatch):
+    """BLAS threads of a background solve spin on the cores the tracker needs."""
+    monkeypatch.setenv('OPENBLAS_NUM_THREADS', '8')
+    ba_process.shutdown()
+    try:
+        ba_process.start(0)
+        child = ba_process._child
+        ba_process.solve(True, *problem[0], **problem[1])   # started and answering
+        env = dict(item.split('=', 1) for item in
+                   Path(f'/proc/{child.proc.pid}/environ').read_text().split('\0') if '=' in item)
+        assert all(env[name] == '1' for name in ba_process.BLAS_THREAD_VARIABLES)
     finally:
         ba_process.shutdown()

@@ -30,6 +30,7 @@ from pathlib import Path
 from mmdslam_ros.tracking.ba_problem import local_bundle_adjust
 
 _HEADER = struct.Struct('<Q')
+BLAS_THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
 
 
 class _Child:
@@ -39,6 +40,11 @@ class _Child:
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[2])   # the folder holding mmdslam_ros
         env['PYTHONPATH'] = os.pathsep.join(p for p in (root, env.get('PYTHONPATH')) if p)
+        # One BLAS thread: the child is a background job beside the tracker's threads, and
+        # OpenBLAS threads spinning on a busy core made each local BA about twice as slow
+        # (7-Scenes BA problems, a loaded 2-core host: 97-116 against 44-64 ms).
+        for name in BLAS_THREAD_VARIABLES:
+            env[name] = '1'
         self.proc = subprocess.Popen([sys.executable, '-m', 'mmdslam_ros.tracking.ba_process',
                                       str(int(nice))],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)

@@ -170,6 +170,20 @@ def _summing_operator(rows: np.ndarray, cols: np.ndarray, shape) -> scipy.sparse
     return scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=shape)
 
 
+class _LazySum:
+    """A `_summing_operator` built at its first product: the C++ kernels never use most of
+    them, and building them all cost a sixth of a local BA."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape):
+        self._args = (rows, cols, shape)
+        self._op = None
+
+    def __matmul__(self, x):
+        if self._op is None:
+            self._op = _summing_operator(*self._args)
+        return self._op @ x
+
+
 class _Coupling:
     """The observations tying free poses to free landmarks of one group, as Schur needs them.
 
@@ -185,8 +199,8 @@ class _Coupling:
         n = len(kp)
         self.kp, self.kl, self.Kf = kp, kl, Kf
         obs = np.arange(n)
-        self.to_pose = _summing_operator(kp, obs, (Kf, n))
-        self.to_lm = _summing_operator(kl, obs, (Lf, n))
+        self.to_pose = _LazySum(kp, obs, (Kf, n))
+        self.to_lm = _LazySum(kl, obs, (Lf, n))
         # Observations grouped by landmark: those of l are order[start[l]:start[l + 1]].
         self.order = np.argsort(kl, kind='stable')
         self.start = np.searchsorted(kl[self.order], np.arange(Lf + 1))
@@ -461,14 +475,14 @@ class _BAProblem:
             n = len(block)
             kp = self.pose_map[block.pose_idx]
             sel_p = np.flatnonzero(use & (kp >= 0))
-            ops = {'pose': _summing_operator(kp[sel_p], sel_p, (Kf, n)), 'kp': kp}
+            ops = {'pose': _LazySum(kp[sel_p], sel_p, (Kf, n)), 'kp': kp}
             if block.lm_idx is not None:
                 Lf = len(self.free_lms[block.group])
                 kl = self.lm_maps[block.group][block.lm_idx]
                 ops['kl'] = kl
                 sel_l = np.flatnonzero(use & (kl >= 0))
                 sel_b = np.flatnonzero(use & (kl >= 0) & (kp >= 0))
-                ops['lm'] = _summing_operator(kl[sel_l], sel_l, (Lf, n))
+                ops['lm'] = _LazySum(kl[sel_l], sel_l, (Lf, n))
                 pair = kp[sel_b] * Lf + kl[sel_b]
                 ops['pair'] = (sel_b, kp[sel_b], kl[sel_b], len(np.unique(pair)) == len(pair))
             self.ops.append(ops)
