@@ -44,6 +44,7 @@ tracker:
     line_samples: 16                      # depth samples along a segment for its 3D fit
     line_min_valid: 0.6                   # fraction of the segment whose depth must fit the line
     line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)
+    line_edge_gate: true                  # lines across a depth jump: image term only
     # --- tracker core (TrackerConfig): MatchingConfig ---
     match_radius_coarse: 15.0             # projection search radius after a motion prediction
     match_radius_fine: 4.0                # projection search radius after the first pose fit
@@ -83,6 +84,9 @@ tracker:
     pose_iterations: 3                    # LM iterations per pose-only round
     pose_rounds: 3                        # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: 0.25                  # cull points found in fewer than this of visible frames
+    kf_cull_ratio: 0.9                    # retire a keyframe this fraction redundant (0 = off)
+    kf_cull_observers: 3                  # ... redundant: seen by this many other keyframes
+    kf_cull_max_depth: 3.0                # ... of its points closer than this (m)
     local_mapping_thread: true            # run local mapping on its own thread (False: inline)
     ba_child_process: true
     ba_child_nice: 5                      # niceness added to the BA child process
@@ -96,8 +100,10 @@ tracker:
     loop_min_score: 0.02                  # least bag-of-words similarity of a candidate
     loop_candidates: 3                    # best-scoring places verified per keyframe
     loop_consistency: 2                   # consecutive keyframes that must find the same place
-    loop_min_matches: 40                  # ORB matches a candidate needs before PnP
-    loop_min_inliers: 40                  # PnP + depth inliers that accept a loop
+    loop_min_matches: 20                  # ORB descriptor matches a candidate needs for PnP
+    loop_min_seed_inliers: 20             # PnP + depth inliers of the seed pose
+    loop_search_radius: 10.0              # guided search radius from the seed (px at 640)
+    loop_min_inliers: 40                  # inliers after the guided search that accept a loop
     loop_fuse_radius: 4.0                 # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: true                  # global BA after each corrected loop
     # --- tracker core (TrackerConfig): DenseConfig ---

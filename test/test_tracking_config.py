@@ -36,7 +36,9 @@ OLD_NAMES = (
     'dense_sigma_m dense_sigma_deg dense_odometry_sigma_m dense_odometry_sigma_deg '
     'dense_max_step_m dense_max_step_deg').split()
 # Fields added after the grouping.
-NEW_NAMES = ('motion_prior_sigma_m', 'motion_prior_sigma_deg', 'ba_child_nice')
+NEW_NAMES = ('motion_prior_sigma_m', 'motion_prior_sigma_deg', 'ba_child_nice', 'kf_cull_ratio',
+             'kf_cull_observers', 'kf_cull_max_depth', 'loop_min_seed_inliers',
+             'loop_search_radius', 'line_edge_gate')
 SECTIONS = {'features': tc.FeatureConfig, 'matching': tc.MatchingConfig,
             'tracking': tc.TrackingConfig, 'keyframes': tc.KeyframeConfig, 'ba': tc.BAConfig,
             'loop': tc.LoopConfig, 'dense': tc.DenseConfig}

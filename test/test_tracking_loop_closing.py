@@ -6,6 +6,8 @@ moved by a rigid transform (6 cm, 3 degrees) and its observations of older landm
 cut: as after a tracking glitch, everything after that point is consistently wrong and
 no local step can notice. Only loop closing, when the camera is back at the start, can.
 """
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,7 @@ from mmdslam_ros.datasets.synthetic import (
 )
 from mmdslam_ros.evaluation.ate import ate_rmse
 from mmdslam_ros.geometry import se3_exp, se3_inverse
+from mmdslam_ros.tracking import loop_closing
 from mmdslam_ros.tracking.config import FeatureConfig, TrackerConfig
 from mmdslam_ros.tracking.features import FeatureExtractor, clean_depth
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary
@@ -129,6 +132,27 @@ def test_verification_rejects_a_place_that_does_not_match(seq, looped_run):
     # The verified pose is the last keyframe's pose in the (corrected) old map.
     assert np.linalg.norm(se3_inverse(T_cw)[:3, 3] - last.T_wc[:3, 3]) < 0.03
     assert n_inliers >= tracker.cfg.loop.loop_min_inliers
+
+
+def test_a_revisit_with_few_descriptor_matches_is_confirmed_by_the_guided_search(
+        looped_run, monkeypatch):
+    """A revisit seen from a new viewpoint shares few descriptor matches (real Kinect
+    frames: 20-48 PnP inliers); the seed pose's guided search finds the rest (ORB-SLAM)."""
+    tracker = looped_run[0]
+    closer = tracker.backend.loop_closer
+    last = tracker.map.keyframes[max(tracker.map.keyframes)]
+    brute_force = loop_closing.match_brute_force
+
+    def few(*args, **kwargs):
+        qa, tb = brute_force(*args, **kwargs)
+        return qa[:30], tb[:30]
+    monkeypatch.setattr(loop_closing, 'match_brute_force', few)
+    found = closer.verify(last, 0)
+    assert found is not None and found[1] >= closer.cfg.loop_min_inliers
+    assert np.linalg.norm(se3_inverse(found[0])[:3, 3] - last.T_wc[:3, 3]) < 0.03
+    # The same 30 matches alone cannot make the 40 inliers a loop needs.
+    monkeypatch.setattr(closer, 'cfg', replace(closer.cfg, loop_search_radius=0.0))
+    assert closer.verify(last, 0) is None
 
 
 def test_place_recognition_finds_the_revisited_view(seq):

@@ -49,7 +49,7 @@ COLUMNS = [('sequence', 'sequence'), ('lines', 'lines'), ('ate_cm', 'ATE cm'),
            ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'), ('jump_cm', 'jump cm'),
            ('frames', 'frames'), ('tracked', 'tracked'), ('lost', 'lost'),
            ('skipped', 'skipped'), ('fps', 'FPS'), ('p95_ms', 'p95 ms'),
-           ('keyframes', 'KFs'), ('ba_runs', 'BA runs'), ('ba_ms', 'BA ms'),
+           ('keyframes', 'KFs'), ('keyframes_culled', 'culled'), ('ba_runs', 'BA runs'), ('ba_ms', 'BA ms'),
            ('loops_detected', 'loops'), ('loops_accepted', 'acc'), ('loops_rejected', 'rej'),
            ('global_ba_count', 'GBA'), ('global_ba_ms', 'GBA ms')]
 NUMBER_FORMAT = '.3g'
@@ -279,7 +279,8 @@ def run_sequence(name: str, camera, frames: list, use_lines: bool,
            'fps': len(frames) / max(sum(times), 1e-9),
            'mean_ms': 1e3 * float(np.mean(times)) if times else 0.0,
            'p95_ms': 1e3 * float(np.percentile(times, 95)) if times else 0.0,
-           'keyframes': stats['keyframes'], 'ba_runs': stats['ba_runs'],
+           'keyframes': stats['keyframes'],
+           'keyframes_culled': stats.get('keyframes_culled', 0), 'ba_runs': stats['ba_runs'],
            'ba_ms': stats['mean_ba_ms'], 'warnings': len(caught)}
     row.update({k: stats[k] for k in STAT_KEYS if k in stats})
     row.update(trajectory_errors(frames, stamps, poses, f'bench tracking: {name}'))

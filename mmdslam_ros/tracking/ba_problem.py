@@ -43,6 +43,7 @@ class PoseObservations:
     Bp: np.ndarray         # [M, 3] back-projected observed endpoints (camera frame)
     Bq: np.ndarray         # [M, 3]
     prior: tuple | None = None        # (predicted T_cw [4, 4], stds [6]) or None: no prior
+    occluding: np.ndarray | None = None  # [M] bool: no 3D line term (LineFeatures.occluding)
 
     @staticmethod
     def from_points(P_w: np.ndarray, points: PointFeatures, idx: np.ndarray
@@ -58,7 +59,7 @@ class PoseObservations:
         seg, Bp, Bq = orient_observations(L_P, L_Q, lines.seg[idx], lines.P_c[idx],
                                           lines.Q_c[idx], T_cw)
         return PoseObservations(self.P_w, self.uv, self.depth, self.sigma2, L_P, L_Q, seg,
-                                Bp, Bq, self.prior)
+                                Bp, Bq, self.prior, lines.occluding[idx])
 
     def with_prior(self, T_cw_pred: np.ndarray, sigma_m: float, sigma_deg: float
                    ) -> PoseObservations:
@@ -88,9 +89,12 @@ def orient_observations(L_P, L_Q, seg, Bp, Bq, T_cw) -> tuple:
     return seg, Bp, Bq
 
 
-def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float) -> np.ndarray:
+def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float,
+               occluding: np.ndarray | None = None) -> np.ndarray:
+    """Information of the 3D line term: 1/(sigma z)^2, none for an occluding contour."""
     z = np.maximum(0.5 * (Bp[:, 2] + Bq[:, 2]), 0.1)
-    return 1.0 / (sigma * z) ** 2
+    info = 1.0 / (sigma * z) ** 2
+    return info if occluding is None else np.where(occluding, 0.0, info)
 
 
 def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth, sigma2,
@@ -161,10 +165,11 @@ def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf, row_scale=None):
 
 
 def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
-                L_P=None, L_Q=None) -> list[ResidualBlock]:
+                L_P=None, L_Q=None, occluding=None) -> list[ResidualBlock]:
     """Return the line 2D (eq. 3) and line 3D (eqs. 4-6) blocks; order: [2d, 3d].
 
     Landmarks of group 1 are [P, Q] rows of 6 values (BA); `L_P`, `L_Q` fix them instead.
+    `occluding` [M] bool: observations without the 3D term (zero information).
     """
     n = len(seg)
     pi = np.asarray(pose_idx) if np.ndim(pose_idx) else np.zeros(n, np.int64)
@@ -206,8 +211,8 @@ def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
     li = None if lm_idx is None else np.asarray(lm_idx)
     return [ResidualBlock(eval_2d, pi, np.full(n, 1.0 / cfg.line_2d_sigma ** 2), CHI2_95[2],
                           lm_idx=li, group=1, name='line_2d'),
-            ResidualBlock(eval_3d, pi, _line_info(Bp, Bq, cfg.line_3d_sigma), CHI2_95[2],
-                          lm_idx=li, group=1, name='line_3d')]
+            ResidualBlock(eval_3d, pi, _line_info(Bp, Bq, cfg.line_3d_sigma, occluding),
+                          CHI2_95[2], lm_idx=li, group=1, name='line_3d')]
 
 
 def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BAConfig,
@@ -228,7 +233,7 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BACo
         pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth,
                                obs.sigma2, P_w=obs.P_w)
         lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P,
-                               L_Q=obs.L_Q) if len(obs.seg) else [])
+                               L_Q=obs.L_Q, occluding=obs.occluding) if len(obs.seg) else [])
         blocks = [b for b in pblocks + lblocks if len(b)]
         if obs.prior is not None:
             blocks.append(_prior_block(obs.prior))
@@ -313,8 +318,8 @@ def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
         coeffs = factors.line_coefficients(obs.seg[:, :2], obs.seg[:, 2:])
         specs.append(('line_2d', PQ, coeffs, None, np.full(n, 1.0 / cfg.line_2d_sigma ** 2),
                       np.ones(n, bool), CHI2_95[2]))
-        specs.append(('line_3d', PQ, obs.Bp, obs.Bq, _line_info(obs.Bp, obs.Bq,
-                                                                cfg.line_3d_sigma),
+        specs.append(('line_3d', PQ, obs.Bp, obs.Bq,
+                      _line_info(obs.Bp, obs.Bq, cfg.line_3d_sigma, obs.occluding),
                       np.ones(n, bool), CHI2_95[2]))
     if obs.prior is not None:
         T_pred, stds = obs.prior
@@ -337,6 +342,7 @@ class BAObservations:
     ln_seg: np.ndarray     # [M, 4] observed segments ordered like P -> Q
     ln_Bp: np.ndarray      # [M, 3]
     ln_Bq: np.ndarray      # [M, 3]
+    ln_occluding: np.ndarray | None = None   # [M] bool: no 3D term (occluding contour)
 
 
 def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
@@ -356,7 +362,8 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
     pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv,
                            obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm)
     lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
-                           lm_idx=obs.ln_lm) if len(obs.ln_seg) else [])
+                           lm_idx=obs.ln_lm, occluding=obs.ln_occluding)
+               if len(obs.ln_seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]
     groups = [LandmarkGroup(points.reshape(-1, 3)), LandmarkGroup(lines.reshape(-1, 6))]
     res = bundle_adjust(poses_cw, fixed, groups, blocks,

@@ -5,7 +5,7 @@ every job that optimises the keyframe map after the frame tracker has made a key
 (paper §III-A):
 
 - local mapping (`local_mapping.LocalMapper`): landmark culling and the local BA of
-  eq. 7 over the new keyframe's covisible window;
+  eq. 7 over the new keyframe's covisible window, then keyframe culling;
 - loop closing (`loop_closing.LoopCloser`): each keyframe local mapping has finished is
   checked for a revisited place; a verified loop is corrected in a pose graph, its
   landmarks fused, and the map refined by global BA;
@@ -77,7 +77,8 @@ class BackEnd:
                 warnings.warn(f'loop closing disabled: {exc}', RuntimeWarning, stacklevel=4)
         self.local_mapper = LocalMapper(
             map_, camera, ba, self.ba_lock, threaded, publish=self.publish,
-            then=self.loop_closer.submit if self.loop_closer is not None else None)
+            then=self.loop_closer.submit if self.loop_closer is not None else None,
+            retired=self.loop_closer.forget if self.loop_closer is not None else None)
 
     def submit(self, kf: MapKeyframe) -> None:
         """Hand over a new keyframe (its landmarks made): local BA, then loop closing."""
@@ -108,9 +109,10 @@ class BackEnd:
         return report
 
     def publish(self) -> None:
-        """Make every keyframe's pose now {keyframe id: T_wc} the next pop."""
+        """Make every keyframe's pose now {keyframe id: T_wc} the next pop (culled ones at
+        their parent's pose: the mapper keeps what it seeded from them)."""
         with self.map.lock:
-            poses = {i: k.T_wc.copy() for i, k in self.map.keyframes.items()}
+            poses = {i: T for i, (_, T) in self.map.all_poses().items()}
         with self._corr_lock:
             self._corrections = poses
 
@@ -124,7 +126,8 @@ class BackEnd:
         """Return the counters: local BA runs and mean ms, loops, global BAs and their ms."""
         lm = self.local_mapper
         loop = self.loop_closer.counts if self.loop_closer is not None else {}
-        out = {'ba_runs': lm.ba_runs, 'mean_ba_ms': lm.mean_ba_ms}
+        out = {'ba_runs': lm.ba_runs, 'mean_ba_ms': lm.mean_ba_ms,
+               'keyframes_culled': lm.culled}
         for key in ('loops_detected', 'loops_accepted', 'loops_rejected'):
             out[key] = loop.get(key, 0)
         out['global_ba_count'] = self._own_gba[0] + loop.get('global_ba_count', 0)

@@ -32,6 +32,9 @@ class FeatureConfig:
     line_samples: int = 16              # depth samples along a segment for its 3D fit
     line_min_valid: float = 0.6         # fraction of the segment whose depth must fit the line
     line_fit_tol: float = 0.02          # 3D line-fit inlier distance (m at 1 m depth)
+    # A segment across which depth jumps by more than depth_edge_jump (an occluding
+    # contour) keeps only its image term (eq. 3), as a keypoint on a depth edge does.
+    line_edge_gate: bool = True
 
 
 @dataclass(frozen=True)
@@ -106,6 +109,11 @@ class BAConfig:
     pose_iterations: int = 3            # LM iterations per pose-only round
     pose_rounds: int = 3                # chi2 outlier-rejection rounds of pose-only optimisation
     cull_min_ratio: float = 0.25        # cull points found in fewer than this of visible frames
+    # Keyframe culling after each local BA (tracking/keyframe_culling.py, ORB-SLAM's rule):
+    # a keyframe whose close points are this fraction redundant is retired (0 = off).
+    kf_cull_ratio: float = 0.9
+    kf_cull_observers: int = 3          # ... redundant: seen by this many other keyframes
+    kf_cull_max_depth: float = 3.0      # ... close: depth up to this (m; ORB-SLAM's 40 bf)
     local_mapping_thread: bool = True   # run local mapping on its own thread (False: inline)
     # With local mapping on its thread: solve local and global BA in a child process
     # (tracking/ba_process.py), so the solve never holds the tracking thread's GIL.
@@ -130,8 +138,13 @@ class LoopConfig:
     loop_min_score: float = 0.02        # least bag-of-words similarity of a candidate
     loop_candidates: int = 3            # best-scoring places verified per keyframe
     loop_consistency: int = 2           # consecutive keyframes that must find the same place
-    loop_min_matches: int = 40          # ORB matches a candidate needs before PnP
-    loop_min_inliers: int = 40          # PnP + depth inliers that accept a loop
+    # Verification as ORB-SLAM's (20 seed matches and inliers, a guided search, then 40):
+    # a revisit seen from 0.4 m and 20 degrees away shares 40-75 descriptor matches and
+    # 6-48 PnP inliers on real Kinect frames, and the one-shot 40/40 test refused them all.
+    loop_min_matches: int = 20          # ORB descriptor matches a candidate needs for PnP
+    loop_min_seed_inliers: int = 20     # PnP + depth inliers of the seed pose
+    loop_search_radius: float = 10.0    # guided search radius from the seed (px at 640)
+    loop_min_inliers: int = 40          # inliers after the guided search that accept a loop
     loop_fuse_radius: float = 4.0       # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: bool = True         # global BA after each corrected loop
 

@@ -226,10 +226,11 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
     with lock, map_.lock:
         corr = {}
         for a, kf_id in enumerate(ids):
-            kf = map_.keyframes[kf_id]
             # A BA that ran meanwhile moved this keyframe: keep its move, add ours.
             corr[kf_id] = T_new[a] @ se3_inverse(T[a])
-            kf.T_wc = corr[kf_id] @ kf.T_wc
+            kf = map_.keyframes.get(kf_id)
+            if kf is not None:      # else culled meanwhile: it follows its parent
+                kf.T_wc = corr[kf_id] @ kf.T_wc
         move_landmarks(map_, corr, n_pts, n_lns)
         propagate_corrections(map_, corr, ids, n_pts, n_lns)
         map_.epoch += 1

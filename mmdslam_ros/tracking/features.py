@@ -9,6 +9,7 @@ back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
 from __future__ import annotations
 
 import functools
+import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -43,19 +44,27 @@ class LineFeatures:
     desc: np.ndarray      # [M, 32] uint8 LBD descriptors
     P_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of p (beta(p))
     Q_c: np.ndarray       # [M, 3] camera-frame 3D endpoint of q (beta(q))
+    # [M] bool: the depth jumps across the segment (an occluding contour), so its 3D
+    # endpoints are not a measurement and it keeps only its image term (eq. 3).
+    occluding: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.occluding is None:
+            self.occluding = np.zeros(len(self.seg), bool)
 
     def __len__(self) -> int:
         return len(self.seg)
 
     def subset(self, idx: np.ndarray) -> LineFeatures:
         """Return the segments `idx` (indices or a mask) as new line features."""
-        return LineFeatures(self.seg[idx], self.desc[idx], self.P_c[idx], self.Q_c[idx])
+        return LineFeatures(self.seg[idx], self.desc[idx], self.P_c[idx], self.Q_c[idx],
+                            self.occluding[idx])
 
     @staticmethod
     def empty() -> LineFeatures:
         """Return a frame's line features when lines are off or none were found."""
         return LineFeatures(np.zeros((0, 4)), np.zeros((0, 32), np.uint8),
-                            np.zeros((0, 3)), np.zeros((0, 3)))
+                            np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool))
 
 
 class FrameFeatures:
@@ -278,7 +287,12 @@ class FeatureExtractor:
         if len(seg) == 0:
             return LineFeatures.empty()
         ids, desc = self.describe_segments(gray, seg)
-        return LineFeatures(seg[ids], desc, P[ids], Q[ids])
+        seg, P, Q = seg[ids], P[ids], Q[ids]
+        occluding = (occluding_segments(seg, depth, self.cfg.line_samples,
+                                        self.cfg.depth_edge_radius * self.px_scale,
+                                        self.cfg.depth_edge_jump)
+                     if self.cfg.line_edge_gate else np.zeros(len(seg), bool))
+        return LineFeatures(seg, desc, P, Q, occluding)
 
 
 def _keyline(i: int, s: np.ndarray):
@@ -356,6 +370,36 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     # Endpoints behind the camera or collapsed mean the ray and line were near-parallel.
     ok &= (P[:, 2] > 0) & (Q[:, 2] > 0) & (np.linalg.norm(P - Q, axis=1) > 1e-3)
     return P, Q, ok
+
+
+def occluding_segments(seg: np.ndarray, depth: np.ndarray, n_samples: int, offset: float,
+                       max_jump: float) -> np.ndarray:
+    """Return [M] bool: segments across which the depth jumps (occluding contours).
+
+    The depth `offset` px to either side of the segment, median over `n_samples` points
+    along it, differs by more than `max_jump` of the nearer side's. At such an edge an
+    RGB-D sensor reads mixed, shadowed or misregistered depth (and the 3D fit may take
+    either side), as for keypoints on depth edges (`robust_depth`). A side without valid
+    depth (a shadow) counts as a jump.
+    """
+    M = len(seg)
+    if M == 0:
+        return np.zeros(0, bool)
+    p, d = seg[:, :2], seg[:, 2:] - seg[:, :2]
+    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    normal = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
+    base = p[:, None, :] + np.linspace(0.1, 0.9, n_samples)[None, :, None] * d[:, None, :]
+    sides = []
+    for sign in (-1.0, 1.0):
+        uv = base + sign * offset * normal[:, None, :]
+        z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M, n_samples)
+        z = np.where(z > 0, z, np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore', RuntimeWarning)   # all-NaN: no depth
+            sides.append(np.nanmedian(z, axis=1))
+    a, b = sides
+    near = np.fmin(a, b)
+    return ~(np.abs(a - b) <= max_jump * near)
 
 
 @functools.lru_cache(maxsize=256)

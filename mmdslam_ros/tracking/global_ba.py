@@ -97,9 +97,20 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: BAConfig,
             'time_ms': 1e3 * (time.perf_counter() - t0), 'message': ''}
 
 
+def with_retired(map_: Map, corr: dict) -> dict:
+    """Return `corr` plus, for each culled keyframe, its live parent's correction (the
+    landmarks it created move with the keyframe that now holds its place)."""
+    out = dict(corr)
+    for kf_id, (parent, _, _) in map_.retired.items():
+        if kf_id not in out and parent in corr:
+            out[kf_id] = corr[parent]
+    return out
+
+
 def move_landmarks(map_: Map, corr: dict, n_pts: int, n_lns: int) -> None:
     """Move the first n_pts points and n_lns lines with their creating keyframe's
     correction C = T_wc_new @ inv(T_wc_old) in `corr` {keyframe id: C} (others stay)."""
+    corr = with_retired(map_, corr)
     C = np.tile(np.eye(4), (max(corr) + 1, 1, 1))
     for i, c in corr.items():
         C[i] = c
@@ -130,6 +141,7 @@ def propagate_corrections(map_: Map, corr: dict, optimised: list[int], n_pts: in
         corr[kf_id] = corr[int(parent)]
         kf = map_.keyframes[kf_id]
         kf.T_wc = corr[kf_id] @ kf.T_wc
+    corr.update(with_retired(map_, corr))
     for table, n, cols in ((map_.points, n_pts, ('pos',)), (map_.lines, n_lns, ('P', 'Q'))):
         for lm in range(n, len(table)):
             C = corr.get(int(table.first_kf[lm]))

@@ -6,6 +6,10 @@ holds what ORB-SLAM keeps per MapPoint (position, descriptor, viewing normal, fo
 visible counts, observation count) or per MapLine (two endpoints instead of one
 position). Observations are the keyframes' landmark-id arrays. One re-entrant lock
 guards the whole map: the tracker reads it, local mapping writes it from its thread.
+
+A keyframe that local mapping culls as redundant (`keyframe_culling`) leaves `keyframes`
+for `retired`, which keeps its pose relative to a live parent: frames tracked against it,
+and the Gaussians the mapper seeded from it, follow every later correction of the parent.
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mmdslam_ros.camera import Camera
+from mmdslam_ros.geometry import se3_inverse
 from mmdslam_ros.tracking.features import FrameFeatures
 
 
@@ -129,6 +134,8 @@ class Map:
         self.lock = threading.RLock()
         self.epoch = 0  # bumped when loop closing or global BA move the whole map
         self.keyframes: dict[int, MapKeyframe] = {}
+        # Culled keyframes: id -> (live parent id, T_parent_kf [4, 4], stamp).
+        self.retired: dict[int, tuple[int, np.ndarray, float]] = {}
         self.points = MapPoints()
         self.lines = MapLines()
         self._next_kf = 0
@@ -146,6 +153,46 @@ class Map:
             self.keyframes[kf.id] = kf
             self._count_observations(kf, +1)
 
+    def retire_keyframe(self, kf_id: int, parent_id: int) -> None:
+        """Cull keyframe `kf_id`: drop its observations and keep its pose relative to the
+        live keyframe `parent_id` (keyframes retired under it move to `parent_id`)."""
+        with self.lock:
+            kf = self.keyframes.pop(kf_id)
+            parent = self.keyframes[parent_id]
+            self._count_observations(kf, -1)
+            rel = se3_inverse(parent.T_wc) @ kf.T_wc
+            for child, (p, rel_c, stamp) in self.retired.items():
+                if p == kf_id:
+                    self.retired[child] = (parent_id, rel @ rel_c, stamp)
+            self.retired[kf_id] = (parent_id, rel, kf.stamp)
+            # Landmarks no keyframe observes any more are gone with it.
+            for table, lm in ((self.points, kf.point_lm), (self.lines, kf.line_lm)):
+                lm = lm[lm >= 0]
+                table._cols['alive'][lm[table.n_obs[lm] <= 0]] = False
+
+    def live_id(self, kf_id: int) -> int:
+        """Return `kf_id`, or the live keyframe a retired one is attached to."""
+        with self.lock:
+            return kf_id if kf_id in self.keyframes else self.retired[kf_id][0]
+
+    def pose_wc(self, kf_id: int) -> np.ndarray:
+        """Return the current T_wc of keyframe `kf_id`, live or retired."""
+        with self.lock:
+            kf = self.keyframes.get(kf_id)
+            if kf is not None:
+                return kf.T_wc
+            parent, rel, _ = self.retired[kf_id]
+            return self.keyframes[parent].T_wc @ rel
+
+    def all_poses(self) -> dict[int, tuple[float, np.ndarray]]:
+        """Return {keyframe id: (stamp, T_wc)} of every keyframe ever made, retired ones
+        included (at their parent's current pose)."""
+        with self.lock:
+            out = {i: (k.stamp, k.T_wc.copy()) for i, k in self.keyframes.items()}
+            for i, (_, _, stamp) in self.retired.items():
+                out[i] = (stamp, self.pose_wc(i).copy())
+            return dict(sorted(out.items()))
+
     def _count_observations(self, kf: MapKeyframe, sign: int) -> None:
         pts = kf.point_lm[kf.point_lm >= 0]
         np.add.at(self.points._cols['n_obs'], pts, sign)
@@ -153,8 +200,10 @@ class Map:
         np.add.at(self.lines._cols['n_obs'], lns, sign)
 
     def covisible(self, kf_id: int, n: int) -> list[int]:
-        """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first)."""
+        """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first;
+        for a culled keyframe, its live parent's)."""
         with self.lock:
+            kf_id = self.live_id(kf_id)
             ref = self.keyframes[kf_id].point_lm
             in_ref = id_mask(ref[ref >= 0], len(self.points))
             scores = []

@@ -1,4 +1,5 @@
-"""Local mapping: new landmarks, culling and local BA over the covisible window (eq. 7).
+"""Local mapping: new landmarks, culling, local BA over the covisible window (eq. 7) and
+keyframe culling after it (`keyframe_culling`).
 
 New keyframes get map points for their unmatched keypoints with depth and map lines for
 their unmatched depth-fitted segments (done at once, on the tracking thread, so the next
@@ -25,6 +26,7 @@ from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.tracking import ba_process
 from mmdslam_ros.tracking.ba_problem import BAObservations, orient_observations
 from mmdslam_ros.tracking.config import BAConfig
+from mmdslam_ros.tracking.keyframe_culling import cull_keyframes
 from mmdslam_ros.tracking.landmarks import Map, MapKeyframe, id_mask
 
 
@@ -58,7 +60,7 @@ class LocalMapper:
     """Consume keyframes: cull landmarks and run local BA, on a thread or inline."""
 
     def __init__(self, map_: Map, camera: Camera, cfg: BAConfig, ba_lock, threaded: bool,
-                 publish, then=None):
+                 publish, then=None, retired=None):
         """Start the mapping thread if `threaded`.
 
         Args:
@@ -67,6 +69,7 @@ class LocalMapper:
             threaded: process keyframes on a thread of its own (else inline in `submit`).
             publish: callable() that queues every keyframe's pose after a local BA.
             then: callable(kf) for each keyframe once mapped (loop closing), or None.
+            retired: callable(ids) told the keyframes culled after a local BA, or None.
         """
         self.map = map_
         self.camera = camera
@@ -76,6 +79,8 @@ class LocalMapper:
         self.ba_lock = ba_lock
         self._publish = publish
         self._then = then
+        self._retired = retired
+        self.culled = 0
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
         if threaded:
@@ -131,6 +136,12 @@ class LocalMapper:
             if self._local_ba(kf):
                 self.ba_runs += 1
                 self.ba_ms_total += 1e3 * (time.perf_counter() - t0)
+                with self.map.lock:
+                    culled = cull_keyframes(self.map, kf, self.cfg)
+                if culled:
+                    self.culled += len(culled)
+                    if self._retired is not None:
+                        self._retired(culled)
         kf.processed = True
         if self._then is not None:
             self._then(kf)
@@ -225,7 +236,7 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
     # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
     # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
     cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
-                            'bq', 'lf')}
+                            'bq', 'lf', 'occ')}
     in_lns = id_mask(ln_ids, len(map_.lines))
     for k_i, kf in enumerate(kfs):
         feat = np.flatnonzero(in_pts[kf.point_lm])
@@ -248,13 +259,15 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
             cols['bp'].append(bp)
             cols['bq'].append(bq)
             cols['lf'].append(lf)
+            cols['occ'].append(lns.occluding[lf])
 
     def cat(name, shape):
         return np.concatenate(cols[name]) if cols[name] else np.zeros(shape)
     obs = BAObservations(cat('pp', 0).astype(np.int64), cat('pl', 0).astype(np.int64),
                          cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
                          cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
-                         cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)))
+                         cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)),
+                         cat('occ', 0).astype(bool))
     refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
             cat('lf', 0).astype(np.int64))
     return obs, refs

@@ -9,9 +9,11 @@ deterministic mode), as ORB-SLAM does:
    least similar close neighbour, and be found again by `loop_consistency` consecutive
    keyframes (the same place: the candidate or one of its covisible neighbours).
 2. Verification: ORB matches between the keyframe and the map points around the
-   candidate, PnP RANSAC (cv2.solvePnPRansac), then the pose-only fit with the RGB-D
-   rows of eq. 2 (depth) on the inliers; at least `loop_min_inliers` must survive. The
-   result is the keyframe's pose in the old map: an SE(3) loop constraint.
+   candidate, PnP RANSAC (cv2.solvePnPRansac) and the pose-only fit with the RGB-D rows
+   of eq. 2 (depth) on its inliers seed a pose; the candidate's points projected with it
+   are matched again within a few pixels (ORB-SLAM's guided search), and the pose fit on
+   all of those must keep `loop_min_inliers`. The result is the keyframe's pose in the
+   old map: an SE(3) loop constraint.
 3. Correction: a pose graph over all keyframes (consecutive and covisibility edges from
    the current estimates plus the loop edge; `pose_graph`) spreads the error; every
    landmark moves with the keyframe that created it.
@@ -98,12 +100,19 @@ class LoopCloser:
                        'global_ba_count': 0, 'global_ba_ms': 0.0}
         self.loops: list[dict] = []   # one record per corrected loop
         self._groups: list[tuple[set, int]] = []   # consistent places of the last keyframe
+        self._forget: list[int] = []                # culled keyframes to drop from the db
+        self._forget_lock = threading.Lock()
         self._last_loop_kf = -(1 << 30)
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
         if threaded:
             self._thread = threading.Thread(target=self._run, name='loop_closing', daemon=True)
             self._thread.start()
+
+    def forget(self, kf_ids) -> None:
+        """Drop culled keyframes from the place database (from any thread)."""
+        with self._forget_lock:
+            self._forget.extend(kf_ids)
 
     def submit(self, kf: MapKeyframe) -> None:
         """Queue a processed keyframe (or handle it now when running inline)."""
@@ -136,6 +145,12 @@ class LoopCloser:
     # --- the pipeline ----------------------------------------------------------------------
     def process(self, kf: MapKeyframe) -> bool:
         """Add `kf` to the database; detect, verify and close a loop. True if closed."""
+        with self._forget_lock:
+            forget, self._forget = self._forget, []
+        for kf_id in forget:
+            self.db.remove(kf_id)
+        if kf.id not in self.map.keyframes:
+            return False        # culled while it waited here
         bow = self.vocab.bow(kf.features.points.desc)
         try:
             candidates = self.detect(kf, bow)
@@ -144,10 +159,9 @@ class LoopCloser:
         for cand in candidates:
             self.counts['loops_detected'] += 1
             found = self.verify(kf, cand)
-            if found is None:
+            if found is None or not self.correct(kf, cand, *found):
                 self.counts['loops_rejected'] += 1
                 continue
-            self.correct(kf, cand, *found)
             self.counts['loops_accepted'] += 1
             return True
         return False
@@ -166,6 +180,8 @@ class LoopCloser:
         groups, consistent = [], []
         for cand, _ in found:
             with self.map.lock:
+                if cand not in self.map.keyframes:
+                    continue    # culled since the query's database update
                 group = set(self.map.covisible(cand, 10))
             count = 1 + max((c for g, c in self._groups if g & group), default=0)
             groups.append((group, count))
@@ -175,9 +191,18 @@ class LoopCloser:
         return consistent
 
     def verify(self, kf: MapKeyframe, cand: int) -> tuple | None:
-        """Return (T_cw of `kf` in the candidate's map, inliers) or None if unconfirmed."""
+        """Return (T_cw of `kf` in the candidate's map, inliers) or None if unconfirmed.
+
+        As ORB-SLAM: descriptor matches seed a pose (PnP RANSAC, at least
+        `loop_min_seed_inliers`), the map points around the candidate are projected with
+        it to find the matches a change of viewpoint hid from the descriptors alone
+        (`loop_search_radius`), and the RGB-D pose fit on all of them must keep
+        `loop_min_inliers`.
+        """
         cfg, cam = self.cfg, self.camera
         with self.map.lock:
+            if cand not in self.map.keyframes:
+                return None
             area = self.map.covisible(cand, 5)
             pt_ids = self.map.local_points(area)
             P_w = self.map.points.pos[pt_ids].copy()
@@ -190,25 +215,54 @@ class LoopCloser:
             P_w[tb].astype(np.float64), pts.uv[qa].astype(np.float64), cam.K, None,
             iterationsCount=300, reprojectionError=4.0 * cam.width / 640.0,
             confidence=0.999, flags=cv2.SOLVEPNP_EPNP)
-        if not ok or inl is None or len(inl) < cfg.loop_min_inliers:
+        if not ok or inl is None or len(inl) < cfg.loop_min_seed_inliers:
             return None
         T = np.eye(4)
         T[:3, :3] = cv2.Rodrigues(rvec)[0]
         T[:3, 3] = np.ravel(tvec)
         inl = np.ravel(inl)
-        # The depth rows (eq. 2) confirm the PnP pose metrically, not only in the image.
+        # The seed pose with the depth rows (eq. 2), then the guided search from it.
         obs = PoseObservations.from_points(P_w[tb[inl]], pts, qa[inl])
         T_cw, p_in, _ = refine_pose(T, obs, cam, self.ba)
+        if int(np.count_nonzero(p_in)) < cfg.loop_min_seed_inliers or \
+                not np.isfinite(T_cw).all():
+            return None
+        feat, lm = self._search_by_projection(T_cw, P_w, desc, pts)
+        if len(feat) < cfg.loop_min_inliers:
+            return None
+        obs = PoseObservations.from_points(P_w[lm], pts, feat)
+        T_cw, p_in, _ = refine_pose(T_cw, obs, cam, self.ba)
         if int(np.count_nonzero(p_in)) < cfg.loop_min_inliers or not np.isfinite(T_cw).all():
             return None
         return T_cw, int(np.count_nonzero(p_in))
 
-    def correct(self, kf: MapKeyframe, cand: int, T_cw_loop: np.ndarray, n_inliers: int) -> None:
-        """Close the loop kf -> cand: pose graph, landmark transfer, fusion, global BA."""
+    def _search_by_projection(self, T_cw, P_w, desc, pts) -> tuple[np.ndarray, np.ndarray]:
+        """Return (keypoint, area point) index pairs matched around the points' projection."""
+        cam = self.camera
+        X = transform_points(T_cw, P_w)
+        front = np.flatnonzero(X[:, 2] > self.depth_min)
+        uv = cam.project(X[front])
+        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
+            (uv[:, 1] < cam.height)
+        sel, uv = front[inside], uv[inside]
+        qi, ti, _ = match_by_projection(uv, desc[sel], pts.uv, pts.desc,
+                                        self.cfg.loop_search_radius * cam.width / 640.0,
+                                        self.matching.match_max_hamming,
+                                        self.matching.match_ratio)
+        return ti, sel[qi]
+
+    def correct(self, kf: MapKeyframe, cand: int, T_cw_loop: np.ndarray, n_inliers: int) -> bool:
+        """Close the loop kf -> cand: pose graph, landmark transfer, fusion, global BA.
+
+        Returns False, changing nothing, when local mapping culled either keyframe since
+        the loop was verified.
+        """
         t0 = time.perf_counter()
         cfg = self.cfg
         with self.ba_lock:
             with self.map.lock:
+                if kf.id not in self.map.keyframes or cand not in self.map.keyframes:
+                    return False
                 graph, ids, n_pts, n_lns = self._pose_graph(kf, cand, T_cw_loop, n_inliers)
                 T_old = graph.T_wc.copy()
             T_new, report = optimize_pose_graph(graph, self.ba.pose_graph_backend,
@@ -241,6 +295,7 @@ class LoopCloser:
             'global_ba': gba, 'time_ms': 1e3 * (time.perf_counter() - t0)})
         if self.publish is not None:
             self.publish()
+        return True
 
     # --- correction helpers (the caller holds the map lock) --------------------------------------
     def _pose_graph(self, kf: MapKeyframe, cand: int, T_cw_loop: np.ndarray, n_inliers: int

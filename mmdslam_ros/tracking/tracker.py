@@ -215,9 +215,9 @@ class Tracker:
         return self.backend.pop_corrections()
 
     def keyframe_poses(self) -> dict[int, tuple[float, np.ndarray]]:
-        """Return {keyframe id: (stamp, T_wc)} of every keyframe."""
+        """Return {keyframe id: (stamp, T_wc)} of every keyframe (culled ones included)."""
         with self.map.lock:
-            return {i: (kf.stamp, kf.T_wc.copy()) for i, kf in self.map.keyframes.items()}
+            return self.map.all_poses()
 
     def map_points(self) -> np.ndarray:
         """Return the alive map points [N, 3] (world)."""
@@ -239,7 +239,7 @@ class Tracker:
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Return stamps [N] and T_wc [N, 4, 4] of every tracked frame (after BA)."""
         with self.map.lock:
-            poses = [self.map.keyframes[ref].T_wc @ rel for _, ref, rel in self._frames]
+            poses = [self.map.pose_wc(ref) @ rel for _, ref, rel in self._frames]
         stamps = np.array([s for s, _, _ in self._frames])
         return stamps, (np.array(poses) if poses else np.zeros((0, 4, 4)))
 
@@ -393,7 +393,7 @@ class Tracker:
         if self._ref_kf is None or self._last_rel is None:
             return np.eye(4)
         with self.map.lock:
-            return self.map.keyframes[self._ref_kf].T_wc @ self._last_rel
+            return self.map.pose_wc(self._ref_kf) @ self._last_rel
 
     def _predict_locked(self, stamp: float) -> tuple[np.ndarray, float]:
         """Return the constant-velocity T_cw prediction for a frame at `stamp` and its span
@@ -404,7 +404,7 @@ class Tracker:
         so a loop correction or global BA landing afterwards is carried over exactly once
         (`_after_map_move`); one landing in between would have been carried twice.
         """
-        T_ref = self.map.keyframes[self._ref_kf].T_wc.copy()
+        T_ref = self.map.pose_wc(self._ref_kf).copy()
         self._pred_ref = (self.map.epoch, self._ref_kf, T_ref)
         motion, span = self._motion(stamp)
         return motion @ se3_inverse(T_ref @ self._last_rel), span
@@ -487,7 +487,7 @@ class Tracker:
         if self._frames_since_kf >= cfg.kf_max_frames:
             return True
         with self.map.lock:
-            ref = self.map.keyframes[self._ref_kf]
+            ref = self.map.keyframes[self.map.live_id(self._ref_kf)]
             min_obs = 1 if len(self.map.keyframes) == 1 else 2
             lm = ref.point_lm[ref.point_lm >= 0]
             ref_tracked = int(np.count_nonzero(self.map.points.n_obs[lm] >= min_obs))
@@ -516,7 +516,7 @@ class Tracker:
             if self._need_keyframe(state) or label == 'relocalised':
                 kf = self._make_keyframe(frame, feats, depth, state, T_wc)
                 self._ref_kf = kf.id
-            T_ref = self.map.keyframes[self._ref_kf].T_wc
+            T_ref = self.map.pose_wc(self._ref_kf)
             self._last_rel = orthonormalise(se3_inverse(T_ref) @ T_wc)
             self._frames.append((frame.stamp, self._ref_kf, self._last_rel.copy()))
         kf_id = None if kf is None else kf.id
@@ -533,7 +533,7 @@ class Tracker:
         with self.map.lock:
             if label != 'ok' or epoch == self.map.epoch or ref != self._ref_kf:
                 return T_wc
-            T_ref_now = self.map.keyframes[ref].T_wc
+            T_ref_now = self.map.pose_wc(ref)
         return orthonormalise(T_ref_now @ se3_inverse(T_ref_then) @ T_wc)
 
     def _after_mapping(self) -> None:
