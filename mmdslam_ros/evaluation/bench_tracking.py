@@ -49,7 +49,8 @@ COLUMNS = [('sequence', 'sequence'), ('lines', 'lines'), ('ate_cm', 'ATE cm'),
            ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'), ('jump_cm', 'jump cm'),
            ('frames', 'frames'), ('tracked', 'tracked'), ('lost', 'lost'),
            ('skipped', 'skipped'), ('fps', 'FPS'), ('p95_ms', 'p95 ms'),
-           ('keyframes', 'KFs'), ('keyframes_culled', 'culled'), ('ba_runs', 'BA runs'), ('ba_ms', 'BA ms'),
+           ('keyframes', 'KFs'), ('keyframes_culled', 'culled'), ('ba_runs', 'BA runs'),
+           ('ba_ms', 'BA ms'),
            ('loops_detected', 'loops'), ('loops_accepted', 'acc'), ('loops_rejected', 'rej'),
            ('global_ba_count', 'GBA'), ('global_ba_ms', 'GBA ms')]
 NUMBER_FORMAT = '.3g'

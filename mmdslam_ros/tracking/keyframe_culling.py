@@ -11,8 +11,9 @@ keyframes at the same, a finer or the next coarser pyramid level (Mur-Artal et a
 ORB-SLAM, 2015, §VI-E: 90 %, three keyframes), and so are its map lines: where texture
 is poor the lines carry the pose, and a rule on points alone culled the keyframes that
 held them (lowtex_lines, --deterministic: 0.188 -> 0.208 cm, its largest jump 0.55 ->
-0.92 cm). The first keyframe (the gauge) and the newest keyframes are never culled. A culled keyframe is retired (`Map.retire_keyframe`)
-to the covisible keyframe sharing most of its points.
+0.92 cm). The first keyframe (the gauge) and the newest keyframes are never culled. A
+culled keyframe is retired (`Map.retire_keyframe`) to the covisible keyframe sharing most
+of its points.
 """
 from __future__ import annotations
 
