@@ -264,3 +264,41 @@ def test_hamming_matches_bit_count():
     a = rng.integers(0, 256, (6, 1, 32), dtype=np.uint8)
     b = rng.integers(0, 256, (6, 4, 32), dtype=np.uint8)
     np.testing.assert_array_equal(hamming(a, b), np.unpackbits(a ^ b, axis=-1).sum(-1))
+
+
+def test_segments_across_a_depth_jump_are_occluding_and_lose_their_3d_term():
+    """At an occluding contour an RGB-D sensor's depth is mixed, shadowed or shifted:
+    such a segment keeps its image term only, as a keypoint on a depth edge does."""
+    from mmdslam_ros.tracking.ba_problem import line_blocks
+    from mmdslam_ros.tracking.config import BAConfig
+    from mmdslam_ros.tracking.features import occluding_segments
+    depth = np.full((H, W), 2.0, np.float32)
+    depth[:, 160:] = 3.0                          # a box edge in front of a wall
+    depth[:120, :40] = 2.0 + 0.01 * np.arange(40)  # a slanted floor: no jump
+    seg = np.array([[160.0, 20.0, 160.0, 220.0],   # on the jump
+                    [80.0, 30.0, 80.0, 200.0],     # on the flat near side
+                    [5.0, 60.0, 35.0, 60.0],       # across the slope
+                    [200.0, 100.0, 300.0, 100.0]])  # on the far side
+    occ = occluding_segments(seg, depth, 16, 4.0, 0.04)
+    np.testing.assert_array_equal(occ, [True, False, False, False])
+    # A shadow (no depth) on one side counts as a jump.
+    shadow = depth.copy()
+    shadow[:, 70:80] = 0.0
+    assert occluding_segments(seg[1:2], shadow, 16, 4.0, 0.04)[0]
+    # The 3D line term of an occluding observation carries no information.
+    B = np.array([[0.0, 0.0, 2.0], [0.0, 0.5, 2.0]])
+    blocks = line_blocks(Camera(256.0, 256.0, 159.5, 119.5, W, H), BAConfig(), 0,
+                         seg[:2], B[[0, 0]], B[[1, 1]], L_P=B[[0, 0]], L_Q=B[[1, 1]],
+                         occluding=occ[:2])
+    info_3d = blocks[1].info
+    assert info_3d[0] == 0.0 and info_3d[1] > 0.0
+    assert blocks[0].info[0] == blocks[0].info[1] > 0.0   # the image term is kept
+
+
+def test_the_edge_gate_can_be_switched_off(extractor, frames):
+    gray = cv2.cvtColor(frames[0].color, cv2.COLOR_RGB2GRAY)
+    depth = clean_depth(frames[0].depth, 0.1, 8.0)
+    on = extractor.extract_lines(gray, depth)
+    assert on.occluding.any() and not on.occluding.all()
+    off = FeatureExtractor(extractor.camera, FeatureConfig(line_edge_gate=False))
+    assert not off.extract_lines(gray, depth).occluding.any()

@@ -15,7 +15,7 @@ from mmdslam_ros.tracking.keyframe_culling import cull_keyframes
 from mmdslam_ros.tracking.landmarks import Map, MapKeyframe
 from mmdslam_ros.tracking.tracker import Tracker
 
-CAMERA = Camera(320, 240, 256.0, 256.0, 160.0, 120.0)
+CAMERA = Camera(256.0, 256.0, 160.0, 120.0, 320, 240)
 N_POINTS = 100
 
 
