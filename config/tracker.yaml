@@ -76,7 +76,7 @@ tracker:
     # --- tracker core (TrackerConfig): BAConfig ---
     bf: 40.0                              # baseline x fx (px*m) for the virtual right coordinate
     depth_sigma: 0.0015
-    line_omega: 0.5                       # weight of the endpoint regulariser d_P (eq. 6)
+    line_omega: 0.05                      # weight of the endpoint term d_P (eq. 6); see config.py
     line_2d_sigma: 0.35                   # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
     local_window: 10                      # keyframes optimised in local BA (and most fixed)

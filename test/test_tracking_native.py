@@ -344,7 +344,7 @@ def test_pose_fit_kernel_takes_the_same_lm_steps(monkeypatch):
     from mmdslam_ros.tracking import ba_problem as bp
     from mmdslam_ros.tracking.config import BAConfig
     from mmdslam_ros.tracking.optimizer import optimize_pose
-    cfg = BAConfig()
+    cfg = BAConfig(line_omega=0.5)        # the endpoint term d_P in play (default 0)
     cam, obs, start = _pose_problem(np.random.default_rng(11))
     params = (cam.fx, cam.fy, cam.cx, cam.cy, cfg.bf, cfg.line_omega, 1e-3)
     monkeypatch.setattr(native, 'is_available', lambda: False)

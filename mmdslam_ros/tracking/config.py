@@ -101,7 +101,15 @@ class BAConfig:
     # 2.03 / 0.125 / 0.140 / 0.216 cm ATE (7-Scenes / atlanta / office / lowtex, lines on,
     # --deterministic), 1.5 mm gives 1.90 / 0.108 / 0.105 / 0.264 cm.
     depth_sigma: float = 0.0015
-    line_omega: float = 0.5             # weight of the endpoint regulariser d_P (eq. 6)
+    # Weight omega of the endpoint term d_P in eq. 6 (the paper: omega in [0, 1]). d_P pulls
+    # each map endpoint to where this frame's segment happens to end, but segment ends are
+    # not repeatable (EDLines breaks and clips them differently each frame, the image border
+    # cuts them), so the pull runs along the line into the poses; the perpendicular d_3D
+    # keeps the depth. Small, not 0: it holds a map line's endpoints apart (docs/design.md).
+    # --deterministic, lines on, 0.5 -> 0.05: loop_room seeds 0 / 1 0.489 / 0.340 -> 0.313 /
+    # 0.408 cm (lines off 0.46 / 0.508), atlanta 0.0853 -> 0.089, office 0.0976 -> 0.101,
+    # lowtex 0.186 -> 0.185, 7-Scenes 1.70 -> 1.66 cm (BENCHMARKS).
+    line_omega: float = 0.05
     line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
     local_window: int = 10              # keyframes optimised in local BA (and most fixed)

@@ -96,6 +96,7 @@ class MapLines(_Table):
     COLUMNS = {
         'P': ((3,), np.float64),         # world endpoint P
         'Q': ((3,), np.float64),         # world endpoint Q
+        'length0': ((), np.float64),     # |PQ| when created (m)
         'desc': ((32,), np.uint8),       # LBD descriptor of the creating observation
         'found': ((), np.int64),
         'visible': ((), np.int64),

@@ -30,6 +30,9 @@ from mmdslam_ros.tracking.keyframe_culling import cull_keyframes
 from mmdslam_ros.tracking.landmarks import Map, MapKeyframe, id_mask
 
 
+COLLAPSED_LINE = 0.25    # a map line shorter than this share of its length at birth is culled
+
+
 def create_landmarks(map_: Map, kf: MapKeyframe) -> None:
     """Create map points / lines for the keyframe's unmatched features that have depth."""
     pts = kf.features.points
@@ -51,6 +54,7 @@ def create_landmarks(map_: Map, kf: MapKeyframe) -> None:
     if len(new_l):
         ids = map_.lines.add(P=transform_points(kf.T_wc, lines.P_c[new_l]),
                              Q=transform_points(kf.T_wc, lines.Q_c[new_l]),
+                             length0=np.linalg.norm(lines.P_c[new_l] - lines.Q_c[new_l], axis=1),
                              desc=lines.desc[new_l], first_kf=np.full(len(new_l), kf.id),
                              found=np.ones(len(new_l)), visible=np.ones(len(new_l)))
         kf.line_lm[new_l] = ids
@@ -159,6 +163,11 @@ class LocalMapper:
             recent_l = ln.alive & (ln.first_kf >= kf.id - 3) & (ln.first_kf < kf.id)
             bad_l = recent_l & (ln.visible >= 5) & (ln.found / np.maximum(ln.visible, 1) <
                                                      self.cfg.cull_min_ratio)
+            # A line BA shrank to a point: the endpoint-to-line error (eq. 3) is zero where
+            # both endpoints meet at the crossing of the observed lines, and only d_P
+            # (line_omega) holds them apart.
+            bad_l |= ln.alive & (np.linalg.norm(ln.P - ln.Q, axis=1) <
+                                 COLLAPSED_LINE * ln.length0)
             self.map.cull_lines(np.flatnonzero(bad_l))
 
     def _local_ba(self, kf: MapKeyframe) -> bool:
