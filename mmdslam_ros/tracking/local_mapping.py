@@ -29,7 +29,6 @@ from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.keyframe_culling import cull_keyframes
 from mmdslam_ros.tracking.landmarks import Map, MapKeyframe, id_mask
 
-
 COLLAPSED_LINE = 0.25    # a map line shorter than this share of its length at birth is culled
 
 
