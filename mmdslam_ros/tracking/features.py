@@ -9,7 +9,6 @@ back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
 from __future__ import annotations
 
 import functools
-import warnings
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -393,13 +392,24 @@ def occluding_segments(seg: np.ndarray, depth: np.ndarray, n_samples: int, offse
     for sign in (-1.0, 1.0):
         uv = base + sign * offset * normal[:, None, :]
         z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M, n_samples)
-        z = np.where(z > 0, z, np.nan)
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore', RuntimeWarning)   # all-NaN: no depth
-            sides.append(np.nanmedian(z, axis=1))
+        sides.append(_median_valid(z))
     a, b = sides
     near = np.fmin(a, b)
     return ~(np.abs(a - b) <= max_jump * near)
+
+
+def _median_valid(z: np.ndarray) -> np.ndarray:
+    """Row medians [M] of the positive entries of z [M, S]; NaN for a row with none.
+
+    (np.nanmedian warns on such rows, and silencing it with warnings.catch_warnings is
+    not thread-safe: this runs on the extractor's worker thread.)
+    """
+    valid = z > 0
+    n = valid.sum(axis=1)
+    ordered = np.sort(np.where(valid, z, np.inf), axis=1)
+    lo = np.take_along_axis(ordered, np.maximum(n - 1, 0)[:, None] // 2, axis=1)[:, 0]
+    hi = np.take_along_axis(ordered, (n // 2)[:, None], axis=1)[:, 0] if z.shape[1] else lo
+    return np.where(n > 0, 0.5 * (lo + hi), np.nan)
 
 
 @functools.lru_cache(maxsize=256)
