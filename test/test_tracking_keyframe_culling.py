@@ -8,6 +8,7 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.evaluation.ate import ate_rmse
 from mmdslam_ros.geometry import se3_exp
+from mmdslam_ros.tracking import keyframe_culling as kfc
 from mmdslam_ros.tracking.config import BAConfig, TrackerConfig
 from mmdslam_ros.tracking.features import FrameFeatures, LineFeatures, PointFeatures
 from mmdslam_ros.tracking.global_ba import move_landmarks
@@ -22,8 +23,8 @@ N_POINTS = 100
 def _keyframe(map_, kf_id, point_lm, octave=0, depth=1.5):
     n = len(point_lm)
     pts = PointFeatures(uv=np.zeros((n, 2)), octave=np.full(n, octave),
-                        angle=np.zeros(n), sigma2=np.ones(n),
-                        desc=np.zeros((n, 32), np.uint8), depth=np.full(n, float(depth)))
+                        angle=np.zeros(n), sigma2=np.ones(n), desc=np.zeros((n, 32), np.uint8),
+                        depth=np.broadcast_to(np.asarray(depth, float), (n,)).copy())
     T_wc = se3_exp(np.array([0.1 * kf_id, 0, 0, 0, 0.02 * kf_id, 0]))
     kf = MapKeyframe(kf_id, float(kf_id), T_wc, FrameFeatures(pts, LineFeatures.empty()),
                      np.array(point_lm, np.int64), np.zeros(0, np.int64),
@@ -72,8 +73,27 @@ def test_only_close_points_seen_at_a_similar_scale_make_a_keyframe_redundant():
     # Far points carry no metric depth row: a keyframe with only those is never culled.
     far = _map(depths={1: 5.0, 2: 5.0, 3: 5.0})
     assert cull_keyframes(far, far.keyframes[4], cfg) == []
-    # The newest keyframe and keyframe 0 are never candidates.
-    assert 0 in far.keyframes and 4 in far.keyframes
+
+
+def test_the_first_and_the_mapped_keyframe_are_never_culled():
+    """Keyframe 0 holds the gauge and the keyframe just mapped is the newest: both stay,
+    redundant or not. Here keyframe 0 shares the most with keyframe 4 (20 far points more),
+    so it would be the first candidate, and its close points are as redundant as any."""
+    map_ = Map()
+    map_.points.add(pos=np.zeros((N_POINTS + 20, 3)), first_kf=np.zeros(N_POINTS + 20, np.int64))
+    all_ids, close_ids = np.arange(N_POINTS + 20), np.arange(N_POINTS)
+    depth0 = np.r_[np.full(N_POINTS, 1.5), np.full(20, 5.0)]
+    for i in range(5):
+        _keyframe(map_, i, all_ids if i in (0, 4) else close_ids, depth=depth0 if i in (0, 4)
+                  else 1.5)
+    cfg = BAConfig()
+    assert map_.covisible(4, 2)[1] == 0
+    kf0 = map_.keyframes[0]
+    own = (kfc._close_points(map_, kf0, cfg), kfc._alive_lines(map_, kf0))
+    obs = kfc._observations(map_, kf0.point_lm[own[0]], own[1])
+    assert kfc.is_redundant(kfc.redundancy(map_, kf0, own, obs, np.zeros(6, bool), cfg), 0.9)
+    culled = cull_keyframes(map_, map_.keyframes[4], cfg)
+    assert culled == [3, 2] and 0 in map_.keyframes and 4 in map_.keyframes
 
 
 @pytest.mark.parametrize('shared', [True, False])

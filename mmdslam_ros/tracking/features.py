@@ -334,15 +334,9 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     if M == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, bool)
     p, q = seg[:, :2], seg[:, 2:]
-    t = np.linspace(0.0, 1.0, n_samples)
-    d = q - p
-    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-    normal = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
     offsets = np.array([0.0, -2.0, 2.0])
     # uv [M, S*3, 2]: on the segment and 2 px to either side.
-    base = p[:, None, :] + t[None, :, None] * d[:, None, :]
-    uv = (base[:, None, :, :] + offsets[None, :, None, None] * normal[:, None, None, :])
-    uv = uv.reshape(M, -1, 2)
+    uv = _segment_samples(seg, np.linspace(0.0, 1.0, n_samples), offsets).reshape(M, -1, 2)
     S = uv.shape[1]
     z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M, S)
     X = camera.backproject(uv.reshape(-1, 2), z.reshape(-1)).reshape(M, S, 3)
@@ -371,6 +365,16 @@ def fit_segment_endpoints(seg: np.ndarray, depth: np.ndarray, camera: Camera,
     return P, Q, ok
 
 
+def _segment_samples(seg: np.ndarray, t: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """Pixels [M, O, S, 2] at fractions t [S] along each segment [M, 4], shifted by each of
+    `offsets` [O] px along its normal."""
+    p, d = seg[:, :2], seg[:, 2:] - seg[:, :2]
+    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+    normal = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
+    base = p[:, None, :] + t[None, :, None] * d[:, None, :]
+    return base[:, None, :, :] + offsets[None, :, None, None] * normal[:, None, None, :]
+
+
 def occluding_segments(seg: np.ndarray, depth: np.ndarray, n_samples: int, offset: float,
                        max_jump: float) -> np.ndarray:
     """Return [M] bool: segments across which the depth jumps (occluding contours).
@@ -384,16 +388,9 @@ def occluding_segments(seg: np.ndarray, depth: np.ndarray, n_samples: int, offse
     M = len(seg)
     if M == 0:
         return np.zeros(0, bool)
-    p, d = seg[:, :2], seg[:, 2:] - seg[:, :2]
-    length = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
-    normal = np.stack([-d[:, 1], d[:, 0]], 1) / length[:, None]
-    base = p[:, None, :] + np.linspace(0.1, 0.9, n_samples)[None, :, None] * d[:, None, :]
-    sides = []
-    for sign in (-1.0, 1.0):
-        uv = base + sign * offset * normal[:, None, :]
-        z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M, n_samples)
-        sides.append(_median_valid(z))
-    a, b = sides
+    uv = _segment_samples(seg, np.linspace(0.1, 0.9, n_samples), np.array([-offset, offset]))
+    z = sample_depth(depth, uv.reshape(-1, 2)).reshape(M * 2, n_samples)
+    a, b = _median_valid(z).reshape(M, 2).T
     near = np.fmin(a, b)
     return ~(np.abs(a - b) <= max_jump * near)
 

@@ -60,25 +60,25 @@ def _count_per(ids: np.ndarray, targets: np.ndarray, n: int) -> np.ndarray:
     return np.bincount(hit[hit >= 0], minlength=len(targets))
 
 
-def redundancy(map_: Map, kf: MapKeyframe, obs: tuple, dead_kfs: np.ndarray,
+def redundancy(map_: Map, kf: MapKeyframe, own: tuple, obs: tuple, dead_kfs: np.ndarray,
                cfg: BAConfig) -> tuple[int, int, int, int]:
     """Return (close points of `kf`, those seen by enough other keyframes at its scale,
     lines of `kf`, those seen by enough other keyframes).
 
     Args:
-        obs: `_observations` of (at least) `kf`'s close points and lines; dead_kfs:
-            lookup by keyframe id, True for keyframes culled since it was gathered.
+        own: (`_close_points`, `_alive_lines`) of `kf`.
+        obs: `_observations` of (at least) those landmarks; dead_kfs: lookup by keyframe
+            id, True for keyframes culled since it was gathered.
     """
     ids, kfs, octs, l_ids, l_kfs = obs
-    sel = _close_points(map_, kf, cfg)
+    sel, lid = own
     pid = kf.point_lm[sel]
     others = (kfs != kf.id) & ~dead_kfs[kfs]
     # The other observation's level at most one above this keyframe's own.
-    own = np.full(len(map_.points) + 1, np.iinfo(np.int64).min, np.int64)
-    own[pid] = kf.features.points.octave[sel]
-    fine = others & (octs <= own[ids] + 1)
+    level = np.full(len(map_.points) + 1, np.iinfo(np.int64).min, np.int64)
+    level[pid] = kf.features.points.octave[sel]
+    fine = others & (octs <= level[ids] + 1)
     counts = _count_per(ids[fine], pid, len(map_.points))
-    lid = _alive_lines(map_, kf)
     others_l = (l_kfs != kf.id) & ~dead_kfs[l_kfs]
     counts_l = _count_per(l_ids[others_l], lid, len(map_.lines))
     return (len(pid), int(np.count_nonzero(counts >= cfg.kf_cull_observers)),
@@ -104,14 +104,13 @@ def cull_keyframes(map_: Map, kf: MapKeyframe, cfg: BAConfig) -> list[int]:
     if not candidates:
         return []
     kfs = [map_.keyframes[c] for c in candidates]
-    obs = _observations(map_,
-                        np.concatenate([k.point_lm[_close_points(map_, k, cfg)] for k in kfs]),
-                        np.concatenate([_alive_lines(map_, k) for k in kfs]))
+    own = [(_close_points(map_, k, cfg), _alive_lines(map_, k)) for k in kfs]
+    obs = _observations(map_, np.concatenate([k.point_lm[s] for k, (s, _) in zip(kfs, own)]),
+                        np.concatenate([lid for _, lid in own]))
     dead = np.zeros(max(map_.keyframes) + 2, bool)
     culled = []
-    for c in candidates:
-        if not is_redundant(redundancy(map_, map_.keyframes[c], obs, dead, cfg),
-                            cfg.kf_cull_ratio):
+    for c, k, mine in zip(candidates, kfs, own):
+        if not is_redundant(redundancy(map_, k, mine, obs, dead, cfg), cfg.kf_cull_ratio):
             continue
         parents = map_.covisible(c, 2)[1:]
         if not parents:

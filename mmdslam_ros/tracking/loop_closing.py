@@ -180,8 +180,6 @@ class LoopCloser:
         groups, consistent = [], []
         for cand, _ in found:
             with self.map.lock:
-                if cand not in self.map.keyframes:
-                    continue    # culled since the query's database update
                 group = set(self.map.covisible(cand, 10))
             count = 1 + max((c for g, c in self._groups if g & group), default=0)
             groups.append((group, count))
@@ -201,8 +199,6 @@ class LoopCloser:
         """
         cfg, cam = self.cfg, self.camera
         with self.map.lock:
-            if cand not in self.map.keyframes:
-                return None
             area = self.map.covisible(cand, 5)
             pt_ids = self.map.local_points(area)
             P_w = self.map.points.pos[pt_ids].copy()
@@ -236,17 +232,20 @@ class LoopCloser:
             return None
         return T_cw, int(np.count_nonzero(p_in))
 
-    def _search_by_projection(self, T_cw, P_w, desc, pts) -> tuple[np.ndarray, np.ndarray]:
-        """Return (keypoint, area point) index pairs matched around the points' projection."""
+    def _in_view(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (indices, pixels) of the camera-frame points X [N, 3] the image sees."""
         cam = self.camera
-        X = transform_points(T_cw, P_w)
         front = np.flatnonzero(X[:, 2] > self.depth_min)
         uv = cam.project(X[front])
         inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
             (uv[:, 1] < cam.height)
-        sel, uv = front[inside], uv[inside]
+        return front[inside], uv[inside]
+
+    def _search_by_projection(self, T_cw, P_w, desc, pts) -> tuple[np.ndarray, np.ndarray]:
+        """Return (keypoint, area point) index pairs matched around the points' projection."""
+        sel, uv = self._in_view(transform_points(T_cw, P_w))
         qi, ti, _ = match_by_projection(uv, desc[sel], pts.uv, pts.desc,
-                                        self.cfg.loop_search_radius * cam.width / 640.0,
+                                        self.cfg.loop_search_radius * self.camera.width / 640.0,
                                         self.matching.match_max_hamming,
                                         self.matching.match_ratio)
         return ti, sel[qi]
@@ -254,15 +253,17 @@ class LoopCloser:
     def correct(self, kf: MapKeyframe, cand: int, T_cw_loop: np.ndarray, n_inliers: int) -> bool:
         """Close the loop kf -> cand: pose graph, landmark transfer, fusion, global BA.
 
-        Returns False, changing nothing, when local mapping culled either keyframe since
-        the loop was verified.
+        A candidate local mapping culled since it was found is replaced by the keyframe that
+        holds its place (the loop edge is measured against the map, not that keyframe);
+        returns False, changing nothing, when `kf` itself was culled.
         """
         t0 = time.perf_counter()
         cfg = self.cfg
         with self.ba_lock:
             with self.map.lock:
-                if kf.id not in self.map.keyframes or cand not in self.map.keyframes:
+                if kf.id not in self.map.keyframes:
                     return False
+                cand = self.map.live_id(cand)
                 graph, ids, n_pts, n_lns = self._pose_graph(kf, cand, T_cw_loop, n_inliers)
                 T_old = graph.T_wc.copy()
             T_new, report = optimize_pose_graph(graph, self.ba.pose_graph_backend,
@@ -376,15 +377,10 @@ class LoopCloser:
         return n_p, n_l
 
     def _fuse_points(self, kf: MapKeyframe, T_cw, old_pts, remap, px) -> int:
-        cam = self.camera
         if len(old_pts) == 0:
             return 0
         X = transform_points(T_cw, self.map.points.pos[old_pts])
-        front = np.flatnonzero(X[:, 2] > self.depth_min)
-        uv = cam.project(X[front])
-        inside = (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0) & \
-            (uv[:, 1] < cam.height)
-        sel, uv = front[inside], uv[inside]
+        sel, uv = self._in_view(X)
         feats = kf.features.points
         qi, ti, _ = match_by_projection(uv, self.map.points.desc[old_pts[sel]], feats.uv,
                                         feats.desc, self.cfg.loop_fuse_radius * px,
