@@ -176,3 +176,56 @@ def test_the_child_runs_one_blas_thread(problem, monkeypatch):
         assert all(env[name] == '1' for name in ba_process.BLAS_THREAD_VARIABLES)
     finally:
         ba_process.shutdown()
+
+
+def test_writes_to_the_childs_stdout_do_not_garble_its_replies(tmp_path):
+    """A library printing on fd 1 in the child (C or Python) must not break the framing."""
+    script = tmp_path / 'noisy_child.py'
+    script.write_text(textwrap.dedent('''
+        import os, sys
+        from mmdslam_ros.tracking import ba_process
+        def noisy(*args, **kwargs):
+            os.write(1, b'noise from C\\n')
+            print('noise from Python')
+            return ('solved', args)
+        ba_process.local_bundle_adjust = noisy
+        ba_process.child_main([])
+    '''))
+    proc = subprocess.Popen([sys.executable, str(script)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
+    try:
+        for i in range(2):
+            pipe = ba_process._Deadline(proc.stdin.fileno(), proc.stdout.fileno(), 60.0)
+            ba_process._send(pipe, ((i,), {}))
+            ok, value = ba_process._receive(pipe)
+            assert ok and value == ('solved', (i,))
+    finally:
+        proc.stdin.close()
+        proc.wait(timeout=30)
+    assert b'noise from C' in proc.stderr.read()
+
+
+@pytest.mark.skipif(not hasattr(os, 'getpriority'), reason='POSIX signals')
+def test_a_child_that_never_answers_is_given_up_on_within_the_timeout(problem, monkeypatch):
+    import signal
+    import time
+    args, kwargs = problem
+    ba_process.shutdown()
+    monkeypatch.setattr(ba_process, '_failed', None)
+    monkeypatch.setattr(ba_process, 'REPLY_TIMEOUT_S', 1.0)
+    try:
+        ba_process.start(0)
+        child = ba_process._child
+        ba_process.solve(True, *args, **kwargs)            # started and answering
+        os.kill(child.proc.pid, signal.SIGSTOP)             # a stuck child
+        t0 = time.monotonic()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter('always')
+            result = ba_process.solve(True, *args, **kwargs)
+        assert time.monotonic() - t0 < 30.0
+        assert any('no reply in 1 s' in str(w.message) for w in caught), caught
+        _assert_same(result, ba_process.local_bundle_adjust(*args, **kwargs))
+        assert child.proc.poll() is not None                # the stuck child was stopped
+    finally:
+        ba_process.shutdown()

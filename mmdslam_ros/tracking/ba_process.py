@@ -10,7 +10,10 @@ without the GIL. A plain subprocess rather than multiprocessing: 'spawn' and
 'forkserver' re-import the parent's main script (a script without a main guard would run
 twice) and forking a process with DDS and BA threads is not safe. The child ignores
 SIGINT and exits when its stdin closes (the parent exits or calls `shutdown`). If it
-cannot start or dies, solves run on the calling thread, with one warning naming why.
+cannot start, dies, garbles a reply or does not answer within `REPLY_TIMEOUT_S`, solves
+run on the calling thread, with one warning naming why. Its replies travel on a copy of
+its stdout taken at start-up, and file descriptor 1 then points at stderr, so nothing a
+library writes to stdout can break the framing.
 It runs at a lower scheduling priority (`BAConfig.ba_child_nice`): BA can wait for a
 core, the frame being tracked cannot.
 """
@@ -19,6 +22,7 @@ from __future__ import annotations
 import atexit
 import os
 import pickle
+import select
 import signal
 import struct
 import subprocess
@@ -29,7 +33,10 @@ from pathlib import Path
 
 from mmdslam_ros.tracking.ba_problem import local_bundle_adjust
 
-_HEADER = struct.Struct('<Q')
+_MAGIC = b'MBA1'
+_HEADER = struct.Struct('<4sQ')
+# A local BA takes well under a second; a child silent this long is stuck, not busy.
+REPLY_TIMEOUT_S = 120.0
 BLAS_THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'OMP_NUM_THREADS', 'MKL_NUM_THREADS')
 
 
@@ -48,12 +55,17 @@ class _Child:
         self.proc = subprocess.Popen([sys.executable, '-m', 'mmdslam_ros.tracking.ba_process',
                                       str(int(nice))],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+        # Requests and replies go through the raw descriptors with a deadline
+        # (`_Deadline`); the buffered `proc.stdin` / `proc.stdout` never carry them.
+        os.set_blocking(self.proc.stdin.fileno(), False)
         self.lock = threading.Lock()
 
     def call(self, args: tuple, kwargs: dict):
         with self.lock:
-            _send(self.proc.stdin, (args, kwargs))
-            ok, value = _receive(self.proc.stdout)
+            pipe = _Deadline(self.proc.stdin.fileno(), self.proc.stdout.fileno(),
+                             REPLY_TIMEOUT_S)
+            _send(pipe, (args, kwargs))
+            ok, value = _receive(pipe)
         if not ok:
             raise value
         return value
@@ -73,16 +85,61 @@ _lock = threading.Lock()
 
 def _send(stream, obj) -> None:
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
-    stream.write(_HEADER.pack(len(data)))
+    stream.write(_HEADER.pack(_MAGIC, len(data)))
     stream.write(data)
     stream.flush()
+
+
+class _Deadline:
+    """The parent's end of the two pipes, read and written with a common deadline.
+
+    Offers `write` / `flush` / `read(n)` for `_send` and `_receive`; raises TimeoutError
+    when the child neither takes the request nor answers within `timeout_s` (a stopped
+    or stuck child would block a plain pipe write or read for ever).
+    """
+
+    def __init__(self, write_fd: int, read_fd: int, timeout_s: float):
+        import time
+        self.write_fd, self.read_fd = write_fd, read_fd
+        self.end, self._clock = time.monotonic() + timeout_s, time.monotonic
+
+    def _wait(self, read: bool) -> None:
+        fds = ([self.read_fd], [], []) if read else ([], [self.write_fd], [])
+        wait = self.end - self._clock()
+        if wait <= 0 or not any(select.select(*fds, wait)):
+            raise TimeoutError(f'the BA child process sent no reply in {REPLY_TIMEOUT_S:g} s')
+
+    def write(self, data: bytes) -> None:
+        view = memoryview(data)
+        while view:
+            self._wait(read=False)
+            try:
+                view = view[os.write(self.write_fd, view):]   # the fd is non-blocking
+            except BlockingIOError:
+                pass
+
+    def flush(self) -> None:
+        pass
+
+    def read(self, n: int) -> bytes:
+        parts, left = [], n
+        while left > 0:
+            self._wait(read=True)
+            chunk = os.read(self.read_fd, left)
+            if not chunk:
+                break
+            parts.append(chunk)
+            left -= len(chunk)
+        return b''.join(parts)
 
 
 def _receive(stream):
     head = stream.read(_HEADER.size)
     if len(head) < _HEADER.size:
         raise EOFError('the BA child process closed its pipe')
-    (n,) = _HEADER.unpack(head)
+    magic, n = _HEADER.unpack(head)
+    if magic != _MAGIC:
+        raise EOFError(f'garbled message from the BA child process (header {head!r})')
     data = stream.read(n)
     if len(data) < n:
         raise EOFError('the BA child process closed its pipe mid-message')
@@ -120,9 +177,10 @@ def solve(use_child: bool, *args, **kwargs) -> tuple:
         if child is not None:
             try:
                 return child.call(args, kwargs)
-            except (EOFError, OSError, pickle.PickleError) as exc:
+            except (EOFError, OSError, pickle.PickleError) as exc:   # TimeoutError is one
                 with _lock:
-                    _give_up(repr(exc))
+                    _give_up(str(exc) if isinstance(exc, (EOFError, TimeoutError))
+                             else repr(exc))
                 child.close()
     return local_bundle_adjust(*args, **kwargs)
 
@@ -154,10 +212,19 @@ def serve(stdin, stdout) -> None:
             return
 
 
-if __name__ == '__main__':
+def child_main(argv: list[str]) -> None:
+    """The child process: `argv` is [niceness increment] (optional)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if len(sys.argv) > 1 and int(sys.argv[1]) > 0 and hasattr(os, 'nice'):
-        os.nice(int(sys.argv[1]))
-    _pipe_in, _pipe_out = sys.stdin.buffer, sys.stdout.buffer
-    sys.stdout = sys.stderr          # stray prints must not corrupt the result pipe
-    serve(_pipe_in, _pipe_out)
+    if argv and int(argv[0]) > 0 and hasattr(os, 'nice'):
+        os.nice(int(argv[0]))
+    pipe_in = sys.stdin.buffer
+    # Replies go out on a copy of fd 1; fd 1 itself (and sys.stdout) become stderr, so
+    # stray prints, from Python or from C, cannot corrupt the result pipe.
+    pipe_out = os.fdopen(os.dup(1), 'wb')
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    serve(pipe_in, pipe_out)
+
+
+if __name__ == '__main__':
+    child_main(sys.argv[1:])
