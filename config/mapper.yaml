@@ -14,6 +14,7 @@ mapper:
     stats_period_s: 1.0                   # ~/stats publication period (s)
     warn_period_s: 5.0                    # one warning per kind at most this often (s)
     torch_threads: 0                      # torch intra-op threads (0 = torch's default; settable)
+    training_nice: 0                      # added to the training thread's niceness (and, leading its own session, its autogroup's)
     refine_all_keyframes: false           # train all keyframes alike, not the recent ones (settable)
     map_file: ''                          # PLY ~/load_map reads ('' = output_dir/map.ply)
     diagnostics_period_s: 1.0             # /diagnostics period (s, node clock; 0 = off)

@@ -18,7 +18,7 @@ pytest.importorskip('rclpy')
 from mmdslam_ros.datasets.bag import write_bag  # noqa: E402
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy  # noqa
 from mmdslam_ros.mapping.config import MapperConfig  # noqa: E402
-from mmdslam_ros.pipeline.ros import run_ros  # noqa: E402
+from mmdslam_ros.pipeline.ros import MAPPER_TRAINING_NICE, run_ros  # noqa: E402
 from mmdslam_ros.tracking.config import TrackerConfig  # noqa: E402
 
 N_FRAMES = 30
@@ -47,6 +47,15 @@ def test_mapper_runs_in_its_own_process_and_exits(result):
     assert res['mapper_exit_code'] == 0, (out / 'mapper.log').read_text()[-2000:]
     with pytest.raises(ProcessLookupError):
         os.kill(res['mapper_pid'], 0)       # no mapper left running
+
+
+def test_the_mappers_training_yields_the_cpu_to_the_tracker(result):
+    """Training at a lower priority; under autogroup scheduling its session's group too."""
+    res, _ = result
+    got = res['mapper_training_priority']
+    assert got['thread_nice'] == min(19, os.nice(0) + MAPPER_TRAINING_NICE) > os.nice(0)
+    if Path('/proc/self/autogroup').exists():     # a kernel that groups sessions
+        assert got['autogroup_nice'] == MAPPER_TRAINING_NICE
 
 
 def test_mapper_saved_ply_and_reached_budget(result):

@@ -6,6 +6,8 @@ tracker never loads the mapping core.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 
@@ -17,6 +19,37 @@ from rclpy.qos import (
     QoSReliabilityPolicy,
     qos_profile_sensor_data,
 )
+
+
+def lower_priority(increment: int) -> dict:
+    """Add `increment` to the calling thread's niceness; return what now applies.
+
+    On Linux niceness is per thread: this thread and the threads it starts afterwards
+    (torch's OpenMP pool) run at the lower priority, the node's callbacks do not. With the
+    kernel's autogroup scheduling each session shares the CPU as one group, whatever the
+    niceness inside it, so a process that leads its own session (the mapper `mmdslam run`
+    starts) also lowers its group's priority (/proc/self/autogroup). Without that, a
+    mapper process niced 10 still took a whole core of two beside the live tracker.
+
+    Returns:
+        {'thread_nice': this thread's niceness, 'autogroup_nice': its group's (None
+        where the kernel has no autogroups or the process does not lead its session)}.
+    """
+    applied = {'thread_nice': None, 'autogroup_nice': None}
+    if not hasattr(os, 'nice'):
+        return applied
+    if increment > 0:
+        with contextlib.suppress(OSError):
+            os.nice(int(increment))
+    applied['thread_nice'] = os.nice(0)
+    if increment > 0 and os.getsid(0) == os.getpid():
+        with contextlib.suppress(OSError):
+            with open('/proc/self/autogroup', 'w') as f:
+                f.write(str(min(19, int(increment))))
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        text = Path('/proc/self/autogroup').read_text()     # '/autogroup-12 nice 10'
+        applied['autogroup_nice'] = int(text.split()[-1])
+    return applied
 
 
 def reliable_qos(depth: int) -> QoSProfile:

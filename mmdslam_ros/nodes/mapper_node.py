@@ -46,6 +46,7 @@ from mmdslam_ros.nodes import diagnostics, keyframe_topics, messages, params
 from mmdslam_ros.nodes.common import (
     add_node_arguments,
     bundle_qos,
+    lower_priority,
     publish_unless_shutting_down,
     reliable_qos,
     ros_argv,
@@ -96,6 +97,7 @@ class MapperNode(Node):
         self._last_render = 0.0
         self._last_stats = 0.0
         self._diag_prev: tuple | None = None   # (node clock s, stats) at the last report
+        self._priority: dict = {}             # what `training_nice` gave the worker
 
         qos = bundle_qos(cfg.bundle_qos_depth)
         types = {'color': Image, 'depth': Image, 'camera_info': CameraInfo,
@@ -144,6 +146,7 @@ class MapperNode(Node):
 
     # --- worker --------------------------------------------------------------------------------
     def _work(self) -> None:
+        self._priority = lower_priority(self.node_cfg.training_nice)
         while True:
             with self._lock:
                 idle = not self._stamps or (self._owed() <= 0
@@ -287,7 +290,7 @@ class MapperNode(Node):
                    'train_s': self.training.train_s,
                    'budget_left': self._owed(),
                    'path_pending': self._path is not None or self._path_in_step,
-                   'pid': os.getpid()}
+                   'pid': os.getpid(), 'training_priority': dict(self._priority)}
         try:
             core = self.mapper.stats()
             out['mapper'] = {k: v for k, v in core.items()

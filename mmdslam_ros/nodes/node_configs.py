@@ -64,6 +64,10 @@ class MapperNodeConfig:
     stats_period_s: float = 1.0        # ~/stats publication period (s)
     warn_period_s: float = 5.0         # one warning per kind at most this often (s)
     torch_threads: int = 0             # torch intra-op threads (0 = torch's default; settable)
+    # Added to the training thread's niceness at start-up (Linux: that thread and the torch
+    # threads it starts; leading its own session, its autogroup's too; 0 = unchanged): a
+    # mapper beside a live tracker yields the CPU to it (`mmdslam run` uses 10).
+    training_nice: int = 0
     # For when no new keyframes come; `mmdslam run` sets it once the last frame is tracked.
     refine_all_keyframes: bool = False  # train all keyframes alike, not the recent ones (settable)
     map_file: str = ''                 # PLY ~/load_map reads ('' = output_dir/map.ply)
@@ -73,4 +77,4 @@ class MapperNodeConfig:
 MAPPER_RANGES = {'render_rate_hz': (0.0, 100.0), 'bundle_timeout_s': (0.1, 3600.0),
                  'train_chunk': (1, 100000), 'bundle_qos_depth': (50, 100000),
                  'stats_period_s': (0.05, 3600.0), 'torch_threads': (0, 256),
-                 'diagnostics_period_s': (0.0, 3600.0)}
+                 'training_nice': (0, 19), 'diagnostics_period_s': (0.0, 3600.0)}

@@ -144,6 +144,11 @@ def _tracker_node_values(out_dir: Path) -> dict:
             'output_dir': str(out_dir)}
 
 
+# The live tracker comes first: training takes the CPU it leaves (and all of it once the
+# last frame is tracked), as ORB-SLAM's tracking thread outranks its mapping.
+MAPPER_TRAINING_NICE = 10
+
+
 def _torch_threads() -> int:
     # The tracker (and its BA thread) keeps the other half of the cores.
     return max(1, (os.cpu_count() or 2) // 2)
@@ -203,7 +208,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
         mp = MapperProcess(slam.create_node('pipeline_mapper_client'), mapper_cfg,
                            {'output_dir': str(out_dir), 'train_when_idle': True,
                             'save_on_shutdown': False, 'render_rate_hz': 0.0,
-                            'stats_period_s': 0.2, 'torch_threads': _torch_threads()},
+                            'stats_period_s': 0.2, 'torch_threads': _torch_threads(),
+                            'training_nice': MAPPER_TRAINING_NICE},
                            out_dir)
         base = {'mode': 'ros-nodes-mapper-process', 'frames': n_frames,
                 'ros_domain_id': domain_id}
@@ -293,6 +299,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             'mapping_tail_s': max(0.0, t_budget - t_last), 'refine_s': refine_s,
             'mapper_budget_iterations': training.iterations_for(n_kf),
             'mapper_pid': mstats.get('pid'),
+            'mapper_training_priority': mstats.get('training_priority'),
             'keyframes_sent': n_kf, 'bundles_received': mcounts.get('bundles_received', 0),
             'mapper_warnings': mstats.get('warnings'),
             'bundle_counters': mstats.get('bundles'),
