@@ -151,6 +151,21 @@ def test_bad_frames_are_skipped_with_a_message(seq, frames):
     assert np.all(cleaned[:20] == 0) and np.array_equal(cleaned[20:], frames[0].depth[20:])
 
 
+def test_skips_warn_unless_the_caller_reports_them_itself(seq, frames):
+    """The tracker node reports result.message; a catch_warnings on its worker thread
+    would not be thread-safe, so the tracker's own warning can be switched off."""
+    tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
+    blank = replace(frames[0], depth=np.zeros_like(frames[0].depth))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        tracker.track(blank)
+        tracker.warn_skips = False
+        quiet = tracker.track(blank)
+    tracker.close()
+    assert [str(w.message) for w in caught] == [quiet.message]
+    assert quiet.state == 'skipped' and 'depth' in quiet.message
+
+
 def test_recovers_after_a_gap_without_restarting_the_map(seq, frames):
     tracker = Tracker(seq.camera, TrackerConfig().replace(local_mapping_thread=False))
     for f in frames[:21]:

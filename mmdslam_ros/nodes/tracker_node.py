@@ -30,7 +30,6 @@ import json
 import threading
 import time
 import traceback
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -290,14 +289,13 @@ class TrackerNode(Node):
                 next_frame = None
         if self.tracker is None:
             self.tracker = Tracker(frame.camera, self.tracker_cfg)
+            self.tracker.warn_skips = False     # reported below, as node warnings
         elif frame.camera != self.tracker.input_camera:
             self.warnings.warn('camera_changed',
                                f'camera_info changed to {frame.camera} mid-run; frames '
                                'dropped (call ~/reset to start over with it)')
             return
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore')     # skips come back in result.message
-            result = self.tracker.track(frame, next_frame)
+        result = self.tracker.track(frame, next_frame)
         self.counts['frames_tracked'] += 1
         self.track_time_s += result.time_ms / 1e3
         self.last_state = result.state

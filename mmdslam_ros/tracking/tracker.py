@@ -140,6 +140,10 @@ class Tracker:
         self._frames_since_kf = 0
         self._frames: list[tuple[float, int, np.ndarray]] = []
         self._records: list[Keyframe] = []
+        # Skipped frames warn (warnings.warn) unless the caller reports result.message
+        # itself (the tracker node): warnings.catch_warnings around track() would not be
+        # thread-safe on a worker thread.
+        self.warn_skips = True
         self.stats = {'frames': 0, 'keyframes': 0, 'lost': 0, 'relocalised': 0, 'skipped': 0,
                       'ba_runs': 0, 'mean_ba_ms': 0.0, 'lines_matched': 0,
                       'line_residuals': 0, 'loops_detected': 0, 'loops_accepted': 0,
@@ -381,7 +385,8 @@ class Tracker:
 
     def _skip(self, frame: RGBDFrame, message: str, t0: float) -> TrackResult:
         self.stats['skipped'] += 1
-        warnings.warn(message, stacklevel=3)
+        if self.warn_skips:
+            warnings.warn(message, stacklevel=3)
         return TrackResult(frame.stamp, self._current_T_wc(), 'skipped', False, None, 0, 0,
                            self._elapsed(t0), message)
 
