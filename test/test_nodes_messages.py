@@ -112,6 +112,34 @@ def test_path_and_odometry_frames_and_poses():
     assert odom.twist.twist.linear.x == pytest.approx(T1[0, 3] / 0.5, rel=1e-6)
 
 
+def test_path_builder_equals_path_msg_and_rebuilds_only_changed_poses():
+    rng = np.random.default_rng(3)
+
+    def random_poses(n):
+        T = np.tile(np.eye(4), (n, 1, 1))
+        T[:, :3, 3] = rng.normal(size=(n, 3))
+        return T
+    builder = m.PathBuilder()
+    stamps, poses = np.arange(5) * 0.1, random_poses(5)
+    first = builder.build(stamps, poses, 'map')
+    # three more frames; a BA moved frame 3
+    stamps2, poses2 = np.arange(8) * 0.1, np.concatenate([poses, random_poses(3)])
+    poses2[3, :3, 3] += 0.01
+    second = builder.build(stamps2, poses2, 'map')
+    expected = m.path_msg(stamps2, poses2, 'map')
+    got_s, got_T = m.path_to_arrays(second)
+    want_s, want_T = m.path_to_arrays(expected)
+    np.testing.assert_array_equal(got_s, want_s)
+    np.testing.assert_allclose(got_T, want_T)
+    assert second.header == expected.header
+    reused = [a is b for a, b in zip(first.poses, second.poses)]
+    assert reused == [True, True, True, False, True]
+    # another frame id: nothing reused
+    third = builder.build(stamps2, poses2, 'odom')
+    assert third.poses[0].header.frame_id == 'odom'
+    assert not any(a is b for a, b in zip(second.poses, third.poses))
+
+
 def test_pose_to_matrix_rejects_zero_quaternion():
     msg = m.pose_stamped(np.eye(4), 0.0)
     msg.pose.orientation.w = 0.0

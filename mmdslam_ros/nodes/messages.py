@@ -22,6 +22,8 @@ packages are imported here, never rclpy itself.
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -239,6 +241,48 @@ def path_msg(stamps, poses, frame_id: str = 'map') -> Path:
     msg = Path(header=header(stamps[-1] if stamps else 0.0, frame_id))
     msg.poses = [pose_stamped(T, t, frame_id) for t, T in zip(stamps, poses)]
     return msg
+
+
+class PathBuilder:
+    """Build successive nav_msgs/Path messages of a growing trajectory, reusing poses.
+
+    A tracker's ~/path is republished every few frames with every tracked frame in it;
+    built from scratch that costs O(frames) message objects each time (about 35 us a
+    pose), O(frames^2) over a run. Only rows whose stamp or pose changed since the last
+    call (the new frames, the frames a BA or loop closure moved) get new PoseStamped
+    objects here; the others are the previous call's.
+    """
+
+    def __init__(self):
+        self._stamps = np.zeros(0)
+        self._poses = np.zeros((0, 4, 4))
+        self._msgs: list = []
+        self._frame_id = None
+        self._lock = threading.Lock()     # the tracker's worker and ~/optimize both publish
+
+    def build(self, stamps, poses, frame_id: str = 'map') -> Path:
+        """Return the Path of poses [K, 4, 4] stamped [K] (as `path_msg`)."""
+        stamps = np.asarray(stamps, dtype=np.float64).reshape(-1)
+        poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+        with self._lock:
+            msgs = self._update(stamps, poses, frame_id)
+        msg = Path(header=header(stamps[-1] if len(stamps) else 0.0, frame_id))
+        msg.poses = msgs
+        return msg
+
+    def _update(self, stamps: np.ndarray, poses: np.ndarray, frame_id: str) -> list:
+        if frame_id != self._frame_id:
+            self._stamps, self._poses, self._msgs = np.zeros(0), np.zeros((0, 4, 4)), []
+            self._frame_id = frame_id
+        k = min(len(self._msgs), len(stamps))
+        same = np.zeros(len(stamps), dtype=bool)
+        same[:k] = ((self._stamps[:k] == stamps[:k])
+                    & (self._poses[:k] == poses[:k]).all(axis=(1, 2)))
+        msgs = self._msgs[:k] + [None] * (len(stamps) - k)
+        for i in np.flatnonzero(~same):
+            msgs[i] = pose_stamped(poses[i], stamps[i], frame_id)
+        self._stamps, self._poses, self._msgs = stamps.copy(), poses.copy(), msgs
+        return list(msgs)
 
 
 def path_to_arrays(msg: Path) -> tuple[np.ndarray, np.ndarray]:

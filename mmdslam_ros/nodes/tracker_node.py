@@ -112,6 +112,7 @@ class TrackerNode(Node):
         self._kf_path_sent_for = 0             # keyframes_sent at the last keyframe/path
         self._prev_pose: tuple | None = None   # (stamp, T_wc) last published
         self._frames_since_map = 0
+        self._path_builder = messages.PathBuilder()   # ~/path, reusing unchanged poses
         self._publish_lock = threading.RLock()  # keyframe publishing: worker and ~/optimize
         self._latency = [0.0, 0]               # arrival -> pose published: sum (s), frames
         self._diag_prev: tuple | None = None   # (node clock s, state) at the last report
@@ -477,8 +478,8 @@ class TrackerNode(Node):
             stamp = float(stamps[-1]) if len(stamps) else 0.0
         fid = self.node_cfg.map_frame
         if len(stamps):
-            self.pub_path.publish(messages.path_msg(
-                stamps, [self.frames.camera_in_map(T) for T in poses], fid))
+            self.pub_path.publish(self._path_builder.build(
+                stamps, self.frames.camera_in_map(poses), fid))
         self.pub_lines.publish(messages.line_markers(
             self.frames.points_in_map(self.tracker.line_map()), stamp, fid))
         self.pub_points.publish(messages.xyz_cloud(
