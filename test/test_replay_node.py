@@ -180,6 +180,26 @@ def test_replay_remaps_topics_at_recorded_pace(ros_context, bag):
     np.testing.assert_array_equal(rc.msg_to_image(received['/cam/rgb'][-1]), seq[-1].color)
 
 
+def test_a_paced_replay_sleeps_until_the_next_message_is_due(ros_context, bag, monkeypatch):
+    """Polling every 2 ms costs a spinning executor about a quarter of a core."""
+    from mmdslam_ros.nodes import replay_node
+    calls = []
+    real = replay_node.BagReplayer.step
+
+    def counting(self):
+        calls.append(time.monotonic())
+        return real(self)
+    monkeypatch.setattr(replay_node.BagReplayer, 'step', counting)
+    replayer, received, _ = _play(ros_context, bag, {TopicNames().color: Image}, rate=1.0)
+    stamps = make_sequence(N_FRAMES).stamps
+    duration = float(stamps[-1] - stamps[0])
+    assert replayer.done and len(received[TopicNames().color]) == N_FRAMES
+    # at most a look per due time (messages share stamps) and per MAX_WAIT_S, plus slack;
+    # polling would have looked about duration / TIMER_PERIOD_S times
+    bound = 4 * N_FRAMES + duration / replay_node.MAX_WAIT_S + 10
+    assert len(calls) <= bound < duration / replay_node.TIMER_PERIOD_S / 2, len(calls)
+
+
 def test_replay_loops(ros_context, bag):
     names = TopicNames()
     replayer, received, _ = _play(ros_context, bag, {names.color: Image}, rate=0.0, loop=True,

@@ -28,6 +28,7 @@ from mmdslam_ros.datasets.errors import DatasetError
 from mmdslam_ros.nodes.messages import clock_msg
 
 TIMER_PERIOD_S = 0.002      # scheduling granularity at rate > 0
+MAX_WAIT_S = 0.1            # the longest sleep between two looks at the schedule
 ACK_TIMEOUT_S = 2.0         # rate 0: longest wait for subscribers to take a burst
 WAIT_SUBSCRIBERS_S = 30.0   # --wait-subscribers: longest wait before playing anyway
 
@@ -172,8 +173,29 @@ class BagReplayer:
         except DatasetError as exc:
             self.node.get_logger().error(str(exc))
             self.done = True
-        if self.done and self._timer is not None:
+        if self._timer is None:
+            return
+        if self.done:
             self._timer.cancel()
+            return
+        wait = self._wait_s()
+        if wait is not None:
+            # Sleep until the next message is due instead of polling: a 2 ms timer alone
+            # kept a MultiThreadedExecutor's thread busy for 23 % of a core (in Python, so
+            # under the GIL of every node it spins).
+            self._timer.timer_period_ns = int(wait * 1e9)
+            self._timer.reset()
+
+    def _wait_s(self) -> float | None:
+        """Seconds until the next message is due (None: keep polling)."""
+        if self.rate == 0 or self._pending is None or self._wall_t0 is None or \
+                self._paused_at is not None:
+            return TIMER_PERIOD_S if self.rate > 0 else None
+        due = self._wall_t0 + (self._pending[1] - self._bag_t0) * 1e-9 / self.rate
+        wait = due - time.monotonic()
+        if self.clock_publisher is not None:
+            wait = min(wait, self.clock_period_s)
+        return min(max(wait, TIMER_PERIOD_S), MAX_WAIT_S)
 
     def step(self) -> int:
         """Publish every message that is due now (rate 0: the next burst); return how many."""
