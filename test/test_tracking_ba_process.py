@@ -224,7 +224,7 @@ def test_a_child_that_never_answers_is_given_up_on_within_the_timeout(problem, m
             warnings.simplefilter('always')
             result = ba_process.solve(True, *args, **kwargs)
         assert time.monotonic() - t0 < 30.0
-        assert any('no reply in 1 s' in str(w.message) for w in caught), caught
+        assert any('did not answer in 1 s' in str(w.message) for w in caught), caught
         _assert_same(result, ba_process.local_bundle_adjust(*args, **kwargs))
         assert child.proc.poll() is not None                # the stuck child was stopped
     finally:

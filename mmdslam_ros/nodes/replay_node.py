@@ -178,19 +178,19 @@ class BagReplayer:
         if self.done:
             self._timer.cancel()
             return
-        wait = self._wait_s()
-        if wait is not None:
+        if self.rate > 0:
             # Sleep until the next message is due instead of polling: a 2 ms timer alone
             # kept a MultiThreadedExecutor's thread busy for 23 % of a core (in Python, so
             # under the GIL of every node it spins).
-            self._timer.timer_period_ns = int(wait * 1e9)
+            self._timer.timer_period_ns = int(self._wait_s() * 1e9)
             self._timer.reset()
 
-    def _wait_s(self) -> float | None:
-        """Seconds until the next message is due (None: keep polling)."""
-        if self.rate == 0 or self._pending is None or self._wall_t0 is None or \
-                self._paused_at is not None:
-            return TIMER_PERIOD_S if self.rate > 0 else None
+    def _wait_s(self) -> float:
+        """Seconds (rate > 0) until the next look at the schedule: the next message's time,
+        bounded by TIMER_PERIOD_S, MAX_WAIT_S and the /clock period; TIMER_PERIOD_S while
+        the gate holds the replay back."""
+        if self._wall_t0 is None or self._paused_at is not None:
+            return TIMER_PERIOD_S
         due = self._wall_t0 + (self._pending[1] - self._bag_t0) * 1e-9 / self.rate
         wait = due - time.monotonic()
         if self.clock_publisher is not None:

@@ -28,6 +28,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -99,15 +100,14 @@ class _Deadline:
     """
 
     def __init__(self, write_fd: int, read_fd: int, timeout_s: float):
-        import time
         self.write_fd, self.read_fd = write_fd, read_fd
-        self.end, self._clock = time.monotonic() + timeout_s, time.monotonic
+        self.timeout_s, self.end = timeout_s, time.monotonic() + timeout_s
 
     def _wait(self, read: bool) -> None:
         fds = ([self.read_fd], [], []) if read else ([], [self.write_fd], [])
-        wait = self.end - self._clock()
+        wait = self.end - time.monotonic()
         if wait <= 0 or not any(select.select(*fds, wait)):
-            raise TimeoutError(f'the BA child process sent no reply in {REPLY_TIMEOUT_S:g} s')
+            raise TimeoutError(f'the BA child process did not answer in {self.timeout_s:g} s')
 
     def write(self, data: bytes) -> None:
         view = memoryview(data)
@@ -179,8 +179,7 @@ def solve(use_child: bool, *args, **kwargs) -> tuple:
                 return child.call(args, kwargs)
             except (EOFError, OSError, pickle.PickleError) as exc:   # TimeoutError is one
                 with _lock:
-                    _give_up(str(exc) if isinstance(exc, (EOFError, TimeoutError))
-                             else repr(exc))
+                    _give_up(f'{type(exc).__name__}: {exc}')
                 child.close()
     return local_bundle_adjust(*args, **kwargs)
 
