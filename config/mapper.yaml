@@ -5,7 +5,7 @@ mapper:
   ros__parameters:
     # --- node (MapperNodeConfig) ---
     render_rate_hz: 1.0                   # ~/render publication rate (0 = off)
-    bundle_timeout_s: 5.0                 # a bundle still missing a part after this is dropped
+    bundle_timeout_s: 30.0                # a bundle still missing a part after this is dropped
     output_dir: 'results/mapper'          # where ~/save_map and shutdown write map.ply
     save_on_shutdown: true                # write map.ply when the node shuts down
     train_when_idle: true                 # keep training between keyframes (False: fixed budget)

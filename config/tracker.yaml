@@ -30,6 +30,7 @@ tracker:
     bundle_qos_depth: 100                 # keyframes kept for late mappers (transient local)
     output_dir: 'results/tracker'         # where ~/save_map writes trajectory and lines
     diagnostics_period_s: 1.0             # /diagnostics period (s, node clock; 0 = off)
+    tracker_process: true                 # Tracker core in a child process (False: in here)
     # --- tracker core (TrackerConfig): FeatureConfig ---
     use_lines: true                       # PLFC switch (Table III): line detection + residuals
     n_features: 1000                      # ORB features kept per frame

@@ -217,6 +217,30 @@ def test_assembler_completes_in_any_order_and_drops_incomplete_after_timeout():
     assert asm.counters.late_part == 1 and asm.pending() == 0
 
 
+def test_assembler_drops_a_bundle_at_once_when_a_later_part_shows_its_part_is_lost():
+    rng = np.random.default_rng(6)
+    warnings = []
+    asm = kt.BundleAssembler(timeout_s=30.0, warn=warnings.append)
+    a, b, c = (m.keyframe_to_messages(_keyframe(rng, i, float(i))) for i in (1, 2, 3))
+    for part in m.PARTS:                 # a's camera_info is lost, c's only late
+        if part != 'camera_info':
+            asm.add(part, a[part], now=0.0)
+    for part in m.PARTS:
+        asm.add(part, b[part], now=0.1)
+    for part in m.PARTS:
+        if part != 'camera_info':
+            asm.add(part, c[part], now=0.2)
+    # b's camera_info came after a's bundle began: a's will not come any more.
+    assert asm.expire(now=0.3) == [1_000_000_000]
+    assert 'camera_info' in warnings[0] and 'came first' in warnings[0]
+    # c's camera_info is late, not lost (nothing later on that topic): c waits for it,
+    # far longer than a busy mapper's callbacks lag.
+    assert asm.expire(now=25.0) == [] and asm.pending() == 1
+    kf = asm.add('camera_info', c['camera_info'], now=25.0)
+    assert kf is not None and kf.id == 3
+    assert asm.counters.timed_out == 1 and asm.counters.completed == 2
+
+
 def test_assembler_counts_malformed_bundle():
     rng = np.random.default_rng(5)
     asm = kt.BundleAssembler(timeout_s=1.0)

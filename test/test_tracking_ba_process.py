@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mmdslam_ros import child_pipe
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence, noisy
 from mmdslam_ros.tracking import ba_process, global_ba
 from mmdslam_ros.tracking.config import TrackerConfig
@@ -135,7 +136,7 @@ def test_the_child_loop_ends_quietly_when_the_parent_is_gone(problem):
         def write(self, data):
             raise BrokenPipeError(32, 'Broken pipe')
     request = io.BytesIO()
-    ba_process._send(request, problem)
+    child_pipe.send(request, problem, ba_process._MAGIC)
     request.seek(0)
     ba_process.serve(request, Gone())       # returns: no traceback from the child
     # and with a parent that reads, the same request is answered
@@ -143,7 +144,7 @@ def test_the_child_loop_ends_quietly_when_the_parent_is_gone(problem):
     answer = io.BytesIO()
     ba_process.serve(request, answer)
     answer.seek(0)
-    ok, result = ba_process._receive(answer)
+    ok, result = child_pipe.receive(answer, ba_process._MAGIC, 'test')
     assert ok and result[0].shape == problem[0][0].shape
 
 
@@ -196,9 +197,9 @@ def test_writes_to_the_childs_stdout_do_not_garble_its_replies(tmp_path):
                             env={**os.environ, 'PYTHONPATH': os.pathsep.join(sys.path)})
     try:
         for i in range(2):
-            pipe = ba_process._Deadline(proc.stdin.fileno(), proc.stdout.fileno(), 60.0)
-            ba_process._send(pipe, ((i,), {}))
-            ok, value = ba_process._receive(pipe)
+            pipe = child_pipe.Deadline(proc.stdin.fileno(), proc.stdout.fileno(), 60.0, 'test')
+            child_pipe.send(pipe, ((i,), {}), ba_process._MAGIC)
+            ok, value = child_pipe.receive(pipe, ba_process._MAGIC, 'test')
             assert ok and value == ('solved', (i,))
     finally:
         proc.stdin.close()

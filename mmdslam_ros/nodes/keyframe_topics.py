@@ -25,8 +25,11 @@ own frame and are unaffected.
 All bundle topics and `keyframe/path` are reliable and transient-local with a deep
 history (`bundle_qos_depth`), so a mapper started late still receives every keyframe.
 
-`BundleAssembler` collects parts by stamp; a bundle missing a part after the timeout is
-dropped and counted, never half-used. The conversions themselves (`keyframe_to_messages`,
+`BundleAssembler` collects parts by stamp and never half-uses a bundle. A part lost for
+good shows when a later keyframe's message on that topic arrives first (each topic is
+reliable and in order): its bundle is dropped and counted then. A bundle still missing a
+part after the timeout, with nothing later on that topic, is dropped too; the timeout is
+long because a busy mapper takes its messages late, and late is not lost. The conversions themselves (`keyframe_to_messages`,
 `messages_to_keyframe`) live with every other message conversion in `nodes.messages`.
 """
 from __future__ import annotations
@@ -56,22 +59,26 @@ class BundleAssembler:
         warn: called with a message for every dropped bundle (e.g. a node logger's warn).
     """
 
-    def __init__(self, timeout_s: float = 5.0, warn=None):
+    def __init__(self, timeout_s: float = 30.0, warn=None):
         self.timeout_s = float(timeout_s)
         self.counters = AssemblerCounters()
         self._warn = warn or (lambda msg: None)
-        self._pending: dict[int, dict] = {}    # stamp_ns -> {part: msg, '_t0': arrival}
+        self._pending: dict[int, dict] = {}    # stamp_ns -> {part: msg, '_t0', '_n0'}
         self._finished: dict[int, None] = {}   # recent keys, to count late duplicates
+        self._arrivals = 0                     # parts added so far (their order)
+        self._last: dict[str, tuple[int, int]] = {}   # part -> (arrival, stamp_ns) latest
 
     def add(self, part: str, msg, now: float) -> Keyframe | None:
         """Add one part received at time `now` (s); return the Keyframe if now complete."""
         if part not in PARTS:
             raise ValueError(f'unknown keyframe bundle part {part!r}; parts: {PARTS}')
         key = stamp_to_ns(msg.header.stamp)
+        self._arrivals += 1
+        self._last[part] = (self._arrivals, key)
         if key in self._finished:
             self.counters.late_part += 1
             return None
-        entry = self._pending.setdefault(key, {'_t0': now})
+        entry = self._pending.setdefault(key, {'_t0': now, '_n0': self._arrivals})
         if part in entry:
             self.counters.duplicate_part += 1
         entry[part] = msg
@@ -89,17 +96,25 @@ class BundleAssembler:
         return kf
 
     def expire(self, now: float) -> list[int]:
-        """Drop bundles older than the timeout; return their stamps (ns)."""
+        """Drop bundles with a part lost for good, or older than the timeout; return their
+        stamps (ns)."""
         dropped = []
         for key, entry in list(self._pending.items()):
-            if now - entry['_t0'] > self.timeout_s:
-                missing = [p for p in PARTS if p not in entry]
-                del self._pending[key]
-                self._remember(key)
-                self.counters.timed_out += 1
-                self._warn(f'dropping keyframe bundle at stamp {key * 1e-9:.6f}: part(s) '
-                           f'{missing} missing after {self.timeout_s:.1f} s')
-                dropped.append(key)
+            missing = [p for p in PARTS if p not in entry]
+            # A later keyframe's part on the same topic came after this bundle began: this
+            # one's part will not come any more.
+            lost = [p for p in missing if p in self._last
+                    and self._last[p][0] > entry['_n0'] and self._last[p][1] > key]
+            if not lost and now - entry['_t0'] <= self.timeout_s:
+                continue
+            del self._pending[key]
+            self._remember(key)
+            self.counters.timed_out += 1
+            why = (f'a later keyframe\'s {", ".join(lost)} came first' if lost
+                   else f'missing after {self.timeout_s:.1f} s')
+            self._warn(f'dropping keyframe bundle at stamp {key * 1e-9:.6f}: part(s) '
+                       f'{missing} {why}')
+            dropped.append(key)
         return dropped
 
     def pending(self) -> int:

@@ -1,8 +1,9 @@
 """The mapper node: keyframe bundles in, a trained Gaussian map and renders out (DESIGN §4).
 
 Bundle parts are collected by stamp (`keyframe_topics.BundleAssembler`); only whole
-keyframes reach the `Mapper` core (paper §III-B), a bundle with a part missing after
-`bundle_timeout_s` is warned about, counted and dropped. `keyframe/path` moves the
+keyframes reach the `Mapper` core (paper §III-B); a bundle with a part lost (a later
+keyframe's came first) or missing after `bundle_timeout_s` is warned about, counted and
+dropped. `keyframe/path` moves the
 keyframes after the tracker's bundle adjustment, keyframe by id (`keyframe_topics`), as
 the plain pipeline does. A worker thread adds keyframes, applies pose corrections and
 trains what they owe by the rule the plain pipeline follows too

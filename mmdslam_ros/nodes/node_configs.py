@@ -39,6 +39,7 @@ class TrackerNodeConfig:
     bundle_qos_depth: int = 100            # keyframes kept for late mappers (transient local)
     output_dir: str = 'results/tracker'    # where ~/save_map writes trajectory and lines
     diagnostics_period_s: float = 1.0      # /diagnostics period (s, node clock; 0 = off)
+    tracker_process: bool = True           # Tracker core in a child process (False: in here)
 
 
 # Node parameters applied as soon as they are set; the rest take effect at ~/reset.
@@ -55,7 +56,7 @@ class MapperNodeConfig:
     """Parameters of the mapper node itself (the core's are in MapperConfig)."""
 
     render_rate_hz: float = 1.0        # ~/render publication rate (0 = off)
-    bundle_timeout_s: float = 5.0      # a bundle still missing a part after this is dropped
+    bundle_timeout_s: float = 30.0     # a bundle still missing a part after this is dropped
     output_dir: str = 'results/mapper'  # where ~/save_map and shutdown write map.ply
     save_on_shutdown: bool = True      # write map.ply when the node shuts down
     train_when_idle: bool = True       # keep training between keyframes (False: fixed budget)

@@ -73,6 +73,7 @@ from mmdslam_ros.nodes.tf_broadcast import TfBroadcaster
 from mmdslam_ros.tf_tree import Rep105Frames, transform_from_xyz_rpy
 from mmdslam_ros.tracking.config import TrackerConfig
 from mmdslam_ros.tracking.tracker import Tracker
+from mmdslam_ros.tracking.tracker_process import TrackerProcess, TrackerProcessError
 from mmdslam_ros.undistortion import undistorter_for
 
 COLOR_ENCODINGS = ('rgb8', 'bgr8', 'mono8')
@@ -105,6 +106,7 @@ class TrackerNode(Node):
         self._waiting_info: list = []          # pairs that came before any camera_info
         self._queue: collections.deque = collections.deque()
         self._ahead: tuple | None = None       # (queued item, its RGBDFrame) converted early
+        self._in_flight: collections.deque = collections.deque()  # (stamp, pending, t_in)
         self._busy = False
         self._stop = False
         self._last_stamp_ns: int | None = None
@@ -235,7 +237,7 @@ class TrackerNode(Node):
     def _work(self) -> None:
         while True:
             with self._lock:
-                if not self._queue and not self._stop:
+                if not self._queue and not self._stop and not self._in_flight:
                     self._lock.wait(0.5)
                 if self._stop:
                     return
@@ -243,7 +245,9 @@ class TrackerNode(Node):
                 upcoming = self._queue[0] if self._queue else None
                 self._busy = True
             try:
-                if item is None:
+                if item is None and self._in_flight:
+                    self._collect()
+                elif item is None:
                     self._poll_corrections()
                 else:
                     self._process(*item, upcoming=upcoming)
@@ -260,7 +264,7 @@ class TrackerNode(Node):
         """Block until every queued frame is tracked and published; False on timeout."""
         end = time.monotonic() + timeout_s
         with self._lock:
-            while self._queue or self._busy:
+            while self._queue or self._busy or self._in_flight:
                 left = end - time.monotonic()
                 if left <= 0:
                     return False
@@ -289,26 +293,61 @@ class TrackerNode(Node):
             if next_frame is not None and next_frame.camera != frame.camera:
                 next_frame = None
         if self.tracker is None:
-            self.tracker = Tracker(frame.camera, self.tracker_cfg)
-            self.tracker.warn_skips = False     # reported below, as node warnings
+            self.tracker = self._new_tracker(frame.camera)
         elif frame.camera != self.tracker.input_camera:
             self.warnings.warn('camera_changed',
                                f'camera_info changed to {frame.camera} mid-run; frames '
                                'dropped (call ~/reset to start over with it)')
             return
-        result = self.tracker.track(frame, next_frame)
+        if not isinstance(self.tracker, TrackerProcess):
+            self._finish(frame.stamp, self.tracker.track(frame, next_frame), t_in)
+            return
+        # Two frames in the tracker's process: it starts on this one as soon as it is done
+        # with the one before, whose outputs this thread then publishes.
+        with_map = self._map_due_at(len(self._in_flight) + 1) and self._map_wanted()
+        pending = self.tracker.submit(frame, next_frame, with_map=with_map)
+        self._in_flight.append((frame.stamp, pending, t_in))
+        if len(self._in_flight) > 1 or upcoming is None:
+            self._collect()
+
+    def _collect(self) -> None:
+        """Wait for the oldest frame in the tracker's process; publish its outputs."""
+        stamp, pending, t_in = self._in_flight.popleft()
+        self._finish(stamp, pending.result(), t_in)
+
+    def _finish(self, stamp: float, result, t_in: float | None) -> None:
         self.counts['frames_tracked'] += 1
         self.track_time_s += result.time_ms / 1e3
         self.last_state = result.state
         self._last_message = result.message
         problem = track_result_warning(result)
         if problem is not None:
-            self.warnings.warn(*problem, stamp=frame.stamp)
+            self.warnings.warn(*problem, stamp=stamp)
         self._publish_keyframes()
-        self._publish_frame(frame.stamp, result)
+        self._publish_frame(stamp, result)
         if t_in is not None:
             self._latency[0] += time.monotonic() - t_in
             self._latency[1] += 1
+
+    def _map_due_at(self, n: int) -> bool:
+        """Whether publishing the n-th frame from now publishes the map (~/path, ...)."""
+        count, due = self._frames_since_map, False
+        for _ in range(n):
+            count += 1
+            due = count >= self.node_cfg.publish_map_every_n
+            count = 0 if due else count
+        return due
+
+    def _new_tracker(self, camera):
+        # Skips are reported as node warnings (track_result_warning), not by the core.
+        if self.node_cfg.tracker_process:
+            try:
+                return TrackerProcess(camera, self.tracker_cfg, warn_skips=False)
+            except TrackerProcessError as exc:
+                self.get_logger().warning(f'{exc}; tracking in this process instead')
+        tracker = Tracker(camera, self.tracker_cfg)
+        tracker.warn_skips = False
+        return tracker
 
     def _poll_corrections(self) -> None:
         # Local BA runs on the tracker's own thread and may finish after the last frame.
@@ -409,11 +448,16 @@ class TrackerNode(Node):
         if self._prev_pose is None:
             return
         stamps, poses = self.tracker.trajectory()
-        if not len(stamps) or abs(stamps[-1] - self._prev_pose[0]) > 1e-6:
+        # The frame last published: the last one, or the one before where the tracker's
+        # process is a frame further already.
+        last = [i for i in range(len(stamps) - 1, len(stamps) - 3, -1)
+                if i >= 0 and abs(stamps[i] - self._prev_pose[0]) <= 1e-6]
+        if not last:
             return
+        now = poses[last[0]]
         before = self._prev_pose[1]
-        self.frames.correct(before, poses[-1])
-        self._prev_pose = (self._prev_pose[0], poses[-1])
+        self.frames.correct(before, now)
+        self._prev_pose = (self._prev_pose[0], now)
         cfg = self.node_cfg
         self.tf.send([messages.transform_stamped(self.frames.T_map_odom, self._prev_pose[0],
                                                  cfg.map_frame, cfg.odom_frame)])
@@ -469,21 +513,36 @@ class TrackerNode(Node):
         self._send_static_tf()
 
     def publish_map(self, stamp: float | None = None) -> None:
-        """Publish ~/path, ~/lines and ~/map_points of the current map (in map_frame)."""
+        """Publish ~/path, ~/lines and ~/map_points of the current map (in map_frame).
+
+        Each is built only while it has a subscriber (a tool like RViz): a large map
+        costs tens of milliseconds a publication, which nobody listening should pay.
+        """
         if self.tracker is None:
             return
         self._frames_since_map = 0
-        stamps, poses = self.tracker.trajectory()
-        if stamp is None:
-            stamp = float(stamps[-1]) if len(stamps) else 0.0
+        path, lines, points = (pub.get_subscription_count() > 0
+                               for pub in (self.pub_path, self.pub_lines, self.pub_points))
+        if not (path or lines or points):
+            return
         fid = self.node_cfg.map_frame
-        if len(stamps):
-            self.pub_path.publish(self._path_builder.build(
-                stamps, self.frames.camera_in_map(poses), fid))
-        self.pub_lines.publish(messages.line_markers(
-            self.frames.points_in_map(self.tracker.line_map()), stamp, fid))
-        self.pub_points.publish(messages.xyz_cloud(
-            self.frames.points_in_map(self.tracker.map_points()), stamp, fid))
+        if path or stamp is None:
+            stamps, poses = self.tracker.trajectory()
+            if stamp is None:
+                stamp = float(stamps[-1]) if len(stamps) else 0.0
+            if path and len(stamps):
+                self.pub_path.publish(self._path_builder.build(
+                    stamps, self.frames.camera_in_map(poses), fid))
+        if lines:
+            self.pub_lines.publish(messages.line_markers(
+                self.frames.points_in_map(self.tracker.line_map()), stamp, fid))
+        if points:
+            self.pub_points.publish(messages.xyz_cloud(
+                self.frames.points_in_map(self.tracker.map_points()), stamp, fid))
+
+    def _map_wanted(self) -> bool:
+        return any(pub.get_subscription_count() > 0
+                   for pub in (self.pub_path, self.pub_lines, self.pub_points))
 
     def optimize(self) -> dict:
         """Run the tracker's global BA now, then publish the moved keyframes and path.
@@ -541,9 +600,9 @@ class TrackerNode(Node):
             self._ahead = None
             self.node_cfg = params.read_config(self, TrackerNodeConfig)
             self.tracker_cfg = params.read_config(self, TrackerConfig)
-            if self.tracker is not None:
-                self.tracker.close()
+            self._end_tracker()
             self.tracker = None
+            self._in_flight.clear()          # the old map's last frames: not published
             self._sent_kf_ids.clear()       # the next tracker numbers keyframes from 0 again
             self.sync.clear()
             self._last_stamp_ns = None
@@ -597,9 +656,19 @@ class TrackerNode(Node):
             self._stop = True
             self._lock.notify_all()
         self._worker.join(timeout=30.0)
-        if self.tracker is not None:
-            self.tracker.close()
+        self._end_tracker()
         return super().destroy_node()
+
+    def _end_tracker(self) -> None:
+        # Stops the back end's threads, and the tracker's process where it has one; its
+        # trajectory and keyframe poses stay readable.
+        if self.tracker is None:
+            return
+        self.tracker.close()
+        if isinstance(self.tracker, TrackerProcess):
+            self.tracker.trajectory()
+            self.tracker.keyframe_poses()
+            self.tracker.shutdown()
 
 
 def camera_extrinsic(cfg: TrackerNodeConfig) -> np.ndarray:
