@@ -29,8 +29,9 @@ history (`bundle_qos_depth`), so a mapper started late still receives every keyf
 good shows when a later keyframe's message on that topic arrives first (each topic is
 reliable and in order): its bundle is dropped and counted then. A bundle still missing a
 part after the timeout, with nothing later on that topic, is dropped too; the timeout is
-long because a busy mapper takes its messages late, and late is not lost. The conversions themselves (`keyframe_to_messages`,
-`messages_to_keyframe`) live with every other message conversion in `nodes.messages`.
+long because a busy mapper takes its messages late, and late is not lost. The conversions
+themselves (`keyframe_to_messages`, `messages_to_keyframe`) live with every other message
+conversion in `nodes.messages`.
 """
 from __future__ import annotations
 
