@@ -11,7 +11,11 @@ import warnings
 
 
 class InProcessSlam:
-    """Tracker and mapper nodes (plus any others) on one MultiThreadedExecutor.
+    """Tracker and mapper nodes (plus any others) on one executor.
+
+    `threads` > 1: a MultiThreadedExecutor (callbacks that block, such as a service
+    waiting on global BA, leave the others running); 1: a SingleThreadedExecutor, which
+    costs less Python per callback where no callback blocks.
 
     A context manager: entering confines DDS to loopback, starts a private rclpy
     context, creates the nodes and spins them on a background thread; leaving shuts
@@ -33,13 +37,17 @@ class InProcessSlam:
         from mmdslam_ros.ros_env import apply_loopback_env
         apply_loopback_env()
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
         from mmdslam_ros.nodes.mapper_node import MapperNode
         from mmdslam_ros.nodes.tracker_node import TrackerNode
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=self._threads, context=self.context)
+        if self._threads > 1:
+            self.executor = MultiThreadedExecutor(num_threads=self._threads,
+                                                  context=self.context)
+        else:
+            self.executor = SingleThreadedExecutor(context=self.context)
         try:
             self.tracker_node = self.add_node(TrackerNode(
                 context=self.context,

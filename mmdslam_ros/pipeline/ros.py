@@ -202,8 +202,12 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
     log = TrajectoryLog(out_dir / 'trajectory.txt')
     died = None                 # MapperDied: the mapper process exited on its own
     global_ba = None
+    # One executor thread: no callback here blocks (the tracker's core and the mapper run
+    # in processes of their own, global BA is called from this thread), and rclpy's
+    # multi-threaded executor costs more Python per message, under the GIL the node's
+    # worker and the replay share.
     with InProcessSlam(tracker_cfg, mapper_cfg, _tracker_node_values(out_dir),
-                       with_mapper=False) as slam:
+                       with_mapper=False, threads=1) as slam:
         tn = slam.tracker_node
         mp = MapperProcess(slam.create_node('pipeline_mapper_client'), mapper_cfg,
                            {'output_dir': str(out_dir), 'train_when_idle': True,
