@@ -28,9 +28,10 @@ from mmdslam_ros.tracking.config import TrackerConfig  # noqa: E402
 N_FRAMES = 40
 
 
-@pytest.fixture(scope='module')
-def run(tmp_path_factory):
-    """Run the whole system once; return what the probe saw and the nodes' results."""
+@pytest.fixture(scope='module', params=[True, False], ids=['core-process', 'core-in-node'])
+def run(request, tmp_path_factory):
+    """Run the whole system once, the tracker's core in its own process or in the node's;
+    return what the probe saw and the nodes' results."""
     import torch
     from geometry_msgs.msg import PoseStamped
     from nav_msgs.msg import Odometry, Path
@@ -70,7 +71,8 @@ def run(tmp_path_factory):
     mapper_cfg = MapperConfig(iterations_per_keyframe=20, keyframe_budget_s=0.0)  # count its
     with InProcessSlam(TrackerConfig(), mapper_cfg,
                        {'sensor_qos': False, 'max_pending_frames': 1000, 'queue_size': 100,
-                        'publish_map_every_n': 5, 'output_dir': str(tmp / 'tracker')},
+                        'publish_map_every_n': 5, 'output_dir': str(tmp / 'tracker'),
+                        'tracker_process': request.param},
                        {'output_dir': str(tmp / 'mapper'), 'train_when_idle': False,
                         'render_rate_hz': 5.0, 'save_on_shutdown': False}) as slam:
         probe = slam.create_node('probe')
@@ -117,8 +119,13 @@ def run(tmp_path_factory):
                    'mapper_added': mn.counts['keyframes_added'],
                    'assembler': mn.assembler.counters, 'service': responses,
                    'results': results, 'seq': seq, 'stamps': stamps, 'poses': poses,
-                   'tmp': tmp}
+                   'tmp': tmp, 'core': type(tn.tracker).__name__,
+                   'core_process': request.param}
     return out
+
+
+def test_the_core_runs_where_the_parameter_says(run):
+    assert run['core'] == ('TrackerProcess' if run['core_process'] else 'Tracker')
 
 
 def test_every_keyframe_bundle_arrives_whole(run):
@@ -219,3 +226,45 @@ def test_trajectory_and_renders_beat_trivial_baselines(run):
     for name in ('trajectory.txt', 'map.ply', 'results.json', 'trajectory.png',
                  'renders.png'):
         assert (run['tmp'] / 'out' / name).is_file(), name
+
+
+def test_map_topics_are_built_only_for_subscribers():
+    """~/path, ~/lines and ~/map_points cost tens of ms on a large map: none without a
+    subscriber, and only the subscribed one with one."""
+    from visualization_msgs.msg import MarkerArray
+
+    from mmdslam_ros.nodes.common import reliable_qos
+
+    class Core:                       # the calls publish_map makes, counted
+        def __init__(self):
+            self.calls = []
+
+        def trajectory(self):
+            self.calls.append('trajectory')
+            return np.array([1.0]), np.eye(4)[None]
+
+        def line_map(self):
+            self.calls.append('line_map')
+            return np.zeros((2, 2, 3))
+
+        def map_points(self):
+            self.calls.append('map_points')
+            return np.zeros((3, 3))
+    got = []
+    with InProcessSlam(TrackerConfig(), MapperConfig(), with_mapper=False) as slam:
+        tn = slam.tracker_node
+        tn.tracker = core = Core()
+        tn.publish_map(1.0)
+        assert core.calls == []
+        probe = slam.create_node('probe')
+        probe.create_subscription(MarkerArray, '/tracker/lines', got.append, reliable_qos(10))
+        end = time.monotonic() + 10.0
+        while tn.pub_lines.get_subscription_count() == 0 and time.monotonic() < end:
+            time.sleep(0.05)
+        tn.publish_map(1.0)
+        assert core.calls == ['line_map']
+        end = time.monotonic() + 10.0
+        while not got and time.monotonic() < end:
+            time.sleep(0.05)
+        tn.tracker = None
+    assert len(got) == 1 and len(got[0].markers[0].points) == 4
