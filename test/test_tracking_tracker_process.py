@@ -69,6 +69,19 @@ def test_the_child_tracks_exactly_as_the_tracker_in_process(seq, frames, in_proc
     assert tracker.proc.wait(timeout=30) == 0
 
 
+def test_a_child_started_early_takes_its_camera_later_and_only_once(seq, frames):
+    tracker = TrackerProcess()                 # as the node does, before any frame
+    try:
+        assert tracker.proc.poll() is None and tracker.camera is None
+        tracker.start(seq.camera, INLINE)
+        assert tracker.input_camera == seq.camera
+        assert tracker.track(frames[0]).state == 'initialised'
+        with pytest.raises(ValueError, match='already'):
+            tracker.start(seq.camera, INLINE)
+    finally:
+        tracker.shutdown()
+
+
 def test_a_rejected_config_raises_as_in_process(seq):
     with pytest.raises(ValueError, match='color_registration'):
         TrackerProcess(seq.camera, TrackerConfig().replace(color_registration='sometimes'))

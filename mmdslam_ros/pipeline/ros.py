@@ -146,7 +146,7 @@ def _tracker_node_values(out_dir: Path) -> dict:
 
 # The live tracker comes first: training takes the CPU it leaves (and all of it once the
 # last frame is tracked), as ORB-SLAM's tracking thread outranks its mapping.
-MAPPER_TRAINING_NICE = 15
+MAPPER_TRAINING_NICE = 10
 
 
 def _torch_threads() -> int:

@@ -58,8 +58,11 @@ class TrackerProcessError(RuntimeError):
 class TrackerProcess:
     """A `Tracker` in a child process: the same calls, the same results."""
 
-    def __init__(self, camera, config, warn_skips: bool = True):
-        """Start the child and create its tracker for `camera` with `config`.
+    def __init__(self, camera=None, config=None, warn_skips: bool = True):
+        """Start the child; with `camera` and `config`, create its tracker (`start`).
+
+        The child imports the tracker as it starts: a caller that starts it early (the
+        node, before its first frame) pays that second of start-up before frames come.
 
         Raises:
             TrackerProcessError: the child could not start or create the tracker.
@@ -86,6 +89,18 @@ class TrackerProcess:
                                         daemon=True)
         self._reader.start()
         self._finalizer = weakref.finalize(self, _stop_child, self.proc)
+        self.input_camera = self.camera = None
+        self.stats: dict = {}
+        if camera is not None:
+            self.start(camera, config, warn_skips)
+
+    def start(self, camera, config, warn_skips: bool = True) -> None:
+        """Create the child's tracker for `camera` images with `config` (once).
+
+        Raises:
+            TrackerProcessError: the child is unusable (it is then stopped).
+            ValueError: the tracker rejected `config` (as `Tracker` does).
+        """
         try:
             self.input_camera, self.camera, self.stats = self._call(
                 'init', (camera, config, warn_skips), START_TIMEOUT_S)
@@ -309,8 +324,10 @@ def serve(pipe_in, pipe_out) -> None:
     """The child's loop: ordered calls on a worker thread, queries here, until EOF."""
     import queue
 
+    from mmdslam_ros.tracking import native
     from mmdslam_ros.tracking.tracker import Tracker
 
+    native.is_available()          # load (or build) the C++ kernels before the first frame
     write_lock = threading.Lock()
     state = {'tracker': None, 'next': None}
     work: queue.Queue = queue.Queue()
@@ -324,6 +341,8 @@ def serve(pipe_in, pipe_out) -> None:
 
     def ordered(op, args):
         tracker = state['tracker']
+        if op == 'init' and tracker is not None:
+            raise ValueError('the tracker process has a tracker already')
         if op == 'init':
             camera, config, warn_skips = args
             tracker = state['tracker'] = Tracker(camera, config)
