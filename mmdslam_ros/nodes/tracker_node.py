@@ -1,7 +1,9 @@
 """The tracker node: RGB-D topics in, poses, maps and keyframe bundles out (DESIGN §4).
 
 Callbacks only pair colour and depth by stamp (`sync.StampSynchronizer`) and queue the
-pair; a worker thread converts the messages, runs the `Tracker` core (paper §III-A) and
+pair; a worker thread converts the messages, runs the `Tracker` core (paper §III-A; in a
+child process, `tracking.tracker_process`, unless `tracker_process` is false, with two
+frames in it so that one is tracked while the other's outputs are published) and
 publishes. The frame queue is bounded (latest wins when the tracker falls behind); every
 problem with the input (wrong encoding, size mismatch, missing camera_info, NaN or
 negative depth, stamps going backwards, dropped frames) is counted, warned about at most
