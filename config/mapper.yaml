@@ -61,7 +61,7 @@ mapper:
     pyramid_warmup: 2                     # iterations per coarse level before the next finer
     pyramid_fine_share: 0.25              # after the warm-up, share of finest-level iterations
     init_scale: 0.5                       # image scale the depth seeds are drawn at
-    keyframe_budget_s: 1.0                # seconds of training owed per keyframe
+    keyframe_budget_s: 1.0                # training seconds (the trainer's CPU) owed per keyframe
     max_lag_keyframes: 8.0                # the mapper is never further behind than this
     refit_move_m: 0.005                   # a correction moving a keyframe more than this
     refit_move_deg: 0.5                   # (or this) re-owes its keyframe budget

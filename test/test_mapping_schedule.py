@@ -92,6 +92,29 @@ def test_train_for_spends_the_keyframe_budget_and_stops(seq):
     assert mapper.train_for(0.05, idle=True) >= 1   # idle time trains anyway
 
 
+def test_time_the_trainer_is_off_the_cpu_is_not_charged_to_the_budget(seq, monkeypatch):
+    """A mapper niced below the live tracker waits for a core; that wait is not training,
+    so it must stay owed (and be trained later) instead of using up the budget."""
+    import time
+
+    from mmdslam_ros.mapping import training
+    mapper = Mapper(MapperConfig(keyframe_budget_s=0.3, max_lag_keyframes=2), device='cpu')
+    mapper.add_keyframe(_kf(seq, 0))
+    step = training.train_step
+
+    def preempted(*args, **kwargs):
+        time.sleep(0.1)            # off the CPU, as when the scheduler runs the tracker
+        return step(*args, **kwargs)
+    monkeypatch.setattr(training, 'train_step', preempted)
+    t0 = time.perf_counter()
+    n = mapper.train_for(0.35)
+    wall = time.perf_counter() - t0
+    st = mapper.stats()
+    assert n >= 3 and wall >= 0.3
+    assert st['budget_spent_s'] < 0.5 * wall and st['budget_left_s'] > 0
+    assert not mapper.budget_done()
+
+
 def test_pyramid_levels_are_half_size_each(seq):
     mapper = Mapper(MapperConfig(train_scale=1.0, pyramid_levels=3), device='cpu')
     mapper.add_keyframe(_kf(seq, 0))

@@ -104,7 +104,7 @@ class MapperConfig:
     # 12.7-13.6 FPS; `mmdslam run` on the 7-Scenes piece: 19.73 / 19.67 dB in 70 / 82 s
     # against 19.70 / 18.70 dB in 65 / 72 s (lambda_shape 0.05 with 8: demo 27.99 / 29.17 /
     # 28.94 / 28.15 dB, 7-Scenes 20.38 / 19.76 / 19.66 / 19.92 dB).
-    keyframe_budget_s: float = 1.0       # seconds of training owed per keyframe
+    keyframe_budget_s: float = 1.0       # training seconds (the trainer's CPU) owed per keyframe
     max_lag_keyframes: float = 8.0       # the mapper is never further behind than this
     refit_move_m: float = 0.005          # a correction moving a keyframe more than this
     refit_move_deg: float = 0.5          # (or this) re-owes its keyframe budget

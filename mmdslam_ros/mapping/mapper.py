@@ -246,7 +246,7 @@ class Mapper:
         if not self.views or len(self.model) == 0:
             return False
         with self._lock:
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.thread_time()
             window = training.window(list(self.views), self.config, self._rng,
                                      self.refine_all_keyframes)
             view = self.views[window[int(self._rng.integers(len(window)))]]
@@ -255,9 +255,10 @@ class Mapper:
                 self.model, self.strategy, self.strategy_state, view, self.iteration,
                 self.config, self._rng, self.lines)
             self.level_iterations[level] += 1
-            dt = time.perf_counter() - t0
-            self._train_time += dt
-            self.budget.spend(dt)
+            self._train_time += time.perf_counter() - t0
+            # The budget is charged this thread's CPU time: time it waits for a core (a
+            # mapper niced below the live tracker) is not training, and stays owed.
+            self.budget.spend(time.thread_time() - cpu0)
         return True
 
     # ----- output -------------------------------------------------------------------

@@ -6,7 +6,8 @@ last frame. Two pure policies, kept apart from the mapper so they can be tested 
 and the one rule (`KeyframeTraining`) by which the plain pipeline and the mapper node
 both decide how much to train (DESIGN §1, "one owner per job"):
 
-- `TrainBudget`: every keyframe grants `per_keyframe_s` seconds of training (wall clock).
+- `TrainBudget`: every keyframe grants `per_keyframe_s` seconds of training (the trainer's
+  CPU time, `Mapper._one_step`).
   Time not yet spent is owed; what is owed never exceeds `max_lag_keyframes` keyframes'
   worth: the excess is dropped (and counted), so the mapper is never more than that many
   keyframes behind and the tail after the last keyframe is at most
@@ -123,7 +124,7 @@ class KeyframeTraining:
 
     One rule for both paths: `pipeline.plain` pays each keyframe's debt at once, the
     mapper node in chunks between its inputs, and `pipeline.ros` waits for the total
-    `iterations_for(keyframes)`. On the wall-clock budget (`keyframe_budget_s` > 0) the
+    `iterations_for(keyframes)`. On the time budget (`keyframe_budget_s` > 0) the
     mapper's own `TrainBudget` holds the account (keyframes and pose corrections grant,
     training spends); otherwise each keyframe owes `iterations_per_keyframe` iterations,
     counted here. The mapper is passed in (any object with `train`, `train_for` and
@@ -141,15 +142,15 @@ class KeyframeTraining:
         self.train_s = 0.0           # wall clock spent training
 
     def iterations_for(self, keyframes: int) -> int:
-        """Return the iterations `keyframes` keyframes owe in all (0 on the wall-clock budget)."""
+        """Return the iterations `keyframes` keyframes owe in all (0 on the time budget)."""
         return self.per_keyframe * int(keyframes)
 
     def keyframe_added(self) -> None:
-        """Book a new keyframe's debt (on the wall-clock budget the mapper books it)."""
+        """Book a new keyframe's debt (on the time budget the mapper books it)."""
         self.owed_iterations += self.per_keyframe
 
     def owed(self, mapper) -> int:
-        """Return the iterations owed, or 1 / 0 on the wall-clock budget (queued keyframes
+        """Return the iterations owed, or 1 / 0 on the time budget (queued keyframes
         and pose corrections count as owed)."""
         if self.timed:
             return 0 if mapper.budget_done() else 1
