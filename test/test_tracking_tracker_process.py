@@ -57,6 +57,10 @@ def test_the_child_tracks_exactly_as_the_tracker_in_process(seq, frames, in_proc
         ref_stamps, ref_poses = ref.trajectory()
         np.testing.assert_array_equal(stamps, ref_stamps)
         np.testing.assert_allclose(poses, ref_poses, atol=1e-9)
+        # The last frames only (what moving map -> odom needs), here and in process.
+        for last in (tracker.trajectory(last=2), ref.trajectory(last=2)):
+            np.testing.assert_array_equal(last[0], ref_stamps[-2:])
+            np.testing.assert_allclose(last[1], ref_poses[-2:], atol=1e-9)
         assert sorted(tracker.keyframe_poses()) == sorted(ref.keyframe_poses())
         np.testing.assert_allclose(tracker.line_map(), ref.line_map(), atol=1e-9)
         np.testing.assert_allclose(tracker.map_points(), ref.map_points(), atol=1e-9)

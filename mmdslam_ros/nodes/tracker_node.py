@@ -307,7 +307,7 @@ class TrackerNode(Node):
             return
         # Two frames in the tracker's process: it starts on this one as soon as it is done
         # with the one before, whose outputs this thread then publishes.
-        with_map = self._map_due_at(len(self._in_flight) + 1) and self._map_wanted()
+        with_map = self._map_due_at(len(self._in_flight) + 1) and any(self._map_listeners())
         pending = self.tracker.submit(frame, next_frame, with_map=with_map)
         self._in_flight.append((frame.stamp, pending, t_in))
         if len(self._in_flight) > 1 or upcoming is None:
@@ -334,12 +334,7 @@ class TrackerNode(Node):
 
     def _map_due_at(self, n: int) -> bool:
         """Whether publishing the n-th frame from now publishes the map (~/path, ...)."""
-        count, due = self._frames_since_map, False
-        for _ in range(n):
-            count += 1
-            due = count >= self.node_cfg.publish_map_every_n
-            count = 0 if due else count
-        return due
+        return (self._frames_since_map + n) % self.node_cfg.publish_map_every_n == 0
 
     def _spawn_core(self) -> None:
         # The core's process starts with the node, so its imports are done before the
@@ -465,14 +460,13 @@ class TrackerNode(Node):
         # stays continuous.
         if self._prev_pose is None:
             return
-        stamps, poses = self.tracker.trajectory()
+        stamps, poses = self.tracker.trajectory(last=2)
         # The frame last published: the last one, or the one before where the tracker's
         # process is a frame further already.
-        last = [i for i in range(len(stamps) - 1, len(stamps) - 3, -1)
-                if i >= 0 and abs(stamps[i] - self._prev_pose[0]) <= 1e-6]
-        if not last:
+        at = np.flatnonzero(np.abs(stamps - self._prev_pose[0]) <= 1e-6)
+        if not len(at):
             return
-        now = poses[last[0]]
+        now = poses[at[-1]]
         before = self._prev_pose[1]
         self.frames.correct(before, now)
         self._prev_pose = (self._prev_pose[0], now)
@@ -539,8 +533,7 @@ class TrackerNode(Node):
         if self.tracker is None:
             return
         self._frames_since_map = 0
-        path, lines, points = (pub.get_subscription_count() > 0
-                               for pub in (self.pub_path, self.pub_lines, self.pub_points))
+        path, lines, points = self._map_listeners()
         if not (path or lines or points):
             return
         fid = self.node_cfg.map_frame
@@ -558,9 +551,10 @@ class TrackerNode(Node):
             self.pub_points.publish(messages.xyz_cloud(
                 self.frames.points_in_map(self.tracker.map_points()), stamp, fid))
 
-    def _map_wanted(self) -> bool:
-        return any(pub.get_subscription_count() > 0
-                   for pub in (self.pub_path, self.pub_lines, self.pub_points))
+    def _map_listeners(self) -> tuple[bool, bool, bool]:
+        """Whether ~/path, ~/lines and ~/map_points each have a subscriber."""
+        return tuple(pub.get_subscription_count() > 0
+                     for pub in (self.pub_path, self.pub_lines, self.pub_points))
 
     def optimize(self) -> dict:
         """Run the tracker's global BA now, then publish the moved keyframes and path.

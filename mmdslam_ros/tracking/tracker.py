@@ -240,11 +240,13 @@ class Tracker:
             ln = self.map.lines
             return np.stack([ln.P[ln.alive], ln.Q[ln.alive]], axis=1).copy()
 
-    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
-        """Return stamps [N] and T_wc [N, 4, 4] of every tracked frame (after BA)."""
+    def trajectory(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Return stamps [N] and T_wc [N, 4, 4] of every tracked frame (after BA), or of
+        the `last` ones only (the cost is per frame returned)."""
+        frames = self._frames if last is None else self._frames[max(0, len(self._frames) - last):]
         with self.map.lock:
-            poses = [self.map.pose_wc(ref) @ rel for _, ref, rel in self._frames]
-        stamps = np.array([s for s, _, _ in self._frames])
+            poses = [self.map.pose_wc(ref) @ rel for _, ref, rel in frames]
+        stamps = np.array([s for s, _, _ in frames])
         return stamps, (np.array(poses) if poses else np.zeros((0, 4, 4)))
 
     # --- tracking ----------------------------------------------------------------------------

@@ -26,6 +26,7 @@ ignores SIGINT (the parent decides when to stop) and exits when its stdin closes
 from __future__ import annotations
 
 import itertools
+import queue
 import signal
 import subprocess
 import sys
@@ -47,8 +48,7 @@ START_TIMEOUT_S = 300.0
 CALL_TIMEOUT_S = 120.0
 OPTIMIZE_TIMEOUT_S = 3600.0
 _ORDERED = ('init', 'track', 'optimize_global', 'close')
-_QUERIES = ('trajectory', 'keyframe_poses', 'map_points', 'line_map', 'line_ids',
-            'pop_pose_corrections')
+_QUERIES = ('trajectory', 'keyframe_poses', 'map_points', 'line_map', 'pop_pose_corrections')
 
 
 class TrackerProcessError(RuntimeError):
@@ -163,8 +163,18 @@ class TrackerProcess:
                 self._kf_poses = poses
             return dict(self._kf_poses)
 
-    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+    def trajectory(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """`Tracker.trajectory`; once the child is gone, the last known trajectory."""
+        if last is not None:
+            with self._lock:
+                got = (self._reply.get('recent') or self._reply.get('trajectory')
+                       if self._in_flight else None)
+            if got is None:
+                got = self._query('trajectory', None, (last,))
+            if got is not None:
+                return got[0][-last:], got[1][-last:]
+            stamps, poses = self.trajectory()
+            return stamps[-last:], poses[-last:]
         got = self._query('trajectory', None)
         with self._lock:
             if got is not None:
@@ -185,10 +195,6 @@ class TrackerProcess:
         """`Tracker.line_map` (none once the child is gone)."""
         return self._query('line_map', np.zeros((0, 2, 3)))
 
-    def line_ids(self) -> np.ndarray:
-        """`Tracker.line_ids` (none once the child is gone)."""
-        return self._query('line_ids', np.zeros(0, dtype=np.int64))
-
     def shutdown(self) -> None:
         """Stop the child process (after `close`, or instead of it)."""
         self._fail('shut down')
@@ -200,16 +206,16 @@ class TrackerProcess:
         return self._failed
 
     # --- plumbing ------------------------------------------------------------------------------
-    def _query(self, op: str, otherwise):
+    def _query(self, op: str, otherwise, args: tuple = ()):
         """The last reply's value while a frame is in the child, else the child's answer;
         `otherwise` once the child is gone."""
         with self._lock:
-            if self._in_flight and op in self._reply:
+            if self._in_flight and op in self._reply and not args:
                 return self._reply[op]
         if self._failed is not None:
             return otherwise
         try:
-            return self._call(op, (), CALL_TIMEOUT_S)
+            return self._call(op, args, CALL_TIMEOUT_S)
         except TrackerProcessError:
             return otherwise
 
@@ -255,7 +261,7 @@ class TrackerProcess:
             self.stats, self.camera = stats, camera
             if extra.get('corrections'):
                 self._corrections = extra['corrections']   # every keyframe: the latest wins
-            self._reply = {k: v for k, v in extra.items() if k in _QUERIES}
+            self._reply = {k: v for k, v in extra.items() if k in _QUERIES or k == 'recent'}
             if 'keyframe_poses' in extra:
                 self._kf_poses = extra['keyframe_poses']
             if 'trajectory' in extra:
@@ -322,8 +328,6 @@ def _stop_child(proc: subprocess.Popen) -> None:
 # --- the child ------------------------------------------------------------------------------
 def serve(pipe_in, pipe_out) -> None:
     """The child's loop: ordered calls on a worker thread, queries here, until EOF."""
-    import queue
-
     from mmdslam_ros.tracking import native
     from mmdslam_ros.tracking.tracker import Tracker
 
@@ -365,10 +369,12 @@ def serve(pipe_in, pipe_out) -> None:
         extra = {'corrections': tracker.pop_pose_corrections()}
         if keyframes or extra['corrections']:
             extra['keyframe_poses'] = tracker.keyframe_poses()
-        if with_map or extra['corrections']:
-            extra['trajectory'] = tracker.trajectory()
         if with_map:
-            extra.update(line_map=tracker.line_map(), map_points=tracker.map_points())
+            extra.update(trajectory=tracker.trajectory(), line_map=tracker.line_map(),
+                         map_points=tracker.map_points())
+        elif extra['corrections']:
+            # What moving map -> odom needs (the frames last published), not all N poses.
+            extra['recent'] = tracker.trajectory(last=2)
         return value, keyframes, dict(tracker.stats), tracker.camera, extra
 
     def worker() -> None:
@@ -394,7 +400,7 @@ def serve(pipe_in, pipe_out) -> None:
             try:
                 if op not in _QUERIES or tracker is None:
                     raise ValueError(f'cannot answer {op!r} now')
-                reply(rid, True, getattr(tracker, op)())
+                reply(rid, True, getattr(tracker, op)(*args))
             except Exception as exc:  # noqa: BLE001
                 reply(rid, False, exc)
     finally:
