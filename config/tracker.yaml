@@ -46,12 +46,13 @@ tracker:
     line_min_valid: 0.6                   # fraction of the segment whose depth must fit the line
     line_fit_tol: 0.02                    # 3D line-fit inlier distance (m at 1 m depth)
     line_edge_gate: true                  # lines across a depth jump: image term only
+    line_descriptor: lbd                  # package LBD (C++); opencv: cv2.line_descriptor
     # --- tracker core (TrackerConfig): MatchingConfig ---
     match_radius_coarse: 15.0             # projection search radius after a motion prediction
     match_radius_fine: 4.0                # projection search radius after the first pose fit
     match_max_hamming: 60                 # largest ORB Hamming distance accepted
     match_ratio: 0.9                      # best / second-best ratio for ORB matches
-    line_max_hamming: 80                  # largest LBD Hamming distance accepted
+    line_max_hamming: 72                  # largest LBD Hamming distance (80 with opencv)
     line_ratio: 0.9                       # best / second-best ratio for LBD matches
     line_max_angle_deg: 10.0              # largest angle between a predicted and detected line
     line_max_dist: 15.0                   # largest distance of a detected line to the prediction

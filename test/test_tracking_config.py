@@ -38,7 +38,7 @@ OLD_NAMES = (
 # Fields added after the grouping.
 NEW_NAMES = ('motion_prior_sigma_m', 'motion_prior_sigma_deg', 'ba_child_nice', 'kf_cull_ratio',
              'kf_cull_observers', 'kf_cull_max_depth', 'loop_min_seed_inliers',
-             'loop_search_radius', 'line_edge_gate')
+             'loop_search_radius', 'line_edge_gate', 'line_descriptor')
 SECTIONS = {'features': tc.FeatureConfig, 'matching': tc.MatchingConfig,
             'tracking': tc.TrackingConfig, 'keyframes': tc.KeyframeConfig, 'ba': tc.BAConfig,
             'loop': tc.LoopConfig, 'dense': tc.DenseConfig}
@@ -50,7 +50,7 @@ def _other_value(value):
         return not value
     if isinstance(value, (int, float)):
         return value + 1
-    return {'off': 'auto', 'gtsam': 'lm'}.get(value, value + 'x')
+    return {'off': 'auto', 'gtsam': 'lm', 'lbd': 'opencv'}.get(value, value + 'x')
 
 
 def _section_of(name):

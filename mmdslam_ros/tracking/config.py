@@ -35,6 +35,9 @@ class FeatureConfig:
     # A segment across which depth jumps by more than depth_edge_jump (an occluding
     # contour) keeps only its image term (eq. 3), as a keypoint on a depth edge does.
     line_edge_gate: bool = True
+    # 'lbd': the package's LBD (tracking/line_descriptor.py, C++); 'opencv': OpenCV's
+    # cv2.line_descriptor (about 6x slower; its descriptors differ, so maps do not mix).
+    line_descriptor: str = 'lbd'
 
 
 @dataclass(frozen=True)
@@ -45,7 +48,7 @@ class MatchingConfig:
     match_radius_fine: float = 4.0      # projection search radius after the first pose fit
     match_max_hamming: int = 60         # largest ORB Hamming distance accepted
     match_ratio: float = 0.9            # best / second-best ratio for ORB matches
-    line_max_hamming: int = 80          # largest LBD Hamming distance accepted
+    line_max_hamming: int = 72          # largest LBD Hamming distance accepted (opencv: 80)
     line_ratio: float = 0.9             # best / second-best ratio for LBD matches
     line_max_angle_deg: float = 10.0    # largest angle between a predicted and detected line
     line_max_dist: float = 15.0         # largest distance of a detected line to the prediction

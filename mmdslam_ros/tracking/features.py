@@ -3,8 +3,9 @@
 Points: ORB on an 8-level pyramid (scale 1.2), spread over a grid of cells, with the
 per-level noise variance sigma^2 = scale^(2 level) that weights eq. 1 and eq. 2.
 Lines: EDLines (`cv2.ximgproc` EdgeDrawing) on the full-resolution image, LBD
-descriptors (`cv2.line_descriptor`), and 3D endpoints fitted robustly to the
-back-projected depth along the segment (the beta(p), beta(q) of eqs. 4-6).
+descriptors (`line_descriptor`; OpenCV's `cv2.line_descriptor` with `line_descriptor:
+opencv`), and 3D endpoints fitted robustly to the back-projected depth along the segment
+(the beta(p), beta(q) of eqs. 4-6).
 """
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ import cv2
 import numpy as np
 
 from mmdslam_ros.camera import Camera
-from mmdslam_ros.tracking import native
+from mmdslam_ros.tracking import line_descriptor, native
 from mmdslam_ros.tracking.config import FeatureConfig
 
 
@@ -202,7 +203,11 @@ class FeatureExtractor:
             params.MinLineLength = int(max(10, config.min_line_length * self.px_scale))
             params.NFAValidation = True
             self._ed.setParams(params)
-            self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
+            if config.line_descriptor == 'opencv':
+                self._lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
+            elif config.line_descriptor != 'lbd':
+                raise ValueError(f"line_descriptor must be 'lbd' or 'opencv', got "
+                                 f"{config.line_descriptor!r}")
         self._worker: ThreadPoolExecutor | None = None  # lines beside ORB (`extract`)
 
     def extract(self, gray: np.ndarray, depth: np.ndarray) -> FrameFeatures:
@@ -265,9 +270,11 @@ class FeatureExtractor:
 
     def describe_segments(self, gray: np.ndarray, seg: np.ndarray) -> tuple:
         """Compute LBD descriptors of segments [M, 4]; return (kept indices [K], desc [K, 32])."""
-        keylines = [_keyline(i, s) for i, s in enumerate(seg)]
-        if not keylines:
+        if len(seg) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        if self.cfg.line_descriptor == 'lbd':
+            return np.arange(len(seg)), line_descriptor.describe(gray, seg)
+        keylines = [_keyline(i, s) for i, s in enumerate(seg)]
         out_lines, desc = self._lbd.compute(gray, keylines)
         if desc is None or len(out_lines) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)

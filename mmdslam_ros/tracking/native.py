@@ -19,7 +19,9 @@ module that calls it (the reference always works, and tests hold the two to each
 - `robust_depth.cpp`: keypoint depths from their windows (reference:
   `features.robust_depth`);
 - `match_projection.cpp`: map points matched to keypoints around their projections, from
-  a grid of keypoint cells (reference: the k-d tree of `matching.match_by_projection`).
+  a grid of keypoint cells (reference: the k-d tree of `matching.match_by_projection`);
+- `line_descriptor.cpp`: the band statistics of the line descriptor (reference:
+  `line_descriptor.band_statistics_reference`).
 
 Set MMDSLAM_TRACKING_CPP=0 to use the references, MMDSLAM_CACHE_DIR to move the build
 cache; without g++ or when the build fails, `is_available()` is False, `why()` says why,
@@ -38,7 +40,7 @@ from mmdslam_ros import cpp_build
 SOURCES = tuple(Path(__file__).with_name('csrc') / name
                 for name in ('normal_equations.cpp', 'match_projection.cpp', 'factors.cpp',
                              'robust_depth.cpp', 'match_lines.cpp', 'line_ransac.cpp',
-                             'pose_fit.cpp'))
+                             'pose_fit.cpp', 'line_descriptor.cpp'))
 HEADERS = (Path(__file__).with_name('csrc') / 'binary_match.h',)
 # No FMA contraction: the kernels then round like the numpy references, term by term.
 FLAGS = ('-O3', '-march=native', '-ffp-contract=off', '-shared', '-fPIC', '-std=c++17')
@@ -75,6 +77,8 @@ def _library():
     lib.line_ransac.argtypes = [_I, _I, _I, _P, _P, _P, _P, _P, ctypes.c_double, _P]
     lib.pose_fit.restype = ctypes.c_int
     lib.pose_fit.argtypes = [_I] + [_P] * 10 + [_I, _I] + [_P] * 5
+    lib.lbd_band_statistics.restype = None
+    lib.lbd_band_statistics.argtypes = [_I, _I, _P, _I, _P, _I, _P]
     lib.ne_schur.restype = ctypes.c_int
     lib.ne_schur.argtypes = [_I, _I, _I] + [_P] * 9
     return lib
@@ -179,6 +183,18 @@ def match_projection(uv_pred, desc_map, radius, uv_feat, desc_feat, k: int, max_
     if n < 0:
         raise ValueError(f'match_projection takes 1 <= k <= 64 candidates, got {k}')
     return q[:n], t[:n], d[:n]
+
+
+def lbd_band_statistics(grad, seg, max_samples: int) -> np.ndarray:
+    """Return the [M, 72] band statistics of segments [M, 4] on int16 gradients [H, W, 2]."""
+    grad = np.ascontiguousarray(grad, dtype=np.int16)
+    if grad.ndim != 3 or grad.shape[2] != 2:
+        raise ValueError(f'lbd_band_statistics takes [H, W, 2] gradients, got {grad.shape}')
+    seg = _f64(seg).reshape(-1, 4)
+    out = np.empty((len(seg), 72))
+    _library().lbd_band_statistics(grad.shape[0], grad.shape[1], _ptr(grad), len(seg),
+                                   _ptr(seg), int(max_samples), _ptr(out))
+    return out
 
 
 def _factor_inputs(poses, pose_idx, landmarks, lm_idx, n):
