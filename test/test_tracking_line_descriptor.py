@@ -100,3 +100,18 @@ def test_no_segments_no_descriptors_and_the_extractor_takes_either_descriptor():
         assert len(lines) > 10 and lines.desc.shape == (len(lines), 32)
     with pytest.raises(ValueError, match="line_descriptor must be 'lbd' or 'opencv'"):
         FeatureExtractor(camera, FeatureConfig(line_descriptor='sift'))
+
+
+def test_the_timing_command_prints_both_descriptors(tmp_path, monkeypatch, capsys):
+    paths = []
+    for seed in (5, 6):
+        img, _ = _scene(seed)
+        paths.append(tmp_path / f'{seed}.png')
+        cv2.imwrite(str(paths[-1]), img)
+    monkeypatch.setattr('sys.argv', ['line_descriptor', *map(str, paths)])
+    ld._main()
+    out = capsys.readouterr().out
+    assert out.startswith('2 images, ') and 'this LBD' in out and 'OpenCV' in out
+    monkeypatch.setattr('sys.argv', ['line_descriptor', str(tmp_path / 'missing.png')])
+    with pytest.raises(SystemExit, match='cannot read'):
+        ld._main()
