@@ -168,6 +168,7 @@ class TrackerNode(Node):
         self.create_timer(1.0, self._check_inputs)
         if cfg.diagnostics_period_s > 0:
             self.create_timer(cfg.diagnostics_period_s, self.publish_diagnostics)
+        self._spare: TrackerProcess | None = None
         self._spawn_core()
         self._worker = threading.Thread(target=self._work, name='tracker-worker', daemon=True)
         self._worker.start()
@@ -337,20 +338,25 @@ class TrackerNode(Node):
         return (self._frames_since_map + n) % self.node_cfg.publish_map_every_n == 0
 
     def _spawn_core(self) -> None:
-        # The core's process starts with the node, so its imports are done before the
+        """Keep a started core process ready for the next tracker (`tracker_process`)."""
+        # It starts with the node (and at a reset), so its imports are done before the
         # first frame (the camera, from camera_info, comes with that frame).
-        self._spare = None
-        if self.node_cfg.tracker_process:
+        if not self.node_cfg.tracker_process:
+            self._drop_spare()
+        elif self._spare is None:
             try:
                 self._spare = TrackerProcess()
             except TrackerProcessError as exc:
                 self.get_logger().warning(f'{exc}; tracking in this process instead')
 
+    def _drop_spare(self) -> None:
+        if self._spare is not None:
+            self._spare.shutdown()
+            self._spare = None
+
     def _new_tracker(self, camera):
         # Skips are reported as node warnings (track_result_warning), not by the core.
         spare, self._spare = self._spare, None
-        if spare is not None and not self.node_cfg.tracker_process:
-            spare.shutdown()                # switched off at a ~/reset
         if self.node_cfg.tracker_process:
             try:
                 core = spare if spare is not None and not spare.failed else TrackerProcess()
@@ -615,8 +621,7 @@ class TrackerNode(Node):
             self._end_tracker()
             self.tracker = None
             self._in_flight.clear()          # the old map's last frames: not published
-            if self._spare is None:
-                self._spawn_core()
+            self._spawn_core()
             self._sent_kf_ids.clear()       # the next tracker numbers keyframes from 0 again
             self.sync.clear()
             self._last_stamp_ns = None
@@ -671,9 +676,7 @@ class TrackerNode(Node):
             self._lock.notify_all()
         self._worker.join(timeout=30.0)
         self._end_tracker()
-        if self._spare is not None:
-            self._spare.shutdown()
-            self._spare = None
+        self._drop_spare()
         return super().destroy_node()
 
     def _end_tracker(self) -> None:

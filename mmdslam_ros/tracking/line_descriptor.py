@@ -50,7 +50,7 @@ def gradients(gray: np.ndarray) -> np.ndarray:
     """Return the gradients [H, W, 2] int16 (x, y) of a uint8 image, smoothed first.
 
     The 5×5 Gaussian (σ 1.1) is the smoothing of an image pyramid's first level; without
-    it sensor noise flips about a third more bits between two views of a segment.
+    it sensor noise flips many more bits between two views of a segment (docs/design.md).
     """
     smooth = cv2.GaussianBlur(gray, (5, 5), 0)
     return cv2.merge([cv2.Sobel(smooth, cv2.CV_16S, 1, 0, ksize=3),
@@ -141,36 +141,36 @@ def describe(gray: np.ndarray, seg: np.ndarray, max_samples: int = MAX_SAMPLES) 
 
 
 def _main() -> None:
-    """Time this descriptor against OpenCV's on the EDLines segments of a few images."""
+    """Time this descriptor against OpenCV's on the segments the tracker keeps of images."""
     import argparse
     import time
     from pathlib import Path
+
+    from mmdslam_ros.camera import Camera
+    from mmdslam_ros.tracking.config import FeatureConfig
+    from mmdslam_ros.tracking.features import FeatureExtractor
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('images', nargs='+', type=Path, help='colour or grey images')
-    parser.add_argument('--max-lines', type=int, default=80)
     args = parser.parse_args()
-    ed = cv2.ximgproc.createEdgeDrawing()
-    params = cv2.ximgproc.EdgeDrawing.Params()
-    params.MinLineLength, params.NFAValidation = 25, True
-    ed.setParams(params)
-    lbd = cv2.line_descriptor.BinaryDescriptor.createBinaryDescriptor()
-    from mmdslam_ros.tracking.features import _keyline
+    extractors: dict = {}
     ours, theirs, count = [], [], []
     for path in args.images:
         gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
         if gray is None:
             raise SystemExit(f'cannot read {path}')
-        ed.detectEdges(gray)
-        seg = ed.detectLines()
-        seg = np.zeros((0, 4)) if seg is None else seg.reshape(-1, 4).astype(np.float64)
-        seg = seg[np.argsort(-np.hypot(*(seg[:, 2:] - seg[:, :2]).T))][:args.max_lines]
+        H, W = gray.shape
+        if (H, W) not in extractors:     # the intrinsics do not matter to the 2D segments
+            camera = Camera(fx=W, fy=W, cx=W / 2, cy=H / 2, width=W, height=H)
+            extractors[H, W] = [FeatureExtractor(camera, FeatureConfig(line_descriptor=name))
+                                for name in ('lbd', 'opencv')]
+        lbd, opencv = extractors[H, W]
+        seg = lbd.detect_segments(gray)
         t0 = time.perf_counter()
-        describe(gray, seg)
+        lbd.describe_segments(gray, seg)
         t1 = time.perf_counter()
-        lbd.compute(gray, [_keyline(i, s) for i, s in enumerate(seg)])
-        t2 = time.perf_counter()
+        opencv.describe_segments(gray, seg)
         ours.append(t1 - t0)
-        theirs.append(t2 - t1)
+        theirs.append(time.perf_counter() - t1)
         count.append(len(seg))
     print(f'{len(args.images)} images, {np.mean(count):.0f} segments each: this LBD '
           f'{1e3 * np.median(ours):.2f} ms an image, OpenCV {1e3 * np.median(theirs):.2f} ms')

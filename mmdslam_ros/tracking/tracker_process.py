@@ -49,6 +49,7 @@ CALL_TIMEOUT_S = 120.0
 OPTIMIZE_TIMEOUT_S = 3600.0
 _ORDERED = ('init', 'track', 'optimize_global', 'close')
 _QUERIES = ('trajectory', 'keyframe_poses', 'map_points', 'line_map', 'pop_pose_corrections')
+_REPLY_KEYS = _QUERIES + ('recent',)   # what a reply may carry for the queries
 
 
 class TrackerProcessError(RuntimeError):
@@ -166,15 +167,14 @@ class TrackerProcess:
     def trajectory(self, last: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """`Tracker.trajectory`; once the child is gone, the last known trajectory."""
         if last is not None:
+            # While a frame is in the child, the last reply's poses (the recent ones sent
+            # with pose corrections, or the whole trajectory); else ask; once it is gone,
+            # the last known trajectory.
             with self._lock:
-                got = (self._reply.get('recent') or self._reply.get('trajectory')
+                got = ((self._reply.get('recent') or self._reply.get('trajectory'))
                        if self._in_flight else None)
-            if got is None:
-                got = self._query('trajectory', None, (last,))
-            if got is not None:
-                return got[0][-last:], got[1][-last:]
-            stamps, poses = self.trajectory()
-            return stamps[-last:], poses[-last:]
+            got = got or self._query('trajectory', None, (last,)) or self.trajectory()
+            return got[0][-last:], got[1][-last:]
         got = self._query('trajectory', None)
         with self._lock:
             if got is not None:
@@ -261,7 +261,7 @@ class TrackerProcess:
             self.stats, self.camera = stats, camera
             if extra.get('corrections'):
                 self._corrections = extra['corrections']   # every keyframe: the latest wins
-            self._reply = {k: v for k, v in extra.items() if k in _QUERIES or k == 'recent'}
+            self._reply = {k: v for k, v in extra.items() if k in _REPLY_KEYS}
             if 'keyframe_poses' in extra:
                 self._kf_poses = extra['keyframe_poses']
             if 'trajectory' in extra:

@@ -1,13 +1,13 @@
 // The band statistics of the Line Band Descriptor (Zhang & Koch 2013) of image segments;
 // `line_descriptor.band_statistics_reference` is the numpy reference. A segment's support
 // region is BANDS bands of WIDTH rows parallel to it; every row is sampled once a pixel
-// along the segment, at most max_samples times (nearest pixel), each sample's gradient split into its positive and
-// negative parts across (d_perp) and along (d_line) the segment. A row's four sums get the
-// global Gaussian weight of its distance to the segment; band j's statistics are the mean
-// and standard deviation, over the rows of bands j-1, j, j+1 with the local Gaussian weight
-// of their distance to band j's centre, of those four sums. The segment's direction is
-// flipped where the gradient across its centre row points against d_perp, so a segment and
-// its reverse describe alike. C ABI.
+// along the segment, at most max_samples times (nearest pixel), each sample's gradient
+// split into its positive and negative parts across (d_perp) and along (d_line) it. A
+// row's four sums get the global Gaussian weight of its distance to the segment; band j's
+// statistics are the mean and standard deviation, over the rows of bands j-1, j, j+1 with
+// the local Gaussian weight of their distance to band j's centre, of those four sums. The
+// segment's direction is flipped where the gradient across its centre row points against
+// d_perp, so a segment and its reverse describe alike. C ABI.
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
@@ -57,8 +57,8 @@ void row_sums(int64_t H, int64_t W, const int16_t* g, double px, double py,
 extern "C" {
 
 // g [H, W, 2] int16 image gradients (x, y); seg [M, 4] float64 (px, py, qx, qy); rows
-// sampled at min(floor(length) + 1, max_samples) points spread evenly along the segment. Writes
-// out [M, BANDS * 8] float64: per band the 4 means, then the 4 standard deviations
+// sampled at min(floor(length) + 1, max_samples) points spread evenly along the segment.
+// Writes out [M, BANDS * 8] float64: per band the 4 means, then the 4 standard deviations
 // (zeros for a segment shorter than a pixel).
 void lbd_band_statistics(int64_t H, int64_t W, const int16_t* g, int64_t M,
                          const double* seg, int64_t max_samples, double* out) {
