@@ -81,6 +81,7 @@ tracker:
     line_omega: 0.05                      # weight of the endpoint term d_P (eq. 6); see config.py
     line_2d_sigma: 0.35                   # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: 0.02                   # std of the 3D line error (m), its information scale
+    line_reliability: false               # weigh each map line by its BA residuals (see config.py)
     local_window: 10                      # keyframes optimised in local BA (and most fixed)
     ba_iterations: 5                      # LM iterations of local BA
     pose_iterations: 3                    # LM iterations per pose-only round
@@ -108,6 +109,8 @@ tracker:
     loop_min_inliers: 40                  # inliers after the guided search that accept a loop
     loop_fuse_radius: 4.0                 # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: true                  # global BA after each corrected loop
+    global_ba_growth: 1.5                 # global BA without a loop once the map grew this much
+    global_ba_min_keyframes: 20           # ... and by at least this many keyframes
     # --- tracker core (TrackerConfig): DenseConfig ---
     dense_gaps: 2                         # ICP edges to the next this many keyframes (0 = off)
     dense_sigma_m: 0.003                  # std of an ICP edge: translation (m)

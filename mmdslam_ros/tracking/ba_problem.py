@@ -44,6 +44,7 @@ class PoseObservations:
     Bq: np.ndarray         # [M, 3]
     prior: tuple | None = None        # (predicted T_cw [4, 4], stds [6]) or None: no prior
     occluding: np.ndarray | None = None  # [M] bool: no 3D line term (LineFeatures.occluding)
+    line_scale: np.ndarray | None = None  # [M, 2] information multipliers (line_reliability)
 
     @staticmethod
     def from_points(P_w: np.ndarray, points: PointFeatures, idx: np.ndarray
@@ -54,12 +55,14 @@ class PoseObservations:
                                 z3, z3, np.zeros((0, 4)), z3, z3)
 
     def with_lines(self, L_P: np.ndarray, L_Q: np.ndarray, lines: LineFeatures,
-                   idx: np.ndarray, T_cw: np.ndarray) -> PoseObservations:
-        """Add matched map lines [M, 3]x2 and the frame's segments `idx` [M]."""
+                   idx: np.ndarray, T_cw: np.ndarray, scale: np.ndarray | None = None
+                   ) -> PoseObservations:
+        """Add matched map lines [M, 3]x2 and the frame's segments `idx` [M]; `scale`
+        [M, 2] multiplies their 2D / 3D information (None: 1)."""
         seg, Bp, Bq = orient_observations(L_P, L_Q, lines.seg[idx], lines.P_c[idx],
                                           lines.Q_c[idx], T_cw)
         return PoseObservations(self.P_w, self.uv, self.depth, self.sigma2, L_P, L_Q, seg,
-                                Bp, Bq, self.prior, lines.occluding[idx])
+                                Bp, Bq, self.prior, lines.occluding[idx], scale)
 
     def with_prior(self, T_cw_pred: np.ndarray, sigma_m: float, sigma_deg: float
                    ) -> PoseObservations:
@@ -90,11 +93,21 @@ def orient_observations(L_P, L_Q, seg, Bp, Bq, T_cw) -> tuple:
 
 
 def _line_info(Bp: np.ndarray, Bq: np.ndarray, sigma: float,
-               occluding: np.ndarray | None = None) -> np.ndarray:
-    """Information of the 3D line term: 1/(sigma z)^2, none for an occluding contour."""
+               occluding: np.ndarray | None = None, scale: np.ndarray | None = None
+               ) -> np.ndarray:
+    """Information of the 3D line term: 1/(sigma z)^2 (times `scale` [M]), none for an
+    occluding contour."""
     z = np.maximum(0.5 * (Bp[:, 2] + Bq[:, 2]), 0.1)
     info = 1.0 / (sigma * z) ** 2
+    if scale is not None:
+        info = info * scale
     return info if occluding is None else np.where(occluding, 0.0, info)
+
+
+def _line_2d_info(n: int, sigma: float, scale: np.ndarray | None = None) -> np.ndarray:
+    """Information of the endpoint-to-line term: 1/sigma^2 (times `scale` [M])."""
+    info = np.full(n, 1.0 / sigma ** 2)
+    return info if scale is None else info * scale
 
 
 def point_blocks(cam: Camera, bf: float, depth_sigma: float, pose_idx, uv, depth, sigma2,
@@ -165,11 +178,12 @@ def _point_eval(fn, cam, obs, pose_idx, lm_idx, P_fixed, bf, row_scale=None):
 
 
 def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
-                L_P=None, L_Q=None, occluding=None) -> list[ResidualBlock]:
+                L_P=None, L_Q=None, occluding=None, scale=None) -> list[ResidualBlock]:
     """Return the line 2D (eq. 3) and line 3D (eqs. 4-6) blocks; order: [2d, 3d].
 
     Landmarks of group 1 are [P, Q] rows of 6 values (BA); `L_P`, `L_Q` fix them instead.
     `occluding` [M] bool: observations without the 3D term (zero information).
+    `scale` [M, 2]: multipliers of the 2D / 3D information (`line_reliability`).
     """
     n = len(seg)
     pi = np.asarray(pose_idx) if np.ndim(pose_idx) else np.zeros(n, np.int64)
@@ -209,9 +223,10 @@ def line_blocks(cam: Camera, cfg: BAConfig, pose_idx, seg, Bp, Bq, lm_idx=None,
         return wrap(*factors.line_3d(_pose_rows(poses, pi), P, Q, Bp, Bq, cfg.line_omega))
 
     li = None if lm_idx is None else np.asarray(lm_idx)
-    return [ResidualBlock(eval_2d, pi, np.full(n, 1.0 / cfg.line_2d_sigma ** 2), CHI2_95[2],
+    s2, s3 = (None, None) if scale is None else (scale[:, 0], scale[:, 1])
+    return [ResidualBlock(eval_2d, pi, _line_2d_info(n, cfg.line_2d_sigma, s2), CHI2_95[2],
                           lm_idx=li, group=1, name='line_2d'),
-            ResidualBlock(eval_3d, pi, _line_info(Bp, Bq, cfg.line_3d_sigma, occluding),
+            ResidualBlock(eval_3d, pi, _line_info(Bp, Bq, cfg.line_3d_sigma, occluding, s3),
                           CHI2_95[2], lm_idx=li, group=1, name='line_3d')]
 
 
@@ -233,7 +248,8 @@ def refine_pose(T_cw0: np.ndarray, obs: PoseObservations, cam: Camera, cfg: BACo
         pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, 0, obs.uv, obs.depth,
                                obs.sigma2, P_w=obs.P_w)
         lblocks = (line_blocks(cam, cfg, 0, obs.seg, obs.Bp, obs.Bq, L_P=obs.L_P,
-                               L_Q=obs.L_Q, occluding=obs.occluding) if len(obs.seg) else [])
+                               L_Q=obs.L_Q, occluding=obs.occluding, scale=obs.line_scale)
+                   if len(obs.seg) else [])
         blocks = [b for b in pblocks + lblocks if len(b)]
         if obs.prior is not None:
             blocks.append(_prior_block(obs.prior))
@@ -316,10 +332,12 @@ def pose_fit_blocks(obs: PoseObservations, cfg: BAConfig) -> list:
     if n:
         PQ = np.hstack([obs.L_P, obs.L_Q])
         coeffs = factors.line_coefficients(obs.seg[:, :2], obs.seg[:, 2:])
-        specs.append(('line_2d', PQ, coeffs, None, np.full(n, 1.0 / cfg.line_2d_sigma ** 2),
+        s2, s3 = ((None, None) if obs.line_scale is None
+                  else (obs.line_scale[:, 0], obs.line_scale[:, 1]))
+        specs.append(('line_2d', PQ, coeffs, None, _line_2d_info(n, cfg.line_2d_sigma, s2),
                       np.ones(n, bool), CHI2_95[2]))
         specs.append(('line_3d', PQ, obs.Bp, obs.Bq,
-                      _line_info(obs.Bp, obs.Bq, cfg.line_3d_sigma, obs.occluding),
+                      _line_info(obs.Bp, obs.Bq, cfg.line_3d_sigma, obs.occluding, s3),
                       np.ones(n, bool), CHI2_95[2]))
     if obs.prior is not None:
         T_pred, stds = obs.prior
@@ -343,6 +361,7 @@ class BAObservations:
     ln_Bp: np.ndarray      # [M, 3]
     ln_Bq: np.ndarray      # [M, 3]
     ln_occluding: np.ndarray | None = None   # [M] bool: no 3D term (occluding contour)
+    ln_scale: np.ndarray | None = None       # [M, 2] 2D / 3D information multipliers
 
 
 def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndarray,
@@ -362,7 +381,7 @@ def local_bundle_adjust(poses_cw: np.ndarray, fixed: np.ndarray, points: np.ndar
     pblocks = point_blocks(cam, cfg.bf, cfg.depth_sigma, obs.pt_pose, obs.pt_uv,
                            obs.pt_depth, obs.pt_sigma2, lm_idx=obs.pt_lm)
     lblocks = (line_blocks(cam, cfg, obs.ln_pose, obs.ln_seg, obs.ln_Bp, obs.ln_Bq,
-                           lm_idx=obs.ln_lm, occluding=obs.ln_occluding)
+                           lm_idx=obs.ln_lm, occluding=obs.ln_occluding, scale=obs.ln_scale)
                if len(obs.ln_seg) else [])
     blocks = [b for b in pblocks + lblocks if len(b)]
     groups = [LandmarkGroup(points.reshape(-1, 3)), LandmarkGroup(lines.reshape(-1, 6))]

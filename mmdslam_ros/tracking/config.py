@@ -115,6 +115,8 @@ class BAConfig:
     line_omega: float = 0.05
     line_2d_sigma: float = 0.35         # std of endpoint-to-line distances (px, eq. 3): subpixel
     line_3d_sigma: float = 0.02         # std of the 3D line error (m), its information scale
+    # Weigh each map line by the noise its BA residuals show (tracking/line_reliability.py).
+    line_reliability: bool = False
     local_window: int = 10              # keyframes optimised in local BA (and most fixed)
     ba_iterations: int = 5              # LM iterations of local BA
     pose_iterations: int = 3            # LM iterations per pose-only round
@@ -158,6 +160,12 @@ class LoopConfig:
     loop_min_inliers: int = 40          # inliers after the guided search that accept a loop
     loop_fuse_radius: float = 4.0       # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: bool = True         # global BA after each corrected loop
+    # Global BA without a loop, once the map has grown since the last one (a loop's
+    # included) by this factor and by global_ba_min_keyframes: local BA's window leaves
+    # the rest of the map where it was, and a loop is not found on every revisit. The
+    # geometric schedule keeps its total cost a few times that of the last one (0 = off).
+    global_ba_growth: float = 1.5
+    global_ba_min_keyframes: int = 20
 
 
 @dataclass(frozen=True)

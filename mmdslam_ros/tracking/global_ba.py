@@ -20,7 +20,11 @@ from mmdslam_ros.geometry import se3_inverse, transform_points
 from mmdslam_ros.tracking import ba_process
 from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.landmarks import Map, id_mask
-from mmdslam_ros.tracking.local_mapping import gather_observations, use_child_process
+from mmdslam_ros.tracking.local_mapping import (
+    gather_observations,
+    update_line_noise,
+    use_child_process,
+)
 
 
 def _empty_report(n_kf: int, reason: str) -> dict:
@@ -86,6 +90,8 @@ def global_bundle_adjust(map_: Map, camera: Camera, cfg: BAConfig,
             alive_l = map_.lines.alive[ln_ids]
             map_.lines._cols['P'][ln_ids[alive_l]] = new_lines[alive_l, :3]
             map_.lines._cols['Q'][ln_ids[alive_l]] = new_lines[alive_l, 3:]
+            if cfg.line_reliability:
+                update_line_noise(map_, ln_ids, obs, l_in, res)
         pt_kf, pt_feat, ln_kf, ln_feat = refs
         for pose_i in np.unique(pt_kf[~p_in]):
             kfs[pose_i].point_lm[pt_feat[~p_in & (pt_kf == pose_i)]] = -1

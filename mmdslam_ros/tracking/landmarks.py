@@ -98,6 +98,10 @@ class MapLines(_Table):
         'Q': ((3,), np.float64),         # world endpoint Q
         'length0': ((), np.float64),     # |PQ| when created (m)
         'desc': ((32,), np.uint8),       # LBD descriptor of the creating observation
+        # Variance beyond the configured model of its 2D / 3D terms, in units of it,
+        # estimated from its BA residuals (line_reliability); 0 until measured.
+        'excess_2d': ((), np.float64),
+        'excess_3d': ((), np.float64),
         'found': ((), np.int64),
         'visible': ((), np.int64),
         'n_obs': ((), np.int64),

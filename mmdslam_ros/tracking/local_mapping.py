@@ -23,7 +23,7 @@ import numpy as np
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse, transform_points
-from mmdslam_ros.tracking import ba_process
+from mmdslam_ros.tracking import ba_process, line_reliability
 from mmdslam_ros.tracking.ba_problem import BAObservations, orient_observations
 from mmdslam_ros.tracking.config import BAConfig
 from mmdslam_ros.tracking.keyframe_culling import cull_keyframes
@@ -194,7 +194,7 @@ class LocalMapper:
             lines = np.hstack([self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]])
             obs, refs = gather_observations(self.map, kfs, pt_ids, in_local, ln_ids,
                                             poses_cw, lines)
-        new_poses, new_points, new_lines, p_in, l_in, _ = ba_process.solve(
+        new_poses, new_points, new_lines, p_in, l_in, res = ba_process.solve(
             use_child_process(cfg), poses_cw, fixed, points, lines, obs, self.camera, cfg)
         if not (np.isfinite(new_poses).all() and np.isfinite(new_points).all()):
             warnings.warn(f'local BA at keyframe {kf.id} diverged; results dropped',
@@ -212,6 +212,8 @@ class LocalMapper:
                 alive_l = self.map.lines.alive[ln_ids]
                 self.map.lines._cols['P'][ln_ids[alive_l]] = new_lines[alive_l, :3]
                 self.map.lines._cols['Q'][ln_ids[alive_l]] = new_lines[alive_l, 3:]
+                if cfg.line_reliability:
+                    update_line_noise(self.map, ln_ids, obs, l_in, res)
             # Outlier observations are erased, as ORB-SLAM does after local BA.
             pt_kf, pt_feat, ln_kf, ln_feat = refs
             for pose_i in np.unique(pt_kf[~p_in]):
@@ -225,6 +227,19 @@ class LocalMapper:
 def use_child_process(cfg: BAConfig) -> bool:
     """Whether BA solves go to the child process: threaded local mapping and the switch."""
     return cfg.ba_child_process and cfg.local_mapping_thread
+
+
+def update_line_noise(map_: Map, ln_ids: np.ndarray, obs: BAObservations, l_in: np.ndarray,
+                      res) -> None:
+    """Re-estimate the noise of the BA's lines from its final residuals (caller holds
+    the map lock); the χ² are taken back to the configured model."""
+    chi2 = dict(zip(res.names, res.chi2))
+    if 'line_2d' not in chi2 or len(obs.ln_lm) == 0:
+        return
+    scale = np.ones((len(obs.ln_lm), 2)) if obs.ln_scale is None else obs.ln_scale
+    has_3d = np.ones(len(obs.ln_lm), bool) if obs.ln_occluding is None else ~obs.ln_occluding
+    line_reliability.update_from_ba(map_.lines, ln_ids, obs.ln_lm, chi2['line_2d'] / scale[:, 0],
+                                    chi2['line_3d'] / scale[:, 1], l_in, has_3d)
 
 
 def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.ndarray,
@@ -244,7 +259,7 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
     # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
     # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
     cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
-                            'bq', 'lf', 'occ')}
+                            'bq', 'lf', 'occ', 'sc')}
     in_lns = id_mask(ln_ids, len(map_.lines))
     for k_i, kf in enumerate(kfs):
         feat = np.flatnonzero(in_pts[kf.point_lm])
@@ -268,6 +283,7 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
             cols['bq'].append(bq)
             cols['lf'].append(lf)
             cols['occ'].append(lns.occluding[lf])
+            cols['sc'].append(line_reliability.info_scale(map_.lines, kf.line_lm[lf]))
 
     def cat(name, shape):
         return np.concatenate(cols[name]) if cols[name] else np.zeros(shape)
@@ -275,7 +291,7 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
                          cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
                          cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
                          cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)),
-                         cat('occ', 0).astype(bool))
+                         cat('occ', 0).astype(bool), cat('sc', (0, 2)))
     refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
             cat('lf', 0).astype(np.int64))
     return obs, refs

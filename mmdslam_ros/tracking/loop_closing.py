@@ -103,6 +103,7 @@ class LoopCloser:
         self._forget: list[int] = []                # culled keyframes to drop from the db
         self._forget_lock = threading.Lock()
         self._last_loop_kf = -(1 << 30)
+        self._last_gba_kf = 0                       # keyframe id at the last global BA
         self._queue: queue.Queue = queue.Queue()
         self._thread = None
         if threaded:
@@ -164,7 +165,28 @@ class LoopCloser:
                 continue
             self.counts['loops_accepted'] += 1
             return True
+        if self._global_ba_due(kf.id):
+            if self._global_ba(kf.id)['ok'] and self.publish is not None:
+                self.publish()
         return False
+
+    def _global_ba_due(self, kf_id: int) -> bool:
+        """Whether the map has grown enough since the last global BA to run one without a
+        loop: by `global_ba_growth` times its keyframes then, and `global_ba_min_keyframes`."""
+        cfg = self.cfg
+        return cfg.global_ba_growth > 0 and kf_id >= max(
+            self._last_gba_kf + cfg.global_ba_min_keyframes,
+            cfg.global_ba_growth * self._last_gba_kf)
+
+    def _global_ba(self, kf_id: int) -> dict:
+        """Run global BA over the whole map now (eq. 7) and count it."""
+        with self.global_lock:
+            gba = global_bundle_adjust(self.map, self.camera, self.ba)
+        if gba['ok']:
+            self.counts['global_ba_count'] += 1
+            self.counts['global_ba_ms'] += gba['time_ms']
+        self._last_gba_kf = kf_id
+        return gba
 
     def detect(self, kf: MapKeyframe, bow: dict) -> list[int]:
         """Return candidate keyframe ids that are consistent over recent keyframes."""
@@ -278,13 +300,7 @@ class LoopCloser:
                 self.map.epoch += 1
         if self.publish is not None:
             self.publish()
-        gba = None
-        if cfg.loop_global_ba:
-            with self.global_lock:
-                gba = global_bundle_adjust(self.map, self.camera, self.ba)
-            if gba['ok']:
-                self.counts['global_ba_count'] += 1
-                self.counts['global_ba_ms'] += gba['time_ms']
+        gba = self._global_ba(kf.id) if cfg.loop_global_ba else None
         self._last_loop_kf = kf.id
         self._groups = []
         C = corr[kf.id]

@@ -124,6 +124,7 @@ class BAResult:
     cost_history: list  # cost at the start and after every accepted step (non-increasing)
     n_iterations: int  # LM iterations run
     time_s: float  # wall time of the optimisation
+    names: list = field(default_factory=list)  # per block, its name
 
 
 @dataclass
@@ -787,4 +788,5 @@ def bundle_adjust(poses_cw: np.ndarray, fixed_poses: np.ndarray, landmark_groups
             break
     chi2 = [lin.chi2 for lin in lins]
     inliers = [b.active & (c <= b.chi2_threshold) for b, c in zip(blocks, chi2)]
-    return BAResult(poses, groups, inliers, chi2, history, its, time.perf_counter() - start)
+    return BAResult(poses, groups, inliers, chi2, history, its, time.perf_counter() - start,
+                    [b.name for b in blocks])

@@ -31,7 +31,7 @@ from mmdslam_ros.camera import Camera
 from mmdslam_ros.frame import RGBDFrame
 from mmdslam_ros.geometry import se3_exp, se3_inverse, se3_log, transform_points
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.tracking import native
+from mmdslam_ros.tracking import line_reliability, native
 from mmdslam_ros.tracking.ba_problem import PoseObservations, refine_pose
 from mmdslam_ros.tracking.backend import BackEnd
 from mmdslam_ros.tracking.config import TrackerConfig, TrackingConfig
@@ -567,6 +567,8 @@ class Tracker:
                 ln_ids = self.map.local_lines(kf_ids)
                 L_P, L_Q = self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]
                 L_desc = self.map.lines.desc[ln_ids]
+                L_scale = (line_reliability.info_scale(self.map.lines, ln_ids)
+                           if self.cfg.ba.line_reliability else None)
             else:
                 ln_ids = np.zeros(0, np.int64)
         state = None
@@ -580,7 +582,8 @@ class Tracker:
         # Second pass: with a good pose, a tight radius finds many more correct matches.
         fine = self._match_and_fit(feats, state.T_cw, pt_ids, P_w, P_desc,
                                    cfg.match_radius_fine * self.px,
-                                   lines=(ln_ids, L_P, L_Q, L_desc) if len(ln_ids) else None,
+                                   lines=((ln_ids, L_P, L_Q, L_desc, L_scale) if len(ln_ids)
+                                          else None),
                                    prior=prior)
         state = fine if fine is not None else state
         self._count_visibility(state.T_cw, pt_ids, P_w, state)
@@ -605,9 +608,10 @@ class Tracker:
         obs = PoseObservations.from_points(P_w[qi], feats.points, ti)
         line_q = line_t = np.zeros(0, np.int64)
         if lines is not None:
-            ln_ids, L_P, L_Q, L_desc = lines
+            ln_ids, L_P, L_Q, L_desc, L_scale = lines
             line_q, line_t = self._match_lines(T_cw, L_P, L_Q, L_desc, feats)
-            obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw)
+            obs = obs.with_lines(L_P[line_q], L_Q[line_q], feats.lines, line_t, T_cw,
+                                 None if L_scale is None else L_scale[line_q])
         if prior is not None:
             tcfg = self.cfg.tracking
             T_pred, factor = prior
