@@ -109,7 +109,7 @@ tracker:
     loop_min_inliers: 40                  # inliers after the guided search that accept a loop
     loop_fuse_radius: 4.0                 # search radius (px at 640 wide) when fusing landmarks
     loop_global_ba: true                  # global BA after each corrected loop
-    global_ba_growth: 1.5                 # global BA without a loop once the map grew this much
+    global_ba_growth: 0.0                 # global BA without a loop once the map grew this much (0: off)
     global_ba_min_keyframes: 20           # ... and by at least this many keyframes
     # --- tracker core (TrackerConfig): DenseConfig ---
     dense_gaps: 2                         # ICP edges to the next this many keyframes (0 = off)

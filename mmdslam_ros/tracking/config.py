@@ -163,8 +163,10 @@ class LoopConfig:
     # Global BA without a loop, once the map has grown since the last one (a loop's
     # included) by this factor and by global_ba_min_keyframes: local BA's window leaves
     # the rest of the map where it was, and a loop is not found on every revisit. The
-    # geometric schedule keeps its total cost a few times that of the last one (0 = off).
-    global_ba_growth: float = 1.5
+    # geometric schedule keeps its total cost a few times that of the last one. Off (0):
+    # at 1.5, threaded, loop_room 0.535 -> 0.453 cm but the 7-Scenes piece 39.3 -> 30.9
+    # FPS, p95 43.2 -> 53.6 ms at equal ATE (median of 3, alternating; BENCHMARKS).
+    global_ba_growth: float = 0.0
     global_ba_min_keyframes: int = 20
 
 
