@@ -119,3 +119,4 @@ tracker:
     dense_odometry_sigma_deg: 0.15        # ... rotation (degrees)
     dense_max_step_m: 0.05                # an ICP edge this far from the BA's is dropped (m)
     dense_max_step_deg: 3.0               # ... or this far in rotation (degrees)
+    dense_covis_min: 100                  # covisible keyframe pairs keep the BA's relative pose

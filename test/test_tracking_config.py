@@ -39,7 +39,7 @@ OLD_NAMES = (
 NEW_NAMES = ('motion_prior_sigma_m', 'motion_prior_sigma_deg', 'ba_child_nice', 'kf_cull_ratio',
              'kf_cull_observers', 'kf_cull_max_depth', 'loop_min_seed_inliers',
              'loop_search_radius', 'line_edge_gate', 'line_descriptor', 'line_reliability',
-             'global_ba_growth', 'global_ba_min_keyframes')
+             'global_ba_growth', 'global_ba_min_keyframes', 'dense_covis_min')
 SECTIONS = {'features': tc.FeatureConfig, 'matching': tc.MatchingConfig,
             'tracking': tc.TrackingConfig, 'keyframes': tc.KeyframeConfig, 'ba': tc.BAConfig,
             'loop': tc.LoopConfig, 'dense': tc.DenseConfig}

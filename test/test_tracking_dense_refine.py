@@ -41,9 +41,11 @@ def test_icp_recovers_the_relative_pose_of_two_depth_frames(room):
     assert t1 < 0.003 and r1 < 0.1 and t0 > 3 * t1 and r0 > 4 * r1
 
 
-def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
+@pytest.mark.parametrize('covis_min', [0, CFG.dense.dense_covis_min])
+def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room, covis_min):
     camera, frames = room
-    tracker = Tracker(camera, CFG)
+    cfg = CFG.replace(dense_covis_min=covis_min)
+    tracker = Tracker(camera, cfg)
     with warnings.catch_warnings():
         warnings.simplefilter('ignore')
         for f in frames:
@@ -61,14 +63,18 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room):
     for k in kfs[1:]:                                 # the first keyframe is the gauge
         k.T_wc = k.T_wc @ se3_exp(np.r_[rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
     before = step_errors()
-    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, CFG.dense, CFG.ba)
+    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, cfg.dense, cfg.ba)
     after = step_errors()
     assert report['ok'] and report['edges'] >= len(kfs) and report['rejected'] == 0
     assert report['final_cost'] < report['initial_cost']
-    # Measured: 7.1 mm / 0.41 deg per step after the noise, 4.4 mm / 0.17 deg refined (the
-    # graph trusts the BA's relative poses about as much as ICP, so half of it stays).
-    assert np.median(after[:, 0]) < 0.75 * np.median(before[:, 0])
-    assert np.median(after[:, 1]) < 0.55 * np.median(before[:, 1])
+    # Measured: 7.3 mm / 0.41 deg per step after the noise; refined along the chain alone
+    # 4.5 mm / 0.17 deg (the graph trusts the BA's relative poses about as much as ICP, so
+    # half of it stays), with the covisible pairs' BA relative poses too 6.0 mm / 0.27 deg:
+    # noise drawn per keyframe is in those edges as well, which real BA errors, shared by
+    # neighbouring keyframes, are much less.
+    t_ratio, r_ratio = (0.75, 0.55) if covis_min == 0 else (0.9, 0.75)
+    assert np.median(after[:, 0]) < t_ratio * np.median(before[:, 0])
+    assert np.median(after[:, 1]) < r_ratio * np.median(before[:, 1])
     assert tracker.map.epoch >= 1
 
 
@@ -98,3 +104,37 @@ def test_optimize_global_runs_the_refinement_only_when_switched_on(room):
     common = sorted(set(moved[0]) & set(moved[2]))
     assert len(common) >= 3
     assert max(np.abs(moved[0][i] - moved[2][i]).max() for i in common) > 1e-5
+
+
+def test_covisible_keyframes_keep_their_ba_relative_pose_against_biased_icp(room, monkeypatch):
+    # ICP that disagrees with BA by the same 2 mm on every edge (a surface bias): along the
+    # chain alone the disagreements add up; the BA's relative poses of covisible keyframes
+    # (dense_covis_min) hold keyframes that share a view where BA put them.
+    camera, frames = room
+    tracker = Tracker(camera, CFG)
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        for f in frames:
+            tracker.track(f)
+    tracker.close()
+    bias = se3_exp(np.r_[0.002, 0.0, 0.0, 0.0, 0.0, 0.0])
+    monkeypatch.setattr(dense_refine, 'align', lambda a, b, T_ab: (T_ab @ bias, 5000))
+    ids = sorted(tracker.map.keyframes)
+    start = {i: tracker.map.keyframes[i].T_wc.copy() for i in ids}
+    with tracker.map.lock:
+        covis = tracker.map.shared_points(ids)
+    pairs = [(a, b) for a in range(len(ids)) for b in range(a + 3, len(ids))
+             if covis[a, b] >= CFG.dense.dense_covis_min]
+    assert len(pairs) >= 3
+
+    def drift(min_shared):
+        for i in ids:
+            tracker.map.keyframes[i].T_wc = start[i].copy()
+        cfg = CFG.replace(dense_covis_min=min_shared)
+        report = dense_refine.refine_keyframes(tracker.map, camera, cfg.dense, cfg.ba)
+        assert report['ok'] and (report['covisibility_edges'] > 0) == (min_shared > 0)
+        T = {i: tracker.map.keyframes[i].T_wc for i in ids}
+        return np.mean([_rel_error(se3_inverse(start[ids[a]]) @ start[ids[b]],
+                                   se3_inverse(T[ids[a]]) @ T[ids[b]])[0] for a, b in pairs])
+    chain, essential = drift(0), drift(CFG.dense.dense_covis_min)
+    assert essential < 0.5 * chain

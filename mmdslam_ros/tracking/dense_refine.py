@@ -6,7 +6,8 @@ After global BA (`BackEnd.optimize_global`: the ~/optimize service and the end o
 `mmdslam run`) each keyframe is aligned to its next `dense_gaps` keyframes by
 point-to-plane ICP of its depth onto theirs (projective association, KinectFusion-style),
 and those alignments join the BA's own relative poses in one pose graph over all
-keyframes. Landmarks move with the keyframe that created them, as after a loop, and the
+keyframes: between consecutive keyframes, and between every pair that shares
+`dense_covis_min` map points (ORB-SLAM's essential graph), so a revisit BA tied stays tied. Landmarks move with the keyframe that created them, as after a loop, and the
 mapper's Gaussians with the keyframe that seeded them (`Mapper.update_poses`).
 `dense_gaps` 0 turns it off.
 
@@ -22,6 +23,10 @@ full-resolution normals (noisier) or quarter-resolution surfaces made it worse (
 (1.79). ICP from a start more than about a centimetre off can slide along
 flat walls into a wrong minimum; the gate against the BA's relative pose
 (`dense_max_step_m` / `dense_max_step_deg`) drops only gross failures.
+With the chain alone (`dense_covis_min` 0, before 2026-12-24) the graph held a revisit only
+through the chain, and on loop_room's four laps the refinement undid the global BA's work:
+deterministic, lines on / off, loop_room seed 0 0.268 / 0.331 cm after the global BA and
+0.539 / 0.458 after the refinement; with the covisible pairs 0.234 / 0.292 (BENCHMARKS).
 """
 from __future__ import annotations
 
@@ -30,6 +35,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse
@@ -164,13 +170,18 @@ def align(target: Surface, source: Surface, T_ts: np.ndarray, sigma: float = 0.0
     return se3_inverse(T_ct), n
 
 
-def _gather(map_: Map) -> tuple:
+def _gather(map_: Map, min_shared: int) -> tuple:
     with map_.lock:
         ids = sorted(map_.keyframes)
         T = np.array([map_.keyframes[i].T_wc for i in ids])
         depths = [map_.keyframes[i].depth for i in ids]
         n_pts, n_lns = len(map_.points), len(map_.lines)
-    return ids, T, depths, n_pts, n_lns
+        covis = []
+        if min_shared > 0 and len(ids) > 2:
+            shared = scipy.sparse.triu(map_.shared_points(ids), k=2).tocoo()
+            keep = shared.data >= min_shared
+            covis = list(zip(shared.row[keep].tolist(), shared.col[keep].tolist()))
+    return ids, T, depths, n_pts, n_lns, covis
 
 
 def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
@@ -186,7 +197,7 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
         {ok, keyframes, edges, rejected, initial_cost, final_cost, time_ms, message}.
     """
     t0 = time.perf_counter()
-    ids, T, depths, n_pts, n_lns = _gather(map_)
+    ids, T, depths, n_pts, n_lns, covis = _gather(map_, cfg.dense_covis_min)
     report = {'ok': False, 'keyframes': len(ids), 'edges': 0, 'rejected': 0,
               'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': ''}
     if len(ids) < 3 or cfg.dense_gaps < 1:
@@ -217,6 +228,15 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
             Z.append(found[0])
             info.append(icp)
             report['edges'] += 1
+    # The BA's relative poses of strongly covisible keyframes beyond the chain (ORB-SLAM's
+    # essential graph): without them the graph holds a revisit only through the chain, and
+    # the ICP edges' small disagreements add up along it between the laps BA had tied.
+    for a, b in covis:
+        ei.append(a)
+        ej.append(b)
+        Z.append(se3_inverse(T[a]) @ T[b])
+        info.append(odo)
+    report['covisibility_edges'] = len(covis)
     fixed = np.zeros(n, bool)
     fixed[0] = True
     graph = PoseGraph(T, ei, ej, np.array(Z), np.array(info), fixed)

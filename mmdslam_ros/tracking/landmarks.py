@@ -204,6 +204,22 @@ class Map:
         lns = kf.line_lm[kf.line_lm >= 0]
         np.add.at(self.lines._cols['n_obs'], lns, sign)
 
+    def shared_points(self, ids: list[int]):
+        """Return the shared map point counts of keyframes `ids` as a sparse [K, K] matrix
+        (csr; row / column n is ids[n]); the caller holds the lock."""
+        import scipy.sparse
+        rows, cols = [], []
+        for n, i in enumerate(ids):
+            lm = self.keyframes[i].point_lm
+            lm = np.unique(lm[lm >= 0])
+            rows.append(np.full(len(lm), n))
+            cols.append(lm)
+        rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+        cols = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+        M = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)),
+                                    shape=(len(ids), len(self.points)))
+        return (M @ M.T).tocsr()
+
     def covisible(self, kf_id: int, n: int) -> list[int]:
         """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first;
         for a culled keyframe, its live parent's)."""

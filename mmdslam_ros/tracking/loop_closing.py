@@ -53,7 +53,7 @@ from mmdslam_ros.tracking.matching import match_brute_force, match_by_projection
 from mmdslam_ros.tracking.place_recognition import KeyframeDatabase, Vocabulary
 from mmdslam_ros.tracking.pose_graph import PoseGraph, isotropic_info, optimize_pose_graph
 
-_COVIS_EDGE_MIN = 100     # shared points that make a covisibility edge (ORB-SLAM's value)
+COVIS_EDGE_MIN = 100      # shared points that make a covisibility edge (ORB-SLAM's value)
 _FUSE_MAX_HAMMING = 50    # ORB distance accepted when fusing duplicated points
 _FUSE_DEPTH_TOL = 0.05    # relative depth agreement of a fused point with its keypoint
 
@@ -323,18 +323,9 @@ class LoopCloser:
         ei = list(range(len(ids) - 1))
         ej = list(range(1, len(ids)))
         # Covisibility edges: shared point counts of all pairs at once (M Mᵀ).
-        rows, cols = [], []
-        for n, i in enumerate(ids):
-            lm = self.map.keyframes[i].point_lm
-            lm = np.unique(lm[lm >= 0])
-            rows.append(np.full(len(lm), n))
-            cols.append(lm)
-        M = scipy.sparse.csr_matrix((np.ones(sum(len(r) for r in rows)),
-                                     (np.concatenate(rows), np.concatenate(cols))),
-                                    shape=(len(ids), len(self.map.points)))
-        covis = (M @ M.T).tocsr()
+        covis = self.map.shared_points(ids)
         shared = scipy.sparse.triu(covis, k=2).tocoo()
-        strong = shared.data >= _COVIS_EDGE_MIN
+        strong = shared.data >= COVIS_EDGE_MIN
         ei += shared.row[strong].tolist()
         ej += shared.col[strong].tolist()
         Z = [se3_inverse(T[i]) @ T[j] for i, j in zip(ei, ej)]
@@ -347,7 +338,7 @@ class LoopCloser:
         ej.append(index[kf.id])
         Z.append(se3_inverse(T[index[cand]]) @ se3_inverse(T_cw_loop))
         weight.append(float(n_inliers))
-        weight = np.clip(np.array(weight) / _COVIS_EDGE_MIN, 1e-2, 10.0)
+        weight = np.clip(np.array(weight) / COVIS_EDGE_MIN, 1e-2, 10.0)
         fixed = np.zeros(len(ids), bool)
         fixed[0] = True
         fixed[index[cand]] = True
