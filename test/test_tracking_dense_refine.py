@@ -63,7 +63,9 @@ def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room, covis_mi
     for k in kfs[1:]:                                 # the first keyframe is the gauge
         k.T_wc = k.T_wc @ se3_exp(np.r_[rng.normal(0, 0.004, 3), rng.normal(0, 0.004, 3)])
     before = step_errors()
-    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, cfg.dense, cfg.ba)
+    # local_window 0: every covisible pair counts as a revisit (the strictest case).
+    report = dense_refine.refine_keyframes(tracker.map, tracker.camera, cfg.dense,
+                                           cfg.replace(local_window=0).ba)
     after = step_errors()
     assert report['ok'] and report['edges'] >= len(kfs) and report['rejected'] == 0
     assert report['final_cost'] < report['initial_cost']
@@ -109,7 +111,8 @@ def test_optimize_global_runs_the_refinement_only_when_switched_on(room):
 def test_covisible_keyframes_keep_their_ba_relative_pose_against_biased_icp(room, monkeypatch):
     # ICP that disagrees with BA by the same 2 mm on every edge (a surface bias): along the
     # chain alone the disagreements add up; the BA's relative poses of covisible keyframes
-    # (dense_covis_min) hold keyframes that share a view where BA put them.
+    # (dense_covis_min) hold keyframes that share a view, further apart than local BA's
+    # window, where BA put them.
     camera, frames = room
     tracker = Tracker(camera, CFG)
     with warnings.catch_warnings():
@@ -123,14 +126,17 @@ def test_covisible_keyframes_keep_their_ba_relative_pose_against_biased_icp(room
     start = {i: tracker.map.keyframes[i].T_wc.copy() for i in ids}
     with tracker.map.lock:
         covis = tracker.map.shared_points(ids)
-    pairs = [(a, b) for a in range(len(ids)) for b in range(a + 3, len(ids))
+    # Pairs further apart than the local window count as revisits; a short window here
+    # makes this short sequence's covisible pairs such.
+    window = 2
+    pairs = [(a, b) for a in range(len(ids)) for b in range(a + window + 1, len(ids))
              if covis[a, b] >= CFG.dense.dense_covis_min]
     assert len(pairs) >= 3
 
     def drift(min_shared):
         for i in ids:
             tracker.map.keyframes[i].T_wc = start[i].copy()
-        cfg = CFG.replace(dense_covis_min=min_shared)
+        cfg = CFG.replace(dense_covis_min=min_shared, local_window=window)
         report = dense_refine.refine_keyframes(tracker.map, camera, cfg.dense, cfg.ba)
         assert report['ok'] and (report['covisibility_edges'] > 0) == (min_shared > 0)
         T = {i: tracker.map.keyframes[i].T_wc for i in ids}

@@ -187,8 +187,8 @@ class DenseConfig:
     dense_odometry_sigma_deg: float = 0.15  # ... rotation (degrees)
     dense_max_step_m: float = 0.05      # an ICP edge this far from the BA's is dropped (m)
     dense_max_step_deg: float = 3.0     # ... or this far in rotation (degrees)
-    # Keyframe pairs sharing this many map points (beyond the chain) keep the BA's relative
-    # pose in the graph, as ORB-SLAM's essential graph (0: the chain alone).
+    # Keyframe pairs sharing this many map points, further apart than local_window, keep
+    # the BA's relative pose in the graph, as ORB-SLAM's essential graph (0: the chain alone).
     dense_covis_min: int = 100
 
 

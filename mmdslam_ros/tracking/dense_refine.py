@@ -6,9 +6,9 @@ After global BA (`BackEnd.optimize_global`: the ~/optimize service and the end o
 `mmdslam run`) each keyframe is aligned to its next `dense_gaps` keyframes by
 point-to-plane ICP of its depth onto theirs (projective association, KinectFusion-style),
 and those alignments join the BA's own relative poses in one pose graph over all
-keyframes: between consecutive keyframes, and between every pair that shares
-`dense_covis_min` map points (ORB-SLAM's essential graph), so a revisit BA tied stays
-tied. Landmarks move with the keyframe that created them, as after a loop, and the
+keyframes: between consecutive keyframes, and between every pair further apart than
+local BA's window that shares `dense_covis_min` map points (ORB-SLAM's essential graph),
+so a revisit BA tied stays tied. Landmarks move with the keyframe that created them, as after a loop, and the
 mapper's Gaussians with the keyframe that seeded them (`Mapper.update_poses`).
 `dense_gaps` 0 turns it off.
 
@@ -27,7 +27,8 @@ flat walls into a wrong minimum; the gate against the BA's relative pose
 With the chain alone (`dense_covis_min` 0, before 2026-12-24) the graph held a revisit only
 through the chain, and on loop_room's four laps the refinement undid the global BA's work:
 deterministic, lines on / off, loop_room seed 0 0.268 / 0.331 cm after the global BA and
-0.539 / 0.458 after the refinement; with the covisible pairs 0.234 / 0.292 (BENCHMARKS).
+0.539 / 0.458 after the refinement; with every covisible pair 0.234 / 0.292, with the
+revisits only (lines on) 0.227 (BENCHMARKS).
 """
 from __future__ import annotations
 
@@ -199,6 +200,9 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
     """
     t0 = time.perf_counter()
     ids, T, depths, n_pts, n_lns, covis = _gather(map_, cfg.dense_covis_min)
+    # Only revisits: pairs further apart than local BA's window, which ICP and the chain
+    # cannot see; nearer pairs are what the ICP edges refine.
+    covis = [(a, b) for a, b in covis if b - a > ba.local_window]
     report = {'ok': False, 'keyframes': len(ids), 'edges': 0, 'rejected': 0,
               'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': ''}
     if len(ids) < 3 or cfg.dense_gaps < 1:
