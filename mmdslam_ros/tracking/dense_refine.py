@@ -8,8 +8,9 @@ point-to-plane ICP of its depth onto theirs (projective association, KinectFusio
 and those alignments join the BA's own relative poses in one pose graph over all
 keyframes: between consecutive keyframes, and between every pair further apart than
 local BA's window that shares `dense_covis_min` map points (ORB-SLAM's essential graph),
-so a revisit BA tied stays tied. Landmarks move with the keyframe that created them, as after a loop, and the
-mapper's Gaussians with the keyframe that seeded them (`Mapper.update_poses`).
+so a revisit BA tied stays tied. Landmarks move with the keyframe that created them, as
+after a loop, and the mapper's Gaussians with the keyframe that seeded them
+(`Mapper.update_poses`).
 `dense_gaps` 0 turns it off.
 
 Measured with `mmdslam bench tracking --deterministic --final-ba` (300 frames, lines on;
