@@ -19,6 +19,17 @@ def room():
     return seq.camera, [seq[i] for i in range(len(seq))]
 
 
+def _tracked(camera, frames, cfg):
+    """Track `frames` inline with `cfg` and return the closed tracker."""
+    tracker = Tracker(camera, cfg)
+    with warnings.catch_warnings():
+        warnings.simplefilter('ignore')
+        for f in frames:
+            tracker.track(f)
+    tracker.close()
+    return tracker
+
+
 def _rel_error(T_a, T_b):
     d = se3_inverse(T_a) @ T_b
     return np.linalg.norm(d[:3, 3]), rotation_angle_deg(d[:3, :3])[0]
@@ -45,12 +56,7 @@ def test_icp_recovers_the_relative_pose_of_two_depth_frames(room):
 def test_refinement_pulls_perturbed_keyframes_back_to_their_depth(room, covis_min):
     camera, frames = room
     cfg = CFG.replace(dense_covis_min=covis_min)
-    tracker = Tracker(camera, cfg)
-    with warnings.catch_warnings():
-        warnings.simplefilter('ignore')
-        for f in frames:
-            tracker.track(f)
-    tracker.close()
+    tracker = _tracked(camera, frames, cfg)
     kfs = [tracker.map.keyframes[i] for i in sorted(tracker.map.keyframes)]
     assert len(kfs) >= 5
     gt = {round(f.stamp, 6): f.gt_pose for f in frames}
@@ -88,12 +94,7 @@ def test_optimize_global_runs_the_refinement_only_when_switched_on(room):
     assert TrackerConfig().dense.dense_gaps == 2          # on by default (see the config)
     moved = {}
     for gaps in (0, 2):
-        tracker = Tracker(camera, CFG.replace(dense_gaps=gaps))
-        with warnings.catch_warnings():
-            warnings.simplefilter('ignore')
-            for f in frames[:24]:
-                tracker.track(f)
-        tracker.close()
+        tracker = _tracked(camera, frames[:24], CFG.replace(dense_gaps=gaps))
         gba = tracker.optimize_global()
         assert gba['ok']
         dense = gba['dense']
@@ -114,12 +115,7 @@ def test_covisible_keyframes_keep_their_ba_relative_pose_against_biased_icp(room
     # (dense_covis_min) hold keyframes that share a view, further apart than local BA's
     # window, where BA put them.
     camera, frames = room
-    tracker = Tracker(camera, CFG)
-    with warnings.catch_warnings():
-        warnings.simplefilter('ignore')
-        for f in frames:
-            tracker.track(f)
-    tracker.close()
+    tracker = _tracked(camera, frames, CFG)
     bias = se3_exp(np.r_[0.002, 0.0, 0.0, 0.0, 0.0, 0.0])
     monkeypatch.setattr(dense_refine, 'align', lambda a, b, T_ab: (T_ab @ bias, 5000))
     ids = sorted(tracker.map.keyframes)

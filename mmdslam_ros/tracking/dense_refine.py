@@ -38,7 +38,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse
@@ -173,7 +172,7 @@ def align(target: Surface, source: Surface, T_ts: np.ndarray, sigma: float = 0.0
     return se3_inverse(T_ct), n
 
 
-def _gather(map_: Map, min_shared: int) -> tuple:
+def _gather(map_: Map, min_shared: int, min_gap: int) -> tuple:
     with map_.lock:
         ids = sorted(map_.keyframes)
         T = np.array([map_.keyframes[i].T_wc for i in ids])
@@ -181,9 +180,8 @@ def _gather(map_: Map, min_shared: int) -> tuple:
         n_pts, n_lns = len(map_.points), len(map_.lines)
         covis = []
         if min_shared > 0 and len(ids) > 2:
-            shared = scipy.sparse.triu(map_.shared_points(ids), k=2).tocoo()
-            keep = shared.data >= min_shared
-            covis = list(zip(shared.row[keep].tolist(), shared.col[keep].tolist()))
+            rows, cols = map_.strong_pairs(map_.shared_points(ids), min_shared, min_gap)
+            covis = list(zip(rows.tolist(), cols.tolist()))
     return ids, T, depths, n_pts, n_lns, covis
 
 
@@ -200,10 +198,10 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
         {ok, keyframes, edges, rejected, initial_cost, final_cost, time_ms, message}.
     """
     t0 = time.perf_counter()
-    ids, T, depths, n_pts, n_lns, covis = _gather(map_, cfg.dense_covis_min)
     # Only revisits: pairs further apart than local BA's window, which ICP and the chain
     # cannot see; nearer pairs are what the ICP edges refine.
-    covis = [(a, b) for a, b in covis if b - a > ba.local_window]
+    ids, T, depths, n_pts, n_lns, covis = _gather(map_, cfg.dense_covis_min,
+                                                  ba.local_window + 1)
     report = {'ok': False, 'keyframes': len(ids), 'edges': 0, 'rejected': 0,
               'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': ''}
     if len(ids) < 3 or cfg.dense_gaps < 1:

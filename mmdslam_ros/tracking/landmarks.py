@@ -17,6 +17,7 @@ import threading
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import se3_inverse
@@ -207,7 +208,6 @@ class Map:
     def shared_points(self, ids: list[int]):
         """Return the shared map point counts of keyframes `ids` as a sparse [K, K] matrix
         (csr; row / column n is ids[n]); the caller holds the lock."""
-        import scipy.sparse
         rows, cols = [], []
         for n, i in enumerate(ids):
             lm = self.keyframes[i].point_lm
@@ -219,6 +219,14 @@ class Map:
         M = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)),
                                     shape=(len(ids), len(self.points)))
         return (M @ M.T).tocsr()
+
+    @staticmethod
+    def strong_pairs(shared, min_shared: int, min_gap: int) -> tuple:
+        """Return (rows, cols) of the pairs of `shared_points` at least `min_gap` apart
+        that share at least `min_shared` points."""
+        upper = scipy.sparse.triu(shared, k=min_gap).tocoo()
+        keep = upper.data >= min_shared
+        return upper.row[keep], upper.col[keep]
 
     def covisible(self, kf_id: int, n: int) -> list[int]:
         """Return up to `n` keyframe ids sharing most map points with `kf_id` (itself first;

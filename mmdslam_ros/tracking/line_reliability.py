@@ -23,10 +23,12 @@ PRIOR_DOF = 8.0       # degrees of freedom of the median line's variance, as a p
 LINE_DOF = 2.0        # of the 4 parameters of a line, taken off each term's residuals
 
 
-def info_scale(lines, ids: np.ndarray) -> np.ndarray:
-    """Return [M, 2] information multipliers (2D term, 3D term) of map lines `ids`."""
+def info_scale(lines, ids: np.ndarray) -> np.ndarray | None:
+    """Return [M, 2] information multipliers (2D term, 3D term) of map lines `ids`, or
+    None where none of them has an excess (switched off, or not measured yet)."""
     ids = np.asarray(ids, np.int64)
-    return 1.0 / (1.0 + np.column_stack([lines.excess_2d[ids], lines.excess_3d[ids]]))
+    excess = np.column_stack([lines.excess_2d[ids], lines.excess_3d[ids]])
+    return 1.0 / (1.0 + excess) if excess.any() else None
 
 
 def estimate_excess(lm: np.ndarray, n_lines: int, chi2: np.ndarray, used: np.ndarray

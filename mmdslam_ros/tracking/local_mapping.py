@@ -259,7 +259,7 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
     # pt_ids / ln_ids are sorted (np.unique), so searchsorted maps ids to rows;
     # in_pts is id_mask(pt_ids, ...), already built for the fixed keyframes.
     cols = {k: [] for k in ('pp', 'pl', 'uv', 'd', 's2', 'pf', 'lp', 'll', 'seg', 'bp',
-                            'bq', 'lf', 'occ', 'sc')}
+                            'bq', 'lf', 'occ')}
     in_lns = id_mask(ln_ids, len(map_.lines))
     for k_i, kf in enumerate(kfs):
         feat = np.flatnonzero(in_pts[kf.point_lm])
@@ -283,7 +283,6 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
             cols['bq'].append(bq)
             cols['lf'].append(lf)
             cols['occ'].append(lns.occluding[lf])
-            cols['sc'].append(line_reliability.info_scale(map_.lines, kf.line_lm[lf]))
 
     def cat(name, shape):
         return np.concatenate(cols[name]) if cols[name] else np.zeros(shape)
@@ -291,7 +290,8 @@ def gather_observations(map_: Map, kfs: list, pt_ids: np.ndarray, in_pts: np.nda
                          cat('uv', (0, 2)), cat('d', 0), cat('s2', 0),
                          cat('lp', 0).astype(np.int64), cat('ll', 0).astype(np.int64),
                          cat('seg', (0, 4)), cat('bp', (0, 3)), cat('bq', (0, 3)),
-                         cat('occ', 0).astype(bool), cat('sc', (0, 2)))
+                         cat('occ', 0).astype(bool))
+    obs.ln_scale = line_reliability.info_scale(map_.lines, ln_ids[obs.ln_lm])
     refs = (obs.pt_pose, cat('pf', 0).astype(np.int64), obs.ln_pose,
             cat('lf', 0).astype(np.int64))
     return obs, refs

@@ -37,7 +37,6 @@ import warnings
 
 import cv2
 import numpy as np
-import scipy.sparse
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse, transform_points
@@ -324,10 +323,9 @@ class LoopCloser:
         ej = list(range(1, len(ids)))
         # Covisibility edges: shared point counts of all pairs at once (M Mᵀ).
         covis = self.map.shared_points(ids)
-        shared = scipy.sparse.triu(covis, k=2).tocoo()
-        strong = shared.data >= COVIS_EDGE_MIN
-        ei += shared.row[strong].tolist()
-        ej += shared.col[strong].tolist()
+        rows, cols = self.map.strong_pairs(covis, COVIS_EDGE_MIN, 2)
+        ei += rows.tolist()
+        ej += cols.tolist()
         Z = [se3_inverse(T[i]) @ T[j] for i, j in zip(ei, ej)]
         # An edge is as certain as the observations behind it: information grows with the
         # shared points, so the correction lands where the map is weakly tied (there the

@@ -567,8 +567,7 @@ class Tracker:
                 ln_ids = self.map.local_lines(kf_ids)
                 L_P, L_Q = self.map.lines.P[ln_ids], self.map.lines.Q[ln_ids]
                 L_desc = self.map.lines.desc[ln_ids]
-                L_scale = (line_reliability.info_scale(self.map.lines, ln_ids)
-                           if self.cfg.ba.line_reliability else None)
+                L_scale = line_reliability.info_scale(self.map.lines, ln_ids)
             else:
                 ln_ids = np.zeros(0, np.int64)
         state = None
