@@ -16,6 +16,7 @@ mapper:
     torch_threads: 0                      # torch intra-op threads (0 = torch's default; settable)
     training_nice: 0                      # added to the training thread's niceness (and, leading its own session, its autogroup's)
     refine_all_keyframes: false           # train all keyframes alike, not the recent ones (settable)
+    settle: false                         # the map only trains: no density control or conversion (settable)
     map_file: ''                          # PLY ~/load_map reads ('' = output_dir/map.ply)
     diagnostics_period_s: 1.0             # /diagnostics period (s, node clock; 0 = off)
     # --- mapper core (MapperConfig) ---

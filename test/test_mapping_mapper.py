@@ -89,6 +89,30 @@ def _rigid(deg, axis, t):
     return G
 
 
+
+def test_a_settled_map_only_trains(seq):
+    # Mapper.settled (the end of mmdslam run's refinement): the Gaussians stay the same
+    # rows, types and states while training goes on and lowers the loss; unsettled, the
+    # density control edits the map again.
+    cfg = MapperConfig(train_scale=1.0, init_stride=2, densify_interval=20, densify_start=0,
+                       densify_grad_threshold=1e-7, conversion_interval=20, tss_n=1,
+                       tss_min_seen=0)
+    mapper = Mapper(cfg, device='cpu')
+    for i in KEYFRAMES:
+        mapper.add_keyframe(keyframe(seq, i))
+    mapper.train(40)
+    before = mapper.stats()
+    assert before['density']['n_clone'] + before['density']['n_split'] > 0   # it edits
+    mapper.settled = True
+    means = mapper.model.params['means'].detach().clone()
+    out = mapper.train(60)
+    assert out['settled'] is True and out['iterations'] == 100
+    assert out['n_gaussians'] == before['n_gaussians'] and out['counts'] == before['counts']
+    assert out['density'] == before['density']
+    assert not torch.equal(mapper.model.params['means'], means)     # but it trains
+    mapper.settled = False
+    assert mapper.train(20)['n_gaussians'] != before['n_gaussians']
+
 def test_a_pose_correction_moves_the_keyframes_gaussians_with_it(seq):
     # Densification runs (clones, splits, merges), so children must keep their anchor too.
     mapper = Mapper(MapperConfig(train_scale=1.0, init_stride=2, densify_start=10,

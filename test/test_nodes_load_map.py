@@ -219,12 +219,14 @@ def test_torch_threads_can_be_changed_while_the_mapper_trains(nodes):
     assert not node.set_parameters([Parameter('torch_threads', value=-1)])[0].successful
 
 
-def test_refine_all_keyframes_reaches_the_mapper_at_start_and_when_set(nodes):
+@pytest.mark.parametrize('name, attr', [('refine_all_keyframes', 'refine_all_keyframes'),
+                                        ('settle', 'settled')])
+def test_tail_switches_reach_the_mapper_at_start_and_when_set(nodes, name, attr):
     from rclpy.parameter import Parameter
-    node = nodes['make']('mapper_refine', refine_all_keyframes=True)
-    assert node.mapper.refine_all_keyframes is True         # the start-up value
+    node = nodes['make'](f'mapper_{name}', **{name: True})
+    assert getattr(node.mapper, attr) is True         # the start-up value
     for on in (False, True, False):
-        assert node.set_parameters([Parameter('refine_all_keyframes', value=on)])[0].successful
-        assert node.mapper.refine_all_keyframes is on
-        assert node.stats()['mapper']['refine_all_keyframes'] is on
-    assert not node.set_parameters([Parameter('refine_all_keyframes', value=3)])[0].successful
+        assert node.set_parameters([Parameter(name, value=on)])[0].successful
+        assert getattr(node.mapper, attr) is on
+        assert node.stats()['mapper'][attr] is on
+    assert not node.set_parameters([Parameter(name, value=3)])[0].successful

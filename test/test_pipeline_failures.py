@@ -196,6 +196,15 @@ def test_a_negative_refinement_time_is_refused_before_any_work(clean, tmp_path, 
     assert '--refine-s must be >= 0 seconds' in err and 'Traceback' not in err
 
 
+@pytest.mark.parametrize('value', ['-0.1', '1.5', 'nan'])
+def test_a_settle_share_outside_0_1_is_refused_before_any_work(clean, tmp_path, capsys, value):
+    rc = main(['run', str(clean), '--out', str(tmp_path / 'out'), '--no-ros',
+               '--settle-share', value])
+    assert rc == outputs.EXIT_USAGE
+    err = capsys.readouterr().err
+    assert '--settle-share must lie in [0, 1]' in err and 'Traceback' not in err
+
+
 def test_output_folder_is_created_and_probed(tmp_path):
     out = outputs.prepare_output_dir(tmp_path / 'a' / 'b')
     assert out.is_dir() and list(out.iterdir()) == []

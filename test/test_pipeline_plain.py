@@ -35,3 +35,24 @@ def test_refinement_trains_every_keyframe_for_the_given_time_after_the_budget(tm
     assert refined['refine_iterations'] > 0 and refined['refine_s'] >= 1.5
     assert refined['mapper_iterations'] == plain['mapper_iterations']   # the budget alike
     assert refined['psnr_db'] > plain['psnr_db']
+
+
+def test_the_end_of_the_refinement_settles_the_map():
+    # --settle-share: the refinement's last share neither adds nor removes Gaussians.
+    from mmdslam_ros.pipeline.plain import _refine
+
+    class Recorder:
+        refine_all_keyframes = settled = False
+
+        def __init__(self):
+            self.calls = []
+
+        def train_for(self, seconds, idle=False):
+            self.calls.append((round(seconds, 6), self.settled, self.refine_all_keyframes))
+            return 3
+    for share, calls in ((0.0, [(2.0, False, True)]),
+                         (0.25, [(1.5, False, True), (0.5, True, True)]),
+                         (1.0, [(2.0, True, True)])):
+        mapper, timing = Recorder(), {}
+        _refine(mapper, 2.0, timing, share)
+        assert mapper.calls == calls and timing['refine_iterations'] == 3 * len(calls)

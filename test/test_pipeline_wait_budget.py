@@ -25,6 +25,10 @@ class FakeMapper:
     def count(self, name):
         return self.s['counts'].get(name, 0)
 
+    def set_parameters(self, values):
+        self.s.setdefault('set', []).append((time.monotonic(), values))
+        return True
+
 
 def test_a_lost_keyframe_path_is_sent_again_and_the_wait_ends():
     mp = FakeMapper(paths_received=5)      # the tracker sent 6: one never arrived
@@ -64,6 +68,21 @@ def test_the_refinement_waits_its_seconds_while_the_mapper_trains():
     _wait_refine(mp, 0.0, False)
     assert time.monotonic() - t0 < 0.05
 
+
+
+@pytest.mark.parametrize('share', [0.0, 0.5, 1.0])
+def test_the_last_share_of_the_refinement_settles_the_map(share):
+    mp = FakeMapper(paths_received=0)
+    t0 = time.monotonic()
+    _wait_refine(mp, 0.6, False, share)
+    assert 0.6 <= time.monotonic() - t0 < 1.5
+    sets = mp.s.get('set', [])
+    if share == 0:
+        assert sets == []                                  # edits to the end
+        return
+    (t, values), = sets                                    # settled once, on time
+    assert values == {'settle': True}
+    assert 0.6 * (1 - share) <= t - t0 < 0.6 * (1 - share) + 0.1
 
 def test_a_mapper_dying_during_the_refinement_ends_it():
     class Died(Exception):

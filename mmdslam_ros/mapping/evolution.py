@@ -280,6 +280,9 @@ class DefaultStrategy:
     max_gaussians: int = 200000          # never grow beyond this
     seed: int = 0                        # seed of the split sampling
     densify_until: int = 0               # no density control after this iteration (0: never stop)
+    # Set while the map settles (`Mapper.settled`): no density control and no conversion,
+    # whatever the iteration, as in 3DGS's last iterations.
+    frozen: bool = False
 
     def initialize_state(self, scene_extent: float = 1.0) -> dict:
         """Return the running state: gradient accumulators and the scene extent."""
@@ -307,7 +310,7 @@ class DefaultStrategy:
 
     def editing(self, step: int) -> bool:
         """Return whether density control (and conversion) may still edit the map at step."""
-        return self.densify_until <= 0 or step <= self.densify_until
+        return not self.frozen and (self.densify_until <= 0 or step <= self.densify_until)
 
     def _accumulate(self, model: GaussianModel, info, state: dict) -> None:
         n = len(model)

@@ -261,6 +261,22 @@ class Mapper:
             self.budget.spend(time.thread_time() - cpu0)
         return True
 
+    @property
+    def settled(self) -> bool:
+        """True while the map only trains: no density control, no conversion.
+
+        The end of a run's refinement (`mmdslam run --settle-share`) settles the map, as
+        3DGS stops editing its Gaussians before its last iterations: Gaussians cloned or
+        split near the end are never fitted. On the 7-Scenes piece the tail's edits tripled
+        the map for no held-out PSNR (BENCHMARKS.md, System). The mapper node's parameter
+        `settle` sets it.
+        """
+        return self.strategy.frozen
+
+    @settled.setter
+    def settled(self, on: bool) -> None:
+        self.strategy.frozen = bool(on)
+
     # ----- output -------------------------------------------------------------------
     def exposures(self) -> tuple[np.ndarray, np.ndarray]:
         """Return the keyframes' (stamps [K], exposures [K, 2, 3]) in time order.
@@ -351,6 +367,7 @@ class Mapper:
                     'peak_rss_mb': peak_rss_mb(),
                     'iterations_per_level': list(self.level_iterations),
                     'refine_all_keyframes': self.refine_all_keyframes,
+                    'settled': self.settled,
                     'color_model': {'scale': c.scale, 'tx': c.tx, 'ty': c.ty},
                     **self.budget.stats(),
                     'density': {k: v for k, v in self.strategy_state.items()

@@ -14,9 +14,10 @@ at `render_rate_hz`. `~/save_map` writes the PLY; so does shutdown (Ctrl-C loses
 `~/load_map` replaces the Gaussians by a PLY that `~/save_map` wrote (`map_file`) to go on
 training; a file that is not one is refused with the reason and the map is left as it was.
 Bundle timeouts, the render rate and the stats / `/diagnostics` periods follow the node's
-clock, so they honour `use_sim_time`. `torch_threads` and `refine_all_keyframes` may be
-changed at run time (the worker applies them before its next step): once tracking is done,
-`mmdslam run` gives the mapper every core and has it train every keyframe alike.
+clock, so they honour `use_sim_time`. `torch_threads`, `refine_all_keyframes` and `settle`
+may be changed at run time (the worker applies them before its next step): once tracking is
+done, `mmdslam run` gives the mapper every core and has it train every keyframe alike, then
+settle the map.
 """
 from __future__ import annotations
 
@@ -74,6 +75,7 @@ class MapperNode(Node):
             cfg.bundle_timeout_s, warn=lambda m: self.warnings.warn('bundle_dropped', m))
         self.mapper = Mapper(self.mapper_cfg)
         self.mapper.refine_all_keyframes = cfg.refine_all_keyframes
+        self.mapper.settled = cfg.settle
         self.counts = collections.Counter()
         self.training = schedule.KeyframeTraining(self.mapper_cfg)
         self._stamps: dict[int, int] = {}     # keyframe id -> its bundle's stamp (ns)
@@ -186,6 +188,8 @@ class MapperNode(Node):
         if 'refine_all_keyframes' in changes:
             # Read by the worker's next step; a bool needs no hand-over.
             self.mapper.refine_all_keyframes = bool(changes['refine_all_keyframes'])
+        if 'settle' in changes:
+            self.mapper.settled = bool(changes['settle'])
 
     @contextlib.contextmanager
     def _train_access(self):

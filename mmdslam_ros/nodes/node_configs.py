@@ -71,6 +71,9 @@ class MapperNodeConfig:
     training_nice: int = 0
     # For when no new keyframes come; `mmdslam run` sets it once the last frame is tracked.
     refine_all_keyframes: bool = False  # train all keyframes alike, not the recent ones (settable)
+    # No density control or conversion, training only (`Mapper.settled`); `mmdslam run` sets
+    # it for the last part of its refinement.
+    settle: bool = False               # the map only trains, no edits (settable)
     map_file: str = ''                 # PLY ~/load_map reads ('' = output_dir/map.ply)
     diagnostics_period_s: float = 1.0  # /diagnostics period (s, node clock; 0 = off)
 

@@ -78,12 +78,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='after the last frame and the owed training, train the map on '
                         'every keyframe alike for this many more seconds (0: stop at the '
                         f'budget; default {REFINE_S:g})')
+    parser.add_argument('--settle-share', type=float, default=SETTLE_SHARE,
+                        help='the last share of --refine-s trains the map without density '
+                        'control or conversion (0: edits to the end; default '
+                        f'{SETTLE_SHARE:g})')
 
 
 # Seconds of all-keyframe training after the owed budget (MonoGS ends its runs with such a
 # refinement): the live window trains the recent keyframes most. 7-Scenes piece, a tail
 # of 22 s vs 65 s (416 vs 820 iterations): 20.91 vs 22.47 dB, SSIM 0.681 vs 0.707.
 REFINE_S = 30.0
+# Share of that refinement which settles the map: no Gaussian is cloned, split, pruned,
+# merged or converted any more, so the last ones born are fitted before the map is saved
+# (3DGS stops editing halfway through its iterations; `bench mapping --refine` likewise).
+SETTLE_SHARE = 0.5
 
 
 def run(args: argparse.Namespace) -> int:
@@ -117,6 +125,8 @@ def _run(args: argparse.Namespace, out: Path) -> int:
             raise ValueError('--no-mapper applies to --no-ros only')
         if not args.refine_s >= 0:
             raise ValueError(f'--refine-s must be >= 0 seconds, got {args.refine_s}')
+        if not 0 <= args.settle_share <= 1:
+            raise ValueError(f'--settle-share must lie in [0, 1], got {args.settle_share}')
         domain = None if args.no_ros else choose_domain(args.domain_id)
         seq = open_source(args.src, strict=args.strict)
     except (ValueError, FileNotFoundError) as exc:
@@ -125,7 +135,8 @@ def _run(args: argparse.Namespace, out: Path) -> int:
     if args.no_ros:
         res = run_slam(seq, tracker_cfg, mapper_cfg, out, max_frames=args.frames,
                        use_mapper=not args.no_mapper, progress=not args.no_progress,
-                       final_ba=not args.no_final_ba, refine_s=args.refine_s)
+                       final_ba=not args.no_final_ba, refine_s=args.refine_s,
+                       settle_share=args.settle_share)
     else:
         print(f'mmdslam run: DDS domain {domain.id} ({domain.how})', file=sys.stderr)
         t0 = time.perf_counter()
@@ -145,7 +156,8 @@ def _run(args: argparse.Namespace, out: Path) -> int:
                       rate=args.rate, progress=not args.no_progress,
                       final_ba=not args.no_final_ba, timings=timings,
                       autosave_s=args.autosave_s, input_sequence=seq,
-                      domain_id=domain.id, refine_s=args.refine_s)
+                      domain_id=domain.id, refine_s=args.refine_s,
+                      settle_share=args.settle_share)
     print(summary_text(res, out))
     return EXIT_OK      # a run that did not end well raised RunStopped instead
 

@@ -54,7 +54,8 @@ def with_next(items):
 
 def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None = None,
              use_mapper: bool = True, progress: bool = True, device=None,
-             final_ba: bool = True, refine_s: float = 0.0) -> dict:
+             final_ba: bool = True, refine_s: float = 0.0,
+             settle_share: float = 0.0) -> dict:
     """Run tracker and mapper on `sequence` without ROS; write and return the results.
 
     Nothing is lost when the run does not end well (issue 25): trajectory.txt grows as
@@ -75,6 +76,8 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
         device: torch device of the mapper (None: its config decides).
         final_ba: run the tracker's global BA after the last frame.
         refine_s: then train every keyframe alike for this many more seconds.
+        settle_share: the last share of that refinement trains without edits to the map
+            (`Mapper.settled`).
 
     Raises:
         OutputDirError: `out_dir` cannot be written (nothing was done).
@@ -149,7 +152,7 @@ def run_slam(sequence, tracker_cfg, mapper_cfg, out_dir, max_frames: int | None 
                     # re-owed to the moved keyframes (MapperConfig.refit_move_m) is spent here.
                     _train(mapper, training, timing)
                     if refine_s > 0:
-                        _refine(mapper, refine_s, timing)
+                        _refine(mapper, refine_s, timing, settle_share)
                 except Exception as exc:  # noqa: BLE001 - as above
                     mapper, mapper_failure = None, _mapper_failed(exc, None, 'the last frame')
         log.close()
@@ -203,11 +206,17 @@ def _make_mapper(mapper_cfg, device):
     return Mapper(mapper_cfg, device=device)
 
 
-def _refine(mapper, seconds: float, timing: dict) -> None:
-    # No keyframe comes any more: every one alike, for the whole time (the node's tail).
+def _refine(mapper, seconds: float, timing: dict, settle_share: float = 0.0) -> None:
+    # No keyframe comes any more: every one alike, for the whole time (the node's tail);
+    # the last `settle_share` of it without edits to the map (`Mapper.settled`).
     mapper.refine_all_keyframes = True
     t0 = time.perf_counter()
-    timing['refine_iterations'] = mapper.train_for(seconds, idle=True)
+    edit_s = seconds * (1.0 - settle_share)
+    its = mapper.train_for(edit_s, idle=True) if edit_s > 0 else 0
+    if settle_share > 0:
+        mapper.settled = True
+        its += mapper.train_for(seconds - edit_s, idle=True)
+    timing['refine_iterations'] = its
     timing['refine_s'] = time.perf_counter() - t0
 
 

@@ -18,6 +18,7 @@ gives each run a DDS domain of its own, so two runs on one machine never meet.
 """
 from __future__ import annotations
 
+import math
 import os
 import random
 import socket
@@ -158,7 +159,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             sequence=None, rate: float = 1.0, timeout_s: float = 1800.0,
             progress: bool = True, final_ba: bool = True, timings: dict | None = None,
             autosave_s: float = 120.0, input_sequence=None,
-            domain_id: int | None = None, refine_s: float = 0.0) -> dict:
+            domain_id: int | None = None, refine_s: float = 0.0,
+            settle_share: float = 0.0) -> dict:
     """Replay a bag through the tracker here and the mapper node in a child process.
 
     The mapper trains continuously while keyframes arrive (`train_when_idle`); after the
@@ -180,6 +182,8 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
             into results.json); None: `sequence`.
         refine_s: after the owed training, let the mapper train every keyframe alike for
             this many more seconds (0: save at the budget).
+        settle_share: the last share of that refinement settles the map (the mapper
+            node's `settle`: no density control or conversion).
         domain_id: the DDS domain (`choose_domain`), recorded in results.json.
 
     Raises:
@@ -254,7 +258,7 @@ def run_ros(bag_path: str | Path, tracker_cfg, mapper_cfg, out_dir,
                                   'keyframe bundles', stacklevel=2)
                 _wait_budget(mp, training.iterations_for(n_kf), n_paths, end, progress,
                              resend=tn.publish_keyframe_path)
-                _wait_refine(mp, refine_s, progress)
+                _wait_refine(mp, refine_s, progress, settle_share)
                 t_budget = time.perf_counter()
                 ply_path = _save_map(mp)
                 t_done = time.perf_counter()
@@ -437,16 +441,25 @@ def _bundles_settled(stats: dict) -> int:
             + dropped.get('malformed', 0))
 
 
-def _wait_refine(mp, refine_s: float, progress: bool) -> None:
+def _wait_refine(mp, refine_s: float, progress: bool, settle_share: float = 0.0) -> None:
     """Let the mapper train `refine_s` more seconds (it trains when idle, every keyframe
-    alike after the last frame); a mapper that dies meanwhile raises MapperDied."""
+    alike after the last frame), the last `settle_share` of them settled (its `settle`
+    parameter); a mapper that dies meanwhile raises MapperDied."""
     if refine_s <= 0:
         return
     bar = Progress(int(round(refine_s)), 'mapper training (refinement)', 's', progress)
     t0 = time.monotonic()
+    settle_at = refine_s * (1.0 - settle_share) if settle_share > 0 else math.inf
     try:
         while (left := refine_s - (time.monotonic() - t0)) > 0:
-            mp.wait_stats(lambda s: False, min(0.5, left))
+            if time.monotonic() - t0 >= settle_at:
+                settle_at = math.inf
+                if not mp.set_parameters({'settle': True}):
+                    warnings.warn('the mapper did not take settle for the end of its '
+                                  'refinement', stacklevel=2)
+                continue
+            to_settle = max(0.01, settle_at - (time.monotonic() - t0))
+            mp.wait_stats(lambda s: False, min(0.5, left, to_settle))
             bar.update(min(int(refine_s), int(time.monotonic() - t0)))
     finally:
         bar.close()
