@@ -25,6 +25,9 @@ class FakeMapper:
     def count(self, name):
         return self.s['counts'].get(name, 0)
 
+    def stats(self):
+        return self.s
+
     def set_parameters(self, values):
         self.s.setdefault('set', []).append((time.monotonic(), values))
         return True
@@ -52,6 +55,18 @@ def test_nothing_is_resent_while_the_mapper_still_owes_training():
                      resend_after_s=0.2)
     assert sent == []
 
+
+
+def test_a_mapper_that_stops_training_ends_the_wait_with_its_warnings():
+    # Every step failing: the iterations stop while training is owed. The wait ends
+    # after stall_s, not at the run's timeout, and says why.
+    mp = FakeMapper(paths_received=6)
+    mp.s['budget_left'] = 1
+    mp.s['warnings'] = {'mapper_error': 12}
+    t0 = time.monotonic()
+    with pytest.raises(TimeoutError, match=r"stopped training at 10 of 50 .*mapper_error"):
+        _wait_budget(mp, 50, 6, time.monotonic() + 30, False, stall_s=0.5)
+    assert 0.5 <= time.monotonic() - t0 < 3.0
 
 def test_all_paths_taken_needs_no_resend():
     mp = FakeMapper(paths_received=6)

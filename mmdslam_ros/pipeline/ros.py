@@ -466,13 +466,15 @@ def _wait_refine(mp, refine_s: float, progress: bool, settle_share: float = 0.0)
 
 
 def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
-                 resend=None, resend_after_s: float = 3.0) -> int:
+                 resend=None, resend_after_s: float = 3.0, stall_s: float = 60.0) -> int:
     """Wait until the mapper has `budget` iterations and has taken `n_paths` paths.
 
     A reliable keep-last topic can still lose a sample when the reader falls behind (the
     mapper's callbacks wait on a busy training step), and only the latest path matters:
     when all else is done and a path is still missing after `resend_after_s`, the latest
-    path is sent again (`resend()`). Return the number of re-sends.
+    path is sent again (`resend()`). Return the number of re-sends. A mapper whose
+    iterations stop for `stall_s` while it still owes training (every step failing, say)
+    raises TimeoutError at once, naming its warnings, instead of at `end`.
     """
     want = {'paths': n_paths, 'since': None, 'resent': 0}
 
@@ -491,12 +493,21 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
                 want.update(paths=got + 1, since=None, resent=want['resent'] + 1)
         return False
     bar = Progress(budget, 'mapper training (top-up)', 'it', progress)
+    seen = (mp.count('iterations'), time.monotonic())
     try:
         while not mp.wait_stats(done, 0.5):
-            if time.monotonic() > end:
+            now, its = time.monotonic(), mp.count('iterations')
+            if now > end:
                 raise TimeoutError(f'the mapper did not reach {budget} iterations in time '
-                                   f'({mp.count("iterations")} done)')
-            bar.update(min(budget, mp.count('iterations')))
+                                   f'({its} done)')
+            if its != seen[0]:
+                seen = (its, now)
+            elif now - seen[1] > stall_s:
+                warned = (mp.stats() or {}).get('warnings') or {}
+                raise TimeoutError(f'the mapper stopped training at {its} of {budget} '
+                                   f'iterations: none for {stall_s:g} s (its warnings: '
+                                   f'{warned or "none"}; see mapper.log)')
+            bar.update(min(budget, its))
     finally:
         bar.update(min(budget, mp.count('iterations')))
         bar.close()
