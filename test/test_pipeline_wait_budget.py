@@ -110,3 +110,19 @@ def test_a_mapper_dying_during_the_refinement_ends_it():
     with pytest.raises(Died):
         _wait_refine(Dying(0), 30.0, False)
     assert time.monotonic() - t0 < 1.0
+
+
+def test_a_time_budget_top_up_reports_its_iterations_not_a_zero_total(capsys):
+    # keyframe_budget_s: no iteration total. The report counts the top-up's iterations
+    # and the seconds still owed, where it once read "0/0 it".
+    class Training(FakeMapper):
+        def wait_stats(self, predicate, timeout_s):
+            self.s['counts']['iterations'] += 5
+            self.s['budget_left'] = max(0.0, self.s['budget_left'] - 1.0)
+            return predicate(self.s)
+    mp = Training(paths_received=1)
+    mp.s['budget_left'] = 3.0
+    _wait_budget(mp, 0, 1, time.monotonic() + 5, True)
+    err = capsys.readouterr().err
+    assert 'mapper training (top-up): 15 it in' in err and 'owed_s 0.0' in err, err
+    assert '/0 it' not in err

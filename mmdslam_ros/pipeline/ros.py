@@ -492,8 +492,18 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
                 resend()
                 want.update(paths=got + 1, since=None, resent=want['resent'] + 1)
         return False
-    bar = Progress(budget, 'mapper training (top-up)', 'it', progress)
-    seen = (mp.count('iterations'), time.monotonic())
+    # A time budget (keyframe_budget_s) has no iteration total: the bar counts the top-up's
+    # iterations and shows the training seconds still owed.
+    bar = Progress(budget or None, 'mapper training (top-up)', 'it', progress)
+    its0 = mp.count('iterations')
+    seen = (its0, time.monotonic())
+
+    def show(its):
+        if budget:
+            bar.update(min(budget, its))
+        else:
+            owed = (mp.stats() or {}).get('budget_left', 0.0)
+            bar.update(max(0, its - its0), owed_s=f'{max(0.0, float(owed)):.1f}')
     try:
         while not mp.wait_stats(done, 0.5):
             now, its = time.monotonic(), mp.count('iterations')
@@ -507,9 +517,9 @@ def _wait_budget(mp, budget: int, n_paths: int, end: float, progress: bool,
                 raise TimeoutError(f'the mapper stopped training at {its} of {budget} '
                                    f'iterations: none for {stall_s:g} s (its warnings: '
                                    f'{warned or "none"}; see mapper.log)')
-            bar.update(min(budget, its))
+            show(its)
     finally:
-        bar.update(min(budget, mp.count('iterations')))
+        show(mp.count('iterations'))
         bar.close()
     if want['resent']:
         warnings.warn(f'the mapper had not taken every keyframe path; the latest was sent '
