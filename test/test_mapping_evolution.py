@@ -225,11 +225,16 @@ def test_ribbons_and_ovals_stay_weak_until_they_fit_the_stable_shape():
     assert torch.allclose(s[3].sort().values, torch.tensor([0.01, 0.1897, 0.1897]), atol=1e-3)
 
 
-def test_no_density_control_or_conversion_after_densify_until():
+@pytest.mark.parametrize('setting, quiet_steps, edit_step', [
+    ({'densify_until': 10}, (20,), 10),          # 10: the last iteration that may edit
+    ({'frozen': True}, (10, 20, 30), 40),        # Mapper.settled, then thawed
+])
+def test_no_density_control_or_conversion_while_the_map_may_not_change(setting, quiet_steps,
+                                                                       edit_step):
     from types import SimpleNamespace
     m = model_with(torch.zeros(2, 3), [[0.5, 0.02, 0.02], [0.01, 0.01, 0.01]])
     strat = MultiMetaStrategy(densify_interval=10, densify_start=0, conversion_interval=10,
-                              tss_n=1, tss_min_seen=0, grad_threshold=1e-6, densify_until=10)
+                              tss_n=1, tss_min_seen=0, grad_threshold=1e-6, **setting)
     state = strat.initialize_state(1.0)
 
     def info():
@@ -238,31 +243,10 @@ def test_no_density_control_or_conversion_after_densify_until():
         return SimpleNamespace(means2d=means2d, alpha=torch.zeros(8, 8),
                                radii=torch.ones(len(m)))
 
-    strat.step_post_backward(m, info(), state, 20)
-    assert len(m) == 2 and state['n_clone'] == state['n_split'] == state['n_promoted'] == 0
-    assert m.states.tolist() == [WEAK, WEAK]
-    strat.step_post_backward(m, info(), state, 10)     # the last iteration that may edit
-    assert state['n_clone'] + state['n_split'] == 2 and state['n_promoted'] > 0
-
-
-def test_a_frozen_strategy_edits_nothing_until_thawed():
-    # Mapper.settled: no density control or conversion at any iteration while frozen.
-    from types import SimpleNamespace
-    m = model_with(torch.zeros(2, 3), [[0.5, 0.02, 0.02], [0.01, 0.01, 0.01]])
-    strat = MultiMetaStrategy(densify_interval=10, densify_start=0, conversion_interval=10,
-                              tss_n=1, tss_min_seen=0, grad_threshold=1e-6, frozen=True)
-    state = strat.initialize_state(1.0)
-
-    def info():
-        means2d = torch.zeros(len(m), 2, requires_grad=True)
-        means2d.grad = torch.ones(len(m), 2)          # every Gaussian wants densifying
-        return SimpleNamespace(means2d=means2d, alpha=torch.zeros(8, 8),
-                               radii=torch.ones(len(m)))
-
-    for step in (10, 20, 30):
+    for step in quiet_steps:
         strat.step_post_backward(m, info(), state, step)
     assert len(m) == 2 and state['n_clone'] == state['n_split'] == state['n_promoted'] == 0
     assert m.states.tolist() == [WEAK, WEAK]
     strat.frozen = False
-    strat.step_post_backward(m, info(), state, 40)
+    strat.step_post_backward(m, info(), state, edit_step)
     assert state['n_clone'] + state['n_split'] == 2 and state['n_promoted'] > 0

@@ -18,7 +18,6 @@ gives each run a DDS domain of its own, so two runs on one machine never meet.
 """
 from __future__ import annotations
 
-import math
 import os
 import random
 import socket
@@ -449,18 +448,17 @@ def _wait_refine(mp, refine_s: float, progress: bool, settle_share: float = 0.0)
         return
     bar = Progress(int(round(refine_s)), 'mapper training (refinement)', 's', progress)
     t0 = time.monotonic()
-    settle_at = refine_s * (1.0 - settle_share) if settle_share > 0 else math.inf
-    try:
-        while (left := refine_s - (time.monotonic() - t0)) > 0:
-            if time.monotonic() - t0 >= settle_at:
-                settle_at = math.inf
-                if not mp.set_parameters({'settle': True}):
-                    warnings.warn('the mapper did not take settle for the end of its '
-                                  'refinement', stacklevel=2)
-                continue
-            to_settle = max(0.01, settle_at - (time.monotonic() - t0))
-            mp.wait_stats(lambda s: False, min(0.5, left, to_settle))
+
+    def train_until(t_s):
+        while (left := t_s - (time.monotonic() - t0)) > 0:
+            mp.wait_stats(lambda s: False, min(0.5, left))
             bar.update(min(int(refine_s), int(time.monotonic() - t0)))
+    try:
+        train_until(refine_s * (1.0 - settle_share))
+        if settle_share > 0 and not mp.set_parameters({'settle': True}):
+            warnings.warn('the mapper did not take settle for the end of its refinement',
+                          stacklevel=2)
+        train_until(refine_s)
     finally:
         bar.close()
 

@@ -200,8 +200,8 @@ def refine_keyframes(map_: Map, camera: Camera, cfg: DenseConfig, ba: BAConfig,
     t0 = time.perf_counter()
     # Only revisits: pairs further apart than local BA's window, which ICP and the chain
     # cannot see; nearer pairs are what the ICP edges refine.
-    ids, T, depths, n_pts, n_lns, covis = _gather(map_, cfg.dense_covis_min,
-                                                  ba.local_window + 1)
+    ids, T, depths, n_pts, n_lns, covis = _gather(
+        map_, cfg.dense_covis_min if cfg.dense_gaps >= 1 else 0, ba.local_window + 1)
     report = {'ok': False, 'keyframes': len(ids), 'edges': 0, 'rejected': 0,
               'initial_cost': 0.0, 'final_cost': 0.0, 'time_ms': 0.0, 'message': ''}
     if len(ids) < 3 or cfg.dense_gaps < 1:
