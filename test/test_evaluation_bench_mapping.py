@@ -290,7 +290,7 @@ def test_count_marks_record_the_map_over_time_without_changing_training(prepared
     assert mean == history
 
 
-def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(prepared):
+def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(prepared, capsys):
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     args, prep = prepared
@@ -300,6 +300,10 @@ def test_bench_gives_the_same_rows_in_a_worker_pool_as_in_process(prepared):
                              max_tasks_per_child=1) as pool:
         pooled = bm.bench_sequence(args, prep, pool)
     assert [r['row'] for r in serial] == ['3DGS', '+MMGE', '+MMGE+SSO']
+    # Each run says when it ends, serial and pooled: 3 rows x 2 seeds, counted 1..6 twice.
+    done = [ln for ln in capsys.readouterr().out.splitlines() if ' done after ' in ln]
+    assert [ln.split()[1] for ln in done] == [f'{k}/6' for k in range(1, 7)] * 2
+    assert sum('default +MMGE+SSO (tracker) seed 1, PSNR track' in ln for ln in done) == 2
     for a, b in zip(serial, pooled):
         # Equal to float noise: under pytest the pooled runs have differed from the serial
         # ones by ~1e-4 dB since the mapper's commit e2f7dc3 (bit-equal outside pytest).

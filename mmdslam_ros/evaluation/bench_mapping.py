@@ -489,14 +489,29 @@ def bench_sequence(args, prep: Prepared, pool=None) -> list[dict]:
     """
     tasks = task_list(args)
     opts = run_opts(args)
+    t0, finished = time.perf_counter(), 0
+
+    def report(task, res):
+        # A 10 000-iteration table takes an hour or more: say which run ended, and when.
+        nonlocal finished
+        finished += 1
+        print(f"    run {finished}/{len(tasks)} done after {time.perf_counter() - t0:.0f} s: "
+              f"{task[0]} {task[1]} ({task[5]}) seed {task[4]}, PSNR track "
+              f"{res['psnr_track']:.2f}", flush=True)
+        return res
+
     if pool is None:
-        done = [run_task(prep, *t, {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0})
+        done = [report(t, run_task(prep, *t, {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0}))
                 for t in tasks]
     else:
-        futures = [pool.submit(run_task, prep, *t,
-                               {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0})
-                   for t in tasks]
-        done = [f.result() for f in futures]
+        from concurrent.futures import as_completed
+        futures = {pool.submit(run_task, prep, *t,
+                               {**opts, 'keep': 3 if t[4] == tasks[0][4] else 0}): i
+                   for i, t in enumerate(tasks)}
+        done = [None] * len(tasks)
+        for f in as_completed(futures):
+            i = futures[f]
+            done[i] = report(tasks[i], f.result())
     score_in_full_mask(done, tasks)
     results, strips = [], []
     for key in dict.fromkeys((t[0], t[1], t[5]) for t in tasks):
