@@ -336,7 +336,25 @@ def test_bench_run_prints_the_table_and_skips_missing_real_pieces(tmp_path, caps
     res = json.loads((tmp_path / 'o' / 'results.json').read_text())
     assert [r['inputs'] for r in res['mapping']] == ['tracker'] * 3
     assert all(r['n_gaussians'] > 0 and r['peak_rss_mb'] > 0 for r in res['mapping'])
+    # Trained at 0.25, each row is also scored at that resolution, where its Gaussians
+    # were fitted: there it reads higher than at the input resolution.
+    assert out.count('at training res') == 3 and 'psnr_train_res' in out
+    assert all(r['psnr_track_train_res'] > r['psnr_track'] + 0.5 for r in res['mapping'])
     assert (tmp_path / 'o' / 'atlanta_room_11' / 'renders.png').is_file()
+
+
+def test_views_at_scale_resize_images_depth_and_intrinsics_alike(prepared):
+    _, prep = prepared
+    v = prep.views[0]
+    (lo,) = bm.views_at_scale([v], 0.25)
+    h, w = v.color.shape[:2]
+    assert lo.color.shape == (h // 4, w // 4, 3) and lo.depth.shape == (h // 4, w // 4)
+    assert (lo.camera.width, lo.camera.height) == (w // 4, h // 4)
+    assert lo.camera.fx == pytest.approx(v.camera.fx / 4)
+    # Area-averaged colour, nearest depth (no depth mixed across an edge), same poses.
+    assert np.allclose(lo.color.mean((0, 1)), v.color.mean((0, 1)), atol=1.0)
+    assert set(np.unique(lo.depth)) <= set(np.unique(v.depth))
+    assert lo.T_tracked is v.T_tracked and lo.stamp == v.stamp
 
 
 def test_run_outputs_score_renders_at_tracked_and_at_ground_truth_poses(tmp_path):

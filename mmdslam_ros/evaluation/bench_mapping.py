@@ -20,8 +20,11 @@ keyframes, points sampled from depth, the scene's true 3D edges), labelled `orac
 Held-out views are every 5th frame with the keyframes excluded, rendered at the full
 input resolution at the tracked pose (as MonoGS evaluates) and at the ground-truth pose
 aligned into the map frame (`render_eval`); PSNR masks pixels without valid depth, SSIM
-uses the whole image. The last `--refine` iterations run without density control or
-type conversion, so what is scored is an optimised map.
+uses the whole image. A map trained below the input resolution (`--train-scale` < 1) is
+also scored at its training resolution (`psnr_train_res`, tracked pose): the gap between
+the two shows how much of a row's score depends on Gaussians thinner than a training
+pixel. The last `--refine` iterations run without density control or type conversion, so
+what is scored is an optimised map.
 
 Scenes are split: `dev` (the synthetic scenes the package defaults were tuned on) and
 `test` (synthetic layouts and seeds never used for tuning, with Kinect-like noise, plus
@@ -341,6 +344,12 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
     if inputs == 'oracle':
         # Its input poses are ground truth: the pose it "tracked" is the aligned GT one.
         scores.update(psnr_track=scores['psnr_gt'], ssim_track=scores['ssim_gt'])
+    # Trained below the input resolution, a map is also scored at the resolution it saw:
+    # Gaussians thinner than a training pixel render there through the rasteriser's
+    # low-pass dilation but shrink away at the finer scoring resolution.
+    low = (score_views(mapper, views_at_scale(prep.views, cfg.train_scale))
+           if cfg.train_scale < 1 else scores)
+    scores.update(psnr_track_train_res=low['psnr_track'], ssim_track_train_res=low['ssim_track'])
     res = {'sequence': prep.name, 'split': prep.split, 'inputs': inputs, 'preset': preset,
            'row': row, 'seed': seed,
            **{k: v for k, v in scores.items() if k != 'renders'},
@@ -360,6 +369,19 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
         res['renders'] = [(c, g, f'{preset} {row} ({inputs}) {lbl}')
                           for c, g, lbl in scores['renders']]
     return res
+
+
+def views_at_scale(views: list, scale: float) -> list:
+    """The held-out views resized by `scale` (colour area-averaged, depth nearest)."""
+    import cv2
+    out = []
+    for v in views:
+        cam = v.camera.scaled(scale)
+        size = (cam.width, cam.height)
+        out.append(replace(v, camera=cam,
+                           color=cv2.resize(v.color, size, interpolation=cv2.INTER_AREA),
+                           depth=cv2.resize(v.depth, size, interpolation=cv2.INTER_NEAREST)))
+    return out
 
 
 IN_OUT = ('psnr_in', 'psnr_out', 'psnr_all', 'structure_share')
@@ -431,7 +453,8 @@ def mean_over_seeds(runs: list[dict]) -> dict:
         if key in out:
             out[key] = _mean_or_none([r.get(key) for r in runs])
     out['history'] = mean_history(runs)
-    for key in ('psnr_track', 'ssim_track', 'psnr_gt', 'ssim_gt', 'its_per_s', 'param_mb'):
+    for key in ('psnr_track', 'ssim_track', 'psnr_gt', 'ssim_gt', 'psnr_track_train_res',
+                'ssim_track_train_res', 'its_per_s', 'param_mb'):
         out[key] = float(np.mean([r[key] for r in runs]))
     out['n_gaussians'] = int(round(np.mean([r['n_gaussians'] for r in runs])))
     for key in ('counts', 'density'):
@@ -523,6 +546,8 @@ def bench_sequence(args, prep: Prepared, pool=None) -> list[dict]:
         print(f"  {prep.name:22s} {res['preset']:8s} {res['row']:10s} {res['inputs']:7s} "
               f"PSNR track {res['psnr_track']:6.2f} / GT {res['psnr_gt']:6.2f}  "
               f"SSIM {res['ssim_track']:.3f} / {res['ssim_gt']:.3f}  "
+              f"at training res {res['psnr_track_train_res']:6.2f} / "
+              f"{res['ssim_track_train_res']:.3f}  "
               f"{res['its_per_s']:6.1f} it/s  N {res['n_gaussians']:6d}  "
               f"RSS {res['peak_rss_mb']:5.0f} MiB  stable P/L/S "
               f"{c['stable_point']}/{c['stable_line']}/{c['stable_surface']}", flush=True)
@@ -679,8 +704,9 @@ def run(args: argparse.Namespace) -> int:
         if pool is not None:
             pool.shutdown(cancel_futures=True)
     cols = ['sequence', 'split', 'inputs', 'preset', 'row', 'psnr_track', 'ssim_track',
-            'psnr_gt', 'ssim_gt', 'psnr_std', 'psnr_in_full', 'psnr_out_full',
-            'structure_share_full', 'its_per_s', 'n_gaussians', 'peak_rss_mb']
+            'psnr_gt', 'ssim_gt', ('psnr_track_train_res', 'psnr_train_res'), 'psnr_std',
+            'psnr_in_full', 'psnr_out_full', 'structure_share_full', 'its_per_s',
+            'n_gaussians', 'peak_rss_mb']
     print()
     print(format_table(results, cols))
     if args.jobs == 1:
