@@ -373,3 +373,18 @@ def test_run_outputs_score_renders_at_tracked_and_at_ground_truth_poses(tmp_path
     assert res['psnr_db'] > res['psnr_track_db'] + 3.0
     assert res['ssim'] > res['ssim_track']
     assert (tmp_path / 'renders.png').is_file()
+
+
+def test_a_yaml_preset_names_its_maps_by_the_file_stem(prepared, tmp_path):
+    from pathlib import Path
+    _, prep = prepared
+    preset = tmp_path / 'rules' / 'my_rules.yaml'
+    preset.parent.mkdir()
+    preset.write_text('mapper:\n  ros__parameters:\n    tss_n: 3\n')
+    out = tmp_path / 'o'
+    opts = bm.run_opts(parse(TINY + ['--out', str(out)]))
+    res = bm.run_task(prep, str(preset), '3DGS', False, False, 0, 'tracker', opts)
+    # One file beside the others, not folders made of the preset's path.
+    assert sorted(p.relative_to(out) for p in out.rglob('*.ply')) == [
+        Path('atlanta_room_11/map_my_rules_tracker_3DGS_s0.ply')]
+    assert res['preset'] == str(preset) and res['iterations'] == 24

@@ -364,7 +364,9 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
         res['cuda_peak_mb'] = torch.cuda.max_memory_allocated() / 2 ** 20
     if opts.get('out'):
         out = Path(opts['out']) / prep.name.replace('@', '_').replace('+', '_')
-        tag = f"{preset}_{inputs}_{row.strip('+').replace('+', '_')}_s{seed}"
+        # A preset given as a YAML file is named by its stem (its path made folders).
+        name = Path(preset).stem if preset.endswith(('.yaml', '.yml')) else preset
+        tag = f"{name}_{inputs}_{row.strip('+').replace('+', '_')}_s{seed}"
         mapper.save_ply(out / f'map_{tag}.ply')
         res['renders'] = [(c, g, f'{preset} {row} ({inputs}) {lbl}')
                           for c, g, lbl in scores['renders']]
