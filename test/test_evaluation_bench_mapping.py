@@ -244,13 +244,15 @@ def test_oracle_depth_points_lie_on_the_depth(prepared):
 def test_bench_rows_are_the_mean_over_seeds():
     counts = {'weak_point': 4, 'stable_line': 1}
     runs = [{'psnr_track': 30.0 + d, 'ssim_track': 0.9 + d / 100, 'psnr_gt': 31.0 + d,
-             'ssim_gt': 0.9, 'its_per_s': 10.0 * (1 + d), 'n_gaussians': 100 + d,
+             'ssim_gt': 0.9, 'psnr_track_train_res': 33.0 + d, 'ssim_track_train_res': 0.95,
+             'its_per_s': 10.0 * (1 + d), 'n_gaussians': 100 + d,
              'param_mb': 1.0, 'peak_rss_mb': 200.0 + d, 'counts': counts,
              'density': {'n_split': 10 + 2 * d}, 'seed': d, 'row': '3DGS',
              'keyframe_poses': {}} for d in (0, 1)]
     res = bm.mean_over_seeds(runs)
     assert res['psnr_track'] == 30.5 and res['psnr_track_per_seed'] == [30.0, 31.0]
     assert res['psnr_gt'] == 31.5 and res['seeds'] == [0, 1]
+    assert res['psnr_track_train_res'] == 33.5 and res['ssim_track_train_res'] == 0.95
     assert res['psnr_std'] == 0.5 and res['peak_rss_mb'] == 201.0
     assert abs(res['ssim_track'] - 0.905) < 1e-12 and res['its_per_s'] == 15.0
     assert res['density'] == {'n_split': 11} and 'keyframe_poses' not in res
