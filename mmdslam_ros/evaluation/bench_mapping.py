@@ -349,7 +349,9 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
     # low-pass dilation but shrink away at the finer scoring resolution.
     low = (score_views(mapper, views_at_scale(prep.views, cfg.train_scale))
            if cfg.train_scale < 1 else scores)
-    scores.update(psnr_track_train_res=low['psnr_track'], ssim_track_train_res=low['ssim_track'])
+    pose = 'gt' if inputs == 'oracle' else 'track'   # the oracle "tracked" the GT pose
+    scores.update(psnr_track_train_res=low[f'psnr_{pose}'],
+                  ssim_track_train_res=low[f'ssim_{pose}'])
     res = {'sequence': prep.name, 'split': prep.split, 'inputs': inputs, 'preset': preset,
            'row': row, 'seed': seed,
            **{k: v for k, v in scores.items() if k != 'renders'},
