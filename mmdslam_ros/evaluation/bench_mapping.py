@@ -376,15 +376,13 @@ def run_task(prep: Prepared, preset: str, row: str, mmge: bool, sso: bool, seed:
 
 
 def views_at_scale(views: list, scale: float) -> list:
-    """The held-out views resized by `scale` (colour area-averaged, depth nearest)."""
-    import cv2
+    """The held-out views at `scale`, resized as the mapper resizes its training images."""
+    from mmdslam_ros.mapping.views import resize
     out = []
     for v in views:
-        cam = v.camera.scaled(scale)
-        size = (cam.width, cam.height)
-        out.append(replace(v, camera=cam,
-                           color=cv2.resize(v.color, size, interpolation=cv2.INTER_AREA),
-                           depth=cv2.resize(v.depth, size, interpolation=cv2.INTER_NEAREST)))
+        cam, color, depth = resize(v.color, v.depth, v.camera, scale)
+        out.append(replace(v, camera=cam, depth=depth,
+                           color=np.clip(color * 255.0 + 0.5, 0, 255).astype(np.uint8)))
     return out
 
 
