@@ -390,3 +390,12 @@ def test_a_yaml_preset_names_its_maps_by_the_file_stem(prepared, tmp_path):
     assert sorted(p.relative_to(out) for p in out.rglob('*.ply')) == [
         Path('atlanta_room_11/map_my_rules_tracker_3DGS_s0.ply')]
     assert res['preset'] == str(preset) and res['iterations'] == 24
+
+
+def test_rows_option_runs_only_the_named_ablation_rows():
+    tasks = bm.task_list(parse(TINY + ['--rows', 'full', '3dgs', '--seeds', '0', '1']))
+    assert [(t[1], t[4]) for t in tasks] == [('3DGS', 0), ('3DGS', 1), ('+MMGE+SSO', 0),
+                                             ('+MMGE+SSO', 1)]
+    assert [t[1] for t in bm.task_list(parse(TINY))] == ['3DGS', '+MMGE', '+MMGE+SSO']
+    with pytest.raises(SystemExit):
+        parse(TINY + ['--rows', 'sso'])

@@ -11,6 +11,7 @@ they arrive:
 - +MMGE: Multi-Meta evolution on, structural losses off;
 - +MMGE+SSO: the full method.
 
+`--rows` runs a subset of them (`3dgs`, `mmge`, `full`).
 Each row runs under every `--presets` entry: `default` (the package defaults) and
 `paper` (config/presets/paper.yaml: the paper's conversion, promotion, eq. 18 and
 initialisation rules), so the table shows both side by side. With `--oracle` one more
@@ -48,6 +49,8 @@ from mmdslam_ros.keyframe import Keyframe
 from mmdslam_ros.mapping.config import MapperConfig
 
 ROWS = (('3DGS', False, False), ('+MMGE', True, False), ('+MMGE+SSO', True, True))
+# `--rows` names of the rows, in ROWS order.
+ROW_KEYS = ('3dgs', 'mmge', 'full')
 # The synthetic scenes whose views chose the package defaults (mapping/config.py cites
 # bench numbers on them): report nothing but development numbers on these.
 DEV_SCENES = ('atlanta_room@0', 'office_boxes@0')
@@ -489,7 +492,8 @@ def task_list(args) -> list[tuple]:
     """Return the (preset, row, mmge, sso, seed, inputs) runs of one sequence."""
     seeds = list(args.seeds) if args.seeds else [args.seed]
     tasks = [(p, row, mmge, sso, s, 'tracker')
-             for p in args.presets for row, mmge, sso in ROWS for s in seeds]
+             for p in args.presets for key, (row, mmge, sso) in zip(ROW_KEYS, ROWS)
+             if key in args.rows for s in seeds]
     if args.oracle:
         tasks += [(p, ROWS[-1][0], True, True, s, 'oracle') for p in args.presets
                   for s in seeds]
@@ -601,6 +605,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              'every keyframe alike (the tail of `mmdslam run`)')
     parser.add_argument('--presets', nargs='+', default=['default', 'paper'],
                         help="mapper presets side by side: 'default', 'paper' or a YAML file")
+    parser.add_argument('--rows', nargs='+', choices=ROW_KEYS, default=list(ROW_KEYS),
+                        help='ablation rows to run: 3dgs, mmge (+MMGE), full (+MMGE+SSO)')
     parser.add_argument('--oracle', action='store_true',
                         help='add the full method on ground-truth inputs (labelled oracle)')
     parser.add_argument('--points', type=int, default=500,

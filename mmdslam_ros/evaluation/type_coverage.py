@@ -40,7 +40,7 @@ def type_weights(model, camera: Camera, T_wc: np.ndarray, backend: str = 'auto')
         return np.zeros((camera.height, camera.width, 3), np.float32)
     onehot = torch.stack([(model.types == t) for t in TYPE_CHANNELS], 1).to(model.means.dtype)
     out = rasterize(model.means.detach(), model.params['quats'].detach(),
-                    model.effective_scales().detach(), model.opacities().detach(), onehot,
+                    model.render_scales().detach(), model.opacities().detach(), onehot,
                     camera, np.asarray(T_wc, dtype=np.float64), sh_degree=None,
                     background=torch.zeros(3, device=model.device), backend=backend)
     return out.color.cpu().numpy().astype(np.float32)

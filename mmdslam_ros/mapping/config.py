@@ -71,6 +71,10 @@ class MapperConfig:
     prune_opacity: float = 0.005         # prune Gaussians with opacity below this
     prune_scale: float = 0.5             # prune Gaussians larger than this times scene extent
     max_gaussians: int = 200000          # hard cap on the number of Gaussians
+    # 3D low-pass filter (mapping/filter3d.py, Mip-Splatting's 3D smoothing filter): every
+    # scale is drawn as sqrt(s^2 + v (z/f)^2), z/f one finest-level training pixel at the
+    # closest keyframe, v this variance in pixels^2 (Mip-Splatting: 0.2); 0 turns it off.
+    filter_3d: float = 0.0
     # --- optimiser learning rates (Adam) ---
     # 3DGS uses 1.6e-4 for 30k its; our few-hundred-iteration runs need larger steps
     # (+0.5 dB held-out PSNR measured at 600 its).

@@ -246,7 +246,8 @@ def merge_groups(model: GaussianModel, gtype: int, cell: float, max_scale: float
               'tss': rows['tss'].reshape(k, size)[:, 0],
               'ratio_n': n.clamp_min(1.0),
               'seen': torch.zeros(k, dtype=torch.int64, device=s.device),
-              'anchor': rows['anchor'].reshape(k, size)[:, 0]}
+              'anchor': rows['anchor'].reshape(k, size)[:, 0],
+              'filter_var': mean['filter_var']}
     return g, merged
 
 

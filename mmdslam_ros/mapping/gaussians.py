@@ -37,7 +37,7 @@ SH_C0 = 0.28209479177387814
 quat_to_matrix = quat_to_rotmat
 
 PARAM_NAMES = ('means', 'quats', 'log_scales', 'opacity_logits', 'sh_dc', 'sh_rest')
-BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n', 'seen', 'anchor')
+BUFFER_NAMES = ('types', 'states', 'tss', 'ratio_n', 'seen', 'anchor', 'filter_var')
 NO_ANCHOR = -1
 
 
@@ -99,6 +99,8 @@ class GaussianModel:
         anchor: [N] int64 id of the keyframe whose insertion seeded it (children of a
             clone, split or merge keep their parent's), NO_ANCHOR for a loaded map; a
             pose correction of that keyframe moves it rigidly (`transform_anchored`).
+        filter_var: [N] float world variance the 3D low-pass filter adds to each squared
+            scale when rendering (`render_scales`, mapping/filter3d.py); 0 = none.
     """
 
     def __init__(self, sh_degree: int = 0, device: str | torch.device = 'cpu'):
@@ -115,6 +117,7 @@ class GaussianModel:
         self.ratio_n = torch.ones(0, device=self.device)
         self.seen = torch.zeros(0, dtype=torch.int64, device=self.device)
         self.anchor = torch.zeros(0, dtype=torch.int64, device=self.device)
+        self.filter_var = torch.zeros(0, device=self.device)
         self.optimizer: torch.optim.Adam | None = None
         # Bumped by every edit that can reorder rows, so per-row caches know to refresh.
         self.version = 0
@@ -156,6 +159,7 @@ class GaussianModel:
             'ratio_n': torch.ones(n, device=dev),
             'seen': torch.zeros(n, dtype=torch.int64, device=dev),
             'anchor': torch.full((n,), int(anchor), dtype=torch.int64, device=dev),
+            'filter_var': torch.zeros(n, device=dev),
         }
 
     def create_optimizer(self, lrs: dict[str, float]) -> torch.optim.Adam:
@@ -190,6 +194,14 @@ class GaussianModel:
                                torch.where(t == SURFACE, torch.cat([s0, s0 * n, s0 * n], 1),
                                            s0.expand(-1, 3)))
         return torch.where(self.states[rows][:, None] == STABLE, stable_s, s)
+
+    def render_scales(self) -> torch.Tensor:
+        """The scales [N, 3] the rasteriser draws: `effective_scales` through the 3D
+        low-pass filter, sqrt(s^2 + filter_var)."""
+        s = self.effective_scales()
+        if not bool((self.filter_var > 0).any()):
+            return s
+        return torch.sqrt(s * s + self.filter_var[:, None])
 
     def opacities(self) -> torch.Tensor:
         """Opacities [N] in (0, 1)."""

@@ -32,7 +32,7 @@ import torch
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.geometry import rotation_angle_deg, se3_inverse
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.mapping import exposure, ply, schedule, seeding, training
+from mmdslam_ros.mapping import exposure, filter3d, ply, schedule, seeding, training
 from mmdslam_ros.mapping.color_registration import ColorRegistration
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.evolution import strategy_from_config
@@ -91,6 +91,7 @@ class Mapper:
         self.refine_all_keyframes = False
         # Keyframe exposures read from a PLY (a map loaded without its keyframes).
         self._loaded_exposures: tuple[np.ndarray, np.ndarray] | None = None
+        self._filter_key: tuple | None = None
 
     # ----- input --------------------------------------------------------------------
     def add_keyframe(self, kf: Keyframe) -> None:
@@ -251,6 +252,7 @@ class Mapper:
                                      self.refine_all_keyframes)
             view = self.views[window[int(self._rng.integers(len(window)))]]
             self.iteration += 1
+            self._refresh_filter()
             level, self._last = training.train_step(
                 self.model, self.strategy, self.strategy_state, view, self.iteration,
                 self.config, self._rng, self.lines)
@@ -260,6 +262,18 @@ class Mapper:
             # mapper niced below the live tracker) is not training, and stays owed.
             self.budget.spend(time.thread_time() - cpu0)
         return True
+
+    def _refresh_filter(self) -> None:
+        """Recompute the 3D filter's footprints after an edit of the map's rows (new
+        seeds, density control: `model.version`), a new keyframe, and once per densify
+        interval (the means and keyframe poses move)."""
+        if self.config.filter_3d <= 0:
+            return
+        key = (self.model.version, len(self.views),
+               self.iteration // max(1, self.config.densify_interval))
+        if key != self._filter_key:
+            filter3d.refresh(self.model, self.views.values(), self.config.filter_3d)
+            self._filter_key = key
 
     @property
     def settled(self) -> bool:
@@ -335,6 +349,7 @@ class Mapper:
                 z = np.zeros((camera.height, camera.width), np.float32)
                 blank = np.zeros((camera.height, camera.width, 3), np.uint8)
                 return [blank.copy() for _ in stamps], z, z.copy()
+            self._refresh_filter()
             out = training.render_model(self.model, self.color_camera(camera),
                                         np.asarray(T_wc, dtype=np.float64), self.config)
             exposures = [self.exposure_at(s) if s is not None else None for s in stamps]
@@ -384,6 +399,7 @@ class Mapper:
         model, color_model, table = ply.load_map(path, self.device)
         with self._lock:
             self.model = model
+            self._filter_key = None
             self.registration.model = color_model
             self._loaded_exposures = table
             self._make_optimizer(self.scene_extent)

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mmdslam_ros.mapping.gaussians import NO_ANCHOR, STABLE, GaussianModel
+from mmdslam_ros.mapping.gaussians import LINE, NO_ANCHOR, STABLE, SURFACE, GaussianModel
 from mmdslam_ros.registration import ColorModel
 
 COLOR_MODEL_TAG = 'mmdslam_color_model'   # header comment: the map's colour camera
@@ -61,7 +61,18 @@ def save_ply(model: GaussianModel, path: str | Path, comments: tuple[str, ...] =
     for i in range(rest.shape[1]):
         arr[f'f_rest_{i}'] = rest[:, i]
     arr['opacity'] = p['opacity_logits'].numpy()
-    log_s = torch.log(model.effective_scales().detach().cpu()).numpy()
+    # The scales as rendered, the 3D filter baked in, so any 3DGS viewer draws what the
+    # mapper does. A Stable row stays in its one-scale form: the filter keeps a line's
+    # round cross-section and a surface's round disc, and n is re-read from the result.
+    scales = model.render_scales().detach().cpu()
+    log_s = torch.log(scales).numpy()
+    ratio_n = model.ratio_n.detach().cpu().clone()
+    if bool((model.filter_var > 0).any()):
+        stable = (model.states == STABLE).cpu()
+        line = stable & (model.types == LINE).cpu()
+        surface = stable & (model.types == SURFACE).cpu()
+        ratio_n[line] = scales[line, 0] / scales[line, 1]
+        ratio_n[surface] = scales[surface, 1] / scales[surface, 0]
     q = p['quats'] / p['quats'].norm(dim=1, keepdim=True).clamp_min(1e-12)
     for i in range(3):
         arr[f'scale_{i}'] = log_s[:, i]
@@ -70,7 +81,7 @@ def save_ply(model: GaussianModel, path: str | Path, comments: tuple[str, ...] =
     arr['mm_type'] = model.types.cpu().numpy()
     arr['mm_state'] = model.states.cpu().numpy()
     arr['mm_tss'] = model.tss.cpu().numpy()
-    arr['mm_n'] = model.ratio_n.cpu().numpy()
+    arr['mm_n'] = ratio_n.numpy()
     header = ['ply', 'format binary_little_endian 1.0']
     header += [f'comment {c}' for c in comments if c and '\n' not in c]
     header += [f'element vertex {n}']
@@ -196,6 +207,8 @@ def load_ply(path: str | Path, device: str | torch.device = 'cpu') -> GaussianMo
         'seen': torch.zeros(n, dtype=torch.int64),
         # Not saved: a loaded map's keyframes are gone, and new ones reuse their ids.
         'anchor': torch.full((n,), NO_ANCHOR, dtype=torch.int64),
+        # A saved map has its 3D filter baked into its scales (`save_ply`).
+        'filter_var': torch.zeros(n),
     }
     bad = ~torch.isfinite(torch.cat([rows['means'], rows['log_scales'], rows['quats']], 1)).all(1)
     if bool(bad.any()):

@@ -29,7 +29,7 @@ def render_model(model: GaussianModel, camera: Camera, T_wc: np.ndarray,
                  cfg: MapperConfig) -> RenderOutput:
     """Render the model at a camera and pose with the configured backend and background."""
     bg = torch.full((3,), float(cfg.background), device=model.device)
-    return rasterize(model.means, model.params['quats'], model.effective_scales(),
+    return rasterize(model.means, model.params['quats'], model.render_scales(),
                      model.opacities(), model.render_colors(), camera, T_wc,
                      sh_degree=None if model.sh_degree == 0 else model.sh_degree,
                      background=bg, backend=cfg.backend)
