@@ -51,6 +51,7 @@ mapper:
     prune_opacity: 0.005                  # prune Gaussians with opacity below this
     prune_scale: 0.5                      # prune Gaussians larger than this times scene extent
     max_gaussians: 200000                 # hard cap on the number of Gaussians
+    filter_3d: 0.0                        # 3D low-pass filter variance, training px^2 (0: off)
     lr_means: 0.0005                      # means learning rate, times the scene extent
     lr_quats: 0.001                       # rotation quaternions
     lr_scales: 0.02                       # log-scales
