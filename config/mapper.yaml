@@ -52,6 +52,7 @@ mapper:
     prune_scale: 0.5                      # prune Gaussians larger than this times scene extent
     max_gaussians: 200000                 # hard cap on the number of Gaussians
     filter_3d: 0.0                        # 3D low-pass filter variance, training px^2 (0: off)
+    dilation_2d: 0.3                      # rasteriser's 2D dilation, px^2 (3DGS 0.3; 0.1 with filter_3d)
     lr_means: 0.0005                      # means learning rate, times the scene extent
     lr_quats: 0.001                       # rotation quaternions
     lr_scales: 0.02                       # log-scales

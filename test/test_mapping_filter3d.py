@@ -6,8 +6,9 @@ import torch
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.datasets.synthetic import SyntheticConfig, SyntheticSequence
+from mmdslam_ros.evaluation.type_coverage import type_weights
 from mmdslam_ros.keyframe import Keyframe
-from mmdslam_ros.mapping import filter3d
+from mmdslam_ros.mapping import filter3d, training
 from mmdslam_ros.mapping.config import MapperConfig
 from mmdslam_ros.mapping.evolution import clone_rows
 from mmdslam_ros.mapping.gaussians import LINE, SURFACE, GaussianModel
@@ -146,3 +147,22 @@ def test_mapper_filters_at_its_finest_training_level(seq):
     mapper.model.filter_var.zero_()
     raw = mapper.render(f.camera, f.gt_pose)[0].astype(float)
     assert np.abs(filtered - raw).mean() > 0.5
+
+
+def test_the_mapper_trains_and_renders_with_its_2d_dilation(seq):
+    # Mip-Splatting's pairing: the 3D filter with the 2D dilation lowered to 0.1 px^2.
+    mapper = trained(seq, filter_3d=0.2, dilation_2d=0.1)
+    f = seq[3]
+    m = mapper.model
+    cam = mapper.color_camera(f.camera)
+    out = training.render_model(m, cam, f.gt_pose, mapper.config)
+    with torch.no_grad():
+        direct = [render(m.means, m.params['quats'], m.render_scales(), m.opacities(),
+                         m.render_colors(), cam, f.gt_pose, backend=mapper.config.backend,
+                         background=torch.full((3,), float(mapper.config.background)),
+                         low_pass=d).color for d in (0.1, 0.3)]
+    assert torch.allclose(out.color.detach(), direct[0])
+    assert not torch.allclose(direct[0], direct[1], atol=1e-5)   # and not the 0.3 default
+    # The structure-pixel census draws as the mapper does.
+    weights = type_weights(m, cam, f.gt_pose, 'torch', mapper.config.dilation_2d)
+    assert not np.allclose(weights, type_weights(m, cam, f.gt_pose, 'torch'))

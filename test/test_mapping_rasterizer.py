@@ -9,6 +9,7 @@ import torch
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.mapping import raster_cpp
+from mmdslam_ros.mapping.raster_torch import project_gaussians
 from mmdslam_ros.mapping.rasterizer import available_backends, render
 from mmdslam_ros.mapping.sh import SH_C0, num_sh_bases, rgb_to_sh_dc
 
@@ -168,6 +169,54 @@ def test_single_gaussian_projects_by_pinhole():
     assert out.depth.max().item() / out.alpha.max().item() == pytest.approx(2.0, rel=1e-9)
 
 
+def _footprint_variance(alpha: np.ndarray, centre) -> float:
+    """Mean squared distance from `centre` (u, v) of the alpha image's mass, per axis."""
+    v, u = np.mgrid[0:alpha.shape[0], 0:alpha.shape[1]]
+    r2 = (u - centre[0]) ** 2 + (v - centre[1]) ** 2
+    return float((alpha * r2).sum() / alpha.sum() / 2.0)
+
+
+@pytest.mark.parametrize('backend', ['torch', pytest.param('cpp', marks=pytest.mark.skipif(
+    not raster_cpp.is_available(), reason='cpp backend unavailable'))])
+def test_the_2d_dilation_adds_its_variance_to_every_footprint(backend):
+    # Exactly: the projected covariance, conic^-1, is J W Sigma W^T J^T + d I.
+    scene = random_scene(30, 4)
+    T = torch.from_numpy(random_pose(4))
+    project = raster_cpp.project_gaussians_cpp if backend == 'cpp' else project_gaussians
+
+    def cov2d(d):
+        c = project(*scene, CAM, T, low_pass=d).conics
+        a, b, cc = c.unbind(-1)
+        det = a * cc - b * b
+        return torch.stack([cc / det, -b / det, a / det], -1)  # (Sxx, Sxy, Syy)
+
+    base = cov2d(0.0)
+    for d in (0.1, 0.3):
+        torch.testing.assert_close(cov2d(d), base + torch.tensor([d, 0.0, d],
+                                                                 dtype=torch.float64))
+    # In the image: an isotropic Gaussian of 1.5 px standard deviation, faint enough that no
+    # alpha clamps, spreads its alpha as 1.5^2 + d (less the 3-sigma cut and 1/255 floor).
+    cam = Camera(fx=100.0, fy=100.0, cx=31.5, cy=31.5, width=64, height=64)
+    one = [torch.tensor([[0.0, 0.0, 2.0]], dtype=torch.float64),
+           torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
+           torch.full((1, 3), 1.5 * 2.0 / 100.0, dtype=torch.float64),
+           torch.tensor([0.5], dtype=torch.float64),
+           torch.ones(1, 3, dtype=torch.float64)]
+    var = [_footprint_variance(render(*one, cam, np.eye(4), backend=backend,
+                                      low_pass=d).alpha.numpy(), (31.5, 31.5))
+           for d in (0.0, 0.1, 0.3, 1.0)]
+    assert var == sorted(var) and len(set(var)) == 4
+    assert var[0] == pytest.approx(1.5 ** 2, rel=0.06)
+    assert var[3] - var[0] == pytest.approx(1.0, abs=0.1)
+
+
+def test_a_bad_dilation_is_refused_by_name():
+    scene = random_scene(3, 0)
+    for bad in (-0.1, float('nan')):
+        with pytest.raises(ValueError, match='low_pass'):
+            render(*scene, CAM, np.eye(4), backend='torch', low_pass=bad)
+
+
 def test_front_gaussian_hides_back_one():
     def two(order):
         means = torch.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 3.0]], dtype=torch.float64)[order]
@@ -306,10 +355,11 @@ needs_cpp = pytest.mark.skipif(not raster_cpp.is_available(),
                                reason=f'cpp backend unavailable: {raster_cpp.why()}')
 
 
-def _values_and_grads(backend, scene, T_wc, cam, sh_degree=None, seed=0):
+def _values_and_grads(backend, scene, T_wc, cam, sh_degree=None, seed=0, low_pass=0.3):
     params = [t.clone().requires_grad_(True) for t in scene]
     bg = torch.tensor([0.3, 0.1, 0.5], dtype=scene[0].dtype)
-    out = render(*params, cam, T_wc, sh_degree=sh_degree, background=bg, backend=backend)
+    out = render(*params, cam, T_wc, sh_degree=sh_degree, background=bg, backend=backend,
+                 low_pass=low_pass)
     g = torch.Generator().manual_seed(seed)
     wc = torch.rand(out.color.shape, generator=g, dtype=scene[0].dtype)
     wd = torch.rand(out.depth.shape, generator=g, dtype=scene[0].dtype)
@@ -320,13 +370,13 @@ def _values_and_grads(backend, scene, T_wc, cam, sh_degree=None, seed=0):
 
 @needs_cpp
 @pytest.mark.parametrize('dtype,tol', [(torch.float64, 1e-9), (torch.float32, 2e-4)])
-@pytest.mark.parametrize('seed', [0, 1])
-def test_cpp_matches_torch_values_and_gradients(dtype, tol, seed):
+@pytest.mark.parametrize('seed,low_pass', [(0, 0.3), (1, 0.3), (2, 0.1)])
+def test_cpp_matches_torch_values_and_gradients(dtype, tol, seed, low_pass):
     cam = Camera(fx=40.0, fy=40.0, cx=23.5, cy=17.5, width=48, height=36)  # 3x3 tiles, ragged
     scene = random_scene(40, seed, dtype=dtype)
     T_wc = random_pose(seed)
-    ref, ref_g = _values_and_grads('torch', scene, T_wc, cam, seed=seed)
-    out, out_g = _values_and_grads('cpp', scene, T_wc, cam, seed=seed)
+    ref, ref_g = _values_and_grads('torch', scene, T_wc, cam, seed=seed, low_pass=low_pass)
+    out, out_g = _values_and_grads('cpp', scene, T_wc, cam, seed=seed, low_pass=low_pass)
     for name in ('color', 'depth', 'alpha'):
         a, b = getattr(out, name).detach(), getattr(ref, name).detach()
         torch.testing.assert_close(a, b, rtol=tol, atol=tol, msg=name)
@@ -402,7 +452,7 @@ def test_cpp_build_failure_falls_back_to_torch(monkeypatch, tmp_path):
 
 @needs_cpp
 def test_cpp_tile_lists_equal_torch_tile_lists():
-    from mmdslam_ros.mapping.raster_torch import intersect_tiles, project_gaussians
+    from mmdslam_ros.mapping.raster_torch import intersect_tiles
     cam = Camera(fx=40.0, fy=40.0, cx=23.5, cy=17.5, width=48, height=36)
     scene = random_scene(60, 14, spread=1.4)  # some Gaussians fall outside the image
     proj = project_gaussians(*scene, cam, torch.from_numpy(random_pose(14)))
@@ -414,7 +464,6 @@ def test_cpp_tile_lists_equal_torch_tile_lists():
 
 @needs_cpp
 def test_cpp_projection_matches_torch_including_guard_band_and_culling():
-    from mmdslam_ros.mapping.raster_torch import project_gaussians
     cam = Camera(fx=40.0, fy=42.0, cx=23.5, cy=17.5, width=48, height=36)
     means, quats, scales, opacities, colors = random_scene(60, 15, spread=2.4)
     means = means.clone()

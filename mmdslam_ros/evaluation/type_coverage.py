@@ -26,6 +26,7 @@ import torch
 
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.mapping.gaussians import LINE, POINT, SURFACE
+from mmdslam_ros.mapping.raster_torch import LOW_PASS
 from mmdslam_ros.mapping.rasterizer import render as rasterize
 
 # Channel order of `type_weights`.
@@ -33,7 +34,8 @@ TYPE_CHANNELS = (LINE, SURFACE, POINT)
 
 
 @torch.no_grad()
-def type_weights(model, camera: Camera, T_wc: np.ndarray, backend: str = 'auto') -> np.ndarray:
+def type_weights(model, camera: Camera, T_wc: np.ndarray, backend: str = 'auto',
+                 low_pass: float = LOW_PASS) -> np.ndarray:
     """Return [H, W, 3] float32: the share of each pixel's colour from line, surface and
     point Gaussians (in that order), rendering the type one-hot as colour."""
     if len(model) == 0:
@@ -42,7 +44,8 @@ def type_weights(model, camera: Camera, T_wc: np.ndarray, backend: str = 'auto')
     out = rasterize(model.means.detach(), model.params['quats'].detach(),
                     model.render_scales().detach(), model.opacities().detach(), onehot,
                     camera, np.asarray(T_wc, dtype=np.float64), sh_degree=None,
-                    background=torch.zeros(3, device=model.device), backend=backend)
+                    background=torch.zeros(3, device=model.device), backend=backend,
+                    low_pass=low_pass)
     return out.color.cpu().numpy().astype(np.float32)
 
 
@@ -85,7 +88,7 @@ def view_coverage(mapper, views: list, colors: list | None = None) -> list[dict]
         color = (colors[j] if colors is not None else
                  mapper.render_exposures(v.camera, v.T_tracked, [v.stamp])[0][0])
         weights = type_weights(mapper.model, mapper.color_camera(v.camera), v.T_tracked,
-                               mapper.config.backend)
+                               mapper.config.backend, mapper.config.dilation_2d)
         valid = v.depth > 0
         out.append({'error': squared_error(color, v.color),
                     'valid': valid if valid.any() else np.ones_like(valid),

@@ -75,6 +75,10 @@ class MapperConfig:
     # scale is drawn as sqrt(s^2 + v (z/f)^2), z/f one finest-level training pixel at the
     # closest keyframe, v this variance in pixels^2 (Mip-Splatting: 0.2); 0 turns it off.
     filter_3d: float = 0.0
+    # The rasteriser's screen-space dilation, px^2 added to every projected 2D covariance:
+    # 3DGS's 0.3. Beside filter_3d, Mip-Splatting lowers it to 0.1 (its 2D filter) so that
+    # the two together blur a training view about as much as 0.3 alone.
+    dilation_2d: float = 0.3
     # --- optimiser learning rates (Adam) ---
     # 3DGS uses 1.6e-4 for 30k its; our few-hundred-iteration runs need larger steps
     # (+0.5 dB held-out PSNR measured at 600 its).

@@ -27,6 +27,7 @@ from torch import Tensor
 from mmdslam_ros import cpp_build
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.mapping.raster_torch import (
+    LOW_PASS,
     Projected,
     TileLists,
     gaussian_colors,
@@ -213,20 +214,21 @@ class _ProjectGaussians(torch.autograd.Function):
 def project_gaussians_cpp(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
                           colors: Tensor, camera: Camera, T_wc: Tensor,
                           sh_degree: int | None = None, near: float = 0.01, far: float = 100.0,
-                          tile_size: int = 16) -> Projected:
+                          tile_size: int = 16, low_pass: float = LOW_PASS) -> Projected:
     """Project like `raster_torch.project_gaussians`, with the EWA step in C++.
 
     A pose that requires grad goes through the torch projection, which differentiates it.
     """
     if T_wc.requires_grad:
         return project_gaussians(means, quats, scales, opacities, colors, camera, T_wc,
-                                 sh_degree=sh_degree, near=near, far=far, tile_size=tile_size)
+                                 sh_degree=sh_degree, near=near, far=far, tile_size=tile_size,
+                                 low_pass=low_pass)
     dtype = means.dtype
     R_wc, t_wc = T_wc[:3, :3], T_wc[:3, 3]
     R_cw = R_wc.transpose(0, 1).contiguous()
     t_cw = -(R_cw @ t_wc)
-    intrinsics = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy, near, far],
-                              dtype=torch.float64)
+    intrinsics = torch.tensor([camera.fx, camera.fy, camera.cx, camera.cy, near, far,
+                               low_pass], dtype=torch.float64)
     dims = torch.tensor([camera.width, camera.height, tile_size], dtype=torch.int64)
     means2d, conics, depths, radii, rect = _ProjectGaussians.apply(
         means, quats.to(dtype), scales.to(dtype), R_cw, t_cw, intrinsics, dims)

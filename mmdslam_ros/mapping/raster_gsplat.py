@@ -3,7 +3,8 @@
 gsplat is never required; it is imported lazily and only used for CUDA tensors. Its
 conventions are mapped to ours here: viewmats = T_wc^-1, pixel centres at +0.5 in gsplat
 (so cx, cy are shifted by 0.5 in the Ks we hand it and back in means2d), render_mode
-'RGB+D' (accumulated, un-normalised depth, as eq. 15), eps2d = 0.3, classic rasterisation.
+'RGB+D' (accumulated, un-normalised depth, as eq. 15), eps2d = our dilation, classic
+rasterisation.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def is_available() -> bool:
 
 def render_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
                   colors: Tensor, camera: Camera, T_wc: Tensor, sh_degree: int | None,
-                  background: Tensor, near: float, far: float) -> dict:
+                  background: Tensor, near: float, far: float, low_pass: float) -> dict:
     """Render with gsplat; return the fields of `RenderOutput` as a dict."""
     gsplat = _gsplat()
     dtype, device = means.dtype, means.device
@@ -41,7 +42,7 @@ def render_gsplat(means: Tensor, quats: Tensor, scales: Tensor, opacities: Tenso
                       [0.0, 0.0, 1.0]], dtype=dtype, device=device).unsqueeze(0)
     renders, alphas, meta = gsplat.rasterization(
         means, quats, scales, opacities, colors, viewmat, K, camera.width, camera.height,
-        near_plane=near, far_plane=far, eps2d=0.3, sh_degree=sh_degree, packed=False,
+        near_plane=near, far_plane=far, eps2d=low_pass, sh_degree=sh_degree, packed=False,
         tile_size=16, backgrounds=background.reshape(1, 3), render_mode='RGB+D',
         rasterize_mode='classic')
     means2d_cam = meta['means2d']  # [1, N, 2], the tensor gsplat's backward writes into

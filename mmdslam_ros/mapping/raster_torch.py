@@ -29,6 +29,7 @@ TILE_SIZE = 16
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
+# 3DGS's screen-space dilation (px^2 added to each 2D covariance); `low_pass` overrides it.
 LOW_PASS = 0.3
 GUARD_BAND = 1.3
 # Elements (tiles x pixels x list length) blended at once; bounds the autograd memory.
@@ -79,7 +80,8 @@ def project_gaussians(means: Tensor,      # [N, 3] world
                       sh_degree: int | None = None,
                       near: float = 0.01,
                       far: float = 100.0,
-                      tile_size: int = TILE_SIZE) -> Projected:
+                      tile_size: int = TILE_SIZE,
+                      low_pass: float = LOW_PASS) -> Projected:
     """Project 3D Gaussians to the image with the EWA splatting approximation (3DGS)."""
     R_wc, t_wc = T_wc[:3, :3], T_wc[:3, 3]
     R_cw = R_wc.transpose(0, 1)
@@ -106,9 +108,9 @@ def project_gaussians(means: Tensor,      # [N, 3] world
     rs = quat_to_rotmat(quats) * scales.unsqueeze(-2)  # [N, 3, 3] R S
     m0 = torch.einsum('ni,nij->nj', jw0, rs)
     m1 = torch.einsum('ni,nij->nj', jw1, rs)
-    a = (m0 * m0).sum(-1) + LOW_PASS
+    a = (m0 * m0).sum(-1) + low_pass
     b = (m0 * m1).sum(-1)
-    c = (m1 * m1).sum(-1) + LOW_PASS
+    c = (m1 * m1).sum(-1) + low_pass
     det = a * c - b * b
     ok = in_range & (det > 0)
     det_s = torch.where(ok, det, torch.ones_like(det))

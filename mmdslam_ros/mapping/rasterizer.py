@@ -25,6 +25,7 @@ from torch import Tensor
 from mmdslam_ros.camera import Camera
 from mmdslam_ros.mapping import raster_cpp, raster_gsplat
 from mmdslam_ros.mapping.raster_torch import (
+    LOW_PASS,
     TILE_SIZE,
     blend_tiles,
     intersect_tiles,
@@ -141,9 +142,17 @@ def render(means: Tensor,      # [N, 3] world
            backend: str = 'auto',
            near: float = 0.01,
            far: float = 100.0,
+           low_pass: float = LOW_PASS,
            ) -> RenderOutput:
-    """Render colour, depth and alpha of 3D Gaussians seen by `camera` at pose `T_wc`."""
+    """Render colour, depth and alpha of 3D Gaussians seen by `camera` at pose `T_wc`.
+
+    `low_pass` is the screen-space dilation in px^2 added to every projected covariance
+    (3DGS's 0.3; Mip-Splatting lowers it to 0.1 beside its 3D filter).
+    """
     _check_inputs(means, quats, scales, opacities, colors, sh_degree)
+    if not (np.isfinite(low_pass) and low_pass >= 0):
+        raise ValueError(f'low_pass (the 2D dilation) must be a finite value >= 0 px^2, '
+                         f'got {low_pass}')
     dtype, device = means.dtype, means.device
     if isinstance(T_wc, np.ndarray):
         T_wc = torch.from_numpy(np.ascontiguousarray(T_wc))
@@ -160,10 +169,10 @@ def render(means: Tensor,      # [N, 3] world
     if name == 'gsplat':
         return RenderOutput(**raster_gsplat.render_gsplat(
             means, quats, scales, opacities, colors, camera, T_wc, sh_degree, background,
-            near, far))
+            near, far, low_pass))
     project = raster_cpp.project_gaussians_cpp if name == 'cpp' else project_gaussians
     proj = project(means, quats, scales, opacities, colors, camera, T_wc, sh_degree=sh_degree,
-                   near=near, far=far, tile_size=TILE_SIZE)
+                   near=near, far=far, tile_size=TILE_SIZE, low_pass=low_pass)
     if proj.means2d.requires_grad:
         proj.means2d.retain_grad()
     if name == 'cpp':

@@ -32,7 +32,7 @@ def render_model(model: GaussianModel, camera: Camera, T_wc: np.ndarray,
     return rasterize(model.means, model.params['quats'], model.render_scales(),
                      model.opacities(), model.render_colors(), camera, T_wc,
                      sh_degree=None if model.sh_degree == 0 else model.sh_degree,
-                     background=bg, backend=cfg.backend)
+                     background=bg, backend=cfg.backend, low_pass=cfg.dilation_2d)
 
 
 def window(ids: list[int], cfg: MapperConfig, rng: np.random.Generator,

@@ -1,8 +1,9 @@
 // EWA projection of 3D Gaussians to the image, forward and analytic backward, on the CPU
 // (3DGS's preprocess / computeCov2D and their backward). The formulas are exactly those of
 // raster_torch.project_gaussians (the reference; the tests hold the two together):
-// Sigma = R S S^T R^T, Sigma' = J W Sigma W^T J^T + 0.3 I with the mean clamped to a 1.3x
-// guard band for J, conic = Sigma'^-1, 3-sigma radius, near/far and off-image culling.
+// Sigma = R S S^T R^T, Sigma' = J W Sigma W^T J^T + d I (d the screen-space dilation, 3DGS's
+// 0.3 px^2) with the mean clamped to a 1.3x guard band for J, conic = Sigma'^-1, 3-sigma
+// radius, near/far and off-image culling.
 #include <algorithm>
 #include <atomic>
 #include <cmath>
@@ -13,10 +14,9 @@
 namespace {
 
 constexpr double kGuardBand = 1.3;
-constexpr double kLowPass = 0.3;
 
 struct Intrinsics {
-  double fx, fy, cx, cy, lim_x, lim_y, near, far;
+  double fx, fy, cx, cy, lim_x, lim_y, near, far, low_pass;
   int64_t tiles_x, tiles_y, tile;
 };
 
@@ -88,9 +88,9 @@ void project_one(const S* mean, const S* quat, const S* scale, const S* Rcw, con
     for (int col = 0; col < 3; ++col)
       TS[3 * r + col] = p.T[3 * r] * p.Sig[col] + p.T[3 * r + 1] * p.Sig[3 + col]
                         + p.T[3 * r + 2] * p.Sig[6 + col];
-  p.a = TS[0] * p.T[0] + TS[1] * p.T[1] + TS[2] * p.T[2] + S(kLowPass);
+  p.a = TS[0] * p.T[0] + TS[1] * p.T[1] + TS[2] * p.T[2] + S(in.low_pass);
   p.b = TS[0] * p.T[3] + TS[1] * p.T[4] + TS[2] * p.T[5];
-  p.c = TS[3] * p.T[3] + TS[4] * p.T[4] + TS[5] * p.T[5] + S(kLowPass);
+  p.c = TS[3] * p.T[3] + TS[4] * p.T[4] + TS[5] * p.T[5] + S(in.low_pass);
   p.det = p.a * p.c - p.b * p.b;
 }
 
@@ -222,9 +222,10 @@ void backward(int64_t n, const S* means, const S* quats, const S* scales, const 
 }
 
 Intrinsics make_intrinsics(const double* k, const int64_t* dims) {
-  // k = fx, fy, cx, cy, near, far; dims = width, height, tile.
+  // k = fx, fy, cx, cy, near, far, dilation (px^2); dims = width, height, tile.
   Intrinsics in;
   in.fx = k[0], in.fy = k[1], in.cx = k[2], in.cy = k[3], in.near = k[4], in.far = k[5];
+  in.low_pass = k[6];
   in.lim_x = kGuardBand * 0.5 * double(dims[0]) / in.fx;
   in.lim_y = kGuardBand * 0.5 * double(dims[1]) / in.fy;
   in.tile = dims[2];
