@@ -43,6 +43,8 @@ import numpy as np
 from mmdslam_ros.datasets.images import image_files
 from mmdslam_ros.evaluation import bench_tracking as bt
 from mmdslam_ros.evaluation.orb_vocabulary import MAX_IMAGES as MAX_TRAIN_IMAGES
+from mmdslam_ros.evaluation.tsdf_floor import INSTALL_HINT
+from mmdslam_ros.evaluation.tsdf_floor import import_open3d as _import_open3d
 
 OPEN3D_METHODS = ('odometry', 'tsdf')
 OURS = {'mmdslam': True, 'mmdslam-nolines': False}     # method -> lines on
@@ -52,7 +54,6 @@ COLUMNS = [('sequence', 'sequence'), ('method', 'method'), ('ate_cm', 'ATE cm'),
            ('rpe_t_cm', 'RPE cm/s'), ('rpe_r_deg', 'RPE deg/s'), ('jump_cm', 'jump cm'),
            ('frames', 'frames'), ('lost', 'lost'), ('fps', 'FPS'),
            ('fps_x_orb3', 'FPS/ORB3'), ('ate_x_orb3', 'ATE/ORB3')]
-INSTALL_HINT = 'pip install open3d-cpu==0.20.0 (on Debian also apt install libusb-1.0-0)'
 VOCABULARY_HINT = ('ORB-SLAM3 needs a vocabulary: --orbslam3-vocabulary ORBvoc.txt, or '
                    '--orbslam3-train DIR... to train one from images that are not in the '
                    'bench')
@@ -197,14 +198,6 @@ def run_method(method: str, name: str, frames: list, camera, args, vocabulary, o
             log.parent.mkdir(parents=True, exist_ok=True)
         return run_orbslam3(vocabulary[0], frames, camera, log)
     return run_open3d(o3d, method, frames, camera, args)
-
-
-def _import_open3d():
-    try:
-        import open3d
-    except (ImportError, OSError) as exc:   # OSError: a shared library (libusb) missing
-        return None, str(exc)
-    return open3d, ''
 
 
 def choose_methods(args) -> tuple[list, dict, list]:

@@ -38,6 +38,7 @@ from mmdslam_ros.pipeline.outputs import (
     summary_text,
 )
 from mmdslam_ros.pipeline.plain import run_slam
+from mmdslam_ros.pipeline.render_metrics import add_map_floor
 from mmdslam_ros.pipeline.ros import choose_domain, ensure_bag, run_ros
 
 
@@ -78,6 +79,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='after the last frame and the owed training, train the map on '
                         'every keyframe alike for this many more seconds (0: stop at the '
                         f'budget; default {REFINE_S:g})')
+    parser.add_argument('--tsdf-floor', action='store_true',
+                        help='also score the map floor: a TSDF fused at the ground-truth '
+                        'poses (Open3D, an evaluation reference only), ray cast at the same '
+                        'held-out views (results.json "map_floor")')
     parser.add_argument('--settle-share', type=float, default=SETTLE_SHARE,
                         help='the last share of --refine-s trains the map without density '
                         'control or conversion (0: edits to the end; default '
@@ -127,6 +132,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
             raise ValueError(f'--refine-s must be >= 0 seconds, got {args.refine_s}')
         if not 0 <= args.settle_share <= 1:
             raise ValueError(f'--settle-share must lie in [0, 1], got {args.settle_share}')
+        o3d = _open3d_for_floor() if args.tsdf_floor else None
         domain = None if args.no_ros else choose_domain(args.domain_id)
         seq = open_source(args.src, strict=args.strict)
     except (ValueError, FileNotFoundError) as exc:
@@ -137,6 +143,7 @@ def _run(args: argparse.Namespace, out: Path) -> int:
                        use_mapper=not args.no_mapper, progress=not args.no_progress,
                        final_ba=not args.no_final_ba, refine_s=args.refine_s,
                        settle_share=args.settle_share)
+        eval_seq = seq
     else:
         print(f'mmdslam run: DDS domain {domain.id} ({domain.how})', file=sys.stderr)
         t0 = time.perf_counter()
@@ -158,8 +165,21 @@ def _run(args: argparse.Namespace, out: Path) -> int:
                       autosave_s=args.autosave_s, input_sequence=seq,
                       domain_id=domain.id, refine_s=args.refine_s,
                       settle_share=args.settle_share)
+        eval_seq = bag_seq
+    if o3d is not None:
+        res = add_map_floor(out, res, eval_seq, o3d)
     print(summary_text(res, out))
     return EXIT_OK      # a run that did not end well raised RunStopped instead
+
+
+def _open3d_for_floor():
+    """Return open3d for --tsdf-floor, or raise ValueError naming its install line."""
+    from mmdslam_ros.evaluation.tsdf_floor import INSTALL_HINT, import_open3d
+    o3d, why = import_open3d()
+    if o3d is None:
+        raise ValueError(f'--tsdf-floor needs Open3D, which is not available ({why}); '
+                         f'{INSTALL_HINT}')
+    return o3d
 
 
 def _sigterm_raises():

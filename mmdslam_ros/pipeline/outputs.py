@@ -151,6 +151,15 @@ def summary_text(res: dict, out_dir) -> str:
         lines.append(f'  map {core["n_gaussians"]} Gaussians (cap {core.get("max_gaussians")}),'
                      f' peak RSS of the mapper\'s process {fmt(core.get("peak_rss_mb"), ".0f")}'
                      ' MiB')
+    floor = res.get('map_floor') or {}
+    if 'error' in floor:
+        lines.append(f'  map floor (TSDF at ground-truth poses): {floor["error"]}')
+    elif floor:
+        lines.append(f'  map floor (TSDF at ground-truth poses, {floor["voxel_m"] * 100:.0f} cm '
+                     f'voxels, {floor["frames_fused"]} frames fused): PSNR '
+                     f'{fmt(floor.get("tsdf_psnr_db"), ".2f")} dB, SSIM '
+                     f'{fmt(floor.get("tsdf_ssim"), ".3f")}; the map at the tracked poses '
+                     f'{fmt(floor.get("psnr_track_minus_floor_db"), "+.2f")} dB')
     if res.get('timings_s'):
         lines.append('  time (s): ' + ', '.join(f'{k.replace("_", " ")} {v:.1f}'
                                                 for k, v in res['timings_s'].items()))

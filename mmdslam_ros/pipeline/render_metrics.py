@@ -49,7 +49,8 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
             views.append(EvalView(i, frame.color, frame.depth, frame.camera,
                                   np.asarray(tracked[1])[k_tr[i]], A_inv @ frame.gt_pose,
                                   float(stamps[i])))
-    res = {'eval_frames': len(views), 'eval_every': EVAL_EVERY,
+    res = {'eval_frames': len(views), 'eval_frame_indices': [v.index for v in views],
+           'eval_every': EVAL_EVERY,
            'eval_resolution': 'full (sequence camera)',
            'psnr_masked_by': 'valid ground-truth depth'}
     if not views:
@@ -64,4 +65,27 @@ def render_metrics(out: Path, sequence, n_frames, kf_stamps, mapper, ate_pairs,
                 'ssim_track_no_exposure': s['ssim_track_no_exposure']})
     image_strip([r[:2] for r in s['renders']], out / 'renders.png',
                 labels=[r[2] for r in s['renders']])
+    return res
+
+
+def add_map_floor(out: Path, res: dict, sequence, o3d) -> dict:
+    """Score the map floor (`evaluation.tsdf_floor`) on the run's held-out frames; put it in
+    `res` as 'map_floor' (with the run's lead over it) and rewrite DIR/results.json.
+
+    A run with no scored views (no ground truth, no map) gets the reason instead.
+    """
+    from mmdslam_ros.evaluation.report import write_results_json
+    from mmdslam_ros.evaluation.tsdf_floor import map_floor
+    held = res.get('eval_frame_indices') or []
+    if not held:
+        res['map_floor'] = {'error': 'the run scored no held-out views (no ground truth or '
+                                     'no map), so there is nothing to compare'}
+    else:
+        floor = map_floor(o3d, sequence, int(res.get('frames') or 0), held)
+        for key, ours in (('psnr_track_minus_floor_db', res.get('psnr_track_db')),
+                          ('psnr_gt_minus_floor_db', res.get('psnr_db'))):
+            if ours is not None and floor['tsdf_psnr_db'] is not None:
+                floor[key] = float(ours) - floor['tsdf_psnr_db']
+        res['map_floor'] = floor
+    write_results_json(Path(out) / 'results.json', res)
     return res
