@@ -106,3 +106,16 @@ def test_the_floor_fuses_all_but_the_held_out_views_and_reports_the_runs_lead(se
     # A run that scored nothing says so instead of a number.
     none = add_map_floor(tmp_path, {'frames': N}, seq, o3d)['map_floor']
     assert 'no held-out views' in none['error']
+
+
+def test_a_floor_that_fails_is_reported_and_the_run_kept(tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError('no memory for the volume')
+
+    monkeypatch.setattr(tsdf_floor, 'map_floor', broken)
+    res = {'frames': N, 'eval_frame_indices': [0, 5], 'psnr_track_db': 30.0}
+    out = add_map_floor(tmp_path, res, None, None)
+    assert 'no memory for the volume' in out['map_floor']['error']
+    saved = json.loads((tmp_path / 'results.json').read_text())
+    assert saved['psnr_track_db'] == 30.0 and 'TSDF floor failed' in saved['map_floor']['error']
+    assert 'TSDF floor failed' in outputs.summary_text(out, tmp_path)

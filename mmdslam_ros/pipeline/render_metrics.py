@@ -72,16 +72,22 @@ def add_map_floor(out: Path, res: dict, sequence, o3d) -> dict:
     """Score the map floor (`evaluation.tsdf_floor`) on the run's held-out frames; put it in
     `res` as 'map_floor' (with the run's lead over it) and rewrite DIR/results.json.
 
-    A run with no scored views (no ground truth, no map) gets the reason instead.
+    A run with no scored views (no ground truth, no map) gets the reason instead, and so
+    does a floor that fails: the run's own outputs are written already and stay as they are.
     """
+    from mmdslam_ros.evaluation import tsdf_floor
     from mmdslam_ros.evaluation.report import write_results_json
-    from mmdslam_ros.evaluation.tsdf_floor import map_floor
     held = res.get('eval_frame_indices') or []
     if not held:
         res['map_floor'] = {'error': 'the run scored no held-out views (no ground truth or '
                                      'no map), so there is nothing to compare'}
+        write_results_json(Path(out) / 'results.json', res)
+        return res
+    try:
+        floor = tsdf_floor.map_floor(o3d, sequence, int(res.get('frames') or 0), held)
+    except Exception as exc:  # noqa: BLE001 - an evaluation extra must not end the run badly
+        res['map_floor'] = {'error': f'the TSDF floor failed: {exc!r}'}
     else:
-        floor = map_floor(o3d, sequence, int(res.get('frames') or 0), held)
         for key, ours in (('psnr_track_minus_floor_db', res.get('psnr_track_db')),
                           ('psnr_gt_minus_floor_db', res.get('psnr_db'))):
             if ours is not None and floor['tsdf_psnr_db'] is not None:
