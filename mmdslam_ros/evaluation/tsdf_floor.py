@@ -122,7 +122,7 @@ def map_floor(o3d, sequence, n_frames: int, held_out: list[int],
     t0 = time.perf_counter()
     held = sorted(set(int(i) for i in held_out))
     tsdf = TSDFMap(o3d, voxel)
-    fuse = [i for i in range(n_frames) if i not in set(held)]
+    fuse = sorted(set(range(n_frames)) - set(held))
     for _, frame in readable_frames(sequence, fuse):     # unreadable frames: skipped
         if frame.gt_pose is not None:
             tsdf.integrate(frame.color, frame.depth, frame.camera, frame.gt_pose)
